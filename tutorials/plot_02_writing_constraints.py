@@ -127,30 +127,18 @@ print(dithering.step(violation, "l") == dithering.run("l r l".split()))
 #
 # :func:`~torchrl_fl.training.plot.draw_dfa` draws the automaton with
 # matplotlib and networkx (no graphviz needed): the start state is green,
-# violations red and dead ends grey; self-loops are listed at the bottom. It
-# returns a matplotlib ``Figure``; ``show`` below hands it to pyplot so that the
-# page and the notebook display it.
-
-import io
+# violations red and dead ends grey; self-loops are listed at the bottom. Given
+# ``ax=``, it draws on pyplot axes, which the page and the notebook display
+# (without it, it returns a new ``Figure`` for
+# :func:`~torchrl_fl.training.plot.save_figure`).
 
 import matplotlib.pyplot as plt
 
 from torchrl_fl.training.plot import draw_dfa
 
-
-def show(figure):
-    """Display a figure made with matplotlib's object API through pyplot."""
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=90)
-    buffer.seek(0)
-    image = plt.imread(buffer)
-    height, width = image.shape[:2]
-    shown = plt.figure(figsize=(width / 90, height / 90), dpi=90)
-    shown.figimage(image)
-    plt.show()
-
-
-show(draw_dfa(dithering, title="no-1D-dithering over n f r l"))
+_, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+draw_dfa(dithering, title="no-1D-dithering over n f r l", ax=ax)
+plt.show()
 
 ######################################################################
 # Presets: the paper's constraints
@@ -241,7 +229,9 @@ one_step_rows = strict.allowed_table(cartpole, lookahead=False)
 lookahead_rows = strict.allowed_table(cartpole, lookahead=True)
 print("after 'l r', allowed [l, r]: one-step", one_step_rows[after_lr].tolist(),
       "lookahead", lookahead_rows[after_lr].tolist())
-show(draw_dfa(strict, title="never l l, never l r l r (CartPole: no no-op)"))
+_, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+draw_dfa(strict, title="never l l, never l r l r (CartPole: no no-op)", ax=ax)
+plt.show()
 
 ######################################################################
 # The same dead end appears when the two rules are *separate* constraints,

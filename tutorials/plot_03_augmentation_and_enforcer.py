@@ -184,26 +184,12 @@ for row in enforced:
 # runs circled. The CLI writes the same plot with
 # ``torchrl-fl evaluate RUN_DIR ... --plot results.png``.
 
-import io
-
 import matplotlib.pyplot as plt
 
 from torchrl_fl.training.plot import make_figure
 
-
-def show(figure):
-    """Display a figure made with matplotlib's object API through pyplot."""
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=90)
-    buffer.seek(0)
-    image = plt.imread(buffer)
-    height, width = image.shape[:2]
-    shown = plt.figure(figsize=(width / 90, height / 90), dpi=90)
-    shown.figimage(image)
-    plt.show()
-
-
-show(make_figure(rows))
+make_figure(rows, figure=plt.figure(figsize=(5, 5), layout="constrained"))
+plt.show()
 
 ######################################################################
 # Reading the results

@@ -179,24 +179,9 @@ else:
 # For each results file: the table of every cell (means and 95% confidence
 # intervals over training seeds) and the paper-style figure.
 
-import io
-
 import matplotlib.pyplot as plt
 
 from torchrl_fl.training.plot import make_figure
-
-
-def show(figure):
-    """Display a figure made with matplotlib's object API through pyplot."""
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=80)
-    buffer.seek(0)
-    image = plt.imread(buffer)
-    height, width = image.shape[:2]
-    shown = plt.figure(figsize=(width / 80, height / 80), dpi=80)
-    shown.figimage(image)
-    plt.show()
-
 
 for path, results in loaded.items():
     rows = results.summary()
@@ -207,7 +192,11 @@ for path, results in loaded.items():
     print(f"\n{path.relative_to(results_dir)}: {len(results.runs)} agents, "
           f"training frames {frames}, protocol {results.protocol}")
     print(format_table(rows))
-    show(make_figure(rows))
+    panels = len({(row.game, name) for row in rows for name in row.constraints})
+    columns, lines = min(panels, 3), -(-panels // 3)
+    make_figure(rows, figure=plt.figure(figsize=(4.5 * columns, 4.5 * lines + 0.6),
+                                        layout="constrained"))
+    plt.show()
 
 ######################################################################
 # Reading them against the paper

@@ -124,3 +124,28 @@ def test_draw_dfa_colours_states(tmp_path):
     texts = {t.get_text() for t in ax.texts}
     assert {"0", "1", "2", "a", "a, b", "self-loops  0: b;  1: a, b"} <= texts
     assert save_figure(fig, tmp_path / "dfa.png").read_bytes().startswith(PNG_MAGIC)
+
+
+def test_draw_dfa_on_given_axes_leaves_the_rest_of_the_figure_alone():
+    from matplotlib.figure import Figure
+
+    dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [1, 1]], start=0, accepting={1})
+    fig = Figure()
+    left, right = fig.subplots(1, 2)
+    right.plot([0, 1], [0, 1])
+    assert draw_dfa(dfa, ax=left, title="mine") is fig
+    assert left.get_title() == "mine" and not left.axison
+    assert len(right.lines) == 1 and right.get_title() == "" and right.axison
+    assert {"0", "1"} <= {t.get_text() for t in left.texts}
+
+
+def test_make_figure_draws_into_a_given_figure_and_refuses_a_used_one():
+    from matplotlib.figure import Figure
+
+    rows = aggregate(records("G", ("c", "d"), ("baseline", "dfa-onehot"), {"baseline"}))
+    fig = Figure(figsize=(3, 2))
+    assert make_figure(rows, figure=fig) is fig
+    assert len([ax for ax in fig.axes if ax.get_visible()]) == 2
+    assert tuple(fig.get_size_inches()) == (3, 2)  # the caller's size is kept
+    with pytest.raises(ValueError, match="empty figure.*2 axes"):
+        make_figure(rows, figure=fig)

@@ -10,7 +10,10 @@ large circle around it.
 :func:`draw_dfa` draws a DFA with networkx and matplotlib (no graphviz).
 
 Both build a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, so no
-global state and no GUI backend) and save PNGs atomically.
+global state and no GUI backend) and save PNGs atomically. Both also draw into
+a figure or axes of the caller's (``make_figure(rows, figure=plt.figure())``,
+``draw_dfa(dfa, ax=ax)``), which is how a notebook or a sphinx-gallery script
+shows them through ``pyplot``.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from typing import TYPE_CHECKING
 from torchrl_fl.training.results import Results, SummaryRow, atomic_write_bytes, read_results
 
 if TYPE_CHECKING:
-    from matplotlib.figure import Figure
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure, SubFigure
 
     from torchrl_fl.automata import DFA
 
@@ -68,17 +72,26 @@ def _panels(rows: Sequence[SummaryRow]) -> list[tuple[str, str]]:
     return panels
 
 
-def make_figure(rows: Sequence[SummaryRow], *, panel_size: float = 4.5) -> Figure:
+def make_figure(
+    rows: Sequence[SummaryRow],
+    *,
+    panel_size: float = 4.5,
+    figure: Figure | SubFigure | None = None,
+) -> Figure | SubFigure:
     """Draw violations against reward, one panel per (game, constraint).
 
     Args:
         rows: Summary rows (:func:`torchrl_fl.training.results.aggregate`). A
             row monitoring several constraints appears in the panel of each,
             labelled with its constraint set.
-        panel_size: Width and height of one panel, in inches.
+        panel_size: Width and height of one panel, in inches (of a new figure;
+            ignored with ``figure``).
+        figure: Draw into this (empty) figure or subfigure, for instance one
+            from ``pyplot.figure(layout="constrained")``, instead of a new
+            :class:`~matplotlib.figure.Figure`.
 
     Returns:
-        The figure. Each row is one ``errorbar`` container on its panel; each
+        The figure drawn into. Each row is one ``errorbar`` container on its panel; each
         enforcer row also has one circle line whose ``gid`` is
         :data:`ENFORCER_GID`.
 
@@ -101,7 +114,11 @@ def make_figure(rows: Sequence[SummaryRow], *, panel_size: float = 4.5) -> Figur
     panels = _panels(rows)
     ncols = min(len(panels), 3)
     nrows = math.ceil(len(panels) / ncols)
-    fig = Figure(figsize=(panel_size * ncols, panel_size * nrows + 0.6), layout="constrained")
+    fig = figure if figure is not None else Figure(
+        figsize=(panel_size * ncols, panel_size * nrows + 0.6), layout="constrained")
+    if fig.axes:
+        raise ValueError(f"Expected an empty figure to draw into, got one with "
+                         f"{len(fig.axes)} axes.")
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     spare: dict[str, tuple[str, str]] = {}
     for ax, (game, name) in zip(axes, panels, strict=False):
@@ -174,16 +191,20 @@ def plot_results(
     return save_figure(make_figure(rows), path)
 
 
-def draw_dfa(dfa: DFA, *, title: str | None = None, seed: int = 0) -> Figure:
+def draw_dfa(
+    dfa: DFA, *, title: str | None = None, seed: int = 0, ax: Axes | None = None
+) -> Figure | SubFigure:
     """Draw a DFA: start state green, accepting (violation) states red, dead ends grey.
 
     Args:
         dfa: The automaton.
-        title: Figure title.
+        title: Axes title.
         seed: Seed of the spring layout, so drawings are reproducible.
+        ax: Draw on these axes (for instance ``pyplot.subplots()[1]``) instead
+            of on a new figure sized to the automaton.
 
     Returns:
-        The figure (save it with :func:`save_figure`).
+        The figure drawn on (save it with :func:`save_figure`).
 
     Example:
         >>> from torchrl_fl.automata import DFA
@@ -196,9 +217,9 @@ def draw_dfa(dfa: DFA, *, title: str | None = None, seed: int = 0) -> Figure:
 
     graph = dfa.to_networkx()
     n = graph.number_of_nodes()
-    size = min(4.0 + 0.6 * n, 16.0)
-    fig = Figure(figsize=(size, size * 0.75), layout="constrained")
-    ax = fig.add_subplot()
+    if ax is None:
+        size = min(4.0 + 0.6 * n, 16.0)
+        ax = Figure(figsize=(size, size * 0.75), layout="constrained").add_subplot()
     pos = nx.spring_layout(graph, seed=seed, k=2.0 / math.sqrt(max(n, 1)))
     colours = []
     for q in graph.nodes:
@@ -220,4 +241,4 @@ def draw_dfa(dfa: DFA, *, title: str | None = None, seed: int = 0) -> Figure:
                 fontsize=8, va="bottom", wrap=True)
     ax.set_title(title or f"DFA: {n} states, accepting (red) = violation, grey = dead end")
     ax.set_axis_off()
-    return fig
+    return ax.figure
