@@ -408,6 +408,25 @@ def test_claims_fail_where_the_numbers_say_so(tmp_path):
                         4: "does not hold", 5: "does not hold", 6: "does not hold"}
 
 
+def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
+    study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
+    ordered = ("dfa-onehot", "dfa-embedding", "action-history")
+    cells = _paper_like_cells()
+    for (game, constraint, method, enforcer), (reward, _) in list(cells.items()):
+        if method in ordered and not enforcer:
+            cells[(game, constraint, method, False)] = (reward, 0)
+    claim = evaluate_claims(study, _rows(cells))[1]
+    assert (claim.verdict, claim.measured, claim.tied) == ("cannot tell (tied)", 3, 3)
+    assert all("no order to test" in line for line in claim.evidence)
+    # one panel where the order shows and is reversed: the verdict rests on it alone
+    si = ("MinAtar/SpaceInvaders-v1", "no-1d-overactuating")
+    cells[(*si, "dfa-onehot", False)] = (10.0, 3)
+    cells[(*si, "dfa-embedding", False)] = (10.0, 2)
+    claim = evaluate_claims(study, _rows(cells))[1]
+    assert (claim.verdict, claim.measured, claim.tied) == ("does not hold", 3, 2)
+    assert claim.to_dict()["tied"] == 2
+
+
 def test_claims_not_yet_measured_without_their_cells(tmp_path):
     study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
     cells = {k: v for k, v in _paper_like_cells().items()

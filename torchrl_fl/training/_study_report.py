@@ -69,6 +69,7 @@ CLAIMS: tuple[str, ...] = (
 """The paper's claims (sections 5.2 and 5.3) that :func:`evaluate_claims` judges."""
 
 _NOT_MEASURED = "not yet measured"
+_TIED = "cannot tell (tied)"
 
 
 @dataclass(frozen=True)
@@ -79,14 +80,19 @@ class ClaimVerdict:
         number: 1-based index into :data:`CLAIMS`.
         claim: The claim.
         rule: How the verdict is decided from the table.
-        verdict: ``"holds"``, ``"partly holds"``, ``"does not hold"`` or
-            ``"not yet measured"`` (the cells it needs have no agents yet).
+        verdict: ``"holds"``, ``"partly holds"``, ``"does not hold"``,
+            ``"not yet measured"`` (the cells it needs have no agents yet) or,
+            for an ordering claim, ``"cannot tell (tied)"`` (on every measured
+            panel the methods it orders have equal means, typically all zero).
         evidence: One line of numbers per panel (means ± 95% CI half-widths
             over training seeds).
         measured: Panels (or, for claim 3, cells) with the cells the claim needs.
         expected: Panels (or cells) the claim needs in the full study.
         fewest_agents: The fewest training seeds behind a cell the verdict used
             (below the study's seeds, the verdict is provisional).
+        tied: Measured panels on which the methods an ordering claim compares
+            tie, so that the order cannot be told; the verdict rests on the
+            others.
     """
 
     number: int
@@ -97,13 +103,14 @@ class ClaimVerdict:
     measured: int
     expected: int
     fewest_agents: int = 0
+    tied: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict."""
         return {"number": self.number, "claim": self.claim, "rule": self.rule,
                 "verdict": self.verdict, "evidence": list(self.evidence),
                 "measured": self.measured, "expected": self.expected,
-                "fewest_agents": self.fewest_agents}
+                "fewest_agents": self.fewest_agents, "tied": self.tied}
 
 
 def _separated(a: MeanCI, b: MeanCI) -> bool:
@@ -194,19 +201,24 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow]) -> list[ClaimVerdi
         v = {m: r.violations_total.mean for m, r in got.items()}
         lowest = all(v["dfa-onehot"] <= x for x in v.values())
         ordered = v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"]
+        tie = len({v[m] for m in order}) == 1
         used.append((game, c))
-        results.append("holds" if lowest and ordered else
+        results.append(_TIED if tie else "holds" if lowest and ordered else
                        "partly holds" if lowest or ordered else "does not hold")
         ranking = "; ".join(f"{m} {_fmt(got[m].violations_total)}"
                             for m in sorted(v, key=lambda m: (v[m], m)))
-        evidence.append(f"{label(game, c)}, fewest first: {ranking} (dfa-onehot lowest: "
-                        f"{'yes' if lowest else 'no'}; order onehot <= embedding <= history: "
-                        f"{'yes' if ordered else 'no'})")
+        found = (f"tied: {', '.join(order)} all at {v['dfa-onehot']:.2f}, no order to test"
+                 if tie else f"dfa-onehot lowest: {'yes' if lowest else 'no'}; order onehot "
+                 f"<= embedding <= history: {'yes' if ordered else 'no'}")
+        evidence.append(f"{label(game, c)}, fewest first: {ranking} ({found})")
+    decided = [r for r in results if r != _TIED]
     verdicts.append(ClaimVerdict(
         2, CLAIMS[1], "Per panel (enforcer off): holds where dfa-onehot has the fewest "
         "violations of the shaped methods and onehot <= embedding <= history; partly where one "
-        "of the two is true; ties count as in order.",
-        _overall(results), tuple(evidence), len(results), len(panels), fewest(used)))
+        "of the two is true; ties count as in order, but a panel where dfa-onehot, "
+        "dfa-embedding and action-history all tie decides nothing.",
+        _overall(decided) if decided or not results else _TIED, tuple(evidence),
+        len(results), len(panels), fewest(used), tied=len(results) - len(decided)))
 
     # 3. zero violations with the enforcer
     on_rows = [r for r in rows if r.enforcer and len(r.constraints) == 1]
@@ -308,6 +320,11 @@ def _measured(c: ClaimVerdict, planned: int) -> str:
     what = "cells" if c.number == 3 else "panels"
     so_far = " so far" if c.measured < c.expected else ""
     text = f"measured on {c.measured} of {c.expected} {what}{so_far}"
+    if c.tied:
+        rest = c.measured - c.tied
+        text += (f"; on {'all' if not rest else c.tied} of them the methods it orders tie, "
+                 + ("so no order can be told" if not rest else
+                    f"so the verdict rests on {rest}"))
     if c.measured and c.fewest_agents < planned:
         text += f"; provisional: some cells have {c.fewest_agents} of {planned} agents"
     return text
