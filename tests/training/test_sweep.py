@@ -174,6 +174,7 @@ def test_aggregation_has_every_cell(finished):
     report = (out / "report.rst").read_text()
     assert "4 of 4 agents" in report and report.count("     - no-1d-dithering") == 2
     assert "provisional" not in report  # every cell has both of its 2 seeds
+    assert "Resumed runs: 0 of the 4 agents" in report
     assert "figures/MinAtar-Breakout-v1__no-1d-dithering.png" in report
     for run in study.runs():
         doc = json.loads(study.agent_path(run).read_text())
@@ -185,6 +186,22 @@ def test_aggregation_has_every_cell(finished):
     assert suffixes <= {".json", ".csv", ".png", ".rst"}
     sittings = json.loads((out / "sittings.json").read_text())
     assert len(sittings) == 1 and len(sittings[0]["finished"]) == 4
+
+
+def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
+    from torchrl_fl.training._study_report import _resumes
+
+    def curve(updates):
+        path = tmp_path / "metrics.csv"
+        rows = [f"{5000 * (i + 1)},{u},1.0" for i, u in enumerate(updates)]
+        path.write_text("\n".join(["frames,updates,time_s", *rows]) + "\n")
+        return path
+
+    # learning starts in the second interval (1250 updates per 5000 frames at train_every 4)
+    assert _resumes(curve([0, 1000, 2250, 3500, 4750]), train_every=4) == 0
+    assert _resumes(curve([0, 1000, 2250, 2250, 3500, 3510, 4760]), train_every=4) == 2
+    # the same counts are a steady rate at train_every 16 (312 per interval): no pause
+    assert _resumes(curve([0, 300, 612, 924]), train_every=16) == 0
 
 
 def _record(monkeypatch):

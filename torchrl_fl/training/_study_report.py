@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -330,6 +331,19 @@ def _measured(c: ClaimVerdict, planned: int) -> str:
     return text
 
 
+def _resumes(curve: Path, train_every: int) -> int:
+    """How often a run was resumed, read from its learning curve.
+
+    A resumed run starts with an empty replay buffer and does not learn until it
+    holds ``init_random_frames`` transitions again: a log interval, after
+    learning had started, with under a quarter of the usual updates.
+    """
+    with curve.open(newline="") as f:
+        rows = [(int(r["frames"]), int(r["updates"])) for r in csv.DictReader(f)]
+    return sum(1 for (f0, u0), (f1, u1) in zip(rows, rows[1:], strict=False)
+               if u0 > 0 and (u1 - u0) * train_every < 0.25 * (f1 - f0))
+
+
 def _duration(seconds: float) -> str:
     if seconds >= 3600:
         return f"{seconds / 3600:.2f} h"
@@ -383,6 +397,18 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
             f"{_duration(eval_wall)} wall ({_duration(eval_cpu)} CPU)."
             + (f" Training frames per second per run: median {statistics.median(fps):.0f} "
                f"(min {fps[0]:.0f}, max {fps[-1]:.0f})." if fps else ""),
+            "",
+        ]
+        curves_of = [(Path(study.results_dir) / d["curve"], run.config.train_every)
+                     for run, d in agents if d.get("curve")]
+        resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
+        lines += [
+            f"Resumed runs: {resumed} of the {len(agents)} agents were trained over more than "
+            "one sitting and resumed from a checkpoint. A checkpoint holds no replay buffer, "
+            "so each resume paused learning while the buffer refilled "
+            f"({agents[0][0].config.init_random_frames:,} frames) and then sampled from recent "
+            "transitions only for a while (read from the learning curves: a log interval "
+            "with almost no updates).",
             "",
         ]
     lines += ["Claims", "^^^^^^", ""]
