@@ -354,8 +354,11 @@ def test_sweep_killed_and_resumed_by_the_command(tmp_path):
 # --------------------------------------------------------------------------- claims
 
 
-def _rows(cells, seeds=(0, 1, 2)):
-    """Summary rows from {(game, constraint, method, enforcer): (reward, violations)}."""
+def _rows(cells, seeds=(0, 1, 2), interventions=1):
+    """Summary rows from {(game, constraint, method, enforcer): (reward, violations)}.
+
+    Each enforcer episode has ``interventions`` interventions in its 100 steps.
+    """
     records = []
     for (game, constraint, method, enforcer), (reward, violations) in cells.items():
         for s in seeds:
@@ -363,7 +366,8 @@ def _rows(cells, seeds=(0, 1, 2)):
             records.append(EpisodeRecord(
                 f"{game}__{constraint}__{method}__s{s}", game, method, (constraint,), s,
                 enforcer, 0, 0, reward + jitter, {constraint: max(0, violations + (s - 1))
-                                                  if violations else 0}, 0, 100, False))
+                                                  if violations else 0},
+                interventions if enforcer else 0, 100, False))
     return aggregate(records)
 
 
@@ -442,6 +446,20 @@ def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
     claim = evaluate_claims(study, _rows(cells))[1]
     assert (claim.verdict, claim.measured, claim.tied) == ("does not hold", 3, 2)
     assert claim.to_dict()["tied"] == 2
+
+
+def test_claim_6_cannot_be_told_where_the_enforcer_never_intervened(tmp_path):
+    study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
+    cells = _paper_like_cells()
+    si = ("MinAtar/SpaceInvaders-v1", "no-1d-overactuating")
+    for m in METHODS:  # the same episodes with and without the enforcer
+        cells[(*si, m, True)] = cells[(*si, m, False)][0], 0
+    claim = evaluate_claims(study, _rows(cells, interventions=0))[5]
+    assert (claim.verdict, claim.measured, claim.tied) == ("cannot tell (tied)", 1, 1)
+    assert claim.evidence[0].count("never intervened: unchanged") == len(METHODS)
+    # with interventions, the same equal rewards are an effect of zero: not raised
+    claim = evaluate_claims(study, _rows(cells, interventions=1))[5]
+    assert (claim.verdict, claim.tied) == ("does not hold", 0)
 
 
 def test_claims_not_yet_measured_without_their_cells(tmp_path):

@@ -82,18 +82,19 @@ class ClaimVerdict:
         claim: The claim.
         rule: How the verdict is decided from the table.
         verdict: ``"holds"``, ``"partly holds"``, ``"does not hold"``,
-            ``"not yet measured"`` (the cells it needs have no agents yet) or,
-            for an ordering claim, ``"cannot tell (tied)"`` (on every measured
-            panel the methods it orders have equal means, typically all zero).
+            ``"not yet measured"`` (the cells it needs have no agents yet) or
+            ``"cannot tell (tied)"``: on every measured panel the numbers it
+            compares are equal by construction (claim 2: the methods it orders
+            all have the same mean, typically zero violations; claim 6: the
+            enforcer never intervened).
         evidence: One line of numbers per panel (means ± 95% CI half-widths
             over training seeds).
         measured: Panels (or, for claim 3, cells) with the cells the claim needs.
         expected: Panels (or cells) the claim needs in the full study.
         fewest_agents: The fewest training seeds behind a cell the verdict used
             (below the study's seeds, the verdict is provisional).
-        tied: Measured panels on which the methods an ordering claim compares
-            tie, so that the order cannot be told; the verdict rests on the
-            others.
+        tied: Measured panels that decide nothing (see ``verdict``); the
+            verdict rests on the others.
     """
 
     number: int
@@ -297,18 +298,26 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow]) -> list[ClaimVerdi
         pairs = {m: (get(game, c, m, False), get(game, c, m, True)) for m in study.methods}
         if any(a is None or b is None for a, b in pairs.values()):
             continue
-        raised = [m for m, (off, on) in pairs.items() if on.reward.mean > off.reward.mean]
+        # Where the enforcer never intervened, the greedy agent plays the same episodes
+        # with it as without: there is no effect to measure.
+        acted = {m: p for m, p in pairs.items() if p[1].intervention_rate.mean > 0}
+        raised = [m for m, (off, on) in acted.items() if on.reward.mean > off.reward.mean]
         used.append((game, c))
-        results.append("holds" if len(raised) >= len(pairs) - 1 else
+        results.append(_TIED if not acted else "holds" if len(raised) >= len(acted) - 1 else
                        "does not hold" if not raised else "partly holds")
         evidence.append(f"{label(game, c)}: " + "; ".join(
             f"{m} {_fmt(off.reward)} -> {_fmt(on.reward)} "
-            f"({on.reward.mean - off.reward.mean:+.2f})" for m, (off, on) in pairs.items()))
+            + (f"({on.reward.mean - off.reward.mean:+.2f}, enforcer intervened on "
+               f"{on.intervention_rate.mean:.2%} of steps)" if m in acted else
+               "(never intervened: unchanged)") for m, (off, on) in pairs.items()))
+    decided = [r for r in results if r != _TIED]
     verdicts.append(ClaimVerdict(
-        6, CLAIMS[5], "Mean reward with the enforcer against without, per method; holds "
-        "where it is higher for all methods but at most one (the paper: all save "
-        "dfa-embedding).",
-        _overall(results), tuple(evidence), len(results), len(selected), fewest(used)))
+        6, CLAIMS[5], "Mean reward with the enforcer against without, per method where the "
+        "enforcer intervened at all (elsewhere the episodes are the same); holds where it is "
+        "higher for all those methods but at most one (the paper: all save dfa-embedding); a "
+        "panel where the enforcer never intervened decides nothing.",
+        _overall(decided) if decided or not results else _TIED, tuple(evidence),
+        len(results), len(selected), fewest(used), tied=len(results) - len(decided)))
     return verdicts
 
 
@@ -323,9 +332,8 @@ def _measured(c: ClaimVerdict, planned: int) -> str:
     text = f"measured on {c.measured} of {c.expected} {what}{so_far}"
     if c.tied:
         rest = c.measured - c.tied
-        text += (f"; on {'all' if not rest else c.tied} of them the methods it orders tie, "
-                 + ("so no order can be told" if not rest else
-                    f"so the verdict rests on {rest}"))
+        text += (f"; {'all' if not rest else c.tied} of them decide nothing (tied)"
+                 + ("" if not rest else f", so the verdict rests on {rest}"))
     if c.measured and c.fewest_agents < planned:
         text += f"; provisional: some cells have {c.fewest_agents} of {planned} agents"
     return text
