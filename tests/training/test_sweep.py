@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import shutil
 import signal
 import subprocess
@@ -172,7 +173,11 @@ def test_aggregation_has_every_cell(finished):
     assert claims[2]["verdict"] == "holds"  # enforcer: zero violations
     assert claims[4]["verdict"] == claims[5]["verdict"] == "not yet measured"  # no such game
     report = (out / "report.rst").read_text()
-    assert "4 of 4 agents" in report and report.count("     - no-1d-dithering") == 2
+    every_cell = report.split("Every cell\n")[1].split("\n^^^")[0]
+    assert "4 of 4 agents" in report and every_cell.count("     - no-1d-dithering") == 2
+    if "Violations late in training" in report:  # when the tiny runs finished an episode late
+        late = report.split("Violations late in training\n")[1].split("\n^^^")[0]
+        assert late.count("     - no-1d-dithering") <= 2
     assert "provisional" not in report  # every cell has both of its 2 seeds
     assert "Resumed runs: 0 of the 4 agents" in report
     assert "figures/MinAtar-Breakout-v1__no-1d-dithering.png" in report
@@ -202,6 +207,21 @@ def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
     assert _resumes(curve([0, 1000, 2250, 2250, 3500, 3510, 4760]), train_every=4) == 2
     # the same counts are a steady rate at train_every 16 (312 per interval): no pause
     assert _resumes(curve([0, 300, 612, 924]), train_every=16) == 0
+
+
+def test_late_training_averages_the_last_fifth_of_the_curve(tmp_path):
+    from torchrl_fl.training._study_report import _late_training
+
+    path = tmp_path / "metrics.csv"
+    # 10 intervals of 10 frames; the last fifth is frames 90 and 100 (frame 80 is not > 80)
+    rows = [f"{10 * i},{v},{r}" for i, (v, r) in enumerate(
+        [(9, 0)] * 7 + [(5, 1), (2, 3), (4, 5)], start=1)]
+    path.write_text("frames,violations/c,episode_reward\n" + "\n".join(rows) + "\n")
+    assert _late_training(path, "c", total_frames=100) == (3.0, 4.0)
+    # an interval in which no episode ended has empty cells and is left out
+    path.write_text("frames,violations/c,episode_reward\n90,,\n100,1,2\n")
+    assert _late_training(path, "c", total_frames=100) == (1.0, 2.0)
+    assert all(math.isnan(x) for x in _late_training(path, "other", total_frames=100))
 
 
 def _record(monkeypatch):
@@ -446,6 +466,35 @@ def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
     claim = evaluate_claims(study, _rows(cells))[1]
     assert (claim.verdict, claim.measured, claim.tied) == ("does not hold", 3, 2)
     assert claim.to_dict()["tied"] == 2
+
+
+
+def test_claim_2_ranks_on_late_training_where_the_test_ties(tmp_path):
+    from torchrl_fl.training.results import mean_ci
+
+    study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
+    ordered = ("dfa-onehot", "dfa-embedding", "action-history")
+    cells = _paper_like_cells()
+    for (game, constraint, method, enforcer), (reward, _) in list(cells.items()):
+        if method in ordered and not enforcer:
+            cells[(game, constraint, method, False)] = (reward, 0)
+    panels = [(g, c) for g, cs in PAPER_LIKE["games"].items() for c in cs]
+
+    def late(order):
+        return {(g, c, m): (mean_ci([rate, rate + 0.01, rate + 0.02]), mean_ci([1.0, 2.0]))
+                for g, c in panels for m, rate in order.items()}
+
+    paper = {"no-augmentation": 0.5, "action-history": 0.3, "dfa-embedding": 0.2,
+             "dfa-onehot": 0.1}
+    claim = evaluate_claims(study, _rows(cells), late(paper))[1]
+    assert (claim.verdict, claim.measured, claim.tied) == ("holds", 3, 0)
+    assert all("per training episode), fewest first: dfa-onehot 0.110 ± " in line
+               for line in claim.evidence)
+    reversed_ = {**paper, "action-history": 0.1, "dfa-onehot": 0.3}
+    assert evaluate_claims(study, _rows(cells), late(reversed_))[1].verdict == "does not hold"
+    # a cell missing from the training table: the panel stays tied on the test
+    partial = {k: v for k, v in late(paper).items() if k[2] != "dfa-embedding"}
+    assert evaluate_claims(study, _rows(cells), partial)[1].verdict == "cannot tell (tied)"
 
 
 def test_claim_6_cannot_be_told_where_the_enforcer_never_intervened(tmp_path):

@@ -30,7 +30,7 @@ from typing import Any
 
 from torchrl_fl.training._checkpoint import read_json
 from torchrl_fl.training._study_config import Run, Study, _short_game
-from torchrl_fl.training.results import MeanCI, SummaryRow
+from torchrl_fl.training.results import MeanCI, SummaryRow, mean_ci
 
 __all__ = ["CLAIMS", "ClaimVerdict", "evaluate_claims"]
 
@@ -133,7 +133,49 @@ def _overall(panel_results: Sequence[str]) -> str:
     return "partly holds"
 
 
-def evaluate_claims(study: Study, rows: Sequence[SummaryRow]) -> list[ClaimVerdict]:
+#: The share of training at the end that :func:`_late_training` averages over.
+LATE_FRACTION = 0.2
+
+
+def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[float, float]:
+    """(violations, reward) per training episode over the last :data:`LATE_FRACTION` of frames.
+
+    These are the epsilon-greedy training episodes (shaped methods with the
+    penalty): unlike the greedy test episodes, they show how well an agent
+    recovers from the random actions that epsilon forces on it.
+    """
+    start = total_frames * (1 - LATE_FRACTION)
+    with curve.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f)
+                if int(r["frames"]) > start and r.get("episode_reward")
+                and r.get(f"violations/{constraint}")]
+    if not rows:
+        return math.nan, math.nan
+    return (math.fsum(float(r[f"violations/{constraint}"]) for r in rows) / len(rows),
+            math.fsum(float(r["episode_reward"]) for r in rows) / len(rows))
+
+
+LateTable = dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]
+"""(game, constraint, method) -> (violations, reward) per training episode late in training."""
+
+
+def late_training_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> LateTable:
+    """Per cell, :func:`_late_training` of each agent's curve, as mean and 95% CI over seeds."""
+    per_cell: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
+    for run, doc in agents:
+        curve = Path(study.results_dir) / doc["curve"] if doc.get("curve") else None
+        if curve is None or not curve.exists():
+            continue
+        late = _late_training(curve, run.cell.constraint, run.config.total_frames)
+        if not math.isnan(late[0]):
+            key = (run.cell.game, run.cell.constraint, run.cell.method)
+            per_cell.setdefault(key, []).append(late)
+    return {key: (mean_ci(v for v, _ in got), mean_ci(r for _, r in got))
+            for key, got in per_cell.items()}
+
+
+def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
+                    late: LateTable | None = None) -> list[ClaimVerdict]:
     """Judge each of :data:`CLAIMS` on the summary rows of ``study``.
 
     A claim is judged on the panels (game, constraint) that have every cell
@@ -145,6 +187,9 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow]) -> list[ClaimVerdi
     Args:
         study: The study (its panels and methods).
         rows: Summary rows (:func:`~torchrl_fl.training.results.aggregate`).
+        late: Violations and reward late in training, per cell (the sweep
+            reads them from the learning curves). Claim 2 falls back on them
+            on a panel where the greedy test episodes tie.
 
     Returns:
         One :class:`ClaimVerdict` per claim, in order.
@@ -204,21 +249,41 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow]) -> list[ClaimVerdi
         lowest = all(v["dfa-onehot"] <= x for x in v.values())
         ordered = v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"]
         tie = len({v[m] for m in order}) == 1
+        clear = None  # whether the ranking used the training measure, and how clearly
         used.append((game, c))
-        results.append(_TIED if tie else "holds" if lowest and ordered else
-                       "partly holds" if lowest or ordered else "does not hold")
         ranking = "; ".join(f"{m} {_fmt(got[m].violations_total)}"
                             for m in sorted(v, key=lambda m: (v[m], m)))
+        line = f"{label(game, c)}, test, fewest first: {ranking}"
+        trained = {m: (late or {}).get((game, c, m)) for m in shaped}
+        if tie and all(t is not None for t in trained.values()):
+            # the greedy test episodes cannot rank: rank on the training episodes
+            got_t = {m: t[0] for m, t in trained.items()}
+            v = {m: t.mean for m, t in got_t.items()}
+            lowest = all(v["dfa-onehot"] <= x for x in v.values())
+            ordered = v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"]
+            tie = len({v[m] for m in order}) == 1
+            clear = _separated(got_t["dfa-onehot"], got_t["action-history"])
+            line += ("; all tied, so ranked late in training (violations per training "
+                     "episode), fewest first: " + "; ".join(
+                         f"{m} {_fmt(got_t[m], 3)}" for m in sorted(v, key=lambda m: (v[m], m))))
+        results.append(_TIED if tie else "holds" if lowest and ordered else
+                       "partly holds" if lowest or ordered else "does not hold")
         found = (f"tied: {', '.join(order)} all at {v['dfa-onehot']:.2f}, no order to test"
                  if tie else f"dfa-onehot lowest: {'yes' if lowest else 'no'}; order onehot "
                  f"<= embedding <= history: {'yes' if ordered else 'no'}")
-        evidence.append(f"{label(game, c)}, fewest first: {ranking} ({found})")
+        if clear is not None and not tie:
+            found += ("; onehot and history " + ("clear of each other's 95% intervals" if clear
+                                                  else "within each other's 95% intervals"))
+        evidence.append(f"{line} ({found})")
     decided = [r for r in results if r != _TIED]
     verdicts.append(ClaimVerdict(
         2, CLAIMS[1], "Per panel (enforcer off): holds where dfa-onehot has the fewest "
         "violations of the shaped methods and onehot <= embedding <= history; partly where one "
-        "of the two is true; ties count as in order, but a panel where dfa-onehot, "
-        "dfa-embedding and action-history all tie decides nothing.",
+        "of the two is true; ties count as in order. Where dfa-onehot, dfa-embedding and "
+        "action-history all tie in the greedy test episodes (typically at zero), the panel "
+        "is ranked on the violations per training episode over the last "
+        f"{LATE_FRACTION:.0%} of training (epsilon at its floor) instead; a panel tied on "
+        "both decides nothing.",
         _overall(decided) if decided or not results else _TIED, tuple(evidence),
         len(results), len(panels), fewest(used), tied=len(results) - len(decided)))
 
@@ -352,6 +417,32 @@ def _resumes(curve: Path, train_every: int) -> int:
                if u0 > 0 and (u1 - u0) * train_every < 0.25 * (f1 - f0))
 
 
+def _late_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+                         late: LateTable) -> list[str]:
+    if not late:
+        return []
+    eps_end = agents[0][0].config.eps_end
+    lines = ["Violations late in training", "^^^^^^^^^^^^^^^^^^^^^^^^^^^", "",
+             f"The greedy test episodes above cannot rank methods that all reach zero. The "
+             f"training episodes can: over the last {LATE_FRACTION:.0%} of each run's frames "
+             f"epsilon is at its floor ({eps_end:g}), so every agent is forced into random "
+             "actions, and an agent that has learned the constraint avoids completing a "
+             "violation after one. Means over training seeds ± 95% half-widths of each run's "
+             "mean over those log intervals (the shaped methods' training reward includes no "
+             "penalty: it is the raw game reward).", "",
+             ".. list-table::", "   :header-rows: 1", "",
+             "   * - game", "     - constraint", "     - method", "     - agents",
+             "     - violations per training episode", "     - training reward"]
+    for cell in study.cells():
+        got = late.get((cell.game, cell.constraint, cell.method))
+        if not got:
+            continue
+        lines += [f"   * - {_short_game(cell.game)}", f"     - {cell.constraint}",
+                  f"     - {cell.method}", f"     - {got[0].n}",
+                  f"     - {_fmt(got[0], 3)}", f"     - {_fmt(got[1])}"]
+    return [*lines, ""]
+
+
 def _duration(seconds: float) -> str:
     if seconds >= 3600:
         return f"{seconds / 3600:.2f} h"
@@ -363,7 +454,7 @@ def _rst_escape(text: str) -> str:
 
 
 def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
-            rows: Sequence[SummaryRow], claims: Sequence[ClaimVerdict],
+            rows: Sequence[SummaryRow], claims: Sequence[ClaimVerdict], late: LateTable,
             figures: Mapping[tuple[str, str], Path], curves: Mapping[str, Path]) -> str:
     """The Sphinx fragment (``report.rst``) included by the docs' study page."""
     rel = Path(os.path.relpath(Path(study.results_dir).resolve(),
@@ -445,6 +536,7 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                   f"     - {_fmt(on.violations_total) if on else '—'}",
                   f"     - {_fmt(on.intervention_rate, 3) if on else '—'}"]
     lines += [""]
+    lines += _late_training_lines(study, agents, late)
     lines += ["Figures", "^^^^^^^", ""]
     if not figures:
         lines += ["No panel has an evaluated agent yet.", ""]

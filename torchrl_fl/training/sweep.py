@@ -75,10 +75,12 @@ from torchrl_fl.training._study_config import Cell, Run, Study, StudyError, _slu
 from torchrl_fl.training._study_report import (
     CLAIMS,
     ClaimVerdict,
+    LateTable,
     _now,
     _report,
     _row_table,
     evaluate_claims,
+    late_training_table,
 )
 from torchrl_fl.training.config import TrainConfig
 from torchrl_fl.training.results import (
@@ -605,9 +607,10 @@ def aggregate_study(study: Study) -> list[Path]:
     protocol = dict(agents[0][1]["results"]["protocol"]) if agents else dict(study.protocol())
     results = Results(episodes, runs=runs, protocol={**protocol, "study": study.name})
     rows = results.summary()
+    late = late_training_table(study, agents)
     written = [write_results(results, out / "results.json"),
                write_summary_csv(rows, out / "results.csv"),
-               _write_cells_csv(study, rows, out / "cells.csv")]
+               _write_cells_csv(study, rows, late, out / "cells.csv")]
     figures = {}
     for game, constraint in study.panels():
         panel_rows = [r for r in rows if r.game == game and r.constraints == (constraint,)]
@@ -623,24 +626,27 @@ def aggregate_study(study: Study) -> list[Path]:
             from torchrl_fl.training.plot import save_figure
 
             curves[game] = save_figure(fig, out / "figures" / f"curves__{_slug(game)}.png")
-    claims = evaluate_claims(study, rows)
+    claims = evaluate_claims(study, rows, late)
     written.append(atomic_write_json(out / "claims.json", {
         "study": study.name, "updated": _now(),
         "claims": [c.to_dict() for c in claims]}))
     written += [*figures.values(), *curves.values()]
     written.append(atomic_write_text(out / "report.rst", _report(study, agents, rows, claims,
-                                                                   figures, curves)))
+                                                                   late, figures, curves)))
     return written
 
 
-def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], path: Path) -> Path:
+def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], late: LateTable,
+                     path: Path) -> Path:
     table = _row_table(rows)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["cell", "game", "constraint", "method", "agents", "agents_planned",
                      "reward_off", "reward_off_ci95", "violations_off", "violations_off_ci95",
                      "reward_on", "reward_on_ci95", "violations_on", "violations_on_ci95",
-                     "intervention_rate_on"])
+                     "intervention_rate_on", "violations_late_training",
+                     "violations_late_training_ci95", "reward_late_training",
+                     "reward_late_training_ci95"])
 
     def num(x: float) -> str:
         return "" if math.isnan(x) else f"{x:.6g}"
@@ -653,9 +659,11 @@ def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], path: Path) -> Pa
             for stat in ("reward", "violations_total"):
                 m = getattr(row, stat) if row is not None else MeanCI(math.nan, math.nan, 0)
                 values += [num(m.mean), num(m.ci)]
+        trained = late.get((cell.game, cell.constraint, cell.method))
+        late_values = [num(x) for m in trained for x in (m.mean, m.ci)] if trained else [""] * 4
         writer.writerow([cell.name, cell.game, cell.constraint, cell.method,
                          off.n_agents if off else 0, len(study.train_seeds), *values,
-                         num(on.intervention_rate.mean) if on else ""])
+                         num(on.intervention_rate.mean) if on else "", *late_values])
     return atomic_write_text(path, buf.getvalue())
 
 
