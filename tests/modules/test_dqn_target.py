@@ -15,6 +15,7 @@ from torchrl.objectives import DQNLoss
 from torchrl_fl.automata import ActionAlphabet
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.modules import ConstraintEnforcer
+from torchrl_fl.training.dqn import _ParamsView
 
 GAMMA = 0.9
 PRED = 100.0  # every current Q-value; above every target, so target = PRED - sqrt(td_error)
@@ -96,13 +97,17 @@ def _target_from_loss(loss, batch):
 
 @pytest.mark.parametrize("space", ["one-hot", "categorical"])
 @pytest.mark.parametrize("double_dqn", [False, True])
-def test_target_uses_masked_max_with_enforcer_and_plain_max_without(space, double_dqn):
+@pytest.mark.parametrize("view", [False, True], ids=["enforcer", "training-view"])
+def test_target_uses_masked_max_with_enforcer_and_plain_max_without(space, double_dqn, view):
     c = _constraint()
     spec = OneHot(3) if space == "one-hot" else Categorical(3)
     batch, masked_target, plain_target = _batch(c, space)
     assert not torch.allclose(masked_target, plain_target)  # the batch tells them apart
 
-    enforced = _loss(ConstraintEnforcer(_q_actor(spec), [c]), double_dqn=double_dqn)
+    enforcer = ConstraintEnforcer(_q_actor(spec), [c])
+    # the view train() gives the loss: the Q-actor's parameters, no mask on the prediction
+    enforced = (_loss(_ParamsView(enforcer), double_dqn=double_dqn, action_space=spec) if view
+                else _loss(enforcer, double_dqn=double_dqn))
     plain = _loss(_q_actor(spec), double_dqn=double_dqn)
     assert enforced.action_space == plain.action_space == space.replace("-", "_")
 
