@@ -214,3 +214,13 @@ for path, results in loaded.items():
 # refutation of the paper. The sweep judges each claim from the results it
 # has (``results/minatar/claims.json``, with the numbers behind every
 # verdict); :doc:`/study` shows the verdicts so far.
+#
+# The verdicts, as the sweep wrote them:
+
+import json
+
+for path in sorted(results_dir.rglob("claims.json")) if results_dir is not None else []:
+    verdicts = json.loads(path.read_text())["claims"]
+    print(f"{path.relative_to(results_dir)}:")
+    for claim in verdicts:
+        print(f"  {claim['number']}. {claim['verdict']:<20} {claim['claim']}")
