@@ -105,7 +105,7 @@ def test_target_uses_masked_max_with_enforcer_and_plain_max_without(space, doubl
     assert not torch.allclose(masked_target, plain_target)  # the batch tells them apart
 
     enforcer = ConstraintEnforcer(_q_actor(spec), [c])
-    # the view train() gives the loss: the Q-actor's parameters, no mask on the prediction
+    # the view train() gives the loss: the Q-actor's parameters, the enforcer's forward
     enforced = (_loss(_ParamsView(enforcer), double_dqn=double_dqn, action_space=spec) if view
                 else _loss(enforcer, double_dqn=double_dqn))
     plain = _loss(_q_actor(spec), double_dqn=double_dqn)

@@ -150,16 +150,10 @@ class _ParamsView(TensorDictModuleBase):
     ``DQNLoss`` swaps every parameter and buffer of its value network in and out
     twice per update (online and target values). A
     :class:`~torchrl_fl.ConstraintEnforcer`'s constraint tables are constants,
-    the same in both copies, so only its ``q_actor`` is registered here. The tables
-    stay out of the loss's state dict and device moves (the enforcer is moved with
-    the policy).
-
-    The loss calls its value network on two kinds of input. On the sampled
-    transitions (they hold a ``"next"`` entry) it reads only the Q-values of the
-    actions taken, so that pass runs the Q-actor alone; on next states (built by
-    ``step_mdp``, no ``"next"`` entry: the target values, and double DQN's online
-    argmax) it runs the enforcer, whose masked choice is the bootstrap action.
-    ``tests/modules/test_dqn_target.py`` checks the targets through this view.
+    the same in both copies, so only its ``q_actor`` is registered here; the
+    forward pass is the enforcer's own (same masked targets, checked through this
+    view in ``tests/modules/test_dqn_target.py``). The tables stay out of the loss's
+    state dict and device moves (the enforcer is moved with the policy).
     """
 
     def __init__(self, enforcer: TensorDictModuleBase) -> None:
@@ -169,8 +163,6 @@ class _ParamsView(TensorDictModuleBase):
         object.__setattr__(self, "_enforcer", enforcer)  # not a submodule
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if "next" in tensordict.keys():  # the prediction pass: Q-values only
-            return self.q_actor(tensordict)
         return self._enforcer(tensordict)
 
 
