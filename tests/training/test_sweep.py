@@ -449,13 +449,18 @@ def test_claims_fail_where_the_numbers_say_so(tmp_path):
                         4: "does not hold", 5: "does not hold", 6: "does not hold"}
 
 
-def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
-    study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
-    ordered = ("dfa-onehot", "dfa-embedding", "action-history")
+def _augmented_at_zero():
+    """Paper-like cells, with no test violation for any of the three augmented methods."""
     cells = _paper_like_cells()
     for (game, constraint, method, enforcer), (reward, _) in list(cells.items()):
-        if method in ordered and not enforcer:
+        if method in ("dfa-onehot", "dfa-embedding", "action-history") and not enforcer:
             cells[(game, constraint, method, False)] = (reward, 0)
+    return cells
+
+
+def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
+    study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
+    cells = _augmented_at_zero()
     claim = evaluate_claims(study, _rows(cells))[1]
     assert (claim.verdict, claim.measured, claim.tied) == ("cannot tell (tied)", 3, 3)
     assert all("no order to test" in line for line in claim.evidence)
@@ -468,16 +473,11 @@ def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
     assert claim.to_dict()["tied"] == 2
 
 
-
 def test_claim_2_ranks_on_late_training_where_the_test_ties(tmp_path):
     from torchrl_fl.training.results import mean_ci
 
     study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
-    ordered = ("dfa-onehot", "dfa-embedding", "action-history")
-    cells = _paper_like_cells()
-    for (game, constraint, method, enforcer), (reward, _) in list(cells.items()):
-        if method in ordered and not enforcer:
-            cells[(game, constraint, method, False)] = (reward, 0)
+    cells = _augmented_at_zero()
     panels = [(g, c) for g, cs in PAPER_LIKE["games"].items() for c in cs]
 
     def late(order):
