@@ -557,3 +557,17 @@ def test_to_dot():
     assert '  1 -> 3 [label="l"];' in dot
     multi = DFA(symbols=["up-left", "r"], transitions=[[0, 0]], start=0, accepting=[])
     assert '0 -> 0 [label="up-left, r"];' in multi.to_dot()
+
+
+def test_lookahead_counts_only_the_symbols_actions_produce():
+    # over {a, b}: "a" from 0 violates, "b" loops on 0. With only "a" for an action,
+    # state 0 is a dead end for the agent although "b" would keep the DFA safe.
+    dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [0, 0]], start=0, accepting={1})
+    assert dfa.safe_states() == {0}  # over every DFA symbol
+    only_a = ActionAlphabet(["a"])
+    assert dfa.allowed_table(only_a).tolist() == [[False], [False]]
+    assert dfa.allowed_table(only_a, lookahead=False).tolist() == [[False], [True]]
+    assert dfa.allowed_table(ActionAlphabet(["a", "b"])).tolist() == [[False, True],
+                                                                       [True, True]]
+    never = DFA(symbols=["a", "b"], transitions=[[0, 0]], start=0, accepting=set())
+    assert product_allowed_table([never, dfa], only_a).tolist() == [[False], [False]]

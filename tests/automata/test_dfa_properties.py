@@ -216,14 +216,29 @@ def test_action_tables(dfa, data):
     violation = dfa.violation_table(alphabet)
     one_step = dfa.allowed_table(alphabet, lookahead=False)
     lookahead = dfa.allowed_table(alphabet)
-    safe = dfa.safe_states()
+    survives = _survivors(dfa, sorted(set(action_symbols)))
     for q in range(dfa.num_states):
         for a, symbol in enumerate(action_symbols):
             nxt = dfa.step(q, symbol)
             assert actions[q, a] == nxt
             assert violation[q, a] == (nxt in dfa.accepting)
             assert one_step[q, a] == (nxt not in dfa.accepting)
-            assert lookahead[q, a] == (nxt in safe)
+            # safe with the actions there are: symbols no action produces do not count
+            assert lookahead[q, a] == (nxt in survives)
+    if set(action_symbols) == set(dfa.symbols):
+        assert survives == dfa.safe_states()
+
+
+def _survivors(dfa, symbols):
+    """States with a violation-free continuation over ``symbols`` of every length up to Q + 1.
+
+    Bounded simulation, no fixed point: past Q steps some state repeats, so such a
+    continuation extends forever.
+    """
+    alive = {q for q in range(dfa.num_states) if q not in dfa.accepting}  # length 0
+    for _ in range(dfa.num_states + 1):
+        alive = {q for q in alive if any(dfa.step(q, s) in alive for s in symbols)}
+    return alive
 
 
 @settings(max_examples=40, deadline=None)

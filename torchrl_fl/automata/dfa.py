@@ -649,9 +649,12 @@ class DFA:
 
         Args:
             alphabet: An alphabet whose symbols are all DFA symbols.
-            lookahead: If True, an action is allowed iff it leads to a
-                :meth:`safe_states` state (no violation now, no dead end);
-                otherwise iff it does not enter an accepting state.
+            lookahead: If True, an action is allowed iff it leads to a state
+                from which some infinite sequence *of the alphabet's actions*
+                never enters an accepting state (no violation now, no dead
+                end). These are the :meth:`safe_states` when the actions cover
+                every DFA symbol; a symbol no action produces cannot keep the
+                agent safe. Otherwise iff it does not enter an accepting state.
 
         Returns:
             bool array ``[Q, A]``. A row may be all False (fallbacks are the
@@ -670,8 +673,12 @@ class DFA:
             >>> dfa.allowed_table(alphabet)[0].tolist()
             [False, True]
         """
-        mask = self._safe_mask if lookahead else ~self._accepting_mask
-        return mask[self.action_table(alphabet)]
+        actions = self.action_table(alphabet)
+        if not lookahead:
+            return ~self._accepting_mask[actions]
+        if set(alphabet.symbols) == set(self.symbols):
+            return self._safe_mask[actions]
+        return _greatest_safe(actions, ~self._accepting_mask)[actions]
 
     # ---------------------------------------------------------------- export
 
