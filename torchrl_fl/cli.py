@@ -31,6 +31,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import json
 import logging
 import os
 import sys
@@ -389,6 +390,7 @@ def cmd_sweep(args: SweepArgs) -> int:
     if args.aggregate_only:
         for path in aggregate_study(study):
             print(f"wrote {path}")
+        _print_verdicts(study)
         return 0
 
     def stop(signum: int, frame: Any) -> None:  # kill PID: stop the workers too
@@ -426,7 +428,17 @@ def cmd_sweep(args: SweepArgs) -> int:
     for name, detail in summary.conflicts:
         print(f"conflict: {name}: {detail}")
     print(f"results: {study.results_dir}")
+    _print_verdicts(study)
     return 1 if summary.failed or summary.conflicts else 0
+
+
+def _print_verdicts(study: Any) -> None:
+    """One line per claim from the study's ``claims.json`` (nothing when there is none)."""
+    path = Path(study.results_dir) / "claims.json"
+    if not path.exists():
+        return
+    for claim in json.loads(path.read_text())["claims"]:
+        print(f"claim {claim['number']}: {claim['verdict']:<18} {claim['claim']}")
 
 
 # --------------------------------------------------------------------------- parser

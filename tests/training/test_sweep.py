@@ -543,6 +543,20 @@ def test_cli_sweep_dry_run_and_errors(capsys, finished, tmp_path):
     assert "dfa-twohot" in capsys.readouterr().err
 
 
+def test_cli_sweep_prints_the_verdicts(capsys, copy_of):
+    path = copy_of / "study.json"
+    path.write_text(json.dumps(tiny_dict(copy_of)))
+    assert cli.main(["-q", "sweep", str(path)]) == 0  # every run is done: nothing to train
+    out = capsys.readouterr().out
+    assert "4 already done, 0 finished now" in out
+    claims = json.loads((copy_of / "results" / "claims.json").read_text())["claims"]
+    lines = [line for line in out.splitlines() if line.startswith("claim ")]
+    assert [line.split()[1] for line in lines] == [f"{c['number']}:" for c in claims]
+    assert lines[2].startswith("claim 3: holds ") and lines[2].endswith(claims[2]["claim"])
+    assert cli.main(["-q", "sweep", str(path), "--aggregate-only"]) == 0
+    assert capsys.readouterr().out.count("claim ") == len(claims)
+
+
 def test_paper_scale_atari_cell_smoke(capsys, tmp_path):
     """The paper-scale command, on a tiny budget: Nature DQN on ALE Breakout, paper settings."""
     rc = cli.main(["-q", "train", "--preset", "paper-atari", "--game", "ALE/Breakout-v5",
