@@ -149,3 +149,19 @@ def test_make_figure_draws_into_a_given_figure_and_refuses_a_used_one():
     assert tuple(fig.get_size_inches()) == (3, 2)  # the caller's size is kept
     with pytest.raises(ValueError, match="empty figure.*2 axes"):
         make_figure(rows, figure=fig)
+
+
+def test_violations_axis_stops_just_below_zero():
+    # three seeds with 0, 0 and 30 violations: the t-interval reaches far below zero
+    recs = [EpisodeRecord(f"b-{s}", "G", "baseline", ("c",), s, False, 0, 0, 1.0,
+                          {"c": v}, 0, 50, False) for s, v in enumerate((0, 0, 30))]
+    recs += [EpisodeRecord("o-0", "G", "dfa-onehot", ("c",), 0, False, 0, 0, 2.0, {"c": 0}, 0,
+                           50, False)]
+    rows = aggregate(recs)
+    base = next(r for r in rows if r.method == "baseline")
+    assert base.violations["c"].low < -10  # the interval itself is not touched
+    (ax,) = make_figure(rows).axes
+    low, high = ax.get_ylim()
+    assert high >= base.violations["c"].high  # the top of the bar is shown
+    assert -0.05 * high - 1e-9 <= low < 0  # zero stays visible, just above the bottom
+

@@ -93,7 +93,8 @@ def make_figure(
     Returns:
         The figure drawn into. Each row is one ``errorbar`` container on its panel; each
         enforcer row also has one circle line whose ``gid`` is
-        :data:`ENFORCER_GID`.
+        :data:`ENFORCER_GID`. The violations axis stops just below zero: a
+        confidence interval that reaches below zero (a count) is cut there.
 
     Raises:
         ValueError: If ``rows`` is empty.
@@ -147,6 +148,10 @@ def make_figure(
         ax.set_xlabel("reward per episode (raw)")
         ax.set_ylabel(f"{name} violations per episode")
         ax.margins(0.15)
+        ax.autoscale_view()
+        low, high = ax.get_ylim()
+        if low < 0 < high:  # violations are counts: show a bar's lower half no further down
+            ax.set_ylim(-0.05 * high, high)
         ax.grid(True, alpha=0.3)
     for ax in axes[len(panels):]:
         ax.set_visible(False)
