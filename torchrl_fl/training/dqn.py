@@ -166,10 +166,6 @@ class _ParamsView(TensorDictModuleBase):
         return self._enforcer(tensordict)
 
 
-#: Enforcer buffers that checkpoints written before :class:`_ParamsView` hold in the loss.
-_TABLE_BUFFERS = ("_violation", "_severity", "_offsets", "_strides", "_allowed")
-
-
 def _loss(config: TrainConfig, value_network: TensorDictModuleBase, action_spec):
     if isinstance(getattr(value_network, "q_actor", None), TensorDictModuleBase):
         value_network = _ParamsView(value_network)
@@ -441,10 +437,7 @@ class _Learner:
                 "target_updater": self.target_updater.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        saved, own = state["loss"], self.loss.state_dict()
-        saved = {k: v for k, v in saved.items()
-                 if k in own or k.rsplit(".", 1)[-1] not in _TABLE_BUFFERS}
-        self.loss.load_state_dict(saved)
+        self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
         self.updates, self.credit = int(state["updates"]), float(state["credit"])
