@@ -80,7 +80,7 @@ print(f"torchrl-fl plot {cell}/results.json")
 # It trains the missing runs two at a time, evaluates each agent as it
 # finishes, skips what is done and resumes killed runs, so it can be stopped
 # and started again across several sittings (:doc:`/study` has the details
-# and the results so far; ``--dry-run`` lists what is left). The study file
+# and the results; ``--dry-run`` lists what is left). The study file
 # expands to the paper's matrix:
 
 from torchrl_fl.training.sweep import Study
@@ -213,7 +213,7 @@ for path, results in loaded.items():
 # a claim that does not hold here is a statement about this scale, not a
 # refutation of the paper. The sweep judges each claim from the results it
 # has (``results/minatar/claims.json``, with the numbers behind every
-# verdict); :doc:`/study` shows the verdicts so far.
+# verdict); :doc:`/study` shows them with a reading of each.
 #
 # The verdicts, as the sweep wrote them:
 
