@@ -108,6 +108,33 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert train(config, callback=lambda row: pytest.fail("retrained")) == run_dir
 
 
+def test_resume_with_the_saved_replay_buffer_learns_on_at_once(tmp_path):
+    config = tiny(tmp_path, total_frames=512, checkpoint_buffer=True)
+
+    def crash(row):
+        if row["frames"] >= 320:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(config, callback=crash)
+    run_dir = tmp_path / config.name
+    saved = load_checkpoint(run_dir / "checkpoint.pt")
+    buffer = saved["learner"]["buffer"]
+    assert saved["frames"] == 256 and buffer["_storage"]["_len"] == 256  # < buffer_size
+    train(config)
+    end = load_checkpoint(run_dir / "checkpoint.pt")
+    # no 64-frame refill after the resume: one update per 2 frames from frame 64 to 512
+    assert end["updates"] == (512 - 64) // 2
+    assert end["learner"]["buffer"]["_storage"]["_len"] == 512
+    stored = end["learner"]["buffer"]["_storage"]["_storage"]
+    for key, value in buffer["_storage"]["_storage"].items():  # the first 256 kept their place
+        torch.testing.assert_close(stored[key][:256], value[:256])
+    # the option may be switched when resuming; the checkpoint then holds no buffer
+    off = tiny(tmp_path / "off", total_frames=256)
+    train(off)
+    assert "buffer" not in load_checkpoint(tmp_path / "off" / off.name / "checkpoint.pt")["learner"]
+
+
 def test_graceful_stop_and_config_checks(tmp_path):
     config = tiny(tmp_path)
     run_dir = train(config, callback=lambda row: row["frames"] >= 128)

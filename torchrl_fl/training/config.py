@@ -184,6 +184,11 @@ class TrainConfig:
     resumes it)."""
     checkpoint_every_frames: int = 50_000
     """Agent steps between checkpoints (and one at the end)."""
+    checkpoint_buffer: bool = False
+    """Save the replay buffer in each checkpoint, so a resumed run learns on from the same
+    transitions instead of refilling an empty buffer (the whole storage: at buffer_size 100K,
+    85 MB per checkpoint for MinAtar Breakout and 205 MB for Seaquest; tens of GB for the paper's
+    Atari 1M)."""
     log: str = "csv"
     """Logger: csv (TorchRL CSVLogger), tensorboard (needs the tensorboard package) or none."""
     log_every_frames: int = 5_000

@@ -32,10 +32,11 @@ epsilon, ...); ``logs/`` (the TorchRL logger's files, appended to on resume).
 **Resuming.** ``train(config)`` on a folder with a checkpoint continues from
 it: same weights, optimizer state, target network, frame and update counters
 and RNG states; ``metrics.csv`` rows past the checkpoint are dropped. The
-replay buffer is not saved (it can be hundreds of MB): after resuming,
-learning waits until it holds ``init_random_frames`` transitions again,
-collected with the restored epsilon. The envs restart from new episodes (a
-seed derived from the run seed and the frame count). Only the fields in
+replay buffer is saved only with ``checkpoint_buffer=True`` (it can be hundreds
+of MB); otherwise, after resuming, learning waits until the buffer holds
+``init_random_frames`` transitions again, collected with the restored epsilon.
+The envs restart from new episodes (a seed derived from the run seed and the
+frame count). Only the fields in
 :data:`RESUMABLE_FIELDS` may differ from the checkpoint's config.
 """
 
@@ -77,8 +78,8 @@ logger = logging.getLogger(__name__)
 
 #: Config fields that may change when a run is resumed (they do not change what is learned).
 RESUMABLE_FIELDS: frozenset[str] = frozenset({
-    "total_frames", "checkpoint_every_frames", "log", "log_every_frames", "device",
-    "num_workers", "parallel_envs", "num_threads", "output_dir",
+    "total_frames", "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames",
+    "device", "num_workers", "parallel_envs", "num_threads", "output_dir",
 })
 _FORMAT = 1
 
@@ -432,15 +433,21 @@ class _Learner:
         return out
 
     def state_dict(self) -> dict[str, Any]:
-        return {"updates": self.updates, "credit": self.credit, "loss": self.loss.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "target_updater": self.target_updater.state_dict()}
+        state = {"updates": self.updates, "credit": self.credit, "loss": self.loss.state_dict(),
+                 "optimizer": self.optimizer.state_dict(),
+                 "target_updater": self.target_updater.state_dict()}
+        if self.config.checkpoint_buffer and len(self.buffer):
+            state["buffer"] = self.buffer.state_dict()  # storage, write cursor, sampler
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
         self.updates, self.credit = int(state["updates"]), float(state["credit"])
+        if "buffer" in state:  # saved with checkpoint_buffer: learn on without refilling
+            self.buffer.load_state_dict(state["buffer"])
+            self.learning = len(self.buffer) >= self.learn_after
 
 
 def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: bool,

@@ -120,8 +120,9 @@ AGENT_SCHEMA = "torchrl_fl.sweep.agent/1"
 #: Config fields that do not change what an agent learns, so an agent file
 #: recorded with other values still counts (``dqn.RESUMABLE_FIELDS`` without
 #: ``total_frames``, which does).
-_NOT_LEARNED = frozenset({"checkpoint_every_frames", "log", "log_every_frames", "device",
-                          "num_workers", "parallel_envs", "num_threads", "output_dir"})
+_NOT_LEARNED = frozenset({"checkpoint_every_frames", "checkpoint_buffer", "log",
+                          "log_every_frames", "device", "num_workers", "parallel_envs",
+                          "num_threads", "output_dir"})
 
 
 # --------------------------------------------------------------------------- run status
