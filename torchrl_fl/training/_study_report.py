@@ -502,12 +502,12 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                      for run, d in agents if d.get("curve")]
         resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
         lines += [
-            f"Resumed runs: {resumed} of the {len(agents)} agents were trained over more than "
-            "one sitting and resumed from a checkpoint. A checkpoint holds no replay buffer, "
-            "so each resume paused learning while the buffer refilled "
+            f"Resumed runs: {resumed} of the {len(agents)} agents were resumed from a "
+            "checkpoint without their replay buffer (``checkpoint_buffer`` off), so learning "
+            "paused while the buffer refilled "
             f"({agents[0][0].config.init_random_frames:,} frames) and then sampled from recent "
             "transitions only for a while (read from the learning curves: a log interval "
-            "with almost no updates).",
+            "with almost no updates; a run resumed with its buffer does not pause).",
             "",
         ]
     lines += ["Claims", "^^^^^^", ""]
