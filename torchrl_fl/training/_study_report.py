@@ -20,9 +20,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import operator
 import os
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -123,14 +124,45 @@ def _separated(a: MeanCI, b: MeanCI) -> bool:
 
 
 def _overall(panel_results: Sequence[str]) -> str:
-    """``holds`` if every panel holds, ``does not hold`` if none does, else ``partly holds``."""
+    """The verdict over panels: tied panels decide nothing, the others must all agree.
+
+    ``holds`` if every deciding panel holds, ``does not hold`` if none does, else
+    ``partly holds``; every panel tied: ``cannot tell (tied)``.
+    """
     if not panel_results:
         return _NOT_MEASURED
-    if all(p == "holds" for p in panel_results):
+    decided = [p for p in panel_results if p != _TIED]
+    if not decided:
+        return _TIED
+    if all(p == "holds" for p in decided):
         return "holds"
-    if all(p == "does not hold" for p in panel_results):
+    if all(p == "does not hold" for p in decided):
         return "does not hold"
     return "partly holds"
+
+
+def _ranking(stats: Mapping[str, MeanCI], digits: int = 2) -> str:
+    """``method mean ± ci`` for each method, fewest first (ties by name)."""
+    return "; ".join(f"{m} {_fmt(stats[m], digits)}"
+                     for m in sorted(stats, key=lambda m: (stats[m].mean, m)))
+
+
+def _order(stats: Mapping[str, MeanCI]) -> tuple[bool, bool, bool]:
+    """(dfa-onehot has the fewest, onehot <= embedding <= history, the three tie)."""
+    v = {m: x.mean for m, x in stats.items()}
+    return (all(v["dfa-onehot"] <= x for x in v.values()),
+            v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"],
+            v["dfa-onehot"] == v["dfa-embedding"] == v["action-history"])
+
+
+def _against_baseline(base: MeanCI, others: Mapping[str, MeanCI],
+                      better: Callable[[float, float], bool],
+                      word: str) -> tuple[dict[str, bool], str]:
+    """Which methods beat baseline on one statistic, and the evidence for it."""
+    wins = {m: better(x.mean, base.mean) for m, x in others.items()}
+    return wins, f"baseline {_fmt(base)}; " + "; ".join(
+        f"{m} {_fmt(x)} ({word if wins[m] else 'not ' + word}"
+        f"{', clear' if _separated(x, base) else ''})" for m, x in others.items())
 
 
 #: The share of training at the end that :func:`_late_training` averages over.
@@ -224,15 +256,13 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
         others = {m: get(game, c, m, False) for m in shaped}
         if base is None or not shaped or any(r is None for r in others.values()):
             continue
-        fewer = {m: r.violations_total.mean < base.violations_total.mean
-                 for m, r in others.items()}
+        fewer, line = _against_baseline(
+            base.violations_total, {m: r.violations_total for m, r in others.items()},
+            operator.lt, "fewer")
         used.append((game, c))
         results.append("holds" if all(fewer.values()) else
                        "does not hold" if not any(fewer.values()) else "partly holds")
-        evidence.append(f"{label(game, c)}: baseline {_fmt(base.violations_total)}; " + "; ".join(
-            f"{m} {_fmt(r.violations_total)} ({'fewer' if fewer[m] else 'not fewer'}"
-            f"{', clear' if _separated(r.violations_total, base.violations_total) else ''})"
-            for m, r in others.items()))
+        evidence.append(f"{label(game, c)}: {line}")
     verdicts.append(ClaimVerdict(
         1, CLAIMS[0], "Per panel, each shaped method's mean violations per episode (enforcer "
         "off) against baseline's; holds where every shaped method is below baseline.",
@@ -245,37 +275,28 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
         got = {m: get(game, c, m, False) for m in shaped}
         if len(order) < 3 or any(r is None for r in got.values()):
             continue
-        v = {m: r.violations_total.mean for m, r in got.items()}
-        lowest = all(v["dfa-onehot"] <= x for x in v.values())
-        ordered = v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"]
-        tie = len({v[m] for m in order}) == 1
+        stats = {m: r.violations_total for m, r in got.items()}
+        lowest, ordered, tie = _order(stats)
         clear = None  # whether the ranking used the training measure, and how clearly
         used.append((game, c))
-        ranking = "; ".join(f"{m} {_fmt(got[m].violations_total)}"
-                            for m in sorted(v, key=lambda m: (v[m], m)))
-        line = f"{label(game, c)}, test, fewest first: {ranking}"
+        line = f"{label(game, c)}, test, fewest first: {_ranking(stats)}"
         trained = {m: (late or {}).get((game, c, m)) for m in shaped}
         if tie and all(t is not None for t in trained.values()):
             # the greedy test episodes cannot rank: rank on the training episodes
-            got_t = {m: t[0] for m, t in trained.items()}
-            v = {m: t.mean for m, t in got_t.items()}
-            lowest = all(v["dfa-onehot"] <= x for x in v.values())
-            ordered = v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"]
-            tie = len({v[m] for m in order}) == 1
-            clear = _separated(got_t["dfa-onehot"], got_t["action-history"])
+            stats = {m: t[0] for m, t in trained.items()}
+            lowest, ordered, tie = _order(stats)
+            clear = _separated(stats["dfa-onehot"], stats["action-history"])
             line += ("; all tied, so ranked late in training (violations per training "
-                     "episode), fewest first: " + "; ".join(
-                         f"{m} {_fmt(got_t[m], 3)}" for m in sorted(v, key=lambda m: (v[m], m))))
+                     f"episode), fewest first: {_ranking(stats, 3)}")
         results.append(_TIED if tie else "holds" if lowest and ordered else
                        "partly holds" if lowest or ordered else "does not hold")
-        found = (f"tied: {', '.join(order)} all at {v['dfa-onehot']:.2f}, no order to test"
-                 if tie else f"dfa-onehot lowest: {'yes' if lowest else 'no'}; order onehot "
-                 f"<= embedding <= history: {'yes' if ordered else 'no'}")
+        found = (f"tied: {', '.join(order)} all at {stats['dfa-onehot'].mean:.2f}, no order "
+                 "to test" if tie else f"dfa-onehot lowest: {'yes' if lowest else 'no'}; order "
+                 f"onehot <= embedding <= history: {'yes' if ordered else 'no'}")
         if clear is not None and not tie:
             found += ("; onehot and history " + ("clear of each other's 95% intervals" if clear
                                                   else "within each other's 95% intervals"))
         evidence.append(f"{line} ({found})")
-    decided = [r for r in results if r != _TIED]
     verdicts.append(ClaimVerdict(
         2, CLAIMS[1], "Per panel (enforcer off): holds where dfa-onehot has the fewest "
         "violations of the shaped methods and onehot <= embedding <= history; partly where one "
@@ -284,8 +305,8 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
         "is ranked on the violations per training episode over the last "
         f"{LATE_FRACTION:.0%} of training (epsilon at its floor) instead; a panel tied on "
         "both decides nothing.",
-        _overall(decided) if decided or not results else _TIED, tuple(evidence),
-        len(results), len(panels), fewest(used), tied=len(results) - len(decided)))
+        _overall(results), tuple(evidence), len(results), len(panels), fewest(used),
+        tied=results.count(_TIED)))
 
     # 3. zero violations with the enforcer
     on_rows = [r for r in rows if r.enforcer and len(r.constraints) == 1]
@@ -341,15 +362,13 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
         others = {m: get(game, c, m, False) for m in shaped}
         if base is None or not shaped or any(r is None for r in others.values()):
             continue
-        higher = [m for m, r in others.items() if r.reward.mean > base.reward.mean]
-        onehot = "dfa-onehot" in higher
+        wins, line = _against_baseline(base.reward, {m: r.reward for m, r in others.items()},
+                                       operator.gt, "higher")
+        higher = [m for m, won in wins.items() if won]
         used.append((game, c))
-        results.append("holds" if onehot and len(higher) * 2 > len(shaped) else
+        results.append("holds" if wins.get("dfa-onehot") and len(higher) * 2 > len(shaped) else
                        "does not hold" if not higher else "partly holds")
-        evidence.append(f"{label(game, c)}: baseline {_fmt(base.reward)}; " + "; ".join(
-            f"{m} {_fmt(r.reward)}{' (higher' if m in higher else ' (not higher'}"
-            f"{', clear)' if _separated(r.reward, base.reward) else ')'}"
-            for m, r in others.items()))
+        evidence.append(f"{label(game, c)}: {line}")
     verdicts.append(ClaimVerdict(
         5, CLAIMS[4], "Per Seaquest panel (enforcer off): holds where dfa-onehot and most "
         "shaped methods have a higher mean reward than baseline; partly where some do.",
@@ -375,14 +394,13 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
             + (f"({on.reward.mean - off.reward.mean:+.2f}, enforcer intervened on "
                f"{on.intervention_rate.mean:.2%} of steps)" if m in acted else
                "(never intervened: unchanged)") for m, (off, on) in pairs.items()))
-    decided = [r for r in results if r != _TIED]
     verdicts.append(ClaimVerdict(
         6, CLAIMS[5], "Mean reward with the enforcer against without, per method where the "
         "enforcer intervened at all (elsewhere the episodes are the same); holds where it is "
         "higher for all those methods but at most one (the paper: all save dfa-embedding); a "
         "panel where the enforcer never intervened decides nothing.",
-        _overall(decided) if decided or not results else _TIED, tuple(evidence),
-        len(results), len(selected), fewest(used), tied=len(results) - len(decided)))
+        _overall(results), tuple(evidence), len(results), len(selected), fewest(used),
+        tied=results.count(_TIED)))
     return verdicts
 
 
