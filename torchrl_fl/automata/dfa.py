@@ -676,8 +676,7 @@ class DFA:
         actions = self.action_table(alphabet)
         if not lookahead:
             return ~self._accepting_mask[actions]
-        if set(alphabet.symbols) == set(self.symbols):
-            return self._safe_mask[actions]
+        # safe states of the DFA restricted to the symbols the actions produce
         return _greatest_safe(actions, ~self._accepting_mask)[actions]
 
     # ---------------------------------------------------------------- export
