@@ -181,7 +181,7 @@ else:
 
 import matplotlib.pyplot as plt
 
-from torchrl_fl.training.plot import make_figure
+from torchrl_fl.training.plot import figure_size, make_figure
 
 for path, results in loaded.items():
     rows = results.summary()
@@ -192,10 +192,7 @@ for path, results in loaded.items():
     print(f"\n{path.relative_to(results_dir)}: {len(results.runs)} agents, "
           f"training frames {frames}, protocol {results.protocol}")
     print(format_table(rows))
-    panels = len({(row.game, name) for row in rows for name in row.constraints})
-    columns, lines = min(panels, 3), -(-panels // 3)
-    make_figure(rows, figure=plt.figure(figsize=(4.5 * columns, 4.5 * lines + 0.6),
-                                        layout="constrained"))
+    make_figure(rows, figure=plt.figure(figsize=figure_size(rows), layout="constrained"))
     plt.show()
 
 ######################################################################

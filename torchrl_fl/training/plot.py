@@ -33,8 +33,8 @@ if TYPE_CHECKING:
 
     from torchrl_fl.automata import DFA
 
-__all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "make_figure", "plot_results",
-           "save_figure"]
+__all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "make_figure",
+           "plot_results", "save_figure"]
 
 METHOD_STYLES: dict[str, tuple[str, str]] = {
     "baseline": ("s", "#4d4d4d"),
@@ -70,6 +70,28 @@ def _panels(rows: Sequence[SummaryRow]) -> list[tuple[str, str]]:
             if (row.game, name) not in panels:
                 panels.append((row.game, name))
     return panels
+
+
+def figure_size(rows: Sequence[SummaryRow], panel_size: float = 4.5) -> tuple[float, float]:
+    """The (width, height) in inches of :func:`make_figure`'s figure for ``rows``.
+
+    Up to three panels per line, ``panel_size`` inches each, plus the title. Use
+    it to size a figure of your own for ``make_figure(rows, figure=...)``.
+
+    Example:
+        >>> from torchrl_fl.training.results import EpisodeRecord, aggregate
+        >>> rows = aggregate([EpisodeRecord("r", "G", "baseline", ("a", "b"), 0, False, 0, 0,
+        ...                                 1.0, {"a": 0, "b": 0}, 0, 5, False)])
+        >>> figure_size(rows)  # two panels on one line
+        (9.0, 5.1)
+    """
+    ncols, nrows = _grid(len(_panels(rows)))
+    return panel_size * ncols, panel_size * nrows + 0.6
+
+
+def _grid(panels: int) -> tuple[int, int]:
+    ncols = min(panels, 3)
+    return ncols, math.ceil(panels / ncols)
 
 
 def make_figure(
@@ -113,10 +135,9 @@ def make_figure(
     if not rows:
         raise ValueError("Expected at least one summary row to plot, got none.")
     panels = _panels(rows)
-    ncols = min(len(panels), 3)
-    nrows = math.ceil(len(panels) / ncols)
+    ncols, nrows = _grid(len(panels))
     fig = figure if figure is not None else Figure(
-        figsize=(panel_size * ncols, panel_size * nrows + 0.6), layout="constrained")
+        figsize=figure_size(rows, panel_size), layout="constrained")
     if fig.axes:
         raise ValueError(f"Expected an empty figure to draw into, got one with "
                          f"{len(fig.axes)} axes.")
