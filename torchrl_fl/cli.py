@@ -31,7 +31,6 @@ import argparse
 import ast
 import dataclasses
 import inspect
-import json
 import logging
 import os
 import sys
@@ -437,7 +436,9 @@ def _print_verdicts(study: Any) -> None:
     path = Path(study.results_dir) / "claims.json"
     if not path.exists():
         return
-    for claim in json.loads(path.read_text())["claims"]:
+    from torchrl_fl.training._checkpoint import read_json
+
+    for claim in read_json(path)["claims"]:
         print(f"claim {claim['number']}: {claim['verdict']:<18} {claim['claim']}")
 
 

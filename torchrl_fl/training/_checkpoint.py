@@ -81,11 +81,16 @@ def atomic_write_json(path: str | os.PathLike, obj: Mapping[str, Any] | list) ->
     return _atomic_replace(path, lambda f: f.write(data))
 
 
-def read_json(path: str | os.PathLike) -> Any:
+def read_json(
+    path: str | os.PathLike, *, error: type[Exception] | None = None, what: str = "JSON file"
+) -> Any:
     """Read a JSON file written by :func:`atomic_write_json`.
 
     Args:
         path: The file.
+        error: Raise this, with a message that names the file, when the file
+            is missing or is not valid JSON (default: the underlying error).
+        what: What the file is, for that message ("Study file", ...).
 
     Returns:
         The decoded data.
@@ -95,8 +100,20 @@ def read_json(path: str | os.PathLike) -> Any:
         >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.json"
         >>> read_json(atomic_write_json(p, [1]))
         [1]
+        >>> read_json(p.with_name("y.json"), error=ValueError)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: JSON file '.../y.json' does not exist.
     """
-    return json.loads(Path(path).read_text(encoding="utf-8"))
+    path = Path(path)
+    if error is None:
+        return json.loads(path.read_text(encoding="utf-8"))
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{what} {str(path)!r} does not exist.") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise error(f"{what} {str(path)!r} is not valid JSON: {err}.") from None
 
 
 def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str, Any]:

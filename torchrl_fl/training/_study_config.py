@@ -17,7 +17,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -25,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_fl.training._checkpoint import read_json
 from torchrl_fl.training.config import METHODS, PRESETS, ConfigError, TrainConfig
 
 __all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]
@@ -394,11 +394,5 @@ def load_study(path: str | os.PathLike) -> Study:
         >>> len(load_study(p).runs())
         6
     """
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise StudyError(f"Study file {str(path)!r} does not exist.") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise StudyError(f"Study file {str(path)!r} is not valid JSON: {err}.") from None
+    data = read_json(path, error=StudyError, what="Study file")
     return Study.from_dict(data, source=str(path))

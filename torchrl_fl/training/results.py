@@ -39,7 +39,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from torchrl_fl.training._checkpoint import _atomic_replace
+from torchrl_fl.training._checkpoint import _atomic_replace, read_json
 
 __all__ = [
     "SCHEMA",
@@ -671,14 +671,7 @@ def read_results(path: str | os.PathLike) -> Results:
     Raises:
         ResultsError: If the file is missing, is not JSON, or has another layout.
     """
-    path = Path(path)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ResultsError(f"Results file {str(path)!r} does not exist.") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ResultsError(f"Results file {str(path)!r} is not valid JSON: {err}.") from None
-    return Results.from_dict(d)
+    return Results.from_dict(read_json(path, error=ResultsError, what="Results file"))
 
 
 def _write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Path:
