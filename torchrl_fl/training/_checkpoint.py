@@ -1,29 +1,155 @@
-"""Atomic file writes and the training checkpoint format.
+"""Atomic file writes, the training checkpoint format, and checks of what was read.
 
-Every file a run writes goes to a temporary file in the destination folder, is
-flushed and fsynced, and is then moved over the destination with
+Every file the package writes goes through one helper: a temporary file in the
+destination folder (named ``.<name>.<pid>.<random>.tmp`` after the writing
+process), flushed and fsynced, then moved over the destination with
 :func:`os.replace`, so a reader (or a resumed run) sees the old file or the new
 one, never half of one. A killed run therefore always leaves a loadable
-``checkpoint.pt``.
+``checkpoint.pt``; the temporary file it was writing is removed by the next
+write of the same file (:func:`remove_stale_temp_files`), never while its
+writer lives.
+
+Reading is checked: :func:`load_checkpoint` refuses a truncated or corrupt
+checkpoint, or one that lacks a field, with a :class:`CheckpointError` that
+names the file and what to do; :func:`read_json` turns a missing, unreadable or
+invalid file into the caller's error class.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_save", "atomic_write_json", "load_checkpoint", "read_json"]
+__all__ = [
+    "CheckpointError",
+    "ResultsError",
+    "atomic_save",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "load_checkpoint",
+    "read_json",
+    "remove_stale_temp_files",
+    "verify_checkpoint",
+]
+
+
+class ResultsError(ValueError):
+    """A results, run or study-record file that is missing, unreadable or has another layout."""
+
+
+# Public as ``torchrl_fl.training.results.ResultsError`` (tracebacks name it so).
+ResultsError.__module__ = "torchrl_fl.training.results"
+
+
+class CheckpointError(ResultsError):
+    """A ``checkpoint.pt`` or ``final.pt`` that is truncated, corrupt or lacks a field.
+
+    The message names the file and says what to do about it.
+    """
+
+
+CheckpointError.__module__ = "torchrl_fl.training.results"
+
+
+#: What each file of a run folder must hold, and what to do when it is damaged.
+_CHECKPOINT_FIELDS: dict[str, tuple[tuple[str, ...], str]] = {
+    "checkpoint.pt": (("config", "frames", "model", "learner", "rng"),
+                      "delete it to train the run again from frame 0 (final.pt, if sound, "
+                      "still evaluates)"),
+    "final.pt": (("config", "frames", "model"),
+                 "delete it and train again: the run resumes from checkpoint.pt and writes "
+                 "final.pt anew"),
+}
+
+# ``.<name>.<pid>.<random>.tmp``: the pid of the writer, so a stale one can be told apart.
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temp_files(folder: str | os.PathLike, name: str | None = None) -> list[Path]:
+    """Remove the temporary files that killed writers left in ``folder``.
+
+    Every atomic write names its temporary file ``.<name>.<pid>.<random>.tmp``
+    after the process writing it; one whose process no longer exists can never
+    be finished, so it is removed. A file of a live process (this one included)
+    is left alone, and so is every other file.
+
+    Args:
+        folder: The folder (a run folder, ``results_dir/agents``, ...).
+        name: Only the temporary files of this destination name (e.g. ``"checkpoint.pt"``).
+
+    Returns:
+        The files removed.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / ".c.pt.999999999.abc.tmp").write_bytes(b"half")
+        >>> [p.name for p in remove_stale_temp_files(d)]
+        ['.c.pt.999999999.abc.tmp']
+    """
+    folder = Path(folder)
+    removed = []
+    try:
+        entries = list(folder.iterdir())
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for entry in entries:
+        match = _TEMP.match(entry.name)
+        if match is None or (name is not None and match["name"] != name):
+            continue
+        if not _pid_alive(int(match["pid"])) and entry.is_file():
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+                removed.append(entry)
+    return removed
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (where the platform allows opening a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _atomic_replace(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> Path:
-    """Call ``write(file)`` on a temporary file next to ``path``, then move it over ``path``."""
+    """Call ``write(file)`` on a temporary file next to ``path``, then move it over ``path``.
+
+    The one atomic write of the package: every helper below goes through it.
+    The temporary file is fsynced before :func:`os.replace`, removed on any
+    error, and named after this process (see :func:`remove_stale_temp_files`,
+    which runs first, for the destination's leftovers of killed writers).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temp_files(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                               dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -33,7 +159,50 @@ def _atomic_replace(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) 
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _fsync_folder(path.parent)
     return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically.
+
+    The bytes go to a temporary file in the same folder, which is fsynced and
+    then moved over ``path`` with :func:`os.replace`; on any error the
+    temporary file is removed and ``path`` is left as it was.
+
+    Args:
+        path: Destination; missing parent folders are created.
+        data: The content.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.bin"
+        >>> atomic_write_bytes(p, b"abc").read_bytes()
+        b'abc'
+    """
+    return _atomic_replace(path, lambda f: f.write(data))
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically, like :func:`atomic_write_bytes`.
+
+    Args:
+        path: Destination.
+        text: The content.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
+        >>> atomic_write_text(p, "hi").read_text()
+        'hi'
+    """
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -77,8 +246,8 @@ def atomic_write_json(path: str | os.PathLike, obj: Mapping[str, Any] | list) ->
         >>> read_json(atomic_write_json(p, {"b": 1, "a": [1, 2]}))
         {'a': [1, 2], 'b': 1}
     """
-    data = (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode("utf-8")
-    return _atomic_replace(path, lambda f: f.write(data))
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
+                             + "\n")
 
 
 def read_json(
@@ -89,7 +258,8 @@ def read_json(
     Args:
         path: The file.
         error: Raise this, with a message that names the file, when the file
-            is missing or is not valid JSON (default: the underlying error).
+            is missing, is a folder, cannot be read or is not valid JSON
+            (default: the underlying error).
         what: What the file is, for that message ("Study file", ...).
 
     Returns:
@@ -112,15 +282,27 @@ def read_json(
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise error(f"{what} {str(path)!r} does not exist.") from None
+    except IsADirectoryError:
+        raise error(f"{what} {str(path)!r} is a folder; expected a JSON file.") from None
+    except OSError as err:
+        raise error(f"{what} {str(path)!r} cannot be read: {err.strerror or err}.") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise error(f"{what} {str(path)!r} is not valid JSON: {err}.") from None
+
+
+def _damaged(path: Path, problem: str) -> CheckpointError:
+    advice = _CHECKPOINT_FIELDS.get(path.name, ((), "delete it or restore it from a copy"))[1]
+    return CheckpointError(f"Checkpoint {str(path)!r} {problem}: {advice}.")
 
 
 def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str, Any]:
     """Load a checkpoint written by :func:`atomic_save` (tensors mapped to ``device``).
 
     Checkpoints hold only tensors and plain Python data, so they load with
-    ``weights_only=True``.
+    ``weights_only=True``. The file is checked before it is trusted: it must
+    load, be a dict and, for a run folder's ``checkpoint.pt`` and ``final.pt``,
+    hold the fields training and evaluation read (``config`` as a dict,
+    ``frames`` as an int, the model, ...).
 
     Args:
         path: The checkpoint file.
@@ -131,13 +313,71 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
 
     Raises:
         FileNotFoundError: If ``path`` does not exist.
+        CheckpointError: If the file is truncated, corrupt, a folder, or lacks a
+            field (the message names the file and what to do about it).
 
     Example:
         >>> import tempfile, pathlib, torch
         >>> p = atomic_save({"frames": 3}, pathlib.Path(tempfile.mkdtemp()) / "c.pt")
         >>> load_checkpoint(p)["frames"]
         3
+        >>> _ = p.write_bytes(p.read_bytes()[:40])
+        >>> load_checkpoint(p)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.training.results.CheckpointError: Checkpoint '...c.pt' is unreadable ...
     """
+    import pickle
+
     import torch
 
-    return torch.load(Path(path), map_location=device, weights_only=True)
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"Checkpoint {str(path)!r} does not exist.")
+    if path.is_dir():
+        raise _damaged(path, "is a folder, not a checkpoint file")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, KeyError, IndexError,
+            TypeError, AttributeError, OSError) as err:
+        detail = " ".join(str(err).split())[:200] or type(err).__name__
+        raise _damaged(path, f"is unreadable (truncated or corrupt: {type(err).__name__}: "
+                             f"{detail})") from None
+    if not isinstance(state, dict):
+        raise _damaged(path, f"holds a {type(state).__name__}, not a checkpoint dict")
+    required = _CHECKPOINT_FIELDS.get(path.name, ((), ""))[0]
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise _damaged(path, f"lacks the field(s) {missing}")
+    if "config" in required and not isinstance(state["config"], dict):
+        raise _damaged(path, f"holds a config of type {type(state['config']).__name__}, "
+                             "not a dict")
+    if "frames" in required and (isinstance(state["frames"], bool)
+                                 or not isinstance(state["frames"], int)):
+        raise _damaged(path, f"holds frames={state['frames']!r}, not an int")
+    return state
+
+
+def verify_checkpoint(path: str | os.PathLike) -> bool:
+    """Whether ``path`` exists, checked by :func:`load_checkpoint` when it does.
+
+    Args:
+        path: A checkpoint file (``final.pt``, ``checkpoint.pt``).
+
+    Returns:
+        ``False`` if there is no such file, ``True`` if it is a sound checkpoint.
+
+    Raises:
+        CheckpointError: If the file exists but is damaged (the message says what to do).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> verify_checkpoint(d / "final.pt")
+        False
+    """
+    path = Path(path)
+    if not path.exists():
+        return False
+    load_checkpoint(path)
+    return True

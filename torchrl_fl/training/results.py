@@ -19,9 +19,11 @@ Files: :func:`write_results` writes the whole document (protocol, full
 training configs, package versions, per-episode records and the summary) as
 JSON, and :func:`write_summary_csv` / :func:`write_episodes_csv` write flat
 CSV tables. Every file is written atomically (a temporary file in the same
-folder, fsynced, then :func:`os.replace`, with the run folders' own helper in
-:mod:`torchrl_fl.training._checkpoint`), so a crash never leaves a partial
-file. No torch import is needed here.
+folder, fsynced, then :func:`os.replace`: :func:`atomic_write_bytes` and
+:func:`atomic_write_text`, the run folders' own helpers, re-exported here), so a
+crash never leaves a partial file. :class:`ResultsError` (and its
+:class:`CheckpointError`) is what every damaged file raises. No torch import is
+needed here.
 """
 
 from __future__ import annotations
@@ -39,10 +41,17 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from torchrl_fl.training._checkpoint import _atomic_replace, read_json
+from torchrl_fl.training._checkpoint import (
+    CheckpointError,
+    ResultsError,
+    atomic_write_bytes,
+    atomic_write_text,
+    read_json,
+)
 
 __all__ = [
     "SCHEMA",
+    "CheckpointError",
     "EpisodeRecord",
     "MeanCI",
     "Results",
@@ -67,10 +76,6 @@ SCHEMA = "torchrl_fl.results/1"
 
 _PACKAGES = ("torchrl_fl", "torch", "torchrl", "tensordict", "numpy", "gymnasium", "ale-py",
              "minatar")
-
-
-class ResultsError(ValueError):
-    """A results file or record that does not have the expected layout."""
 
 
 # --------------------------------------------------------------------------- statistics
@@ -306,8 +311,10 @@ class EpisodeRecord:
         """Inverse of :meth:`to_dict`.
 
         Raises:
-            ResultsError: If a field is missing.
+            ResultsError: If a field is missing or has a value of the wrong type.
         """
+        if not isinstance(d, Mapping):
+            raise ResultsError(f"Episode record must be a JSON object, got {d!r}.")
         try:
             return cls(
                 run=str(d["run"]), game=str(d["game"]), method=str(d["method"]),
@@ -321,6 +328,8 @@ class EpisodeRecord:
         except KeyError as err:
             raise ResultsError(
                 f"Episode record is missing the field {err.args[0]!r}: {d!r}") from None
+        except (TypeError, ValueError, AttributeError) as err:
+            raise ResultsError(f"Episode record has a bad value ({err}): {d!r}") from None
 
 
 @dataclass(frozen=True)
@@ -473,17 +482,20 @@ def format_table(rows: Sequence[SummaryRow]) -> str:
     Returns:
         The table, one line per row after a header line. ``violations`` is
         the total over constraints; when some row monitors several
-        constraints, one column per constraint follows it.
+        constraints, one column per constraint follows it. A statistic over
+        a single agent has no interval and shows ``(n=1)`` instead.
 
     Example:
         >>> recs = [EpisodeRecord("r0", "G", "baseline", ("c",), 0, True, 0, 0,
         ...                       3.0, {"c": 0}, 2, 10, False)]
         >>> print(format_table(aggregate(recs)))  # doctest: +NORMALIZE_WHITESPACE
         game method enforcer agents reward violations intervention truncated
-        G    baseline on     1      3.00 +- nan 0.00 +- nan 20.0% 0%
+        G    baseline on     1      3.00 (n=1) 0.00 (n=1) 20.0% 0%
     """
 
     def pm(s: MeanCI, fmt: str = ".2f") -> str:
+        if math.isnan(s.ci):  # one agent: no interval
+            return f"{s.mean:{fmt}} (n={s.n})"
         return f"{s.mean:{fmt}} +- {s.ci:{fmt}}"
 
     names: list[str] = []
@@ -538,48 +550,6 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically.
-
-    The bytes go to a temporary file in the same folder, which is fsynced and
-    then moved over ``path`` with :func:`os.replace`; on any error the
-    temporary file is removed and ``path`` is left as it was.
-
-    Args:
-        path: Destination; missing parent folders are created.
-        data: The content.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.bin"
-        >>> atomic_write_bytes(p, b"abc").read_bytes()
-        b'abc'
-    """
-    return _atomic_replace(path, lambda f: f.write(data))
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically, like :func:`atomic_write_bytes`.
-
-    Args:
-        path: Destination.
-        text: The content.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
-        >>> atomic_write_text(p, "hi").read_text()
-        'hi'
-    """
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
 @dataclass
 class Results:
     """A whole evaluation: protocol, trained runs, episodes and versions.
@@ -629,11 +599,22 @@ class Results:
         if not isinstance(d, Mapping) or d.get("schema") != SCHEMA:
             got = d.get("schema") if isinstance(d, Mapping) else type(d).__name__
             raise ResultsError(f"Expected a results document with schema {SCHEMA!r}, got {got!r}.")
+        kinds = {"episodes": list, "runs": list, "protocol": Mapping, "versions": Mapping}
+        for key, kind in kinds.items():
+            if key in d and not isinstance(d[key], kind):
+                raise ResultsError(f"Results document: {key!r} must be a JSON "
+                                   f"{'list' if kind is list else 'object'}, got "
+                                   f"{type(d[key]).__name__}.")
+        confidence = d.get("confidence", 0.95)
+        if (isinstance(confidence, bool) or not isinstance(confidence, int | float)
+                or not 0 < confidence < 1):
+            raise ResultsError(f"Results document: confidence {confidence!r} must be a number "
+                               "in (0, 1).")
         return cls(
             episodes=[EpisodeRecord.from_dict(e) for e in d.get("episodes", [])],
             runs=list(d.get("runs", [])), protocol=dict(d.get("protocol", {})),
             versions=dict(d.get("versions", {})), created=str(d.get("created", "")),
-            confidence=float(d.get("confidence", 0.95)),
+            confidence=float(confidence),
         )
 
 
@@ -671,7 +652,12 @@ def read_results(path: str | os.PathLike) -> Results:
     Raises:
         ResultsError: If the file is missing, is not JSON, or has another layout.
     """
-    return Results.from_dict(read_json(path, error=ResultsError, what="Results file"))
+    try:
+        return Results.from_dict(read_json(path, error=ResultsError, what="Results file"))
+    except ResultsError as err:
+        if str(path) in str(err):
+            raise
+        raise ResultsError(f"Results file {str(path)!r}: {err}") from None
 
 
 def _write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Path:
