@@ -68,6 +68,7 @@ from torchrl_fl.training._checkpoint import (
     atomic_save,
     atomic_write_json,
     load_checkpoint,
+    verify_checkpoint,
 )
 from torchrl_fl.training.config import ConfigError, TrainConfig
 from torchrl_fl.training.envs import is_atari, make_agent, make_constraints, make_env
@@ -366,7 +367,8 @@ def train(
     if resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, device=config.device)
         _check_resumable(state["config"], config)
-        if state["frames"] >= config.total_frames and (run_dir / "final.pt").exists():
+        # a damaged final.pt is reported (CheckpointError), never taken as "already trained"
+        if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
             logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
             return run_dir
     elif run_dir.exists():
