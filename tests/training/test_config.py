@@ -1,10 +1,13 @@
 from __future__ import annotations
 
 import json
+import math
 
+import numpy as np
 import pytest
+import torch
 
-from torchrl_fl.training.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.training.config import MAX_SEED, METHODS, PRESETS, ConfigError, TrainConfig
 
 # The paper's section 5.1, field by field.
 PAPER_5_1 = {
@@ -77,6 +80,20 @@ def test_overrides_and_lists():
         ({"method": "dfa-onehot", "constraints": ()}, ["constraint"]),
         ({"run_name": "a/b"}, ["run_name"]),
         ({"max_grad_norm": -1.0}, ["max_grad_norm"]),
+        ({"max_grad_norm": math.inf}, ["max_grad_norm=inf", "finite", "> 0"]),
+        ({"lr": math.inf}, ["lr=inf", "finite", "> 0"]),
+        ({"lr": math.nan}, ["lr=nan", "finite"]),
+        ({"penalty": math.inf}, ["penalty=inf", "<= 0"]),
+        ({"penalty": -math.inf}, ["penalty=-inf", "<= 0"]),
+        ({"penalty": 10.0}, ["penalty=10.0", "<= 0"]),
+        ({"eps_end": math.nan}, ["eps_end=nan", "[0, 1]"]),
+        ({"batch_size": 100_000_000}, ["batch_size=100000000", "buffer_size=100000"]),
+        ({"seed": 2**64}, ["seed=18446744073709551616", str(MAX_SEED)]),
+        ({"constraints": ("no-1d-dithering", "no-1d-dithering")},
+         ["'no-1d-dithering' more than once"]),
+        ({"device": "foo"}, ["device='foo'", "'cuda:N'"]),
+        ({"device": "meta"}, ["device='meta'", "'cpu'"]),
+        ({"game": "Breakout"}, ["game='Breakout'", "NAME-vN", "ALE/Breakout-v5"]),
     ],
 )
 def test_bad_values_name_the_field(changes, words):
@@ -104,3 +121,19 @@ def test_run_name_is_stable_and_derived():
 
 def test_shaping_is_off_only_for_the_baseline():
     assert [TrainConfig(method=m).shaping for m in METHODS] == [False, True, True, True, True]
+
+
+def test_limits_are_accepted():
+    # The edges of each range are valid values, and the largest seed seeds what training seeds.
+    config = TrainConfig(seed=MAX_SEED, penalty=0.0, batch_size=100_000, buffer_size=100_000,
+                         gamma=1.0, max_grad_norm=1e9, device="cuda:1")
+    assert (config.seed, config.batch_size, config.device) == (MAX_SEED, 100_000, "cuda:1")
+    np.random.seed(config.seed + 1000 * 8 + 64)  # worker 8, env 64: still below 2**32
+    torch.manual_seed(config.seed)
+
+
+def test_bad_values_are_refused_through_from_preset_too():
+    with pytest.raises(ConfigError, match="more than once"):
+        TrainConfig.from_preset("minatar", constraints=["no-1d-dithering"] * 2)
+    with pytest.raises(ConfigError, match="lr=inf"):
+        TrainConfig().replace(lr=math.inf)

@@ -40,12 +40,15 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LOSSES", "LOGGERS", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig"]
+__all__ = [
+    "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
+]
 
 #: The paper's training methods (section 4 and 5.2).
 METHODS: tuple[str, ...] = (
@@ -61,6 +64,14 @@ LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
 LOGGERS: tuple[str, ...] = ("csv", "tensorboard", "none")
 #: Monitor reset modes (see the Semantics page of the docs).
 RESETS: tuple[str, ...] = ("full", "partial", "none")
+
+
+#: The largest training seed: env ``i`` of worker ``w`` is seeded with ``seed + 1000 * w + i``,
+#: which must stay below numpy's bound of 2**32.
+MAX_SEED: int = 2**31 - 1
+
+_GAME_ID = re.compile(r"(?:[A-Za-z0-9_.-]+/)?[A-Za-z0-9_.-]+-v\d+")
+_DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
 
 
 class ConfigError(ValueError):
@@ -201,6 +212,22 @@ class TrainConfig:
                 f"e.g. ({self.constraints!r},)."
             )
         object.__setattr__(self, "constraints", tuple(self.constraints))
+        repeated = sorted({c for c in self.constraints if self.constraints.count(c) > 1})
+        if repeated:
+            raise ConfigError(
+                f"constraints={self.constraints!r} names {repeated[0]!r} more than once: expected "
+                "distinct preset names (a repeated constraint would be penalized twice)."
+            )
+        if not isinstance(self.game, str) or not _GAME_ID.fullmatch(self.game):
+            raise ConfigError(
+                f"game={self.game!r} is not a versioned env id: expected NAME-vN or "
+                "NAMESPACE/NAME-vN, e.g. 'MinAtar/Breakout-v1' or 'ALE/Breakout-v5'."
+            )
+        if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):
+            raise ConfigError(
+                f"device={self.device!r} is not a training device: expected 'cpu', 'cuda', "
+                "'cuda:N' or 'mps'."
+            )
         _check_choice("method", self.method, METHODS)
         _check_choice("loss", self.loss, LOSSES)
         _check_choice("log", self.log, LOGGERS)
@@ -212,18 +239,21 @@ class TrainConfig:
             _check_int(name, getattr(self, name), low=1)
         for name in ("seed", "num_workers", "num_threads", "init_random_frames", "noop_max"):
             _check_int(name, getattr(self, name), low=0)
-        for name in ("lr", "gamma", "eps_start", "eps_end", "penalty",
-                     "repeat_action_probability"):
-            _check_float(name, getattr(self, name))
-        if not 0.0 < self.lr:
-            raise ConfigError(f"lr={self.lr!r} must be > 0.")
+        if self.seed > MAX_SEED:
+            raise ConfigError(f"seed={self.seed!r} must be an int in [0, {MAX_SEED}] (the range "
+                              "numpy, torch and the envs can all be seeded with).")
+        _check_float("lr", self.lr, low=0.0, low_open=True)
+        _check_float("penalty", self.penalty, high=0.0)  # a violation is never rewarded
         for name in ("gamma", "eps_start", "eps_end", "repeat_action_probability"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"{name}={getattr(self, name)!r} must be in [0, 1].")
+            _check_float(name, getattr(self, name), low=0.0, high=1.0)
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"batch_size={self.batch_size} must be <= buffer_size={self.buffer_size}: a "
+                "minibatch is drawn from the replay buffer, which never holds more."
+            )
         if self.max_grad_norm is not None:
-            _check_float("max_grad_norm", self.max_grad_norm)
-            if self.max_grad_norm <= 0:
-                raise ConfigError(f"max_grad_norm={self.max_grad_norm!r} must be > 0 or None.")
+            _check_float("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True,
+                         none=True)
         for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}={getattr(self, name)!r} must be True or False.")
@@ -355,9 +385,21 @@ def _check_int(name: str, value: Any, *, low: int) -> None:
         raise ConfigError(f"{name}={value!r} must be an int >= {low}.")
 
 
-def _check_float(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-        raise ConfigError(f"{name}={value!r} must be a number.")
+def _check_float(name: str, value: Any, *, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, none: bool = False) -> None:
+    ok = (not isinstance(value, bool) and isinstance(value, (int, float))
+          and math.isfinite(value)
+          and (low is None or (value > low if low_open else value >= low))
+          and (high is None or value <= high))
+    if not ok:
+        if low is not None and high is not None:
+            expected = f"in [{low:g}, {high:g}]"
+        elif low is not None:
+            expected = f"{'>' if low_open else '>='} {low:g}"
+        else:
+            expected = "" if high is None else f"<= {high:g}"
+        expected = f"a finite number {expected}".rstrip() + (", or None" if none else "")
+        raise ConfigError(f"{name}={value!r} must be {expected}.")
 
 
 #: Preset name -> field values (fields left out keep the TrainConfig defaults).
