@@ -14,11 +14,18 @@ paper's one-step rule: an action is allowed if it violates no constraint at
 this step. ``lookahead="per-constraint"`` ANDs each constraint's own lookahead
 table, for products too large to tabulate.
 
+**An env's own mask.** With ``action_mask_key`` the enforcer also reads a
+mask from the input tensordict (an env's own legal-action mask, or the
+monitors' combined mask) and ANDs it with its own: the allowed actions are
+those both allow.
+
 **When no action is allowed** (only possible after an unavoidable violation,
-or with conflicting constraints) the enforcer takes, among all actions, those
-that violate the fewest constraints at this step, then among them those of
-least total severity (the sum of ``|penalty|`` of the states they enter), and
-picks the one of highest Q-value. It never returns NaN and never a silent
+with conflicting constraints, or where the constraints forbid every action the
+env's mask allows) the enforcer takes, among the actions the env's mask allows
+(all actions without ``action_mask_key``, or where that mask is all False),
+those that violate the fewest constraints at this step, then among them those
+of least total severity (the sum of ``|penalty|`` of the states they enter),
+and picks the one of highest Q-value. It never returns NaN and never a silent
 action 0. Each such step sets the ``no_allowed_key`` flag, adds one to
 :attr:`ConstraintEnforcer.num_no_allowed`, and a warning is logged (at most once
 per ``warn_interval_s`` seconds).
@@ -46,6 +53,15 @@ shorter), and never when no state lacks an allowed action.
 
 The intervention and no-allowed flags describe the greedy choice; an
 exploration module after the enforcer may still replace the action.
+
+**Checks.** Each forward checks that every DFA state is in range with one
+reduction over the batch (a host synchronization; pass ``check_states=False``
+to skip it once a pipeline is known to be sound): a state outside
+``0..num_states-1`` raises a :class:`~torchrl_fl.constraint.ConstraintError`
+naming the constraint, the value and the row, where an unchecked gather would
+either fail with "index out of range" or read another constraint's row.
+Q-values may be floating point, integer or bool; integer and bool values are
+compared exactly, never through a float cast.
 """
 
 from __future__ import annotations
@@ -174,6 +190,75 @@ def _writer(tensordict: TensorDictBase, device: torch.device) -> Callable:
     return tensordict.set
 
 
+# Plain tensor attributes (not buffers) that ``_apply`` moves but never converts.
+_PLAIN_TABLES = (
+    "_no_allowed_count",
+    "_mask_table",
+    "_stuck_table",
+    "_allowed_table",
+    "_rank_table",
+    "_sizes",
+)
+
+
+def _exact_values(action_values: torch.Tensor) -> torch.Tensor:
+    """Q-values in a dtype whose comparisons are exact and that argmax accepts."""
+    if action_values.is_complex():
+        raise ConstraintError(
+            f"Q-values must be real (floating point, integer or bool), got {action_values.dtype}."
+        )
+    if action_values.dtype == torch.bool:
+        return action_values.to(torch.uint8)
+    return action_values
+
+
+def _choose(
+    allowed: torch.Tensor,
+    count: torch.Tensor,
+    severity: torch.Tensor,
+    candidates: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mask to choose from and the no-allowed flag, from the rule's inputs ``[N, A]``.
+
+    ``allowed & candidates`` where it is not empty; elsewhere, among ``candidates``
+    (all actions if ``None``), those violating the fewest constraints, then of
+    least severity.
+    """
+    if candidates is not None:
+        allowed = allowed & candidates
+        count = count.masked_fill(~candidates, torch.iinfo(count.dtype).max)
+    no_allowed = ~allowed.any(-1)
+    fewest = count == count.amin(-1, keepdim=True)
+    if candidates is not None:
+        fewest &= candidates
+    severity = torch.where(fewest, severity, math.inf)
+    fallback = fewest & (severity == severity.amin(-1, keepdim=True))
+    return torch.where(no_allowed.unsqueeze(-1), fallback, allowed), no_allowed
+
+
+def _rank(count: torch.Tensor, severity: torch.Tensor) -> torch.Tensor:
+    """Per row, how many actions come strictly before each under the no-allowed rule.
+
+    Equal ``(count, severity)`` pairs get equal ranks, so the minimum rank over
+    any set of actions picks exactly the rule's candidates in that set.
+    """
+    c_a, c_b = count.unsqueeze(-1), count.unsqueeze(-2)
+    s_a, s_b = severity.unsqueeze(-1), severity.unsqueeze(-2)
+    before = (c_b < c_a) | ((c_b == c_a) & (s_b < s_a))
+    return before.sum(-1).to(torch.int16)
+
+
+def _choose_ranked(
+    allowed: torch.Tensor, rank: torch.Tensor, candidates: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_choose` restricted to ``candidates``, from tabulated ranks."""
+    allowed = allowed & candidates
+    no_allowed = ~allowed.any(-1)
+    rank = rank.masked_fill(~candidates, torch.iinfo(rank.dtype).max)
+    fallback = candidates & (rank == rank.amin(-1, keepdim=True))
+    return torch.where(no_allowed.unsqueeze(-1), fallback, allowed), no_allowed
+
+
 class ConstraintEnforcer(TensorDictModuleBase):
     """Masked argmax over Q-values: the best action that violates no constraint.
 
@@ -189,6 +274,11 @@ class ConstraintEnforcer(TensorDictModuleBase):
       unconstrained argmax;
     - ``no_allowed_key``: bool ``[*B, 1]``, whether no action was allowed (see
       the module docstring for the rule used then).
+
+    With ``action_mask_key``, the mask found there (bool ``[*B, A]``: an env's
+    own mask, or the monitors' combined mask) is ANDed with the enforcer's;
+    where the AND is empty, the no-allowed rule chooses among the actions that
+    mask allows, and ``no_allowed_key`` is True.
 
     ``action_value_key`` is left as ``q_actor`` wrote it. All tables are buffers,
     so the module is picklable, moves with ``.to(device)``, and its forward is
@@ -207,9 +297,14 @@ class ConstraintEnforcer(TensorDictModuleBase):
         mask_key: where the allowed mask is written (``None`` to skip).
         intervention_key: where the intervention flag is written (``None`` to skip).
         no_allowed_key: where the no-allowed-action flag is written (``None`` to skip).
+        action_mask_key: where to read a mask of the actions the env allows, ANDed
+            with the enforcer's own (``None``: the enforcer's mask alone). It may
+            equal ``mask_key``: the mask is read before it is overwritten.
         spec: the action spec; defaults to ``q_actor.spec``, else ``OneHot(A)``.
         warn_interval_s: least number of seconds between two warnings about
             steps with no allowed action.
+        check_states: check on every forward that the DFA states are in range
+            (one reduction over the batch, which synchronizes with the device).
 
     Raises:
         ConstraintError: if the constraints, ``lookahead``, ``q_actor`` or the
@@ -246,8 +341,10 @@ class ConstraintEnforcer(TensorDictModuleBase):
         mask_key: NestedKey | None = "action_mask",
         intervention_key: NestedKey | None = "enforcer_intervention",
         no_allowed_key: NestedKey | None = "enforcer_no_allowed",
+        action_mask_key: NestedKey | None = None,
         spec: TensorSpec | None = None,
         warn_interval_s: float = 60.0,
+        check_states: bool = True,
     ) -> None:
         constraints = _as_constraints(constraints)
         mode = _lookahead_mode(lookahead)
@@ -275,9 +372,12 @@ class ConstraintEnforcer(TensorDictModuleBase):
         self.mask_key = mask_key
         self.intervention_key = intervention_key
         self.no_allowed_key = no_allowed_key
+        self.action_mask_key = action_mask_key
         self.warn_interval_s = float(warn_interval_s)
+        self.check_states = bool(check_states)
         self.state_keys = [c.state_key for c in constraints]
-        self.in_keys = list(dict.fromkeys([*q_actor.in_keys, *self.state_keys]))
+        extra = [] if action_mask_key is None else [action_mask_key]
+        self.in_keys = list(dict.fromkeys([*q_actor.in_keys, *self.state_keys, *extra]))
         optional = [mask_key, intervention_key, no_allowed_key]
         self.out_keys = list(
             dict.fromkeys(
@@ -330,28 +430,46 @@ class ConstraintEnforcer(TensorDictModuleBase):
         # Derived lookup tables, plain attributes (moved in _apply) so that state_dict and the
         # loss's functional parameters stay as they were: the mask to choose from [J, A] and
         # the no-allowed flag [J] per joint state, when the joint index is used and fits.
+        # With an env's mask (action_mask_key), the tabulated modes also keep, per joint state,
+        # the allowed actions before any fallback [J, A] and the rank of each action under the
+        # no-allowed rule [J, A] (0: fewest violations then least severe; equal pairs, equal
+        # ranks), so that the rule restricted to the env's mask is a masked min of the ranks.
         total = math.prod(sizes)
+        self._sizes = torch.tensor(sizes, dtype=torch.long)
         self._joint_strides = tuple(strides)
         self._tabulated = mode == "product" or (mode == "one-step" and total <= MAX_PRODUCT_STATES)
         self._mask_table = torch.zeros(0, num_actions, dtype=torch.bool)
         self._stuck_table = torch.zeros(0, dtype=torch.bool)
+        self._allowed_table = torch.zeros(0, num_actions, dtype=torch.bool)
+        self._rank_table = torch.zeros(0, num_actions, dtype=torch.int16)
         self._never_stuck = False
         if self._tabulated:
-            masks, stuck = [], []
-            sizes_t = torch.tensor(sizes, dtype=torch.long)
+            masks, stuck, allowed_rows, ranks = [], [], [], []
             for start in range(0, total, _TABLE_CHUNK):
                 joint = torch.arange(start, min(start + _TABLE_CHUNK, total), dtype=torch.long)
-                states = joint.unsqueeze(-1).div(self._strides, rounding_mode="floor") % sizes_t
-                mask, no_allowed = self._dynamic_mask(states)
+                states = joint.unsqueeze(-1).div(self._strides, rounding_mode="floor") % self._sizes
+                allowed_raw, count, severity = self._rule_inputs(states)
+                mask, no_allowed = _choose(allowed_raw, count, severity, None)
                 masks.append(mask)
                 stuck.append(no_allowed)
+                if self.action_mask_key is not None:
+                    allowed_rows.append(allowed_raw)
+                    ranks.append(_rank(count, severity))
             self._mask_table = torch.cat(masks)
             self._stuck_table = torch.cat(stuck)
             self._never_stuck = not bool(self._stuck_table.any())
+            if self.action_mask_key is not None:
+                self._allowed_table = torch.cat(allowed_rows)
+                self._rank_table = torch.cat(ranks)
 
     def _apply(self, fn: Callable, recurse: bool = True):
+        # Tables are never converted by ``.to(dtype)``/``.half()``: only moved. The severities
+        # are the one floating-point table; a cast (and back) would round them and could
+        # reorder the no-allowed rule, so the original tensor is moved instead.
+        severity = self._severity
         out = super()._apply(fn, recurse)
-        for name in ("_no_allowed_count", "_mask_table", "_stuck_table"):
+        self._buffers["_severity"] = severity.to(self._buffers["_severity"].device)
+        for name in _PLAIN_TABLES:
             tensor = getattr(self, name)
             setattr(self, name, fn(tensor).to(tensor.dtype))  # device moves only
         return out
@@ -383,11 +501,12 @@ class ConstraintEnforcer(TensorDictModuleBase):
         self._next_check = -math.inf
 
     # ---------------------------------------------------------------- compute
-    def _dynamic_mask(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The mask to choose from ``[N, A]`` and the no-allowed flag ``[N]``, from the tables.
+    def _rule_inputs(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the allowed set and the no-allowed rule need, for states ``[N, n]``.
 
-        Used per call for ``"per-constraint"``, and once over every joint state to
-        build the lookup tables of the joint-index modes.
+        Returns the allowed actions before any fallback ``[N, A]``, the number of
+        constraints each action violates at this step ``[N, A]`` and the total
+        severity of those violations ``[N, A]``.
         """
         num = states.shape[0]
         num_actions = self._violation.shape[-1]
@@ -400,36 +519,97 @@ class ConstraintEnforcer(TensorDictModuleBase):
             allowed = self._allowed.index_select(0, rows).view(num, -1, num_actions).all(1)
         else:
             allowed = ~violation.any(1)
-        no_allowed = ~allowed.any(-1)
-        # Fallback: fewest violated constraints, then least severity (then Q, in the argmax).
-        count = violation.sum(1)
-        fewest = count == count.min(-1, keepdim=True).values
         severity = self._severity.index_select(0, rows).view(num, -1, num_actions).sum(1)
-        severity = torch.where(fewest, severity, math.inf)
-        fallback = fewest & (severity == severity.min(-1, keepdim=True).values)
-        return torch.where(no_allowed.unsqueeze(-1), fallback, allowed), no_allowed
+        return allowed, violation.sum(1), severity
+
+    def _dynamic_mask(
+        self, states: torch.Tensor, env_mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mask to choose from ``[N, A]`` and the no-allowed flag ``[N]``, from the tables.
+
+        Used per call for ``"per-constraint"`` (and a one-step product too large
+        to tabulate), and once over every joint state to build the lookup tables
+        of the joint-index modes.
+        """
+        return _choose(*self._rule_inputs(states), env_mask)
+
+    def _check_states(self, states: Sequence[torch.Tensor], batch: torch.Size) -> None:
+        """Raise a ConstraintError if a DFA state is outside ``0..num_states-1``.
+
+        One reduction over the batch; the message is built only on failure.
+        """
+        if len(states) == 1:
+            bad = (states[0] < 0) | (states[0] >= self._sizes[0])
+        else:
+            stacked = torch.stack(list(states), -1)
+            bad = ((stacked < 0) | (stacked >= self._sizes)).any(-1)
+        if not bool(bad.any()):
+            return
+        for c, key, state in zip(self._constraints, self.state_keys, states, strict=True):
+            wrong = ((state < 0) | (state >= c.num_states)).nonzero()
+            if wrong.numel():
+                row = int(wrong[0, 0])
+                where = tuple(int(i) for i in np.unravel_index(row, tuple(batch))) if batch else ()
+                raise ConstraintError(
+                    f"ConstraintEnforcer: DFA state {int(state[row])} of constraint {c.name!r} "
+                    f"(key {key!r}) at batch index {where} is out of range; expected "
+                    f"0..{c.num_states - 1}. The states must come from the ConstraintMonitor of "
+                    f"this constraint ({int(wrong.shape[0])} bad row(s))."
+                )
+
+    def _env_mask(self, tensordict: TensorDictBase, num: int, num_actions: int) -> torch.Tensor:
+        """The mask at ``action_mask_key`` as bool ``[N, A]``; an all-False row allows all."""
+        env_mask = tensordict.get(self.action_mask_key, None)
+        if env_mask is None:
+            raise KeyError(
+                f"ConstraintEnforcer: the action mask {self.action_mask_key!r} (action_mask_key) "
+                f"is missing from the input; expected a bool mask [*B, {num_actions}] written by "
+                "the env or a ConstraintMonitor, or pass action_mask_key=None."
+            )
+        if env_mask.shape[-1] != num_actions or env_mask.numel() != num * num_actions:
+            raise ConstraintError(
+                f"ConstraintEnforcer: the action mask at {self.action_mask_key!r} has shape "
+                f"{tuple(env_mask.shape)}; expected {num} rows of {num_actions} actions."
+            )
+        env_mask = env_mask.reshape(num, num_actions)
+        if env_mask.dtype != torch.bool:
+            env_mask = env_mask != 0
+        return env_mask | ~env_mask.any(-1, keepdim=True)
 
     @staticmethod
     def _masked_argmax(action_values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        # Masked actions get -inf and allowed ones at least finfo.min, so the argmax is always
-        # an allowed action, the first allowed one if every allowed Q-value is -inf.
-        lowest = torch.finfo(action_values.dtype).min
-        return torch.where(mask, action_values.clamp_min(lowest), -math.inf).argmax(-1)
+        if action_values.is_floating_point():
+            # Masked actions get -inf and allowed ones at least finfo.min, so the argmax is
+            # always an allowed action, the first allowed one if every allowed Q-value is -inf.
+            lowest = torch.finfo(action_values.dtype).min
+            return torch.where(mask, action_values.clamp_min(lowest), -math.inf).argmax(-1)
+        values = _exact_values(action_values)
+        # Integers, compared exactly: the first allowed action of the largest allowed value.
+        best = torch.where(mask, values, torch.iinfo(values.dtype).min).amax(-1, keepdim=True)
+        return (mask & (values == best)).to(torch.uint8).argmax(-1)
 
     def select(
-        self, action_values: torch.Tensor, states: torch.Tensor
+        self,
+        action_values: torch.Tensor,
+        states: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The constrained argmax, on plain tensors.
 
         Args:
-            action_values: Q-values ``[N, A]``.
+            action_values: Q-values ``[N, A]`` (floating point, integer or bool).
             states: the DFA states ``[N, n]``, one column per constraint.
+            action_mask: the actions the env allows, bool ``[N, A]``, ANDed with the
+                enforcer's mask (``None``: all); an all-False row allows all.
 
         Returns:
             ``(action, mask, no_allowed)``: the chosen action indices ``[N]``
             (int64), the mask chosen from ``[N, A]`` (the allowed actions, or the
             fallback candidates where none is allowed) and whether none was
             allowed ``[N]``.
+
+        Raises:
+            ConstraintError: if a state is out of range (with ``check_states``).
 
         Example:
             >>> from tensordict.nn import TensorDictModule
@@ -442,25 +622,42 @@ class ConstraintEnforcer(TensorDictModuleBase):
             >>> action.tolist(), mask.tolist(), none.tolist()
             ([1], [[False, True]], [False])
         """
-        if self._tabulated:
-            joint = (states.long() * self._strides).sum(-1)
+        states = states.long()
+        if self.check_states and not torch.compiler.is_compiling():
+            self._check_states(states.unbind(-1), states.shape[:1])
+        if action_mask is not None:
+            action_mask = action_mask.bool()
+            action_mask = action_mask | ~action_mask.any(-1, keepdim=True)
+        if self._tabulated and action_mask is None:
+            joint = (states * self._strides).sum(-1)
             mask = self._mask_table.index_select(0, joint)
             no_allowed = self._stuck_table.index_select(0, joint)
+        elif self._tabulated and self._rank_table.numel():
+            joint = (states * self._strides).sum(-1)
+            mask, no_allowed = _choose_ranked(
+                self._allowed_table.index_select(0, joint),
+                self._rank_table.index_select(0, joint),
+                action_mask,
+            )
         else:
-            mask, no_allowed = self._dynamic_mask(states.long())
+            mask, no_allowed = self._dynamic_mask(states, action_mask)
         return self._masked_argmax(action_values, mask), mask, no_allowed
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Runs ``q_actor`` and replaces its action with the best allowed one.
 
         Args:
-            tensordict: holds ``q_actor``'s inputs and every constraint's state.
+            tensordict: holds ``q_actor``'s inputs and every constraint's state
+                (and the mask at ``action_mask_key`` when given).
 
         Returns:
             ``tensordict``, updated with the keys listed in the class docstring.
 
         Raises:
-            KeyError: if a constraint state or the action values are missing.
+            KeyError: if a constraint state, the action values or the action mask
+                are missing.
+            ConstraintError: if a DFA state is out of range (with ``check_states``),
+                the action mask has the wrong shape, or the Q-values are complex.
         """
         tensordict = self.q_actor(tensordict)
         action_values = tensordict.get(self.action_value_key, None)
@@ -482,15 +679,27 @@ class ConstraintEnforcer(TensorDictModuleBase):
             if state.dim() != 1:
                 state = state.reshape(num)
             states.append(state if state.dtype == torch.long else state.long())
-        stuck = not self._never_stuck
+        if self.check_states and not torch.compiler.is_compiling():
+            self._check_states(states, batch)
+        env_mask = None
+        if self.action_mask_key is not None:
+            env_mask = self._env_mask(tensordict, num, num_actions)
+        stuck = not self._never_stuck or env_mask is not None
         if self._tabulated:  # joint index, one row lookup
             joint = states[-1]
             for state, stride in zip(states[-2::-1], self._joint_strides[-2::-1], strict=True):
                 joint = torch.add(joint, state, alpha=stride)
-            mask = self._mask_table.index_select(0, joint)
-            no_allowed = self._stuck_table.index_select(0, joint) if stuck else None
+            if env_mask is None:
+                mask = self._mask_table.index_select(0, joint)
+                no_allowed = self._stuck_table.index_select(0, joint) if stuck else None
+            else:
+                mask, no_allowed = _choose_ranked(
+                    self._allowed_table.index_select(0, joint),
+                    self._rank_table.index_select(0, joint),
+                    env_mask,
+                )
         else:
-            mask, no_allowed = self._dynamic_mask(torch.stack(states, -1))
+            mask, no_allowed = self._dynamic_mask(torch.stack(states, -1), env_mask)
         action = self._masked_argmax(flat_values, mask)
         chosen = flat_values.gather(-1, action.unsqueeze(-1))
 
@@ -509,7 +718,8 @@ class ConstraintEnforcer(TensorDictModuleBase):
         if self.mask_key is not None:
             write(self.mask_key, mask if flat else mask.reshape(*batch, num_actions))
         if self.intervention_key is not None:
-            intervention = (action != flat_values.argmax(-1)).unsqueeze(-1)
+            greedy = _exact_values(flat_values).argmax(-1)
+            intervention = (action != greedy).unsqueeze(-1)
             write(self.intervention_key, intervention if flat else intervention.reshape(*batch, 1))
         if self.no_allowed_key is not None:
             if stuck:
