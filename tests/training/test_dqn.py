@@ -260,3 +260,23 @@ def test_train_paper_atari_tiny(tmp_path):
     _, actor = load_agent(run_dir)
     env = make_env(config.game, make_constraints(config), method=config.method, noop_max=0)
     assert actor(env.reset())["action_value"].shape == (4,)
+
+
+@pytest.mark.parametrize("changes,match", [
+    ({"device": "cuda:99"}, "device='cuda:99' is not available"),
+    ({"game": "Breakout-v4"}, "'Breakout-v4' has observations of shape"),
+])
+def test_train_refuses_before_writing_anything(tmp_path, changes, match):
+    config = tiny(tmp_path / "runs", **changes)
+    with pytest.raises(ConfigError, match=match):
+        train(config)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_run_too_short_to_learn_says_so(tmp_path, caplog):
+    config = tiny(tmp_path, total_frames=64, log="none")  # learning starts at 64 transitions
+    with caplog.at_level("WARNING", logger="torchrl_fl.training.dqn"):
+        run_dir = train(config)
+    assert torch.load(run_dir / "final.pt", weights_only=True)["updates"] == 0
+    assert any("total_frames=64 <= 64" in r.getMessage() and "no gradient update" in
+               r.getMessage() for r in caplog.records)

@@ -6,7 +6,13 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_fl.modules import ConstraintEnforcer
 from torchrl_fl.training.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.training.envs import make_agent, make_constraints, make_env
+from torchrl_fl.training.envs import (
+    check_device,
+    check_game,
+    make_agent,
+    make_constraints,
+    make_env,
+)
 
 MINATAR = "MinAtar/Breakout-v1"  # actions n l r
 ALE = "ALE/Breakout-v5"  # actions NOOP FIRE RIGHT LEFT
@@ -112,6 +118,38 @@ def test_make_constraints_from_config_and_errors():
         make_env(MINATAR, ale_constraint)
     with pytest.raises(ConfigError, match="method"):
         make_env(MINATAR, [], method="dfa-twohot")
+    with pytest.raises(ConfigError, match=f"{DITHER!r} is named more than once"):
+        make_constraints(MINATAR, [DITHER, DITHER])
+
+
+def test_check_game_refuses_an_atari_id_under_the_minatar_network():
+    check_game(MINATAR)
+    check_game(ALE)
+    with pytest.raises(ConfigError, match=r"'Breakout-v4' has observations of shape "
+                                          r"\(210, 160, 3\).*\[10, 10, C\].*'ALE/Breakout-v5'"):
+        check_game("Breakout-v4")
+    with pytest.raises(ValueError, match="MinAtar/Nope-v1"):
+        check_game("MinAtar/Nope-v1")
+    # make_agent checks the env it is given, for callers that build their own
+    env = make_env(ALE, [])
+    with pytest.raises(ConfigError, match=r"'MinAtar/Breakout-v1' has observations of shape "
+                                          r"\(4, 84, 84\)"):
+        make_agent(TrainConfig(game=MINATAR), env, [])
+    env.close()
+
+
+@pytest.mark.parametrize("device,match", [
+    ("foo", "is not a torch device"), ("meta", "cannot run agents"),
+    ("cuda", "is not available"), ("cuda:99", "is not available")])
+def test_check_device(device, match):
+    if device.startswith("cuda") and torch.cuda.device_count() > 99:
+        pytest.skip("a machine with 100 GPUs")
+    if device == "cuda" and torch.cuda.is_available():
+        assert check_device(device).type == "cuda"
+        return
+    with pytest.raises(ConfigError, match=f"device={device!r} {match}"):
+        check_device(device)
+    assert check_device("cpu") == torch.device("cpu")
 
 
 @pytest.mark.parametrize("method", METHODS)

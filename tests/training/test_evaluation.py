@@ -162,7 +162,11 @@ def test_evaluate_agent_step_cap():
 
 @pytest.mark.parametrize("kwargs,match", [
     ({"test_seeds": ()}, "test seed"), ({"episodes": 0}, "episodes"),
-    ({"max_steps": 0}, "max_steps"), ({"eval_epsilon": 1.5}, "eval_epsilon")])
+    ({"max_steps": 0}, "max_steps"), ({"eval_epsilon": 1.5}, "eval_epsilon"),
+    ({"eval_epsilon": float("nan")}, "eval_epsilon"),
+    ({"test_seeds": (2**40,)}, r"test seed 1099511627776 must be an int in \[0, 2147483647\]"),
+    ({"test_seeds": (-1,)}, "test seed -1"), ({"test_seeds": (0, 0)}, r"\[0, 0\] repeat"),
+    ({"device": "meta"}, "device='meta'"), ({"device": "cuda:99"}, "device='cuda:99'")])
 def test_evaluate_agent_rejects_bad_protocol(kwargs, match):
     with pytest.raises(ValueError, match=match):
         evaluate_agent(agent_for(noop_q), enforcer=False, **kwargs)

@@ -45,6 +45,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import importlib.util
 import io
 import logging
 import math
@@ -71,7 +72,14 @@ from torchrl_fl.training._checkpoint import (
     verify_checkpoint,
 )
 from torchrl_fl.training.config import ConfigError, TrainConfig
-from torchrl_fl.training.envs import is_atari, make_agent, make_constraints, make_env
+from torchrl_fl.training.envs import (
+    check_device,
+    check_game,
+    is_atari,
+    make_agent,
+    make_constraints,
+    make_env,
+)
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
@@ -349,7 +357,9 @@ def train(
 
     Raises:
         ConfigError: If the checkpoint's config differs in a field outside
-            :data:`RESUMABLE_FIELDS`, or the logger is unavailable.
+            :data:`RESUMABLE_FIELDS`, the device is not available, the game's
+            observations do not fit its network, or the logger is unavailable
+            (all before any file is written).
         ValueError: If the game or a constraint is unknown or does not fit.
 
     Example:
@@ -361,6 +371,18 @@ def train(
         >>> sorted(p.name for p in run_dir.iterdir())
         ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
     """
+    # Everything that can be checked is checked before a file is read, written or deleted.
+    check_device(config.device)
+    check_game(config.game)
+    make_constraints(config)  # each preset fits the game's actions
+    if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError("log='tensorboard' needs the tensorboard package (pip install "
+                          "tensorboard); use log='csv' otherwise.")
+    learn_after = max(config.batch_size, min(config.init_random_frames, config.buffer_size))
+    if config.total_frames <= learn_after:
+        logger.warning("total_frames=%d <= %d (the buffer size at which learning starts: "
+                       "max(batch_size, min(init_random_frames, buffer_size))): the run makes "
+                       "no gradient update.", config.total_frames, learn_after)
     run_dir = Path(config.output_dir) / config.name
     ckpt_path = run_dir / "checkpoint.pt"
     state = None

@@ -68,7 +68,10 @@ from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.training.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.transforms import ActionHistory, ConstraintMonitor
 
-__all__ = ["Agent", "is_atari", "make_agent", "make_constraints", "make_env"]
+__all__ = [
+    "Agent", "check_device", "check_game", "is_atari", "make_agent", "make_constraints",
+    "make_env",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -98,6 +101,95 @@ def is_atari(game: str) -> bool:
     return game.startswith("ALE/")
 
 
+def check_device(device: str) -> torch.device:
+    """The torch device ``device`` names, if agents can be trained or evaluated on it here.
+
+    Args:
+        device: A device string (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``).
+
+    Returns:
+        The device.
+
+    Raises:
+        ConfigError: If the string is not a device, names a kind agents do not run on
+            (``"meta"``), or the device is not present on this machine.
+
+    Example:
+        >>> check_device("cpu")
+        device(type='cpu')
+        >>> check_device("meta")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.training.config.ConfigError: device='meta' cannot run agents: expected ...
+    """
+    expected = "expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"device={device!r} is not a torch device: {expected}.") from None
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(f"device={device!r} is not available: this machine's torch "
+                              f"{torch.__version__} sees no CUDA GPU; use device='cpu'.")
+        if parsed.index is not None and parsed.index >= count:
+            raise ConfigError(f"device={device!r} is not available: expected cuda:0 to "
+                              f"cuda:{count - 1} ({count} GPU(s) here).")
+    elif parsed.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise ConfigError(f"device={device!r} is not available on this machine; use "
+                              "device='cpu'.")
+    elif parsed.type != "cpu":
+        raise ConfigError(f"device={device!r} cannot run agents: {expected}.")
+    return parsed
+
+
+@functools.cache
+def _observation_shape(game: str) -> tuple[int, ...]:
+    env = gymnasium.make(game)
+    try:
+        return tuple(env.observation_space.shape or ())
+    finally:
+        env.close()
+
+
+def _check_observation(game: str, shape: Sequence[int]) -> None:
+    """Refuse a non-ALE game whose observations the MinAtar network cannot read."""
+    shape = tuple(int(n) for n in shape)
+    if not is_atari(game) and (len(shape) != 3 or shape[:2] != (10, 10)):
+        raise ConfigError(
+            f"game={game!r} has observations of shape {shape}, but a game outside the ALE/ "
+            "namespace gets the MinAtar network, which expects [10, 10, C]; for an Atari game "
+            "use its ALE/ id (e.g. 'ALE/Breakout-v5')."
+        )
+
+
+def check_game(game: str) -> None:
+    """Check that ``game`` is known and that the network for it can read its observations.
+
+    ``ALE/...`` ids get the Nature DQN network on 84x84 frames; every other id
+    gets the MinAtar network, which needs ``[10, 10, C]`` observations (an
+    Atari id outside the ``ALE/`` namespace, such as ``Breakout-v4``, does not fit).
+
+    Args:
+        game: A gymnasium env id.
+
+    Raises:
+        ConfigError: If the observations do not fit the network.
+        ValueError: If the game is unknown.
+
+    Example:
+        >>> check_game("MinAtar/Breakout-v1")
+        >>> check_game("Breakout-v4")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.training.config.ConfigError: game='Breakout-v4' has observations of shape (210, 160, 3), ...
+    """  # noqa: E501
+    _alphabet(game)  # registers the ids; a ValueError naming an unknown game
+    if not is_atari(game):
+        _check_observation(game, _observation_shape(game))
+
+
 def _alphabet(game: str):
     from torchrl_fl.automata import presets
 
@@ -125,8 +217,8 @@ def make_constraints(
         One :class:`~torchrl_fl.constraint.Constraint` per name, in order.
 
     Raises:
-        ValueError: If the game or a preset name is unknown, or the preset
-            does not fit the game's actions.
+        ValueError: If the game or a preset name is unknown, a name is given
+            twice, or a preset does not fit the game's actions.
 
     Example:
         >>> [c.name for c in make_constraints("MinAtar/Breakout-v1", ["no-1d-dithering"])]
@@ -142,6 +234,11 @@ def make_constraints(
         game = config
         if names is None:
             raise ConfigError(f"make_constraints({game!r}) needs the preset names.")
+    names = tuple(names)
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ConfigError(f"Constraint {repeated[0]!r} is named more than once in {list(names)}: "
+                          "expected distinct preset names.")
     alphabet = _alphabet(game)
     return [
         Constraint.from_preset(name, alphabet=alphabet, penalty=penalty, reset=reset)
@@ -339,6 +436,7 @@ class Agent(NamedTuple):
 
 def _network(config: TrainConfig, env: EnvBase, num_actions: int, aug_dim: int):
     obs_shape = env.observation_spec["observation"].shape[len(env.batch_size):]
+    _check_observation(config.game, obs_shape)
     if is_atari(config.game):
         return nature_dqn(num_actions, aug_dim, in_channels=int(obs_shape[-3]))
     return minatar_dqn(int(obs_shape[-1]), num_actions, aug_dim)

@@ -41,9 +41,10 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
+from torchrl_fl.training.config import MAX_SEED
 from torchrl_fl.training.results import EpisodeRecord, Results
 
-__all__ = ["EpisodeRecord", "evaluate_agent", "evaluate_runs", "run_episodes"]
+__all__ = ["EpisodeRecord", "check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
 
 logger = logging.getLogger(__name__)
 
@@ -66,16 +67,43 @@ def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
     )
 
 
-def _check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
-                    eval_epsilon: float) -> None:
+def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
+                   eval_epsilon: float = 0.0, device: str = "cpu") -> None:
+    """Check the evaluation settings (callers that train first check them before training).
+
+    Args:
+        test_seeds: Seeds of the evaluation envs (distinct ints in ``[0, MAX_SEED]``).
+        episodes: Episodes per test seed (>= 1).
+        max_steps: Step cap per episode (>= 1).
+        eval_epsilon: Probability of a random action (in ``[0, 1]``).
+        device: Torch device (present on this machine).
+
+    Raises:
+        ValueError: If a setting is out of range; the message names it.
+
+    Example:
+        >>> check_protocol([0, 1], episodes=0, max_steps=100)
+        Traceback (most recent call last):
+        ...
+        ValueError: episodes must be a positive int, got 0.
+    """
+    from torchrl_fl.training.envs import check_device
+
     if not test_seeds:
         raise ValueError("Expected at least one test seed, got none.")
+    for seed in test_seeds:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+            raise ValueError(f"test seed {seed!r} must be an int in [0, {MAX_SEED}].")
+    if len(set(test_seeds)) != len(test_seeds):
+        raise ValueError(f"test seeds {list(test_seeds)} repeat a seed: expected distinct "
+                         "seeds (a repeated one replays the same episodes).")
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"episodes must be a positive int, got {episodes!r}.")
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}.")
-    if not 0.0 <= eval_epsilon <= 1.0:
+    if isinstance(eval_epsilon, bool) or not 0.0 <= eval_epsilon <= 1.0:
         raise ValueError(f"eval_epsilon must be in [0, 1], got {eval_epsilon!r}.")
+    check_device(device)
 
 
 def run_episodes(
@@ -187,7 +215,7 @@ def evaluate_agent(
         ValueError: If a protocol setting is out of range.
         TypeError: If ``agent`` is neither a folder nor a pair.
     """
-    _check_protocol(test_seeds, episodes, max_steps, eval_epsilon)
+    check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     from torchrl_fl.training.envs import make_constraints, make_env
 
     config, q_actor, run = _load(agent, device)
@@ -263,7 +291,7 @@ def evaluate_runs(
     names = [d.name for d in run_dirs]
     if len(set(names)) != len(names):
         raise ValueError(f"Run folders must have distinct names, got {names}.")
-    _check_protocol(test_seeds, episodes, max_steps, eval_epsilon)
+    check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     episodes_out: list[EpisodeRecord] = []
     runs = []
     for d in run_dirs:
