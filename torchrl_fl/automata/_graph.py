@@ -15,24 +15,54 @@ from collections.abc import Sequence
 import numpy as np
 
 
+#: Vectorized breadth-first levels tried before a plain search finishes the job.
+_VECTOR_LEVELS = 64
+
+
 def _reachable(table: np.ndarray, start: int) -> np.ndarray:
-    """Bool mask of the states reachable from ``start``."""
+    """Bool mask of the states reachable from ``start``.
+
+    Level by level in numpy while levels are few and wide; a long chain (a
+    plain concatenation) would make that one numpy call per state, so after
+    :data:`_VECTOR_LEVELS` levels a plain depth-first search finishes.
+    """
     seen = np.zeros(table.shape[0], dtype=bool)
     seen[start] = True
     frontier = np.array([start])
-    while frontier.size:
+    for _ in range(_VECTOR_LEVELS):
+        if not frontier.size:
+            return seen
         successors = np.unique(table[frontier])
         frontier = successors[~seen[successors]]
         seen[frontier] = True
-    return seen
+    rows = table.tolist()
+    marked = seen.tolist()
+    stack = frontier.tolist()
+    while stack:
+        for t in rows[stack.pop()]:
+            if not marked[t]:
+                marked[t] = True
+                stack.append(t)
+    return np.asarray(marked, dtype=bool)
+
+
+#: Vectorized Moore rounds tried before switching to Hopcroft's algorithm.
+_MOORE_ROUNDS = 16
 
 
 def _refine(table: np.ndarray, accepting: np.ndarray) -> np.ndarray:
-    """Moore partition refinement: a class label per state (all states reachable)."""
+    """Coarsest stable partition: a class label ``0..k-1`` per state (all reachable).
+
+    A few rounds of vectorized Moore refinement settle most DFAs. Moore needs
+    one round per symbol of the longest word that tells two states apart,
+    though, so a long chain (a plain concatenation of n symbols) would cost
+    n rounds of O(n) each; if the rounds do not settle, Hopcroft's algorithm
+    (O(S n log n)) finishes from the partition reached so far.
+    """
     _, labels = np.unique(accepting, return_inverse=True)
     labels = labels.reshape(-1).astype(np.int64)
     count = int(labels.max()) + 1
-    while True:
+    for _ in range(_MOORE_ROUNDS):
         key = labels
         for s in range(table.shape[1]):
             _, key = np.unique(key * count + labels[table[:, s]], return_inverse=True)
@@ -41,6 +71,48 @@ def _refine(table: np.ndarray, accepting: np.ndarray) -> np.ndarray:
         if new_count == count:  # the key refines labels, so equal counts mean a fixed point
             return labels
         labels, count = key, new_count
+    return _hopcroft(table, labels, count)
+
+
+def _hopcroft(table: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
+    """Hopcroft's partition refinement, from a partition coarser than the result.
+
+    Every block starts on the work list (the initial partition is not just
+    accepting / rejecting); each split then queues the smaller half.
+    """
+    num_states = table.shape[0]
+    predecessors = []  # per symbol: states sorted by target, and per-target offsets
+    for s in range(table.shape[1]):
+        column = table[:, s]
+        offsets = np.zeros(num_states + 1, dtype=np.int64)
+        np.cumsum(np.bincount(column, minlength=num_states), out=offsets[1:])
+        predecessors.append((np.argsort(column, kind="stable").tolist(), offsets.tolist()))
+    block_of = labels.tolist()
+    blocks: list[set[int]] = [set() for _ in range(count)]
+    for q, b in enumerate(block_of):
+        blocks[b].add(q)
+    work = list(range(count))
+    while work:
+        splitter = list(blocks[work.pop()])
+        for sources, offsets in predecessors:
+            hit: dict[int, list[int]] = {}
+            for t in splitter:
+                for i in range(offsets[t], offsets[t + 1]):
+                    q = sources[i]
+                    hit.setdefault(block_of[q], []).append(q)
+            for b, members in hit.items():
+                block = blocks[b]
+                if len(members) == len(block):
+                    continue
+                block.difference_update(members)
+                new = set(members)
+                if len(new) > len(block):  # the new block takes the smaller half
+                    blocks[b], new = new, block
+                for q in new:
+                    block_of[q] = len(blocks)
+                work.append(len(blocks))
+                blocks.append(new)
+    return np.asarray(block_of, dtype=np.int64)
 
 
 def _minimal_table(

@@ -7,11 +7,20 @@ has at most one labelled transition (a set of symbol indices and one target)
 plus any number of epsilon moves, which keeps the subset construction simple:
 only labelled states and the final state matter in a DFA state ("kernel"
 states), so DFA states are Python ``int`` bitmasks over the kernel.
+
+Bitmasks stay short: the kernel states of the start closure and the final
+state get the low bits, and the other kernel states are stored as an offset
+and a mask shifted down to it. A DFA state deep in a long concatenation is
+then one or two bits, not a mask as long as the pattern, which keeps the
+construction linear in the pattern's length. The construction stops as soon
+as it finds more DFA states than allowed.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+
+from .errors import StateLimitError
 
 __all__ = ["Fragment", "NFABuilder", "determinize"]
 
@@ -93,6 +102,20 @@ class NFABuilder:
         self.eps[e] += [s, end]
         return start, end
 
+    def upto(self, fragments: Sequence[Fragment]) -> Fragment:
+        """Any prefix of ``fragments`` in order: ``x{0,k}`` from ``k`` copies of ``x``.
+
+        Each copy's exit may go on into the next copy or straight to the exit
+        of the whole, so no chain of epsilon moves grows with ``k``.
+        """
+        start, end = self.new_state(), self.new_state()
+        at = start
+        for s, e in fragments:
+            self.eps[at] += [s, end]
+            at = e
+        self.eps[at].append(end)
+        return start, end
+
     def optional(self, fragment: Fragment) -> Fragment:
         """``fragment`` or the empty word."""
         s, e = fragment
@@ -147,7 +170,9 @@ class NFABuilder:
         return start_state, end
 
 
-def determinize(builder: NFABuilder, fragment: Fragment) -> tuple[list[list[int]], list[int]]:
+def determinize(
+    builder: NFABuilder, fragment: Fragment, max_states: int | None = None
+) -> tuple[list[list[int]], list[int]]:
     """Subset construction of ``fragment``: a complete DFA table.
 
     DFA states are numbered in discovery order from the start (state 0); the
@@ -156,78 +181,150 @@ def determinize(builder: NFABuilder, fragment: Fragment) -> tuple[list[list[int]
     Args:
         builder: The NFA holding ``fragment``.
         fragment: ``(start, final)`` of the automaton to determinize.
+        max_states: If given, stop once more DFA states than this are found.
 
     Returns:
         ``(rows, accepting)``: ``rows[q][s]`` is the next DFA state, and the
         accepting DFA states in increasing order.
+
+    Raises:
+        StateLimitError: If the DFA has more than ``max_states`` states (the
+            error carries only the counts; the caller adds the pattern).
     """
     start, final = fragment
     labels, targets, eps = builder.labels, builder.targets, builder.eps
     num_symbols = builder.num_symbols
-
-    # Kernel states: labelled states get bits 1.., the final state bit 0.
-    kernel = {final: 0}
-    for state, label in enumerate(labels):
-        if label is not None:
-            kernel[state] = len(kernel)
-    final_bit = 1
     seen = [0] * len(labels)
     stamp = 0
 
-    def closure(state: int) -> int:
+    def closure(state: int) -> list[int]:
+        """The kernel states (labelled or final) reachable by epsilon moves."""
         nonlocal stamp
         stamp += 1
         seen[state] = stamp
         stack = [state]
-        mask = 0
+        found = []
         while stack:
             q = stack.pop()
-            bit = kernel.get(q)
-            if bit is not None:
-                mask |= 1 << bit
+            if labels[q] is not None or q == final:
+                found.append(q)
             for p in eps[q]:
                 if seen[p] != stamp:
                     seen[p] = stamp
                     stack.append(p)
-        return mask
+        return found
 
-    # Per kernel bit: the symbols it reads and the closure of its target.
-    moves: list[tuple[tuple[int, ...], int]] = [((), 0)] * len(kernel)
-    for state, bit in kernel.items():
-        label = labels[state]
-        if label is not None:
-            moves[bit] = (label, closure(targets[state]))
+    # Kernel bits: the labelled states of the start closure get the low bits
+    # (in creation order), the final state the next one; the other labelled
+    # states follow, in creation order, and live in the shifted high part.
+    first_states = closure(start)
+    bit = [-1] * len(labels)
+    pinned = sorted(q for q in first_states if q != final)
+    for i, q in enumerate(pinned):
+        bit[q] = i
+    final_bit = len(pinned)
+    bit[final] = final_bit
+    low_width = final_bit + 1
+    high_state: list[int] = []  # high bit - low_width -> NFA state
+    for q, label in enumerate(labels):
+        if label is not None and bit[q] < 0:
+            bit[q] = low_width + len(high_state)
+            high_state.append(q)
 
-    def add_successors(mask: int, successors: list[int]) -> list[int]:
-        mask &= ~final_bit
-        while mask:
-            low = mask & -mask
-            mask ^= low
-            label, target_mask = moves[low.bit_length() - 1]
-            for s in label:
-                successors[s] |= target_mask
-        return successors
+    def encode(states: Iterable[int]) -> tuple[int, int, int]:
+        """``(low, offset, high)``: the low bits, and the others shifted down by offset."""
+        low = 0
+        highs = []
+        for q in states:
+            b = bit[q]
+            if b < low_width:
+                low |= 1 << b
+            else:
+                highs.append(b)
+        if not highs:
+            return low, 0, 0
+        offset = min(highs)
+        high = 0
+        for b in highs:
+            high |= 1 << (b - offset)
+        return low, offset, high
 
-    first = closure(start)
+    low_state = [0] * low_width  # low bit -> NFA state
+    for q in first_states:
+        low_state[bit[q]] = q
+    low_state[final_bit] = final
+    # Per kernel bit, lazily: the symbols it reads and the closure of its target.
+    low_moves: list[tuple[tuple[int, ...], tuple[int, int, int]] | None] = [None] * low_width
+    high_moves: list[tuple[tuple[int, ...], tuple[int, int, int]] | None] = [None] * len(
+        high_state
+    )
+
+    def move(q: int) -> tuple[tuple[int, ...], tuple[int, int, int]]:
+        return labels[q], encode(closure(targets[q]))
+
+    def add(label, target, lows, offsets, highs) -> None:
+        t_low, t_offset, t_high = target
+        for s in label:
+            lows[s] |= t_low
+            if not t_high:
+                continue
+            high = highs[s]
+            if not high:
+                offsets[s], highs[s] = t_offset, t_high
+            elif t_offset >= offsets[s]:
+                highs[s] = high | (t_high << (t_offset - offsets[s]))
+            else:
+                highs[s] = t_high | (high << (offsets[s] - t_offset))
+                offsets[s] = t_offset
+
+    def add_successors(low: int, offset: int, high: int, lows, offsets, highs) -> None:
+        low &= ~(1 << final_bit)
+        while low:
+            lowest = low & -low
+            low ^= lowest
+            b = lowest.bit_length() - 1
+            m = low_moves[b]
+            if m is None:
+                m = low_moves[b] = move(low_state[b])
+            add(m[0], m[1], lows, offsets, highs)
+        base = offset - low_width
+        while high:
+            lowest = high & -high
+            high ^= lowest
+            b = base + lowest.bit_length() - 1
+            m = high_moves[b]
+            if m is None:
+                m = high_moves[b] = move(high_state[b])
+            add(m[0], m[1], lows, offsets, highs)
+
+    first = encode(first_states)
+    first_low = first[0] & ~(1 << final_bit)
     # Suffix constraints (".* X") keep the whole start closure, often hundreds
     # of bits, in every DFA state: walk its bits once, not once per state.
-    shortcut = first.bit_count() > 8
-    first_successors = add_successors(first, [0] * num_symbols) if shortcut else []
+    shortcut = first_low.bit_count() > 8
+    if shortcut:
+        first_successors = ([0] * num_symbols, [0] * num_symbols, [0] * num_symbols)
+        add_successors(first_low, 0, 0, *first_successors)
     index = {first: 0}
     order = [first]
     rows: list[list[int]] = []
-    for dfa_state in order:  # `order` grows while we walk it
-        if shortcut and dfa_state & first == first:
-            successors = add_successors(dfa_state ^ first, first_successors.copy())
+    for low, offset, high in order:  # `order` grows while we walk it
+        if shortcut and low & first_low == first_low:
+            lows, offsets, highs = (list(part) for part in first_successors)
+            add_successors(low ^ first_low, offset, high, lows, offsets, highs)
         else:
-            successors = add_successors(dfa_state, [0] * num_symbols)
+            lows, offsets, highs = [0] * num_symbols, [0] * num_symbols, [0] * num_symbols
+            add_successors(low, offset, high, lows, offsets, highs)
         row = []
-        for successor in successors:
+        for successor in zip(lows, offsets, highs):
             q = index.get(successor)
             if q is None:
                 q = index[successor] = len(order)
                 order.append(successor)
+                if max_states is not None and len(order) > max_states:
+                    raise StateLimitError(len(order), max_states)
             row.append(q)
         rows.append(row)
-    accepting = [q for q, dfa_state in enumerate(order) if dfa_state & final_bit]
+    final_mask = 1 << final_bit
+    accepting = [q for q, dfa_state in enumerate(order) if dfa_state[0] & final_mask]
     return rows, accepting

@@ -12,6 +12,7 @@ __all__ = [
     "AlphabetError",
     "AutomataError",
     "RegexSyntaxError",
+    "StateLimitError",
     "UnknownSymbolError",
 ]
 
@@ -120,3 +121,88 @@ class UnknownSymbolError(AutomataError):
 
     def __reduce__(self):  # keep picklable despite the custom signature
         return (type(self), (self.symbol, self.alphabet, self.pattern, self.position))
+
+
+class StateLimitError(AutomataError):
+    """An automaton that would grow past the state limit while being built.
+
+    Raised by :func:`~torchrl_fl.automata.regex.compile_regex` as soon as the
+    count passes the limit, so a pattern whose DFA is exponentially large (as
+    ``.* l .{20}``: 2**21 states) fails in a moment instead of filling memory.
+
+    Args:
+        states: How many states the construction had reached when it stopped.
+        limit: The limit: ``max_states`` for DFA states; for NFA states the
+            bound that ``max_states`` sets.
+        stage: What was being built: ``"DFA"`` (subset construction or a
+            product) or ``"NFA"`` (the expansion of counted repetitions).
+        pattern: Optional whole pattern.
+        part: Optional sub-pattern held responsible (a repetition, an ``&``).
+        position: Optional 0-based position of ``part`` in ``pattern``.
+        kind: What ``part`` is: ``"repetition"`` or ``"intersection"``.
+
+    Attributes:
+        states: The states reached.
+        limit: The limit.
+        stage: ``"DFA"`` or ``"NFA"``.
+        pattern: The pattern, or None.
+        part: The sub-pattern, or None.
+        position: Its position, or None.
+
+    Example:
+        >>> err = StateLimitError(101, 100, pattern=".* l .{20}", part=".{20}", position=5)
+        >>> print(err)  # doctest: +NORMALIZE_WHITESPACE
+        Pattern '.* l .{20}' needs more than max_states=100 DFA states (stopped at 101):
+        the repetition '.{20}' at position 5 multiplies them. Lower its count, or raise
+        the limit with compile_regex(..., max_states=N).
+          .* l .{20}
+               ^
+        >>> (err.states, err.limit)
+        (101, 100)
+    """
+
+    def __init__(
+        self,
+        states: int,
+        limit: int,
+        stage: str = "DFA",
+        pattern: str | None = None,
+        part: str | None = None,
+        position: int | None = None,
+        kind: str = "repetition",
+    ) -> None:
+        self.states = states
+        self.limit = limit
+        self.stage = stage
+        self.pattern = pattern
+        self.part = part
+        self.position = position
+        self.kind = kind
+        subject = "The automaton" if pattern is None else f"Pattern {pattern!r}"
+        if stage == "NFA":
+            message = (
+                f"{subject} expands to about {states} NFA states, more than the {limit} "
+                "that max_states allows"
+            )
+        else:
+            message = (
+                f"{subject} needs more than max_states={limit} DFA states "
+                f"(stopped at {states})"
+            )
+        if part is None:
+            message += ". Shorten the pattern, or raise"
+        else:
+            where = "" if position is None else f" at position {position}"
+            fix = "Lower its count" if kind == "repetition" else "Simplify its operands"
+            message += f": the {kind} {part!r}{where} multiplies them. {fix}, or raise"
+        message += " the limit with compile_regex(..., max_states=N)."
+        if pattern is not None and position is not None:
+            message += f"\n  {pattern}\n  {' ' * position}^"
+        super().__init__(message)
+
+    def __reduce__(self):  # keep picklable despite the custom signature
+        return (
+            type(self),
+            (self.states, self.limit, self.stage, self.pattern, self.part, self.position,
+             self.kind),
+        )
