@@ -17,8 +17,10 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 import re
+import typing
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -238,10 +240,13 @@ class Study:
         overrides = data.get("overrides", {})
         if not isinstance(overrides, Mapping):
             raise bad("overrides", f"{overrides!r} must be a mapping of TrainConfig fields.")
-        for key in overrides:
+        hints = typing.get_type_hints(TrainConfig)
+        for key, value in overrides.items():
             if key in _SET_BY_SWEEP:
                 raise bad(f"overrides.{key}", f"{key!r} is set by the sweep for each run; "
                                               "expected it in the study's own keys.")
+            if key in hints:
+                _check_override(f"overrides.{key}", value, hints[key], bad)
         try:
             TrainConfig.from_preset(preset, **overrides)
         except ConfigError as err:
@@ -348,6 +353,33 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
                                f"of {fits}.")
         out[game] = names
     return out
+
+
+def _check_override(key: str, value: Any, hint: Any,
+                    bad: Callable[[str, str], StudyError]) -> None:
+    """Check a TrainConfig override against the field's type; no NaN or infinity passes."""
+    args = typing.get_args(hint)
+    if type(None) in args:
+        if value is None:
+            return
+        hint = next(a for a in args if a is not type(None))
+    if isinstance(value, float) and not math.isfinite(value):
+        raise bad(key, f"{value!r} must be a finite number.")
+    if hint is bool:
+        ok, want = isinstance(value, bool), "true or false"
+    elif hint is int:
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "an int"
+    elif hint is float:
+        ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+    elif hint is str:
+        ok, want = isinstance(value, str), "a string"
+    elif typing.get_origin(hint) is tuple:
+        ok = isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
+        want = "a list of strings"
+    else:
+        return
+    if not ok:
+        raise bad(key, f"{value!r} must be {want} (got {type(value).__name__}).")
 
 
 def _check_names(key: str, values: Any, choices: Sequence[str],
