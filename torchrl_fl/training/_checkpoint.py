@@ -251,7 +251,8 @@ def atomic_write_json(path: str | os.PathLike, obj: Mapping[str, Any] | list) ->
 
 
 def read_json(
-    path: str | os.PathLike, *, error: type[Exception] | None = None, what: str = "JSON file"
+    path: str | os.PathLike, *, error: type[Exception] | None = None, what: str = "JSON file",
+    fix: str = "",
 ) -> Any:
     """Read a JSON file written by :func:`atomic_write_json`.
 
@@ -261,6 +262,8 @@ def read_json(
             is missing, is a folder, cannot be read or is not valid JSON
             (default: the underlying error).
         what: What the file is, for that message ("Study file", ...).
+        fix: What to do about a file that is there but cannot be used, appended to
+            that message ("delete it to ...").
 
     Returns:
         The decoded data.
@@ -278,16 +281,17 @@ def read_json(
     path = Path(path)
     if error is None:
         return json.loads(path.read_text(encoding="utf-8"))
+    then = f": {fix}." if fix else "."
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise error(f"{what} {str(path)!r} does not exist.") from None
     except IsADirectoryError:
-        raise error(f"{what} {str(path)!r} is a folder; expected a JSON file.") from None
+        raise error(f"{what} {str(path)!r} is a folder, not a JSON file{then}") from None
     except OSError as err:
-        raise error(f"{what} {str(path)!r} cannot be read: {err.strerror or err}.") from None
+        raise error(f"{what} {str(path)!r} cannot be read ({err.strerror or err}){then}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise error(f"{what} {str(path)!r} is not valid JSON: {err}.") from None
+        raise error(f"{what} {str(path)!r} is not valid JSON ({err}){then}") from None
 
 
 def _damaged(path: Path, problem: str) -> CheckpointError:
