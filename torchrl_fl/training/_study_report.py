@@ -18,7 +18,6 @@ Example:
 from __future__ import annotations
 
 import csv
-import json
 import math
 import operator
 import os
@@ -30,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_fl.training._checkpoint import read_json
-from torchrl_fl.training._study_config import Run, Study, _short_game
+from torchrl_fl.training._study_config import Run, Study, StudyError, _short_game
 from torchrl_fl.training.results import MeanCI, SummaryRow, mean_ci
 
 __all__ = ["CLAIMS", "ClaimVerdict", "evaluate_claims"]
@@ -46,9 +45,89 @@ def _now() -> str:
 def _fmt(m: MeanCI | None, digits: int = 2) -> str:
     if m is None or math.isnan(m.mean):
         return "—"
-    if math.isnan(m.ci):
-        return f"{m.mean:.{digits}f}"
+    if math.isnan(m.ci):  # one agent: no interval
+        return f"{m.mean:.{digits}f} (n={m.n})"
     return f"{m.mean:.{digits}f} ± {m.ci:.{digits}f}"
+
+
+# --------------------------------------------------------------------------- files read
+
+
+def _curve_advice(path: Path) -> str:
+    if path.parent.name == "curves":  # results_dir/curves/<run>.csv, a copy of metrics.csv
+        agent = path.parent.parent / "agents" / f"{path.stem}.json"
+        return f"delete it and {str(agent)!r} to write both again from the run folder"
+    return ("delete it to evaluate the run without a learning curve, or delete the run "
+            "folder to train it again")
+
+
+def _read_curve(path: Path, ints: Sequence[str] = ("frames",)) -> list[dict[str, str]]:
+    """The rows of a learning curve (a run's ``metrics.csv`` or its copy), checked.
+
+    Args:
+        path: The CSV file.
+        ints: Columns that must be there, holding ints (the others: numbers or empty).
+
+    Raises:
+        StudyError: If a row is cut short or has extra cells, a column of ``ints``
+            is missing or not an int, or a cell is not a number (the message names
+            the file, the line and the fix).
+    """
+
+    def damaged(problem: str) -> StudyError:
+        return StudyError(f"Learning curve {str(path)!r} is damaged ({problem}): "
+                          f"{_curve_advice(path)}.")
+
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            header = reader.fieldnames or []
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise damaged(str(err)) from None
+    for column in ints:
+        if column not in header:
+            raise damaged(f"no {column!r} column")
+    for line, row in enumerate(rows, 2):
+        if None in row or None in row.values():
+            raise damaged(f"line {line} has {len(header)} cells expected")
+        for column in ints:
+            if not row[column].isdigit():
+                raise damaged(f"line {line}: {column}={row[column]!r} is not an int")
+        for column, value in row.items():
+            try:
+                float(value or 0)
+            except ValueError:
+                raise damaged(f"line {line}: {column}={value!r} is not a number") from None
+    return rows
+
+
+def _read_sittings(path: Path) -> list[dict[str, Any]]:
+    """The sittings recorded in ``sittings.json`` (none when it does not exist), checked.
+
+    Raises:
+        StudyError: If the file is not valid JSON or not a list of sittings (the
+            message names the file; it is never written over).
+    """
+    if not path.exists():
+        return []
+    fix = "fix it or move it away (the sweep never writes over it)"
+    sittings = read_json(path, error=StudyError, what="Sittings file", fix=fix)
+
+    def damaged(problem: str) -> StudyError:
+        return StudyError(f"Sittings file {str(path)!r} is damaged ({problem}): {fix}.")
+
+    if not isinstance(sittings, list):
+        raise damaged(f"expected a JSON list of sittings, got {type(sittings).__name__}")
+    for i, s in enumerate(sittings):
+        if not isinstance(s, dict):
+            raise damaged(f"sitting {i} is {s!r}, not a JSON object")
+        for key in ("started", "updated"):
+            try:
+                datetime.fromisoformat(s[key])
+            except (KeyError, TypeError, ValueError):
+                raise damaged(f"sitting {i} has {key}={s.get(key)!r}, not an ISO time") from None
+    return sittings
 
 
 def _row_table(rows: Sequence[SummaryRow]) -> dict[tuple[str, str, str, bool], SummaryRow]:
@@ -177,10 +256,9 @@ def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[flo
     recovers from the random actions that epsilon forces on it.
     """
     start = total_frames * (1 - LATE_FRACTION)
-    with curve.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f)
-                if int(r["frames"]) > start and r.get("episode_reward")
-                and r.get(f"violations/{constraint}")]
+    rows = [r for r in _read_curve(curve)
+            if int(r["frames"]) > start and r.get("episode_reward")
+            and r.get(f"violations/{constraint}")]
     if not rows:
         return math.nan, math.nan
     return (math.fsum(float(r[f"violations/{constraint}"]) for r in rows) / len(rows),
@@ -429,8 +507,8 @@ def _resumes(curve: Path, train_every: int) -> int:
     holds ``init_random_frames`` transitions again: a log interval, after
     learning had started, with under a quarter of the usual updates.
     """
-    with curve.open(newline="") as f:
-        rows = [(int(r["frames"]), int(r["updates"])) for r in csv.DictReader(f)]
+    rows = [(int(r["frames"]), int(r["updates"]))
+            for r in _read_curve(curve, ints=("frames", "updates"))]
     return sum(1 for (f0, u0), (f1, u1) in zip(rows, rows[1:], strict=False)
                if u0 > 0 and (u1 - u0) * train_every < 0.25 * (f1 - f0))
 
@@ -577,11 +655,9 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
 
 def _sittings(study: Study) -> tuple[int, float, str]:
     """(number of sittings, their summed wall time in s, jobs per sitting) from sittings.json."""
-    try:
-        sittings = read_json(Path(study.results_dir) / "sittings.json")
-    except (FileNotFoundError, json.JSONDecodeError):
-        return 0, 0.0, "?"
+    sittings = _read_sittings(Path(study.results_dir) / "sittings.json")
     wall = math.fsum((datetime.fromisoformat(s["updated"]) - datetime.fromisoformat(
         s["started"])).total_seconds() for s in sittings)
-    jobs = "/".join(str(j) for j in sorted({int(s.get("jobs", 0)) for s in sittings})) or "?"
+    jobs = "/".join(str(j) for j in sorted({s.get("jobs") for s in sittings
+                                             if isinstance(s.get("jobs"), int)})) or "?"
     return len(sittings), wall, jobs

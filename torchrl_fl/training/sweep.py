@@ -59,6 +59,8 @@ import json
 import logging
 import math
 import multiprocessing
+import os
+import secrets
 import signal
 import statistics
 import time
@@ -70,19 +72,27 @@ from typing import Any
 
 # The study file (config) and the claims/report code live in private modules;
 # their public names are re-exported here.
-from torchrl_fl.training._checkpoint import atomic_write_json, read_json
+from torchrl_fl.training._checkpoint import (
+    CheckpointError,
+    ResultsError,
+    atomic_write_json,
+    read_json,
+    remove_stale_temp_files,
+)
 from torchrl_fl.training._study_config import Cell, Run, Study, StudyError, _slug, load_study
 from torchrl_fl.training._study_report import (
     CLAIMS,
     ClaimVerdict,
     LateTable,
     _now,
+    _read_curve,
+    _read_sittings,
     _report,
     _row_table,
     evaluate_claims,
     late_training_table,
 )
-from torchrl_fl.training.config import TrainConfig
+from torchrl_fl.training.config import ConfigError, TrainConfig
 from torchrl_fl.training.results import (
     EpisodeRecord,
     MeanCI,
@@ -135,8 +145,13 @@ class RunStatus:
     Attributes:
         state: ``"done"`` (its agent file is complete), ``"trained"`` (``final.pt``
             holds the full budget; evaluation missing), ``"partial"`` (a
-            checkpoint short of the budget) or ``"pending"`` (nothing yet).
+            checkpoint short of the budget), ``"pending"`` (nothing yet),
+            ``"conflict"`` (trained with other settings) or ``"damaged"`` (its
+            agent file, ``final.pt`` or ``checkpoint.pt`` is truncated or
+            corrupt; the sweep leaves it alone).
         frames: Frames trained so far.
+        detail: For ``"conflict"`` and ``"damaged"``: the file, what is wrong
+            and what to do.
     """
 
     state: str
@@ -162,22 +177,57 @@ def _same_config(saved: Mapping[str, Any], config: TrainConfig) -> bool:
 _WARNED: set[Path] = set()
 
 
+def _check_agent_doc(path: Path, doc: Any) -> None:
+    """Raise StudyError (naming ``path`` and the fix) unless ``doc`` has every field read later."""
+
+    def damaged(problem: str) -> StudyError:
+        return StudyError(f"Agent file {str(path)!r} is damaged ({problem}): delete it to "
+                          "evaluate the run again.")
+
+    if not isinstance(doc, dict):
+        raise damaged(f"expected a JSON object, got {type(doc).__name__}")
+    for key, kind, word in (("cell", str, "string"), ("timing", dict, "object"),
+                            ("results", dict, "object")):
+        if not isinstance(doc.get(key), kind):
+            raise damaged(f"{key!r} is missing or not a JSON {word}")
+    if doc.get("curve") is not None and not isinstance(doc["curve"], str):
+        raise damaged(f"'curve' is {doc['curve']!r}, not a path")
+    for key, value in doc["timing"].items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise damaged(f"timing {key!r} is {value!r}, not a number")
+    runs = doc["results"].get("runs")
+    if (not isinstance(runs, list) or not runs or not isinstance(runs[0], dict)
+            or not isinstance(runs[0].get("config"), dict)):
+        raise damaged("'results.runs' lacks the run's config")
+    if not isinstance(doc["results"].get("protocol"), dict):
+        raise damaged("'results.protocol' is missing")
+    try:
+        Results.from_dict(doc["results"])
+    except ResultsError as err:
+        raise damaged(str(err).rstrip(".")) from None
+
+
 def _agent_doc(study: Study, run: Run) -> dict[str, Any] | None:
-    """The run's agent file if it is complete and matches the study (else None)."""
+    """The run's agent file if it is complete and matches the study (else None).
+
+    Raises:
+        StudyError: If the file exists but is not valid JSON or lacks a field (it is
+            never evaluated over: the message says to delete it).
+    """
     path = study.agent_path(run)
-    try:
-        doc = read_json(path)
-    except FileNotFoundError:
+    if not path.exists():
         return None
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        logger.warning("%s is not valid JSON: evaluating %s again.", path, run.name)
-        return None
-    try:
-        ok = (doc["schema"] == AGENT_SCHEMA
-              and _same_config(doc["results"]["runs"][0]["config"], run.config)
+    doc = read_json(path, error=StudyError, what="Agent file",
+                    fix="delete it to evaluate the run again")
+    if isinstance(doc, dict) and doc.get("schema") == AGENT_SCHEMA:
+        _check_agent_doc(path, doc)
+        ok = (_same_config(doc["results"]["runs"][0]["config"], run.config)
               and all(doc["results"]["protocol"].get(k) == v
                       for k, v in study.protocol().items()))
-    except (KeyError, IndexError, TypeError):
+    elif isinstance(doc, dict) and "schema" in doc:
+        ok = False  # another layout: written by another version, redone
+    else:
+        _check_agent_doc(path, doc)  # raises: not an agent file at all
         ok = False
     if not ok:
         if path not in _WARNED:
@@ -189,17 +239,17 @@ def _agent_doc(study: Study, run: Run) -> dict[str, Any] | None:
 
 
 def _saved(path: Path) -> tuple[int, dict[str, Any]] | None:
-    """(frames, config) of a checkpoint file, or None if there is none."""
+    """(frames, config) of a checkpoint file, or None if there is none.
+
+    Raises:
+        CheckpointError: If the file is truncated, corrupt or incomplete.
+    """
     if not path.exists():
         return None
     from torchrl_fl.training._checkpoint import load_checkpoint
 
-    try:
-        state = load_checkpoint(path)
-        return int(state["frames"]), dict(state["config"])
-    except Exception as err:  # noqa: BLE001 - an unreadable file is as good as none
-        logger.warning("Cannot read %s (%s): treating it as missing.", path, err)
-        return None
+    state = load_checkpoint(path)
+    return int(state["frames"]), dict(state["config"])
 
 
 def run_status(study: Study, run: Run) -> RunStatus:
@@ -212,14 +262,23 @@ def run_status(study: Study, run: Run) -> RunStatus:
     Returns:
         The :class:`RunStatus`; ``"conflict"`` (with the differing fields in
         ``detail``) when the run folder was trained with other settings than
-        the study's (the sweep leaves it alone: delete it to retrain).
+        the study's (the sweep leaves it alone: delete it to retrain);
+        ``"damaged"`` (with the file and the fix in ``detail``) when its agent
+        file, ``final.pt`` or ``checkpoint.pt`` cannot be trusted.
     """
-    doc = _agent_doc(study, run)
+    try:
+        doc = _agent_doc(study, run)
+    except StudyError as err:
+        return RunStatus("damaged", 0, str(err).rstrip("."))
     if doc is not None:
-        return RunStatus("done", int(doc["results"]["runs"][0]["config"]["total_frames"]))
+        frames = doc["results"]["runs"][0]["config"].get("total_frames", 0)
+        return RunStatus("done", int(frames) if isinstance(frames, int) else 0)
     resumable = _NOT_LEARNED | {"total_frames"}
     for name in ("final.pt", "checkpoint.pt"):
-        saved = _saved(run.run_dir / name)
+        try:
+            saved = _saved(run.run_dir / name)
+        except CheckpointError as err:
+            return RunStatus("damaged", 0, str(err).rstrip("."))
         if saved is None:
             continue
         frames, config = saved
@@ -237,14 +296,23 @@ def run_status(study: Study, run: Run) -> RunStatus:
 
 # --------------------------------------------------------------------------- processes
 
+#: Errors whose message says all there is (the file, what is wrong, what to do): logged
+#: in one line, without a traceback.
+_EXPLAINED = (StudyError, ResultsError, ConfigError)
+
+
+def _item_name(item: Any) -> str:
+    run = item[-1] if isinstance(item, tuple) and item else item
+    return str(getattr(run, "name", item))
+
 
 def _child_main(fn: Callable[[Any], Any], item: Any, conn: Any) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         value = fn(item)
     except BaseException as err:  # noqa: BLE001 - reported to the parent
-        logger.error("%s failed: %s: %s", getattr(item, "name", item), type(err).__name__, err,
-                     exc_info=not isinstance(err, KeyboardInterrupt))
+        logger.error("%s failed: %s: %s", _item_name(item), type(err).__name__, err,
+                     exc_info=not isinstance(err, (KeyboardInterrupt, *_EXPLAINED)))
         try:
             conn.send((False, err))
         except Exception:  # noqa: BLE001 - an exception that does not pickle
@@ -389,8 +457,24 @@ def _clocks() -> tuple[float, float]:
 
 
 def _curve_seconds(path: Path) -> float:
-    with path.open(newline="") as f:
-        return math.fsum(float(r["time_s"]) for r in csv.DictReader(f) if r.get("time_s"))
+    return math.fsum(float(r["time_s"]) for r in _read_curve(path) if r.get("time_s"))
+
+
+_TIMING = ("train_wall_s", "train_cpu_s", "sittings")
+_TIMING_FIX = "delete it (the run's training time then counts from this sitting on)"
+
+
+def _read_timing(path: Path) -> dict[str, float]:
+    """The run's training time over the sittings so far (``sweep_timing.json``), checked."""
+    if not path.exists():
+        return {"train_wall_s": 0.0, "train_cpu_s": 0.0, "sittings": 0}
+    timing = read_json(path, error=StudyError, what="Timing file", fix=_TIMING_FIX)
+    if not isinstance(timing, dict) or any(
+            isinstance(timing.get(k), bool) or not isinstance(timing.get(k), int | float)
+            or not math.isfinite(timing[k]) for k in _TIMING):
+        raise StudyError(f"Timing file {str(path)!r} is damaged (expected numbers "
+                         f"{list(_TIMING)}): {_TIMING_FIX}.")
+    return timing
 
 
 def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
@@ -404,14 +488,15 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
         if not locked:
             logger.warning("%s is being worked on by another process: skipped.", run.name)
             return {"run": run.name, "state": "busy"}
-        if _agent_doc(study, run) is not None:
-            return {"run": run.name, "state": "done"}
-        timing_path = run.run_dir / "sweep_timing.json"
-        timing = read_json(timing_path) if timing_path.exists() else {
-            "train_wall_s": 0.0, "train_cpu_s": 0.0, "sittings": 0}
+        for stale in remove_stale_temp_files(run.run_dir):
+            logger.info("Removed %s, left by a killed writer.", stale)
         status = run_status(study, run)
-        if status.state == "conflict":
+        if status.state == "done":  # finished by another sweep since this one looked
+            return {"run": run.name, "state": "done"}
+        if status.state in ("conflict", "damaged"):
             raise StudyError(f"{run.name}: {status.detail}.")
+        timing = _read_timing(run.run_dir / "sweep_timing.json")
+        timing_path = run.run_dir / "sweep_timing.json"
         if status.state != "trained":
             logger.info("Training %s (%d frames).", run.name, run.config.total_frames)
             wall, cpu = _clocks()
@@ -423,7 +508,9 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
             atomic_write_json(timing_path, timing)
         metrics = run.run_dir / "metrics.csv"
         if metrics.exists():
-            atomic_write_bytes(study.curve_path(run), metrics.read_bytes())
+            data = metrics.read_bytes()
+            _read_curve(metrics)  # a damaged curve is reported, never copied
+            atomic_write_bytes(study.curve_path(run), data)
         logger.info("Evaluating %s.", run.name)
         wall, cpu = _clocks()
         threads = torch.get_num_threads()
@@ -486,14 +573,35 @@ class SweepSummary:
 
 
 
+@contextlib.contextmanager
+def _sittings_lock(study: Study) -> Iterator[Path]:
+    """Hold ``runs_dir/.sittings.lock`` (blocking) and yield ``results_dir/sittings.json``.
+
+    The lock file goes with the run locks, out of the results (which are committed).
+    """
+    import fcntl
+
+    lock = Path(study.runs_dir) / ".sittings.lock"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    Path(study.results_dir).mkdir(parents=True, exist_ok=True)
+    with lock.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield Path(study.results_dir) / "sittings.json"
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def _record_sitting(study: Study, sitting: dict[str, Any]) -> None:
-    path = Path(study.results_dir) / "sittings.json"
-    try:
-        sittings = read_json(path)
-    except (FileNotFoundError, json.JSONDecodeError):
-        sittings = []
-    sittings = [s for s in sittings if s.get("started") != sitting["started"]] + [sitting]
-    atomic_write_json(path, sittings)
+    """Add or update this sitting in ``sittings.json`` (read, changed and written under a lock).
+
+    Raises:
+        StudyError: If ``sittings.json`` is not a valid list of sittings (it is left as it is).
+    """
+    with _sittings_lock(study) as path:
+        sittings = _read_sittings(path)
+        sittings = [s for s in sittings if s.get("id") != sitting["id"]] + [dict(sitting)]
+        atomic_write_json(path, sittings)
 
 
 def run_sweep(
@@ -517,7 +625,9 @@ def run_sweep(
         The :class:`SweepSummary`.
 
     Raises:
-        StudyError: If a game in ``games`` is not in the study, or ``jobs < 1``.
+        StudyError: If a game in ``games`` is not in the study, ``jobs < 1``, or
+            ``results_dir/sittings.json`` is damaged (nothing is trained then, and the
+            file is left as it is).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise StudyError(f"jobs={jobs!r} must be an int >= 1.")
@@ -528,15 +638,37 @@ def run_sweep(
     summary.skipped = [r.name for r in runs if summary.status[r.name].state == "done"]
     summary.conflicts = [(r.name, summary.status[r.name].detail) for r in runs
                          if summary.status[r.name].state == "conflict"]
+    damaged = [(r.name, summary.status[r.name].detail) for r in runs
+               if summary.status[r.name].state == "damaged"]
+    todo = [r for r in todo if summary.status[r.name].state != "damaged"]
     if dry_run:
         return summary
+    with _sittings_lock(study) as path:
+        _read_sittings(path)  # refuse now, before any work, rather than lose the record
     for name, detail in summary.conflicts:
         logger.error("%s: %s.", name, detail)
+    for name, detail in damaged:
+        logger.error("%s: %s.", name, detail)
+        summary.failed.append((name, detail))
     logger.info("%s: %d runs, %d done, %d to do, %d at a time.", study.name, len(runs),
                 len(summary.skipped), len(todo), jobs)
-    sitting = {"started": _now(), "updated": _now(), "jobs": jobs, "finished": [],
-               "failed": []}
-    summary.written = aggregate_study(study)
+    started = _now()
+    sitting = {"id": f"{started}/{os.getpid()}/{secrets.token_hex(4)}", "started": started,
+               "updated": started, "jobs": jobs, "finished": [],
+               "failed": [name for name, _ in damaged]}
+
+    def record_and_aggregate() -> None:
+        try:
+            _record_sitting(study, sitting)
+            summary.written = aggregate_study(study)
+        except (StudyError, ResultsError) as err:  # a damaged file: said in one line
+            logger.error("Aggregating %s failed; the runs go on (rerun with --aggregate-only "
+                         "once it is fixed): %s", study.name, err)
+        except Exception:  # noqa: BLE001 - the agent file is written; keep training
+            logger.exception("Aggregating %s failed; the runs go on (rerun with "
+                             "--aggregate-only once it is fixed).", study.name)
+
+    record_and_aggregate()
 
     def done(i: int, ok: bool, value: Any) -> None:
         run = todo[i]
@@ -545,16 +677,13 @@ def run_sweep(
             sitting["failed"].append(run.name)
         elif value["state"] == "busy":
             summary.busy.append(run.name)
+        elif value["state"] == "done":  # another sweep finished it first: not this sitting's
+            summary.skipped.append(run.name)
         else:
             summary.finished.append(run.name)
             sitting["finished"].append(run.name)
         sitting["updated"] = _now()
-        try:
-            _record_sitting(study, sitting)
-            summary.written = aggregate_study(study)
-        except Exception:  # noqa: BLE001 - the agent file is written; keep training
-            logger.exception("Aggregating %s failed; the runs go on (rerun with "
-                             "--aggregate-only once it is fixed).", study.name)
+        record_and_aggregate()
         logger.info("%s: %d/%d runs done (%d failed).", study.name,
                     len(summary.skipped) + len(summary.finished), len(runs), len(summary.failed))
 
@@ -568,7 +697,8 @@ def run_sweep(
             try:
                 value, ok = _do_run(task), True
             except Exception as err:  # noqa: BLE001 - one failed run does not stop the study
-                logger.error("%s failed: %s", task[1].name, err, exc_info=True)
+                logger.error("%s failed: %s", task[1].name, err,
+                             exc_info=not isinstance(err, _EXPLAINED))
                 value, ok = err, False
             done(i, ok, value)
     elif tasks:
@@ -666,11 +796,6 @@ def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], late: LateTable,
                          off.n_agents if off else 0, len(study.train_seeds), *values,
                          num(on.intervention_rate.mean) if on else "", *late_values])
     return atomic_write_text(path, buf.getvalue())
-
-
-def _read_curve(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def _curves_figure(study: Study, game: str):
