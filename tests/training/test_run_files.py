@@ -191,6 +191,16 @@ def test_temp_file_of_a_killed_writer_goes_a_live_ones_stays(tmp_path):
     assert [p.name for p in remove_stale_temp_files(tmp_path)] == sorted(left)
 
 
+def test_temp_file_named_without_a_pid_goes_once_an_hour_old(tmp_path):
+    old, fresh = tmp_path / ".checkpoint.pt.k2j4_x9q.tmp", tmp_path / ".final.pt.a1b2c3d4.tmp"
+    for path in (old, fresh):
+        path.write_bytes(b"\0" * 64)
+    hours_ago = time.time() - 7200
+    os.utime(old, (hours_ago, hours_ago))
+    assert remove_stale_temp_files(tmp_path) == [old]
+    assert fresh.exists()
+
+
 def test_sweep_removes_stale_temp_files_of_its_run_folder(copy):
     study, run = copy
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],

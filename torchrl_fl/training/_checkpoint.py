@@ -22,6 +22,7 @@ import json
 import os
 import re
 import tempfile
+import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
@@ -70,6 +71,9 @@ _CHECKPOINT_FIELDS: dict[str, tuple[tuple[str, ...], str]] = {
 
 # ``.<name>.<pid>.<random>.tmp``: the pid of the writer, so a stale one can be told apart.
 _TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
+# ``.<name>.<random>.tmp``, as written before the pid was in the name: stale once this old.
+_LEGACY_TEMP = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")
+_LEGACY_STALE_S = 3600.0
 
 
 def _pid_alive(pid: int) -> bool:
@@ -90,7 +94,9 @@ def remove_stale_temp_files(folder: str | os.PathLike, name: str | None = None) 
     Every atomic write names its temporary file ``.<name>.<pid>.<random>.tmp``
     after the process writing it; one whose process no longer exists can never
     be finished, so it is removed. A file of a live process (this one included)
-    is left alone, and so is every other file.
+    is left alone, and so is every other file, except a temporary file named
+    the older way (``.<name>.<random>.tmp``, no pid) untouched for an hour:
+    no write takes that long.
 
     Args:
         folder: The folder (a run folder, ``results_dir/agents``, ...).
@@ -112,11 +118,20 @@ def remove_stale_temp_files(folder: str | os.PathLike, name: str | None = None) 
         entries = list(folder.iterdir())
     except (FileNotFoundError, NotADirectoryError):
         return removed
+    now = time.time()
     for entry in entries:
         match = _TEMP.match(entry.name)
-        if match is None or (name is not None and match["name"] != name):
-            continue
-        if not _pid_alive(int(match["pid"])) and entry.is_file():
+        if match is not None:
+            stale = not _pid_alive(int(match["pid"]))
+        else:
+            match = _LEGACY_TEMP.match(entry.name)
+            if match is None:
+                continue
+            try:
+                stale = now - entry.stat().st_mtime > _LEGACY_STALE_S
+            except FileNotFoundError:
+                continue
+        if (name is None or match["name"] == name) and stale and entry.is_file():
             with contextlib.suppress(FileNotFoundError):
                 entry.unlink()
                 removed.append(entry)
