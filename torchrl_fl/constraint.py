@@ -142,11 +142,13 @@ class Constraint:
                 name,
                 {int(q): int(lv) for q, lv in enumerate(lookahead_level) if lv},
             )
+        severity = np.where(violations, np.abs(penalties)[transitions], 0.0).astype(np.float32)
         self._tables: dict[str, torch.Tensor] = {
             "transition_table": torch.from_numpy(transitions),
             "violation_table": torch.from_numpy(violations),
             "accepting_mask": torch.from_numpy(accepting),
             "penalty_table": torch.from_numpy(penalties),
+            "severity_table": torch.from_numpy(severity),
             "mask_table": torch.from_numpy(lookahead_filled),
             "one_step_table": torch.from_numpy(one_step_filled),
             "mask_fallback": torch.from_numpy(lookahead_level),
@@ -334,6 +336,20 @@ class Constraint:
     def penalty_table(self) -> torch.Tensor:
         """FloatTensor ``[Q]``: the penalty received on entering each state."""
         return self._tables["penalty_table"]
+
+    @property
+    def severity_table(self) -> torch.Tensor:
+        """FloatTensor ``[Q, A]``: the severity of each step, ``|penalty|`` of the state entered.
+
+        Zero where the step does not violate. With the violation table it ranks
+        actions when no action is allowed (fewest violations, then least severe).
+
+        Example:
+            >>> c = Constraint.from_regex("no-ll", ".* l l", ["l", "r"], penalty=-5.0)
+            >>> c.severity_table[1].tolist()
+            [5.0, 0.0]
+        """
+        return self._tables["severity_table"]
 
     @property
     def mask_table(self) -> torch.Tensor:
