@@ -160,20 +160,35 @@ class FixedMask(Transform):
         return observation_spec
 
 
-def test_a_mask_from_upstream_is_reused_and_anded():
+def test_an_env_mask_is_read_through_env_mask_key_and_anded():
+    # The env's own mask stays the env's: the monitor reads it (env_mask_key) and writes the
+    # combined mask elsewhere. Declaring it as the monitor's mask_key is refused (it used to
+    # be overwritten with the AND, which changes the state of envs that read their mask).
     c = lr_constraint(".* r{2}")
-    monitor = ConstraintMonitor(c)
-    env = TransformedEnv(make_gym(), Compose(FixedMask(), monitor))
+    combined = ("constraints", "action_mask")
+    env = TransformedEnv(make_gym(), Compose(
+        FixedMask(), ConstraintMonitor(c, env_mask_key="action_mask", mask_key=combined)))
     check_env_specs(env)
-    assert not monitor._owns_mask
     env.set_seed(0)
     rollout = env.rollout(40, break_when_any_done=False)
     for td in (rollout, rollout["next"]):
         expected = c.mask_table[td[c.state_key]] & torch.tensor([False, True])
-        assert torch.equal(td["action_mask"], expected)
-    conflict = TransformedEnv(make_gym(), Compose(FixedMask(3), ConstraintMonitor(c)))
+        assert torch.equal(td["action_mask"], torch.tensor([False, True]).expand(40, 2))
+        # after "r": c forbids r, the env forbids l: the joint rule keeps the env's r
+        empty = ~expected.any(-1)
+        assert empty.any()
+        want = torch.where(empty.unsqueeze(-1), torch.tensor([False, True]), expected)
+        assert torch.equal(td[combined], want)
+        assert torch.equal(td["constraints", "mask_fallback"].squeeze(-1), empty)
+    refused = TransformedEnv(make_gym(), Compose(FixedMask(), ConstraintMonitor(c)))
+    with pytest.raises(ConstraintError, match="env declares 'action_mask' itself.*env_mask_key"):
+        refused.reset()
+    conflict = TransformedEnv(make_gym(), Compose(
+        FixedMask(3), ConstraintMonitor(c, env_mask_key="action_mask", mask_key=combined)))
     with pytest.raises(ConstraintError, match="declares 'action_mask'.*expected last dim 2"):
         conflict.reset()
+    with pytest.raises(ConstraintError, match="both 'action_mask'"):
+        ConstraintMonitor(c, env_mask_key="action_mask")
 
 
 def test_errors_name_the_mismatch():

@@ -22,6 +22,7 @@ and in ``next``, where reset writes ``False`` / ``0``):
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -33,6 +34,7 @@ from torchrl.data.tensor_specs import MultiCategorical, MultiOneHot
 from torchrl.envs.transforms import Compose, Transform, VecGymEnvTransform
 
 from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.transforms._rows import PackedRows
 
 __all__ = ["ActionFormat", "ConstraintMonitor", "read_action_format"]
 
@@ -40,23 +42,32 @@ logger = logging.getLogger(__name__)
 
 
 class ActionFormat:
-    """How to turn an env's action entry into action indices ``[*B]``.
+    """How to turn an env's action entry into action indices ``[*B]``, refusing invalid ones.
 
     Built by :func:`read_action_format` from the action spec, once, so that the
     hot path does no spec lookups. One-hot actions are decoded with an integer
     matmul against ``arange(A)``, several times faster than ``argmax`` on small
-    last dims.
+    last dims. An action that is no action of the spec (a categorical index
+    outside ``[0, A)``, a one-hot row that is not exactly one 1 and zeros) raises
+    a :class:`~torchrl_fl.constraint.ConstraintError` naming the value, the env
+    and the valid range: it is never read as another action. The check is one
+    reduction over the batch.
 
     Args:
         num_actions: Number of discrete actions ``A``.
         one_hot: Whether actions are one-hot ``[*B, A]`` (else indices).
         squeeze: Whether categorical actions carry a trailing dim of 1.
         device: Where the one-hot decoding vector lives.
+        who: The transform's description, for error messages.
 
     Example:
         >>> fmt = ActionFormat(3, one_hot=True)
         >>> fmt.indices(torch.tensor([[0, 0, 1], [1, 0, 0]]))
         tensor([2, 0])
+        >>> ActionFormat(3, one_hot=False).indices(torch.tensor([0, -1]))
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.constraint.ConstraintError: action: invalid action -1 in env (1,); expected an index in [0, 3).
     """
 
     def __init__(
@@ -66,28 +77,56 @@ class ActionFormat:
         one_hot: bool,
         squeeze: bool = False,
         device: Any = None,
+        who: str = "action",
     ) -> None:
         self.num_actions = int(num_actions)
         self.one_hot = one_hot
         self.squeeze = squeeze
-        self.arange = torch.arange(self.num_actions, device=device)
+        self.who = who
+        # one-hot decoding: [index, number of ones] in one matmul
+        self.weights = torch.stack(
+            [torch.arange(self.num_actions), torch.ones(self.num_actions, dtype=torch.int64)], -1
+        ).to(device)
 
     def indices(self, action: torch.Tensor) -> torch.Tensor:
-        """Return the action indices ``[*B]``.
+        """Return the action indices ``[*B]`` (int64).
 
         Args:
             action: The action entry, one-hot ``[*B, A]`` or categorical.
 
         Returns:
-            The index of each action (int64 for one-hot input).
+            The index of each action.
+
+        Raises:
+            ConstraintError: If an action is not one of the spec's actions.
         """
         if self.one_hot:
-            if action.dtype != torch.int64:
-                action = action.long()
-            return action @ self.arange
-        if self.squeeze:
-            return action.squeeze(-1)
-        return action
+            ints = action if action.dtype == torch.int64 else action.long()
+            decoded = ints @ self.weights  # [*B, 2]: index, count of ones
+            index, ones = decoded.unbind(-1)
+            bad = ones != 1
+            if action.dtype != torch.bool:
+                bad = bad | (ints < 0).any(-1)
+        else:
+            index = action.squeeze(-1) if self.squeeze else action
+            if index.dtype != torch.int64:
+                index = index.long()
+            bad = (index < 0) | (index >= self.num_actions)
+        if bool(bad.any()):
+            raise self._invalid(action, bad)
+        return index
+
+    def _invalid(self, action: torch.Tensor, bad: torch.Tensor) -> ConstraintError:
+        where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
+        if self.one_hot:
+            value = action[where].tolist()
+            expected = f"a one-hot vector of {self.num_actions} entries (one 1, zeros elsewhere)"
+        else:
+            value = action[where].item() if not self.squeeze else action[where].squeeze(-1).item()
+            expected = f"an index in [0, {self.num_actions})"
+        return ConstraintError(
+            f"{self.who}: invalid action {value!r} in env {where}; expected {expected}."
+        )
 
 
 def read_action_format(
@@ -132,24 +171,31 @@ def read_action_format(
         )
     batch_ndim = len(env.batch_size)
     if isinstance(spec, OneHot):
-        return ActionFormat(n, one_hot=True, device=env.device)
+        return ActionFormat(n, one_hot=True, device=env.device, who=who)
     squeeze = len(spec.shape) == batch_ndim + 1 and spec.shape[-1] == 1
-    return ActionFormat(n, one_hot=False, squeeze=squeeze, device=env.device)
+    return ActionFormat(n, one_hot=False, squeeze=squeeze, device=env.device, who=who)
 
 
 class ConstraintMonitor(Transform):
     """Track a constraint's DFA state, flag violations, shape rewards, mask actions.
 
-    One monitor per constraint; several monitors compose (their masks are
-    ANDed). Reset modes follow the Semantics page: ``"full"`` ORs the violation
-    into ``terminated`` and ``done`` (and ``end-of-life`` when present),
+    One monitor per constraint; several monitors compose: each one ANDs its
+    mask into the combined mask of the monitors before it (in the same
+    ``Compose``, in a nested ``TransformedEnv``, or inside the workers of a
+    batched env), and, where that AND is empty, applies the joint rule of the
+    Semantics page (fewest violating constraints, then least severe, among the
+    actions the env's own mask allows) and sets the ``mask_fallback_key`` flag.
+    Reset modes follow the Semantics page: ``"full"`` ORs the violation into
+    ``terminated`` and ``done`` (and ``end-of-life`` when present),
     ``"partial"`` writes the start state in ``next`` after a violating step,
     ``"none"`` keeps the accepting state. In every mode the DFA restarts when
     the env resets.
 
-    The monitor only indexes tables built once from the constraint (flattened
-    over ``(state, action)``), so a step costs a handful of tensor ops whatever
-    the batch size.
+    The monitor only indexes tables built once from the constraint (one packed
+    int64 row per ``(state, action)``), so a step costs a handful of tensor ops
+    whatever the batch size. No table is of a floating dtype, so
+    ``monitor.to(torch.float64)`` (or ``.half()``) leaves it intact; the
+    penalty is added in the env's reward dtype.
 
     Placement: put the monitor before reward clipping (``SignTransform``,
     ``RewardClipping``) only if the penalty should be clipped too; the paper's
@@ -158,17 +204,26 @@ class ConstraintMonitor(Transform):
     respects the mask. ``"full"`` mode ends episodes through ``done``, which a
     ``GymEnv(num_envs=...)`` vector env cannot honour (it resets itself): it is
     refused there; batch single envs with ``SerialEnv``/``ParallelEnv``.
-    On native auto-reset envs, a mask the env itself provides is not re-read
-    for the rows that reset (the env's autoreset observation is not exposed to
-    transforms); masks written by monitors are.
+    An env that provides its own mask keeps it: pass its key as
+    ``env_mask_key`` and give the combined mask another ``mask_key`` (the
+    monitor never writes into a key the env reads).
 
     Args:
         constraint: The constraint to monitor.
         action_key: Where the action is (one-hot or categorical).
         reward_key: The reward that receives the penalty on a violation.
-        mask_key: Where to write the allowed next actions; ``None`` disables
-            the mask. A mask already there (from the env or another monitor) is
-            ANDed with this one.
+        mask_key: Where to write the combined mask of allowed next actions;
+            ``None`` disables the mask (and the tally and flag). A mask there
+            from a monitor upstream is combined with this one; the env itself
+            must not declare this key (see ``env_mask_key``).
+        env_mask_key: The env's own mask of allowed actions, if any: read, never
+            written, and ANDed into the combined mask as a hard constraint.
+        mask_fallback_key: The flag bool ``[*B, 1]``: ``True`` where the AND of
+            the masks was empty and the joint rule chose the mask.
+        tally_key: The per-action tally float32 ``[*B, 2, A]`` carried from
+            monitor to monitor: row 0 counts the constraints each action would
+            violate at once (``inf`` where the env's mask forbids it), row 1 sums
+            their severities. The joint rule reads it.
         cost_key: If given, also write each violation there as a float cost
             ``[*B, 1]``.
         count_key: The per-episode violation count: ``True`` for
@@ -184,8 +239,10 @@ class ConstraintMonitor(Transform):
             violation into when the step carries it.
 
     Raises:
-        ConstraintError: If ``constraint`` is not a :class:`Constraint`; when the
-            specs are built, if the env's action space does not fit it.
+        ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
+            keys collide; when the specs are built, if the env's action space
+            does not fit it, or the env declares ``mask_key`` itself; at a step,
+            if an action is not one of the env's actions.
 
     Example:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -215,6 +272,9 @@ class ConstraintMonitor(Transform):
         action_key: NestedKey = "action",
         reward_key: NestedKey = "reward",
         mask_key: NestedKey | None = "action_mask",
+        env_mask_key: NestedKey | None = None,
+        mask_fallback_key: NestedKey = ("constraints", "mask_fallback"),
+        tally_key: NestedKey = ("constraints", "mask_tally"),
         cost_key: NestedKey | None = None,
         count_key: NestedKey | bool | None = True,
         state_key: NestedKey | None = None,
@@ -232,7 +292,8 @@ class ConstraintMonitor(Transform):
             count_key = None
         keys = {
             "action_key": action_key, "reward_key": reward_key, "mask_key": mask_key,
-            "cost_key": cost_key, "count_key": count_key,
+            "env_mask_key": env_mask_key, "mask_fallback_key": mask_fallback_key,
+            "tally_key": tally_key, "cost_key": cost_key, "count_key": count_key,
             "state_key": constraint.state_key if state_key is None else state_key,
             "violation_key": constraint.violation_key if violation_key is None else violation_key,
             "end_of_life_key": end_of_life_key,
@@ -241,26 +302,48 @@ class ConstraintMonitor(Transform):
             if key is not None and not isinstance(key, (str, tuple)):
                 raise ConstraintError(f"{arg} must be a nested key or None, got {key!r}.")
             setattr(self, arg, None if key is None else unravel_key(key))
+        for arg in ("mask_fallback_key", "tally_key"):
+            if getattr(self, arg) is None:
+                raise ConstraintError(f"{arg} must be a nested key, got None.")
+        if self.env_mask_key is not None and self.env_mask_key == self.mask_key:
+            raise ConstraintError(
+                f"ConstraintMonitor({constraint.name!r}): mask_key and env_mask_key are both "
+                f"{self.mask_key!r}; the combined mask needs a key of its own, e.g. "
+                f"env_mask_key={self.env_mask_key!r}, mask_key=('constraints', 'action_mask')."
+            )
+        written = [self.state_key, self.violation_key, self.count_key, self.cost_key]
+        if self.mask_key is not None:
+            written += [self.mask_key, self.tally_key, self.mask_fallback_key]
+        written = [k for k in written if k is not None]
+        if len(set(written)) != len(written) or (
+            self.env_mask_key is not None and self.env_mask_key in written
+        ):
+            raise ConstraintError(
+                f"ConstraintMonitor({constraint.name!r}): the keys it writes must be distinct "
+                f"(and differ from env_mask_key={self.env_mask_key!r}); got {written}."
+            )
         self.constraint = constraint
         self.lookahead = bool(lookahead)
-        out_keys = [self.state_key, self.violation_key]
-        out_keys += [k for k in (self.count_key, self.cost_key, self.mask_key) if k is not None]
-        super().__init__(in_keys=[self.action_key], out_keys=out_keys)
+        in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
+        super().__init__(in_keys=in_keys, out_keys=written)
         self._build_tables()
         self._plan_writes()
         self._format: ActionFormat | None = None
         self._stop_keys: tuple[NestedKey, ...] = ()
-        self._owns_mask = True
+        self._chained = False
+        self._reward_dtype: torch.dtype | None = None
+        self.__dict__["_kept"] = None
 
     # --------------------------------------------------------------- tables
     def _build_tables(self) -> None:
-        """Pack the constraint's tables into one row per ``(state, letter)`` for the hot path.
+        """One packed row per ``(state, action)`` for the step, one per state for resets.
 
-        Row ``q * A + a`` holds, as bytes: the next state to store (int64; the
-        start state after a violation in ``"partial"`` mode), the violation flag,
-        and the allowed actions from that stored state. Rows are padded to a
-        multiple of 16 bytes and viewed as complex128, so one ``index_select``
-        fetches everything and the outputs are views of its result.
+        Step row ``q * A + a`` holds the state to store after the step (the start
+        state after a violation in ``"partial"`` mode), the violation flag, the
+        penalty, and, for that stored state, the allowed actions and the tally
+        (the number of constraints, here 0 or 1, and the severity each next
+        action would violate with). Reset row ``q`` holds the same for state
+        ``q`` (no violation, no penalty). See :class:`PackedRows`.
         """
         c = self.constraint
         q, a = c.num_states, c.num_actions
@@ -268,36 +351,38 @@ class ConstraintMonitor(Transform):
         viol = c.violation_table.reshape(-1)
         stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
         mask = c.allowed_table(self.lookahead)
-        width = -(-(9 + a) // 16) * 16
-        rows = torch.zeros(q * a, width, dtype=torch.uint8)
-        rows[:, :8] = stored.unsqueeze(-1).view(torch.uint8)
-        rows[:, 8] = viol
-        rows[:, 9 : 9 + a] = mask.index_select(0, stored)
-        packed = rows.view(torch.complex128)  # [Q*A, width // 16]
-        penalty = c.penalty_table.index_select(0, nxt)
-        self.register_buffer("_packed", packed, persistent=False)
-        self.register_buffer(
-            "_penalty_flat", penalty if bool(penalty.any()) else None, persistent=False
+        tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
+        penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
+        self._step_rows = PackedRows(
+            state=stored, violation=viol.unsqueeze(-1), mask=mask.index_select(0, stored),
+            tally=tally.index_select(0, stored), penalty=penalty,
         )
-        self.register_buffer("_mask_table", mask.clone(), persistent=False)
-        self.register_buffer("_start", torch.tensor(c.start, dtype=torch.int64), persistent=False)
+        states = torch.arange(q)
+        self._reset_rows = PackedRows(
+            state=states, violation=torch.zeros(q, 1, dtype=torch.bool), mask=mask.clone(),
+            tally=tally, penalty=torch.zeros(q, 1),
+        )
+        self._start = torch.tensor(c.start, dtype=torch.int64)
+        self._has_penalty = bool(penalty.any())
         self._num_letters = a
         self._num_states = q
-        self._refresh_hot()
 
-    def _refresh_hot(self) -> None:
-        # plain attributes for the hot path (nn.Module buffer lookups are slow); kept in
-        # sync with the buffers by ``_apply`` (``.to()``, ``.cuda()``, ...)
-        packed = self._buffers["_packed"]
-        self.__dict__["_hot"] = (
-            packed.squeeze(-1) if packed.shape[-1] == 1 else None,
-            packed,
-            self._buffers["_penalty_flat"],
-        )
+    def _tables_to(self, device: Any) -> None:
+        self._step_rows.to(device)
+        self._reset_rows.to(device)
+        self._start = self._start.to(device)
+        kept = self.__dict__.get("_kept")
+        if kept is not None:
+            self.__dict__["_kept"] = tuple(None if t is None else t.to(device) for t in kept)
 
     def _apply(self, fn: Any, recurse: bool = True) -> ConstraintMonitor:
+        # The tables are plain int64/bool attributes, not buffers: a dtype cast
+        # (``.to(torch.float64)``, ``.half()``, even ``.type(...)``) must not touch
+        # them. Only the device a probe tensor goes to is followed.
         out = super()._apply(fn, recurse)
-        self._refresh_hot()
+        device = fn(torch.empty(0, device=self._start.device)).device
+        if device != self._start.device:
+            self._tables_to(device)
         self._format = None  # re-read the (possibly moved) parent on next use
         return out
 
@@ -310,6 +395,9 @@ class ConstraintMonitor(Transform):
         self._action_t = _as_tuple(self.action_key)
         self._reward_t = _as_tuple(self.reward_key)
         self._mask_t = None if self.mask_key is None else _as_tuple(self.mask_key)
+        self._env_mask_t = None if self.env_mask_key is None else _as_tuple(self.env_mask_key)
+        self._tally_t = _as_tuple(self.tally_key)
+        self._flag_t = _as_tuple(self.mask_fallback_key)
         self._entry_keys: dict[str, tuple[str, ...]] = {
             slot: _as_tuple(key)
             for slot, key in (
@@ -336,17 +424,22 @@ class ConstraintMonitor(Transform):
             _set_group(td, self._prefix, group)
 
     # ------------------------------------------------------ parent-dependent
+    @property
+    def _who(self) -> str:
+        return f"ConstraintMonitor({self.constraint.name!r})"
+
     def _configure(self, env: Any) -> None:
         """Read the parent's action and done specs once (never on the hot path)."""
-        who = f"ConstraintMonitor({self.constraint.name!r})"
+        who = self._who
         self._format = read_action_format(env, self.action_key, self.constraint.num_actions, who)
         reward_spec = env.full_reward_spec.get(self.reward_key, None)
-        if self._hot[2] is not None and reward_spec is None:
+        if self._has_penalty and reward_spec is None:
             raise ConstraintError(
                 f"{who}: the penalty needs a reward at {self.reward_key!r}, which the env does "
                 f"not declare; expected one of {list(env.full_reward_spec.keys(True, True))}."
             )
         self._reward_has_dim = reward_spec is None or len(reward_spec.shape) > len(env.batch_size)
+        self._reward_dtype = None if reward_spec is None else reward_spec.dtype
         if self.constraint.reset == "full" and _vectorized_gym(env):
             raise ConstraintError(
                 f"{who}: reset='full' cannot end single episodes of a GymEnv(num_envs=...), "
@@ -356,11 +449,8 @@ class ConstraintMonitor(Transform):
         if self.constraint.reset == "full":
             self._stop_keys = tuple(k for k in env.done_keys if k in ("done", "terminated"))
         device = env.device
-        if device is not None and self._packed.device != torch.device(device):
-            for name, buf in list(self._buffers.items()):
-                if buf is not None:
-                    self._buffers[name] = buf.to(device)
-            self._refresh_hot()
+        if device is not None and self._start.device != torch.device(device):
+            self._tables_to(device)
 
     def _ensure_configured(self) -> None:
         """Build the env's specs (which configures and validates) if not done yet."""
@@ -375,25 +465,53 @@ class ConstraintMonitor(Transform):
             if self._format is None:
                 self._configure(self.parent)
 
+    def _check_mask_specs(self, observation_spec: Composite) -> None:
+        """Chain on a mask declared by monitors upstream; refuse one the env declares."""
+        who, n = self._who, self._num_letters
+        for key in (self.mask_key, self.env_mask_key):
+            spec = None if key is None else observation_spec.get(key, None)
+            if spec is not None and spec.shape[-1] != n:
+                raise ConstraintError(
+                    f"{who}: the env declares {key!r} with shape {tuple(spec.shape)}; expected "
+                    f"last dim {n} (the number of actions)."
+                )
+        if self.env_mask_key is not None and observation_spec.get(self.env_mask_key, None) is None:
+            raise ConstraintError(
+                f"{who}: env_mask_key={self.env_mask_key!r} is not in the env's observation "
+                f"spec; expected one of {list(observation_spec.keys(True, True))}."
+            )
+        existing = observation_spec.get(self.mask_key, None)
+        upstream = existing is not None and all(
+            observation_spec.get(k, None) is not None for k in (self.tally_key,
+                                                                self.mask_fallback_key)
+        )
+        if existing is not None and not upstream:
+            raise ConstraintError(
+                f"{who}: the env declares {self.mask_key!r} itself (no ConstraintMonitor "
+                "upstream writes it), and a monitor never writes into a key the env reads. "
+                f"Keep them apart: ConstraintMonitor(..., env_mask_key={self.mask_key!r}, "
+                "mask_key=('constraints', 'action_mask')), and ActionMask(action_key="
+                f"{self.action_key!r}, mask_key=('constraints', 'action_mask'))."
+            )
+        self._chained = upstream
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Declare the state, violation, count, cost and mask entries."""
+        """Declare the state, violation, count, cost, mask, tally and flag entries."""
         self._configure(self.parent)
         batch = observation_spec.shape
         device = observation_spec.device
         if self.mask_key is not None:
-            existing = observation_spec.get(self.mask_key, None)
-            self._owns_mask = existing is None
-            if existing is None:
-                observation_spec[self.mask_key] = Binary(
-                    n=self._num_letters, shape=(*batch, self._num_letters), device=device,
-                    dtype=torch.bool,
-                )
-            elif existing.shape[-1] != self._num_letters:
-                raise ConstraintError(
-                    f"ConstraintMonitor({self.constraint.name!r}): the env already declares "
-                    f"{self.mask_key!r} with shape {tuple(existing.shape)}; expected last dim "
-                    f"{self._num_letters} (the number of actions)."
-                )
+            self._check_mask_specs(observation_spec)
+            n = self._num_letters
+            observation_spec[self.mask_key] = Binary(
+                n=n, shape=(*batch, n), device=device, dtype=torch.bool
+            )
+            observation_spec[self.tally_key] = Unbounded(
+                shape=(*batch, 2, n), device=device, dtype=torch.float32
+            )
+            observation_spec[self.mask_fallback_key] = Categorical(
+                2, shape=(*batch, 1), device=device, dtype=torch.bool
+            )
         observation_spec[self.violation_key] = Categorical(
             2, shape=(*batch, 1), device=device, dtype=torch.bool
         )
@@ -428,31 +546,96 @@ class ConstraintMonitor(Transform):
             )
         return specs
 
+    # ----------------------------------------------------------------- masks
+    def _combine(
+        self, out: TensorDictBase, mask: torch.Tensor, tally: torch.Tensor
+    ) -> None:
+        """Write the combined mask, tally and flag into ``out`` (reset output or ``next``).
+
+        ``mask`` and ``tally`` are this monitor's own. Monitors upstream wrote
+        theirs into ``out`` already; the env's own mask is in ``out`` too.
+        """
+        flag = None
+        if self._chained:
+            upstream = _get(out, self._mask_t)
+            if upstream is not None:
+                mask = mask & upstream
+                up_tally = _get(out, self._tally_t)
+                if up_tally is not None:
+                    tally = tally + up_tally
+                flag = _get(out, self._flag_t)
+                if flag is None:
+                    flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool,
+                                       device=mask.device)
+        if self._env_mask_t is not None:
+            env_mask = _get(out, self._env_mask_t)
+            if env_mask is None:
+                raise ConstraintError(
+                    f"{self._who}: the env's mask {self.env_mask_key!r} is missing from its "
+                    "output; expected the key the env declares (env_mask_key)."
+                )
+            if env_mask.dtype != torch.bool:
+                env_mask = env_mask.bool()
+            mask = mask & env_mask
+            count, severity = tally.unbind(-2)
+            tally = torch.stack([count.masked_fill(~env_mask, math.inf), severity], -2)
+            if flag is None:
+                flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool, device=mask.device)
+        if flag is None:
+            # a single constraint's own mask is never empty (its table falls back)
+            flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool, device=mask.device)
+        else:
+            flag = flag | ~mask.any(-1, keepdim=True)
+            # on the CPU, skip the rule when no row needs it; elsewhere never synchronize
+            if flag.device.type != "cpu" or bool(flag.any()):
+                mask = torch.where(flag, _joint_rule(tally), mask)
+        _set(out, self._mask_t, mask)
+        _set(out, self._tally_t, tally)
+        _set(out, self._flag_t, flag)
+
     # ---------------------------------------------------------------- reset
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        return self._restart(tensordict, tensordict_reset, native=False)
+        return self._restart(tensordict, tensordict_reset)
 
     def _reset_on_native_autoreset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        return self._restart(tensordict, tensordict_reset, native=True)
+        return self._restart(tensordict, tensordict_reset)
 
     _DTYPES = {"violation": torch.bool, "count": torch.int64, "cost": torch.float32}
 
     def _restart(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase, native: bool
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        """Start state where the env resets; elsewhere keep the entries (partial resets)."""
+        """Start state where the env resets; elsewhere the state carried on (partial resets).
+
+        The rows that do not reset keep their state and count. They are read from
+        ``tensordict``, or, when TorchRL stripped them from it
+        (``maybe_reset``/``step_and_maybe_reset`` reset with only the ``_reset``
+        entries), from the values this monitor wrote last, so that the reset
+        output (and transforms after the monitor, such as ``ActionMask``) sees
+        every row's true state and mask.
+        """
         self._ensure_configured()
         batch = tensordict_reset.batch_size
-        state = _get(tensordict, self._entry_keys["state"])
-        reset = None if state is None else _get(tensordict, ("_reset",))
+        reset = _get(tensordict, ("_reset",))
         if reset is not None and bool(reset.all()):
             reset = None
+        old: dict[str, torch.Tensor | None] = {}
+        state = None
+        if reset is not None:
+            state = _get(tensordict, self._entry_keys["state"])
+            if state is not None:
+                old = {slot: _get(tensordict, self._entry_keys[slot])
+                       for slot in self._DTYPES if slot in self._entry_keys}
+            else:
+                kept = self.__dict__.get("_kept")
+                if kept is not None and kept[0].shape == batch:
+                    state, old["count"] = kept
         values: dict[str, torch.Tensor] = {}
-        if reset is None:
+        if state is None:
             state = self._start.expand(batch).clone()
             for slot, dtype in self._DTYPES.items():
                 if slot in self._entry_keys:
@@ -463,30 +646,18 @@ class ConstraintMonitor(Transform):
             flag = reset.unsqueeze(-1)
             for slot, dtype in self._DTYPES.items():
                 if slot in self._entry_keys:
-                    old = _get(tensordict, self._entry_keys[slot])
+                    prev = old.get(slot)
                     values[slot] = (
                         torch.zeros(flag.shape, dtype=dtype, device=flag.device)
-                        if old is None
-                        else old.masked_fill(flag, 0)
+                        if prev is None
+                        else prev.masked_fill(flag, 0)
                     )
         values["state"] = state
         self._write(tensordict_reset, values)
+        self.__dict__["_kept"] = (state, values.get("count"))
         if self._mask_t is not None:
-            mask = self._mask_table.index_select(0, state.reshape(-1)).view(
-                *state.shape, self._num_letters
-            )
-            upstream = _get(tensordict_reset, self._mask_t)
-            if upstream is not None:
-                if not native:
-                    mask = mask & upstream
-                elif reset is None:
-                    mask = mask if self._owns_mask else mask & upstream
-                else:
-                    # native auto-reset: ``upstream`` is last step's mask (already ANDed
-                    # over monitors) for the rows that did not reset.
-                    fresh = mask if self._owns_mask else mask & upstream
-                    mask = torch.where(reset.unsqueeze(-1), fresh, upstream)
-            _set(tensordict_reset, self._mask_t, mask)
+            _, _, mask, tally, _ = self._reset_rows.unpack(self._reset_rows.gather(state))
+            self._combine(tensordict_reset, mask, tally)
         return tensordict_reset
 
     # ----------------------------------------------------------------- step
@@ -517,25 +688,23 @@ class ConstraintMonitor(Transform):
                 "step_mdp on the previous step)."
             )
         idx = torch.add(self._letter(tensordict), state, alpha=self._num_letters)
-        idx1 = idx.unsqueeze(-1)
-        flat, packed, penalty = self._hot
-        if flat is not None:  # one complex128 per row: a plain gather keeps the batch shape
-            got = flat.take(idx1)  # [*B, 1]
-        else:
-            got = packed.index_select(0, idx.reshape(-1)).view(idx.shape + packed.shape[-1:])
-        flags = got.view(torch.bool)  # [*B, width]: bytes 8 violation, 9.. mask
-        violation = flags[..., 8:9]
-        values = {"state": got.view(torch.int64)[..., 0], "violation": violation}
+        rows = self._step_rows
+        state, violation, mask, tally, penalty = rows.unpack(rows.gather(idx))
+        values = {"state": state, "violation": violation}
         if "count" in self._entry_keys:
             count = _get(tensordict, self._entry_keys["count"])
             values["count"] = violation.long() if count is None else count + violation
         if "cost" in self._entry_keys:
             values["cost"] = violation.float()
         self._write(next_tensordict, values)
-        if penalty is not None:
+        self.__dict__["_kept"] = (state, values.get("count"))
+        if self._has_penalty:
             reward = _get(next_tensordict, self._reward_t)
-            _set(next_tensordict, self._reward_t,
-                 reward + penalty.take(idx1 if self._reward_has_dim else idx))
+            if not self._reward_has_dim:
+                penalty = penalty.squeeze(-1)
+            if penalty.dtype != reward.dtype:
+                penalty = penalty.to(reward.dtype)
+            _set(next_tensordict, self._reward_t, reward + penalty)
         if self._stop_keys:
             for key in self._stop_keys:
                 next_tensordict.set(key, next_tensordict.get(key) | violation)
@@ -543,9 +712,7 @@ class ConstraintMonitor(Transform):
             if eol is not None:
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         if self._mask_t is not None:
-            mask = flags[..., 9 : 9 + self._num_letters]
-            upstream = _get(next_tensordict, self._mask_t)
-            _set(next_tensordict, self._mask_t, mask if upstream is None else mask & upstream)
+            self._combine(next_tensordict, mask, tally)
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -560,6 +727,20 @@ class ConstraintMonitor(Transform):
             f"{type(self).__name__}(constraint={self.constraint.name!r}, "
             f"reset={self.constraint.reset!r}, mask_key={self.mask_key!r})"
         )
+
+
+def _joint_rule(tally: torch.Tensor) -> torch.Tensor:
+    """The actions to allow where no action is allowed: ``[*B, 2, A] -> [*B, A]``.
+
+    Among the actions the env allows (finite count), those violating the fewest
+    constraints, then among them the least severe. All False only where the
+    env's own mask is.
+    """
+    count, severity = tally.unbind(-2)
+    best = count == count.amin(-1, keepdim=True)
+    best = best & (count < math.inf)
+    severity = severity.masked_fill(~best, math.inf)
+    return best & (severity == severity.amin(-1, keepdim=True))
 
 
 def _vectorized_gym(env: Any) -> bool:
