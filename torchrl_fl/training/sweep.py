@@ -20,7 +20,14 @@ A run whose agent file exists (same config, same protocol) is skipped; a run
 whose ``final.pt`` holds the full budget is only evaluated; a run with a
 checkpoint resumes from it. So killing a sweep loses at most the frames since
 the last checkpoint, and the same command continues it. A lock file per run
-keeps two sweeps from training the same agent at the same time.
+keeps two sweeps from training the same agent at the same time; under it, the
+temporary files that killed writers left in the run folder are removed.
+
+Nothing is trusted unread: a truncated or corrupt ``checkpoint.pt``,
+``final.pt``, ``metrics.csv``, timing or agent file makes its run ``"damaged"``
+(:class:`RunStatus`): the sweep reports it as failed, in one line naming the
+file and what to do, and never writes over it; the other runs go on. A damaged
+``sittings.json`` stops the sweep before any work, for the same reason.
 
 Files (paths relative to the working directory):
 
@@ -35,7 +42,9 @@ Files (paths relative to the working directory):
   constraint (the paper's format); ``figures/curves__<game>.png``: learning curves;
 - ``results_dir/claims.json`` and ``report.rst``: the paper's claims judged on
   the results (:func:`evaluate_claims`), and a Sphinx fragment with all of it;
-- ``results_dir/sittings.json``: when each sitting ran and what it finished.
+- ``results_dir/sittings.json``: when each sitting ran and what it finished (one
+  entry per sitting, with a unique ``id``; updated under ``runs_dir/.sittings.lock``,
+  so sweeps running side by side lose no entry).
 
 Only small text and PNG files go under ``results_dir``, never checkpoints.
 
@@ -553,9 +562,11 @@ class SweepSummary:
     Attributes:
         runs: Names of the runs in scope.
         skipped: Runs that were already done.
-        finished: Runs trained and/or evaluated by this sweep.
+        finished: Runs trained and/or evaluated by this sweep (a run another sweep
+            finished meanwhile counts as skipped).
         busy: Runs another process was working on.
-        failed: ``(run, error message)`` of each run that failed.
+        failed: ``(run, error message)`` of each run that failed, damaged runs included
+            (the message names the damaged file and what to do).
         conflicts: ``(run, detail)`` of each run folder trained with other settings
             than the study's (left alone).
         status: Each run's :class:`RunStatus` before the sweep.
