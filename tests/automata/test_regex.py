@@ -58,7 +58,6 @@ def words(*texts: str) -> set[str]:
         ("[^a b]", words("c")),
         ("[^a b c]", set()),
         (".", words("a", "b", "c")),
-        ("", words("")),
         ("()", words("")),
         ("( ) a", words("a")),
         ("a* & (a a)*", words("", "a a", "a a a a")),
@@ -130,7 +129,7 @@ def test_result_is_minimal_complete_and_canonical() -> None:
         ("(l|r)*l", "(r* l)+", "[l r]* l", "~(~([lr]* l))"),
         ("[^n f]", "l | r", "[r l]", ". & ~[n f]"),
         ("l+", "l l*", "l* l", "l{1,}", "(l | l l)+"),
-        ("", "()", "(()())*", "l{0}", "~(.+)"),
+        ("()", "(()())*", "l{0}", "~(.+)"),
         ("[^n f r l]", "l & r", "~(.*)"),
     ],
 )
@@ -182,6 +181,11 @@ def test_symbol_order_fixes_the_columns() -> None:
         ("l{,}", 3, "a count after '{,'"),
         ("l{2,3", 5, "'}'"),
         ("l{10001}", 2, "a count of at most 10000"),
+        ("l{" + "9" * 5000 + "}", 2, "a count of at most 10000"),  # no int() of 5000 digits
+        ("l{2," + "9" * 5000 + "}", 4, "a count of at most 10000"),
+        ("l{" + "0" * 5000 + "123456}", 2, "a count of at most 10000"),
+        ("", 0, "(the pattern is empty; '()' is the empty word)"),
+        ("  \t\n ", 5, "the pattern is empty"),
         ("[]", 1, "at least one symbol in the class (empty class)"),
         ("[^]", 2, "empty class"),
         ("[l r", 4, "a symbol or ']' to close the '[' at position 0"),
@@ -213,7 +217,28 @@ def test_syntax_errors(pattern: str, position: int, expected: str) -> None:
     assert expected in err.expected
     message = str(err)
     assert f"position {position}" in message
-    assert message.splitlines()[-2:] == [f"  {pattern}", "  " + " " * position + "^"]
+    text, caret = message.splitlines()[-2:]
+    if len(pattern) <= 120:
+        shown = "".join(" " if c.isspace() else c for c in pattern)  # tabs, newlines: blanks
+        assert (text, caret) == (f"  {shown}", "  " + " " * position + "^")
+    else:  # an excerpt of a long pattern, the caret still under the bad character
+        column = caret.index("^")
+        assert caret == " " * column + "^" and len(text) < 140
+        assert text[column:].startswith(pattern[position : position + 20].rstrip())
+
+
+def test_a_long_pattern_is_cut_in_the_message() -> None:
+    pattern = "l " * 50_000 + ")"
+    with pytest.raises(RegexSyntaxError) as info:
+        compile_regex(pattern, BREAKOUT)
+    assert info.value.position == 100_000 and info.value.pattern == pattern
+    text, caret = str(info.value).splitlines()[-2:]
+    assert text == "  ..." + pattern[-61:] and caret == " " * (len(text) - 1) + "^"
+    assert len(str(info.value)) < 400
+
+
+def test_leading_zeros_do_not_count_towards_the_digit_limit() -> None:
+    assert compile_regex("l{" + "0" * 5000 + "2}", BREAKOUT) == compile_regex("l l", BREAKOUT)
 
 
 def test_deep_but_allowed_nesting_compiles() -> None:

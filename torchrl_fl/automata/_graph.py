@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .errors import StateLimitError
 
 #: Vectorized breadth-first levels tried before a plain search finishes the job.
 _VECTOR_LEVELS = 64
@@ -191,6 +192,7 @@ def _explore(
     tables: Sequence[np.ndarray],
     starts: Sequence[int],
     stop_masks: Sequence[np.ndarray] | None = None,
+    max_states: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Breadth-first search of the product of tables with the same columns.
 
@@ -199,12 +201,16 @@ def _explore(
         starts: Per-component start states.
         stop_masks: If given, a move into a joint state with some component in
             its mask is a violation: recorded, not explored.
+        max_states: If given, stop once more joint states than this are found.
 
     Returns:
         ``(states, next, violating)``: the explored row-major joint indices,
         sorted; ``[R, K]`` successor positions in ``states`` (-1 for a
         violating move whose target was not explored); ``[R, K]`` bool flags
         of the violating moves.
+
+    Raises:
+        StateLimitError: If more than ``max_states`` joint states are found.
     """
     sizes = [t.shape[0] for t in tables]
     strides = np.array([math.prod(sizes[i + 1 :]) for i in range(len(sizes))], dtype=np.int64)
@@ -226,6 +232,8 @@ def _explore(
         candidates = np.unique(successors[~violating])
         frontier = np.setdiff1d(candidates, seen, assume_unique=True)
         seen = np.union1d(seen, frontier)
+        if max_states is not None and seen.size > max_states:
+            raise StateLimitError(int(seen.size), max_states)
     states = np.concatenate(found_states)
     order = np.argsort(states)
     states = states[order]

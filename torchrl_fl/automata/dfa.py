@@ -362,17 +362,22 @@ class DFA:
     def __invert__(self) -> DFA:
         return self.complement()
 
-    def intersection(self, other: DFA) -> DFA:
+    def intersection(self, other: DFA, *, max_states: int | None = None) -> DFA:
         """The DFA of words in both languages (also ``a & b``).
 
         Args:
             other: A DFA over the same set of symbols (in any order).
+            max_states: If given, the most product states to build before
+                giving up (the product of ``Q1`` and ``Q2`` states can have up
+                to ``Q1 * Q2``); None builds it whatever its size.
 
         Returns:
             The minimized product, over ``self.symbols`` in this order.
 
         Raises:
             AlphabetError: If the symbol sets differ.
+            StateLimitError: If the product has more than ``max_states``
+                states reachable from the start.
 
         Example:
             >>> a = DFA(symbols=["x", "y"], transitions=[[1, 0], [1, 0]], start=0,
@@ -382,7 +387,7 @@ class DFA:
             >>> (a & b).accepts("y x"), (a & b).accepts("x y")
             (True, False)
         """
-        return self._product(other, operator.and_)
+        return self._product(other, operator.and_, max_states=max_states)
 
     def __and__(self, other: DFA) -> DFA:
         return self.intersection(other)
@@ -461,10 +466,14 @@ class DFA:
         return other.transitions[:, [other._index[s] for s in self.symbols]]
 
     def _product(
-        self, other: DFA, op: Callable[[np.ndarray, np.ndarray], np.ndarray], minimize=True
+        self,
+        other: DFA,
+        op: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        minimize: bool = True,
+        max_states: int | None = None,
     ) -> DFA:
         tables = [self.transitions, self._aligned(other)]
-        states, table, _ = _explore(tables, [self.start, other.start])
+        states, table, _ = _explore(tables, [self.start, other.start], max_states=max_states)
         first, second = _components(states, [self.num_states, other.num_states])
         accepting = op(self._accepting_mask[first], other._accepting_mask[second])
         result = DFA(

@@ -17,6 +17,31 @@ __all__ = [
 ]
 
 
+#: Characters of a long pattern shown on each side of an error's position.
+_CONTEXT = 60
+
+
+def _short(text: str) -> str:
+    """``repr(text)``, cut to its start for a long text (a message stays readable)."""
+    if len(text) <= 2 * _CONTEXT:
+        return repr(text)
+    return f"{text[:_CONTEXT]!r}... ({len(text)} characters)"
+
+
+def _caret(pattern: str, position: int) -> str:
+    """The pattern (an excerpt around ``position`` if long) and a caret line under it.
+
+    Tabs and newlines show as blanks, so the caret stays under its character.
+    """
+    lo, hi, before, after = 0, len(pattern), "", ""
+    if len(pattern) > 2 * _CONTEXT:
+        lo, hi = max(0, position - _CONTEXT), min(len(pattern), position + _CONTEXT)
+        before = "..." if lo > 0 else ""
+        after = "..." if hi < len(pattern) else ""
+    shown = "".join(" " if c.isspace() else c for c in pattern[lo:hi])
+    return f"  {before}{shown}{after}\n  {' ' * (len(before) + position - lo)}^"
+
+
 class AutomataError(ValueError):
     """Base class of every error raised by :mod:`torchrl_fl.automata`."""
 
@@ -68,8 +93,7 @@ class RegexSyntaxError(AutomataError):
             got = "end of pattern"
         super().__init__(
             f"Invalid regex at position {position}: expected {expected}, got {got}.\n"
-            f"  {pattern}\n"
-            f"  {' ' * position}^"
+            + _caret(pattern, position)
         )
 
     def __reduce__(self):  # keep picklable despite the custom signature
@@ -110,12 +134,13 @@ class UnknownSymbolError(AutomataError):
         self.pattern = pattern
         self.position = position
         message = (
-            f"Unknown symbol {symbol!r}: expected one of the alphabet {list(self.alphabet)}."
+            f"Unknown symbol {_short(symbol)}: expected one of the alphabet "
+            f"{list(self.alphabet)}."
         )
         if pattern is not None and position is not None:
             message = (
-                f"Unknown symbol {symbol!r} at position {position}: expected one of the "
-                f"alphabet {list(self.alphabet)}.\n  {pattern}\n  {' ' * position}^"
+                f"Unknown symbol {_short(symbol)} at position {position}: expected one of "
+                f"the alphabet {list(self.alphabet)}.\n" + _caret(pattern, position)
             )
         super().__init__(message)
 
@@ -178,7 +203,7 @@ class StateLimitError(AutomataError):
         self.part = part
         self.position = position
         self.kind = kind
-        subject = "The automaton" if pattern is None else f"Pattern {pattern!r}"
+        subject = "The automaton" if pattern is None else f"Pattern {_short(pattern)}"
         if stage == "NFA":
             message = (
                 f"{subject} expands to about {states} NFA states, more than the {limit} "
@@ -194,10 +219,10 @@ class StateLimitError(AutomataError):
         else:
             where = "" if position is None else f" at position {position}"
             fix = "Lower its count" if kind == "repetition" else "Simplify its operands"
-            message += f": the {kind} {part!r}{where} multiplies them. {fix}, or raise"
+            message += f": the {kind} {_short(part)}{where} multiplies them. {fix}, or raise"
         message += " the limit with compile_regex(..., max_states=N)."
         if pattern is not None and position is not None:
-            message += f"\n  {pattern}\n  {' ' * position}^"
+            message += "\n" + _caret(pattern, position)
         super().__init__(message)
 
     def __reduce__(self):  # keep picklable despite the custom signature

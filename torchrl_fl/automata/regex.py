@@ -47,10 +47,26 @@ Grammar (lowest precedence first; ``|`` binds loosest, quantifiers tightest)::
 - ``~`` is complement against all strings over the alphabet and applies to
   the repeated atom after it: ``~l*`` is ``~(l*)``, ``~l r`` is ``(~l) r``.
   ``a & b`` matches what both match, so "A but not B" is ``A & ~(B)``.
-- ``|`` and ``&`` need an operand on each side (``l|`` is an error); the
-  empty pattern and ``()`` match only the empty word.
+- ``|`` and ``&`` need an operand on each side (``l|`` is an error); ``()``
+  matches only the empty word. An empty (or all-whitespace) pattern is an
+  error rather than the empty word: a constraint that is only the empty word
+  never fires, so an empty string is far more likely a mistake.
 - Errors: :class:`~torchrl_fl.automata.errors.RegexSyntaxError` gives the
   0-based position and what was expected there.
+
+Limits
+    Every automaton built on the way (the subset construction of the pattern
+    and of each part under ``~`` or ``&``, and the products for ``&``) may
+    have at most ``max_states`` states (default :data:`DEFAULT_MAX_STATES`),
+    and the counted repeats may expand to at most :data:`NFA_STATES_PER_STATE`
+    times as many NFA states. Past either,
+    :class:`~torchrl_fl.automata.errors.StateLimitError` says how far the
+    construction got, names the repetition (or ``&``) with the largest count
+    and its position, and how to raise the limit; it is raised as the limit
+    is passed, so ``.* l .{20}`` (2**21 states) fails after building 10**5.
+    A repeated repeat is folded into one count when that spells the same
+    language (``(l{0,200}){0,200}`` is ``l{0,40000}``), and the work grows
+    linearly with the length of a plain concatenation.
 
 Example:
     >>> dfa = compile_regex(".*(lr){2}", ["n", "f", "r", "l"])
@@ -65,14 +81,25 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ._nfa import Fragment, NFABuilder, determinize
 from .alphabet import ActionAlphabet, check_symbol
 from .dfa import DFA
-from .errors import AlphabetError, AutomataError, RegexSyntaxError, UnknownSymbolError
+from .errors import (
+    AlphabetError,
+    AutomataError,
+    RegexSyntaxError,
+    StateLimitError,
+    UnknownSymbolError,
+)
 
-__all__ = ["compile_regex"]
+__all__ = ["DEFAULT_MAX_STATES", "NFA_STATES_PER_STATE", "compile_regex"]
+
+#: Default ``max_states`` of :func:`compile_regex`: the most DFA states it builds.
+DEFAULT_MAX_STATES = 100_000
+#: NFA states allowed per unit of ``max_states`` (counted repeats copy their operand).
+NFA_STATES_PER_STATE = 20
 
 _NAME_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
 _OPERATOR_CHARS = frozenset(".|&~()[]^*+?")
@@ -80,7 +107,6 @@ _QUANTIFIERS = frozenset("*+?{")
 _ATOM_START = frozenset({"sym", ".", "(", "["})
 _MAX_REPEAT = 10_000
 _MAX_DEPTH = 100
-_MAX_NFA_STATES = 2_000_000
 _OPERAND = "a symbol, '.', '(', '[' or '~'"
 
 
@@ -105,6 +131,7 @@ class _Union:
 @dataclass(frozen=True)
 class _Intersection:
     items: tuple[_Node, ...]
+    span: tuple[int, int] = field(default=(0, 0), compare=False)  # in the pattern
 
 
 @dataclass(frozen=True)
@@ -117,6 +144,31 @@ class _Repeat:
     child: _Node
     low: int
     high: int | None  # None: unbounded
+    span: tuple[int, int] = field(default=(0, 0), compare=False)  # in the pattern
+
+
+def _repeat(child: _Node, low: int, high: int | None, span: tuple[int, int]) -> _Repeat:
+    """``child{low,high}``, with a repeated repeat folded into one count.
+
+    ``(x{a,b}){c,d}`` is ``x^j`` for ``j`` in the union of ``[k a, k b]``
+    over ``k`` in ``[c, d]``; when these ranges leave no gap it is
+    ``x{ca,db}``, which needs no nested copies (``(l{0,200}){0,200}`` is
+    ``l{0,40000}``). The ranges leave no gap when ``c == d`` or
+    ``a <= k (b - a) + 1`` for ``k = c`` (the bound only grows with ``k``).
+    """
+    if not isinstance(child, _Repeat):
+        return _Repeat(child, low, high, span)
+    a, b = child.low, child.high
+    if high == 0 or b == 0:
+        return _Repeat(child.child, 0, 0, span)
+    if b is None:
+        gapless = low == high or low >= 1 or a <= 1
+    else:
+        gapless = low == high or a <= low * (b - a) + 1
+    if not gapless:
+        return _Repeat(child, low, high, span)
+    new_high = None if b is None or high is None else b * high
+    return _Repeat(child.child, a * low, new_high, span)
 
 
 _Node = _Symbols | _Concat | _Union | _Intersection | _Complement | _Repeat
@@ -139,7 +191,10 @@ def _count(pattern: str, i: int) -> tuple[int | None, int]:
         j += 1
     if j == i:
         return None, i
-    value = int(pattern[i:j])
+    digits = pattern[i:j].lstrip("0") or "0"
+    if len(digits) > len(str(_MAX_REPEAT)):  # checked before int(): no huge ints
+        raise RegexSyntaxError(pattern, i, f"a count of at most {_MAX_REPEAT}")
+    value = int(digits)
     if value > _MAX_REPEAT:
         raise RegexSyntaxError(pattern, i, f"a count of at most {_MAX_REPEAT}")
     return value, j
@@ -211,6 +266,7 @@ class _Parser:
         self.tokens = _tokenize(pattern, symbols)
         self.at = 0
         self.depth = 0
+        self.symbol_nodes = [_Symbols(frozenset((i,))) for i in range(len(symbols))]
 
     def peek(self) -> _Token:
         return self.tokens[self.at]
@@ -229,6 +285,10 @@ class _Parser:
             raise self.error(token, f"at most {_MAX_DEPTH} nested groups and '~'")
 
     def parse(self) -> _Node:
+        if self.peek().kind == "end":
+            raise self.error(
+                self.peek(), f"{_OPERAND} (the pattern is empty; '()' is the empty word)"
+            )
         node = self.union()
         token = self.peek()
         if token.kind != "end":  # only ')' can stop a union here
@@ -236,6 +296,7 @@ class _Parser:
         return node
 
     def _binary(self, operator: str, operand, make) -> _Node:
+        first = self.peek().position
         start = self.at
         items = [operand()]
         while self.peek().kind == operator:
@@ -246,19 +307,26 @@ class _Parser:
             items.append(operand())
             if self.at == start:
                 raise self.error(self.peek(), f"{_OPERAND} after {operator!r}")
-        return items[0] if len(items) == 1 else make(tuple(items))
+        if len(items) == 1:
+            return items[0]
+        end = len(self.pattern[: self.peek().position].rstrip())
+        return make(tuple(items), (first, end))
 
     def union(self) -> _Node:
-        return self._binary("|", self.intersection, _Union)
+        return self._binary("|", self.intersection, lambda items, _: _Union(items))
 
     def intersection(self) -> _Node:
         return self._binary("&", self.concat, _Intersection)
 
     def concat(self) -> _Node:
         items = []
+        tokens = self.tokens
         while True:
-            token = self.peek()
-            if token.kind in _ATOM_START or token.kind == "~":
+            token = tokens[self.at]
+            if token.kind == "sym" and tokens[self.at + 1].kind not in _QUANTIFIERS:
+                self.at += 1  # a plain symbol: the common case, without the descent
+                items.append(self.symbol_nodes[token.symbol])
+            elif token.kind in _ATOM_START or token.kind == "~":
                 items.append(self.unary())
             elif token.kind in _QUANTIFIERS:
                 raise self.error(token, f"{_OPERAND} before {token.text!r} (nothing to repeat)")
@@ -283,19 +351,16 @@ class _Parser:
         return node
 
     def repeat(self) -> _Node:
+        first = self.peek().position
         node = self.atom()
         token = self.peek()
         if token.kind not in _QUANTIFIERS:
             return node
         self.take()
-        if token.kind == "*":
-            node = _Repeat(node, 0, None)
-        elif token.kind == "+":
-            node = _Repeat(node, 1, None)
-        elif token.kind == "?":
-            node = _Repeat(node, 0, 1)
-        else:
-            node = _Repeat(node, token.low, token.high)
+        low, high = {"*": (0, None), "+": (1, None), "?": (0, 1)}.get(
+            token.kind, (token.low, token.high)
+        )
+        node = _repeat(node, low, high, (first, token.position + len(token.text)))
         if self.peek().kind in _QUANTIFIERS:
             raise self.error(
                 self.peek(),
@@ -306,7 +371,7 @@ class _Parser:
     def atom(self) -> _Node:
         token = self.take()
         if token.kind == "sym":
-            return _Symbols(frozenset((token.symbol,)))
+            return self.symbol_nodes[token.symbol]
         if token.kind == ".":
             return _Symbols(frozenset(range(self.num_symbols)))
         if token.kind == "(":
@@ -346,6 +411,35 @@ def _parse(pattern: str, symbols: tuple[str, ...]) -> _Node:
 
 
 # --------------------------------------------------------------- compiler
+def _repeats(node: _Node, into_operands: bool):
+    """The repetitions in ``node``, outermost first (inside ``~`` and ``&`` if asked)."""
+    stack = [node]
+    while stack:
+        n = stack.pop()
+        if isinstance(n, _Repeat):
+            yield n
+            stack.append(n.child)
+        elif isinstance(n, (_Concat, _Union)) or (into_operands and isinstance(n, _Intersection)):
+            stack.extend(reversed(n.items))
+        elif into_operands and isinstance(n, _Complement):
+            stack.append(n.child)
+
+
+def _largest_count(node: _Node) -> _Repeat | None:
+    """The counted repetition with the largest count, as the likely cause of a blow-up.
+
+    Only repetitions that this node's subset construction sees count (those
+    inside ``~`` and ``&`` were built, within the limit, as DFAs of their own),
+    and only counts of 2 or more; None if there is none.
+    """
+    best, best_count = None, 1
+    for n in _repeats(node, into_operands=False):
+        count = max(n.low, n.high or 0)
+        if count > best_count:
+            best, best_count = n, count
+    return best
+
+
 def _nfa_size(node: _Node) -> int:
     """An upper bound on the NFA states that :class:`_Compiler` builds for ``node``."""
     if isinstance(node, _Symbols):
@@ -390,7 +484,11 @@ class _Compiler:
     their first symbol.
     """
 
-    def __init__(self, symbols: tuple[str, ...], class_of: list[int]) -> None:
+    def __init__(
+        self, pattern: str, symbols: tuple[str, ...], class_of: list[int], max_states: int
+    ) -> None:
+        self.pattern = pattern
+        self.max_states = max_states
         self.class_of = class_of
         first: dict[int, str] = {}
         for symbol, c in zip(symbols, class_of, strict=True):
@@ -404,11 +502,29 @@ class _Compiler:
         if isinstance(node, _Intersection):
             result = self.dfa(node.items[0])
             for item in node.items[1:]:
-                result = result & self.dfa(item)
+                other = self.dfa(item)
+                try:
+                    result = result.intersection(other, max_states=self.max_states)
+                except StateLimitError as err:
+                    raise self.limit_error(err.states, node) from None
             return result
         builder = NFABuilder(len(self.symbols))
-        rows, accepting = determinize(builder, self.build(node, builder))
+        fragment = self.build(node, builder)
+        try:
+            rows, accepting = determinize(builder, fragment, self.max_states)
+        except StateLimitError as err:
+            raise self.limit_error(err.states, _largest_count(node)) from None
         return DFA(symbols=self.symbols, transitions=rows, start=0, accepting=accepting).minimize()
+
+    def limit_error(self, states: int, part: _Repeat | _Intersection | None) -> StateLimitError:
+        if part is None:
+            return StateLimitError(states, self.max_states, pattern=self.pattern)
+        start, end = part.span
+        kind = "repetition" if isinstance(part, _Repeat) else "intersection"
+        return StateLimitError(
+            states, self.max_states, pattern=self.pattern, part=self.pattern[start:end],
+            position=start, kind=kind,
+        )
 
     def build(self, node: _Node, b: NFABuilder) -> Fragment:
         if isinstance(node, _Symbols):
@@ -435,11 +551,8 @@ class _Compiler:
             b.eps[end].append(start)  # "x+": loop back once x is read
             return b.concat([*parts, (start, end)])
         parts = [self.build(child, b) for _ in range(low)]
-        if high > low:
-            tail = b.optional(self.build(child, b))
-            for _ in range(high - low - 1):  # x{0,k} = (x (x (...)?)?)?
-                tail = b.optional(b.concat([self.build(child, b), tail]))
-            parts.append(tail)
+        if high > low:  # x{0,k}: stop after any of k copies
+            parts.append(b.upto([self.build(child, b) for _ in range(high - low)]))
         return b.concat(parts)
 
 
@@ -465,30 +578,57 @@ def _check_symbols(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
     return symbols
 
 
-def compile_regex(pattern: str, symbols: Sequence[str] | ActionAlphabet) -> DFA:
+def _check_max_states(max_states: object) -> int:
+    if isinstance(max_states, bool) or not isinstance(max_states, int) or max_states < 1:
+        raise AutomataError(
+            f"Invalid max_states {max_states!r}: expected a positive int "
+            f"(default {DEFAULT_MAX_STATES})."
+        )
+    return max_states
+
+
+def compile_regex(
+    pattern: str,
+    symbols: Sequence[str] | ActionAlphabet,
+    *,
+    max_states: int = DEFAULT_MAX_STATES,
+) -> DFA:
     """Compile a pattern over named symbols to its minimal complete DFA.
 
     The grammar is in the module docstring. The DFA's accepting states are the
     states reached by words the pattern matches (for a constraint: violations).
+
+    Some short patterns have huge DFAs (``.* l .{20}`` needs 2**21 states: the
+    DFA must remember which of the last 21 symbols were ``l``). The compiler
+    stops as soon as an automaton it builds (the subset construction of the
+    pattern or of a part under ``~`` or ``&``, or a product for ``&``) passes
+    ``max_states`` states, or the counted repeats expand to more than
+    :data:`NFA_STATES_PER_STATE` * ``max_states`` NFA states, so a blow-up
+    fails in about the time it takes to build ``max_states`` states.
 
     Args:
         pattern: The regular expression, e.g. ``".* (l r){2}"``.
         symbols: The alphabet, in the order of the DFA's columns (an
             :class:`~torchrl_fl.automata.alphabet.ActionAlphabet` gives its
             :attr:`~torchrl_fl.automata.alphabet.ActionAlphabet.symbols`).
+        max_states: The most states any automaton built on the way may have
+            (the result has at most this many). Raise it for a pattern that
+            really needs more; each state costs a row of the DFA's table.
 
     Returns:
         The minimal complete DFA over ``symbols``, states numbered
         breadth-first from the start in symbol order.
 
     Raises:
-        RegexSyntaxError: If the pattern does not parse (with the position and
-            what was expected there).
+        RegexSyntaxError: If the pattern does not parse, is empty or holds
+            only whitespace (with the position and what was expected there).
         UnknownSymbolError: If a name in the pattern is not a symbol and does
             not split into single-character symbols.
         AlphabetError: If ``symbols`` is empty, has duplicates or bad names.
-        AutomataError: If the pattern is not a string or its counted repeats
-            expand to more than 2,000,000 NFA states.
+        StateLimitError: If an automaton passes ``max_states`` states (the
+            message names the repetition or ``&`` that multiplies them).
+        AutomataError: If the pattern is not a string or ``max_states`` is
+            not a positive int.
 
     Example:
         >>> dfa = compile_regex(".* (l{4} | r{4})", ["n", "f", "r", "l"])
@@ -496,19 +636,33 @@ def compile_regex(pattern: str, symbols: Sequence[str] | ActionAlphabet) -> DFA:
         9
         >>> [dfa.accepts("l l l r r r r".split()[:k]) for k in (4, 7)]
         [False, True]
+        >>> compile_regex(".* l .{20}", ["l", "r"], max_states=1000)
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.automata.errors.StateLimitError: Pattern '.* l .{20}' needs more than \
+max_states=1000 DFA states (stopped at 1001): the repetition '.{20}' at position 5 \
+multiplies them. Lower its count, or raise the limit with compile_regex(..., max_states=N).
+          .* l .{20}
+               ^
     """
     symbols = _check_symbols(symbols)
     if not isinstance(pattern, str):
         raise AutomataError(f"Invalid pattern {pattern!r}: expected a str.")
+    max_states = _check_max_states(max_states)
     node = _parse(pattern, symbols)
     size = _nfa_size(node)
-    if size > _MAX_NFA_STATES:
-        raise AutomataError(
-            f"Pattern {pattern!r} expands to about {size} NFA states: expected at most "
-            f"{_MAX_NFA_STATES} (lower the repeat counts)."
+    nfa_limit = NFA_STATES_PER_STATE * max_states
+    if size > nfa_limit:
+        culprit = max(_repeats(node, into_operands=True), key=_nfa_size, default=None)
+        if culprit is None or 2 * _nfa_size(culprit) < size:  # the pattern itself is long
+            raise StateLimitError(size, nfa_limit, stage="NFA", pattern=pattern)
+        start, end = culprit.span
+        raise StateLimitError(
+            size, nfa_limit, stage="NFA", pattern=pattern, part=pattern[start:end],
+            position=start,
         )
     class_of = _symbol_classes(node, len(symbols))
-    dfa = _Compiler(symbols, class_of).dfa(node)
+    dfa = _Compiler(pattern, symbols, class_of, max_states).dfa(node)
     if dfa.symbols == symbols:
         return dfa
     # Copying a class's column to each of its symbols keeps the DFA minimal and
