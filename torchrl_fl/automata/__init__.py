@@ -17,7 +17,13 @@ from typing import Any
 from . import presets
 from .alphabet import ActionAlphabet
 from .dfa import DFA, product_allowed_table
-from .errors import AlphabetError, AutomataError, RegexSyntaxError, UnknownSymbolError
+from .errors import (
+    AlphabetError,
+    AutomataError,
+    RegexSyntaxError,
+    StateLimitError,
+    UnknownSymbolError,
+)
 from .regex import compile_regex
 
 __all__ = [
@@ -26,6 +32,7 @@ __all__ = [
     "AlphabetError",
     "AutomataError",
     "RegexSyntaxError",
+    "StateLimitError",
     "UnknownSymbolError",
     "compile_regex",
     "node2vec_embedding",
