@@ -115,6 +115,11 @@ def test_damaged_checkpoint_is_a_checkpoint_error(copy, name, how):
     assert isinstance(info.value, ValueError)  # the CLI's one line and exit 2
 
 
+def train_flags(run) -> list[str]:
+    return [f"--{k.replace('_', '-')}={v}" for k, v in run.config.to_dict().items()
+            if k in TINY or k in ("output_dir", "game", "method", "seed")]
+
+
 def test_train_refuses_a_damaged_final_model_then_rebuilds_it_once_deleted(copy, capsys):
     _, run = copy
     final, ckpt = run.run_dir / "final.pt", run.run_dir / "checkpoint.pt"
@@ -123,9 +128,7 @@ def test_train_refuses_a_damaged_final_model_then_rebuilds_it_once_deleted(copy,
     with pytest.raises(CheckpointError, match="final.pt"):
         dqn.train(run.config)  # not "already trained"
     assert snapshot(run.run_dir) == before  # nothing replaced
-    flags = [f"--{k.replace('_', '-')}={v}" for k, v in run.config.to_dict().items()
-             if k in TINY or k in ("output_dir", "game", "method", "seed")]
-    line = one_error_line(capsys, ["-q", "train", "--no-progress", *flags])
+    line = one_error_line(capsys, ["-q", "train", "--no-progress", *train_flags(run)])
     assert repr(str(final)) in line and "delete it" in line
     line = one_error_line(capsys, ["-q", "evaluate", str(run.run_dir), "--episodes", "1",
                                    "--test-seeds", "0", "-o", str(run.run_dir.parent / "r.json")])
@@ -143,6 +146,8 @@ def test_train_refuses_a_damaged_checkpoint(copy, capsys):
     before = snapshot(run.run_dir)
     with pytest.raises(CheckpointError, match="checkpoint.pt.*delete it"):
         dqn.train(run.config)
+    line = one_error_line(capsys, ["-q", "train", "--no-progress", *train_flags(run)])
+    assert repr(str(run.run_dir / "checkpoint.pt")) in line  # and no torch warning line
     assert snapshot(run.run_dir) == before
 
 

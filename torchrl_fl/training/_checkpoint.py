@@ -23,6 +23,7 @@ import os
 import re
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
@@ -356,12 +357,18 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
     if path.is_dir():
         raise _damaged(path, "is a folder, not a checkpoint file")
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        # torch warns about what it reads in a damaged file too: those warnings are kept
+        # back, and shown only if the file loads.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            state = torch.load(path, map_location=device, weights_only=True)
     except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, KeyError, IndexError,
             TypeError, AttributeError, OSError) as err:
-        detail = " ".join(str(err).split())[:200] or type(err).__name__
+        detail = " ".join(str(err).split()).split(". ")[0][:160].rstrip(".") or "no detail"
         raise _damaged(path, f"is unreadable (truncated or corrupt: {type(err).__name__}: "
                              f"{detail})") from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if not isinstance(state, dict):
         raise _damaged(path, f"holds a {type(state).__name__}, not a checkpoint dict")
     required = _CHECKPOINT_FIELDS.get(path.name, ((), ""))[0]
