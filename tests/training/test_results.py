@@ -254,6 +254,15 @@ def test_csv_files(tmp_path):
     assert [e["run"] for e in eps] == ["r0", "r1"]
 
 
+def test_single_agent_has_no_interval_in_the_tables(tmp_path):
+    rows = aggregate([rec("r0", 0, 3.0, {"a": 1}, constraints=("a",))])
+    line = format_table(rows).splitlines()[1]
+    assert "nan" not in line and line.count("(n=1)") == 2  # reward and violations
+    with open(write_summary_csv(rows, tmp_path / "summary.csv"), newline="") as f:
+        [row] = list(csv.DictReader(f))
+    assert row["n_agents"] == "1" and row["reward_ci95"] == "" and row["reward_mean"] == "3.0"
+
+
 def test_format_table_has_a_column_per_constraint_when_several():
     records = [rec("r0", 0, 1.0, {"a": 1, "b": 2}), rec("r1", 1, 1.0, {"a": 3, "b": 4})]
     header, row = format_table(aggregate(records)).splitlines()

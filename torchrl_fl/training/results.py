@@ -667,12 +667,15 @@ def _write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Pa
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows({k: "" if isinstance(v, float) and math.isnan(v) else v
+                      for k, v in row.items()} for row in rows)
     return atomic_write_text(path, buf.getvalue())
 
 
 def write_summary_csv(rows: Sequence[SummaryRow], path: str | os.PathLike) -> Path:
     """Write summary rows as CSV (one line per row, :meth:`SummaryRow.to_flat`), atomically.
+
+    An undefined value (the interval of a single agent) is an empty cell.
 
     Args:
         rows: Summary rows.
