@@ -391,6 +391,20 @@ def test_study_values_are_checked(tmp_path, capsys, overrides, key):
     assert key in line and str(path) in line
 
 
+@pytest.mark.parametrize("change,key", [
+    ({"eval_epsilon": float("nan")}, "eval_epsilon"),
+    ({"episodes": float("inf")}, "episodes"),
+    ({"max_steps": 25.0}, "max_steps"),
+    ({"train_seeds": [0, float("nan")]}, "train_seeds"),
+    ({"device": 0}, "device"),
+])
+def test_study_keys_are_checked(tmp_path, change, key):
+    path = tmp_path / "study.json"
+    path.write_text(json.dumps(study_dict(tmp_path, **change)))
+    with pytest.raises(StudyError, match=f"^{path}: {key}: "):
+        load_study(path)
+
+
 def test_study_path_that_is_a_folder(tmp_path, capsys):
     with pytest.raises(StudyError, match="is a folder"):
         load_study(tmp_path)
