@@ -184,6 +184,26 @@ def test_read_results_errors(tmp_path):
         read_results(other)
 
 
+@pytest.mark.parametrize("damage", ["missing", "wrong-type", "not-a-list", "folder"])
+def test_damaged_results_file_names_the_file(tmp_path, damage):
+    path = write_results(make_results(), tmp_path / "results.json")
+    doc = json.loads(path.read_text())
+    if damage == "missing":
+        del doc["episodes"][0]["reward"]
+    elif damage == "wrong-type":
+        doc["episodes"][0]["violations"] = None
+    elif damage == "not-a-list":
+        doc["episodes"] = {"0": doc["episodes"][0]}
+    if damage == "folder":
+        path.unlink()
+        path.mkdir()
+    else:
+        path.write_text(json.dumps(doc))
+    with pytest.raises(ResultsError) as info:
+        read_results(path)
+    assert repr(str(path)) in str(info.value)
+
+
 @pytest.mark.parametrize("fail_at", ["fsync", "replace", "write"])
 def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch, fail_at):
     path = tmp_path / "results.json"
