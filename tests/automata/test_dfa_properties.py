@@ -5,10 +5,12 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 from automata.fa.dfa import DFA as LibDFA
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from torchrl_fl.automata import _graph
 from torchrl_fl.automata.alphabet import ActionAlphabet
 from torchrl_fl.automata.dfa import DFA, product_allowed_table
 
@@ -250,3 +252,75 @@ def test_product_allowed_table_matches_brute_force(constraints, data):
         table = product_allowed_table(constraints, alphabet, lookahead)
         assert table.shape == (int(np.prod([d.num_states for d in constraints])), len(alphabet))
         assert np.array_equal(table, _brute_product_allowed(constraints, alphabet, lookahead))
+
+
+# ----------------------------------------- minimization: Moore and Hopcroft
+
+
+@st.composite
+def chain_dfas(draw, max_states=30):
+    """Random DFAs, often with long chains (words that tell states apart are long)."""
+    symbols = SYMBOLS[: draw(st.integers(1, len(SYMBOLS)))]
+    n = draw(st.integers(1, max_states))
+    table = [[min(q + 1, n - 1) if draw(st.integers(0, 3)) else draw(st.integers(0, n - 1))
+              for _ in symbols] for q in range(n)]  # fmt: skip
+    accepting = draw(st.sets(st.integers(0, n - 1), max_size=3))
+    return DFA(symbols=symbols, transitions=table, start=0, accepting=accepting)
+
+
+def _minimal_with(dfa: DFA, **settings) -> tuple:
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in settings.items():
+            patch.setattr(_graph, name, value)
+        fresh = DFA(symbols=dfa.symbols, transitions=dfa.transitions, start=dfa.start,
+                    accepting=dfa.accepting)  # fmt: skip
+        m = fresh.minimize()
+    return m.transitions.tolist(), m.start, sorted(m.accepting)
+
+
+@SETTINGS
+@given(dfa=chain_dfas())
+def test_hopcroft_and_moore_give_the_same_minimal_dfa(dfa) -> None:
+    moore = _minimal_with(dfa, _MOORE_ROUNDS=10**9)
+    hopcroft = _minimal_with(dfa, _MOORE_ROUNDS=0)
+    switched = _minimal_with(dfa, _MOORE_ROUNDS=2, _VECTOR_LEVELS=1)
+    assert moore == hopcroft == switched
+    assert len(moore[0]) == naive_class_count(dfa)
+
+
+def naive_class_count(dfa: DFA) -> int:
+    """Classes of reachable states by table filling (pairs told apart by some word)."""
+    seen, stack = {dfa.start}, [dfa.start]
+    rows = dfa.transitions.tolist()
+    while stack:
+        for t in rows[stack.pop()]:
+            if t not in seen:
+                seen.add(t)
+                stack.append(t)
+    states = sorted(seen)
+    apart = {(p, q) for p in states for q in states if (p in dfa.accepting) != (q in dfa.accepting)}
+    changed = True
+    while changed:
+        changed = False
+        for p in states:
+            for q in states:
+                if (p, q) not in apart and any(
+                    (a, b) in apart for a, b in zip(rows[p], rows[q], strict=True)
+                ):
+                    apart |= {(p, q), (q, p)}
+                    changed = True
+    classes, assigned = 0, set()
+    for p in states:
+        if p not in assigned:
+            classes += 1
+            assigned |= {q for q in states if (p, q) not in apart}
+    return classes
+
+
+def test_a_long_chain_minimizes_past_the_moore_rounds() -> None:
+    n = 500  # a chain needs n rounds of Moore refinement
+    table = [[q + 1, n] for q in range(n)] + [[n, n]]
+    dfa = DFA(symbols=["a", "b"], transitions=table, start=0, accepting={n - 1})
+    assert dfa.minimize().num_states == n + 1
+    merged = DFA(symbols=["a", "b"], transitions=table + [[n, n]], start=0, accepting={n - 1})
+    assert merged.minimize() == dfa.minimize()

@@ -316,7 +316,7 @@ def determinize(
             lows, offsets, highs = [0] * num_symbols, [0] * num_symbols, [0] * num_symbols
             add_successors(low, offset, high, lows, offsets, highs)
         row = []
-        for successor in zip(lows, offsets, highs):
+        for successor in zip(lows, offsets, highs, strict=True):
             q = index.get(successor)
             if q is None:
                 q = index[successor] = len(order)
