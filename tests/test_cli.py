@@ -1,14 +1,18 @@
 from __future__ import annotations
 
 import csv
+import importlib.metadata
 import json
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
 
+import torchrl_fl
 from torchrl_fl import cli
 from torchrl_fl.automata import presets
 from torchrl_fl.training.config import METHODS
@@ -55,6 +59,46 @@ BAD = [
     (["evaluate", "/nonexistent/run-folder"], "/nonexistent/run-folder"),
     (["plot", "/nonexistent/results.json"], "/nonexistent/results.json"),
     ([], "COMMAND"),
+    # a game whose observations do not fit its network, checked before anything is built
+    (["train", "--game", "Breakout"], ("game='Breakout'", "NAME-vN", "ALE/Breakout-v5")),
+    (["train", "--game", "Breakout-v4"], ("'Breakout-v4'", "(210, 160, 3)", "[10, 10, C]")),
+    (["run", "--game", "Breakout-v4"], ("'Breakout-v4'", "[10, 10, C]")),
+    (["train", "--constraints", "no-1d-dithering", "no-1d-dithering"],
+     "'no-1d-dithering' more than once"),
+    (["run", "--constraints", "no-1d-dithering", "no-1d-dithering"], "more than once"),
+    # devices, before config.json is written
+    (["train", "--device", "foo"], ("device='foo'", "'cuda:N'")),
+    (["train", "--device", "meta"], ("device='meta'", "'cpu'")),
+    (["train", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
+    (["run", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
+    (["evaluate", "/nonexistent/run-folder", "--device", "meta"], "/nonexistent/run-folder"),
+    # values that parse but make no sense
+    (["train", "--lr", "inf"], ("lr=inf", "finite number > 0")),
+    (["train", "--penalty", "inf"], ("penalty=inf", "<= 0")),
+    (["train", "--penalty", "-inf"], ("penalty=-inf", "<= 0")),
+    (["train", "--max-grad-norm", "inf"], ("max_grad_norm=inf", "> 0")),
+    (["train", "--batch-size", "100000000"], ("batch_size=100000000", "buffer_size=100000")),
+    (["train", "--seed", str(2**64)], (f"seed={2**64}", "[0, 2147483647]")),
+    (["run", "--seeds", "0", str(2**40)], (f"seed={2**40}", "[0, 2147483647]")),
+    (["run", "--set", "lr=inf"], "lr=inf"),
+    (["run", "--jobs", "0"], ("--jobs", "got 0", ">= 1")),
+    (["run", "--seeds", "0", "0"], ("--seeds repeats 0", "distinct")),
+    (["run", "--methods", "baseline", "baseline"], ("--methods repeats baseline", "distinct")),
+    # the evaluation settings of run are checked before anything is trained
+    (["run", "--episodes", "0"], ("episodes", "got 0")),
+    (["run", "--max-steps", "0"], ("max_steps", "got 0")),
+    (["run", "--test-seeds", "3", "3"], ("[3, 3]", "distinct")),
+    (["run", "--test-seeds", "-1"], ("test seed -1", "[0, 2147483647]")),
+    # one source for each option of run
+    (["run", "--frames", "200", "--set", "total_frames=300"],
+     ("--frames 200", "--set total_frames=300", "give one")),
+    (["run", "--game", "MinAtar/Seaquest-v1", "--set", "game=MinAtar/Breakout-v1"],
+     ("--game MinAtar/Seaquest-v1", "game='MinAtar/Breakout-v1'", "give one")),
+    (["run", "--set", "seed=3"], ("'seed'", "--seeds")),
+    (["run", "--set", "method=baseline"], ("'method'", "--methods")),
+    (["run", "--set", "run_name=mine"], ("'run_name'", "folder")),
+    (["evaluate", "/nonexistent/run-folder", "--test-seeds", "0", "0"],
+     "/nonexistent/run-folder"),
 ]
 
 
@@ -67,9 +111,172 @@ def test_bad_arguments_exit_2_with_one_line(capsys, tmp_path, argv, bad):
     lines = err.splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith("torchrl-fl") and "error" in lines[0]
-    assert bad in lines[0]
+    for word in (bad,) if isinstance(bad, str) else bad:
+        assert word in lines[0]
     assert "Traceback" not in err
     assert not list(tmp_path.iterdir())  # nothing was trained or written
+
+
+def test_negative_numbers_are_values():
+    ns = cli.build_parser().parse_args(["train", "--penalty", "-1e3", "--eps-end", "0"])
+    assert ns.make(ns).overrides == {"penalty": -1000.0, "eps_end": 0.0}
+    ns = cli.build_parser().parse_args(["train", "--penalty", "-.5"])
+    assert ns.make(ns).overrides == {"penalty": -0.5}
+    with pytest.raises(cli.UsageError, match="--penalty: expected one argument"):
+        cli.build_parser().parse_args(["train", "--penalty", "-x"])  # -x is still an option
+
+
+def test_version(capsys):
+    rc, out, err = run_main(capsys, "--version")
+    assert rc == 0 and err == ""
+    assert out == f"torchrl-fl {importlib.metadata.version('torchrl_fl')}\n"
+    assert torchrl_fl.__version__ == importlib.metadata.version("torchrl_fl")
+
+
+def test_run_set_sets_the_options_with_flags(tmp_path):
+    ns = cli.build_parser().parse_args([
+        "run", "--set", "total_frames=300", "--set", "game=MinAtar/Seaquest-v1",
+        "--set", "constraints=no-1d-dithering", "--set", f"output_dir={tmp_path}",
+        "--set", "lr=1e-4"])
+    args = ns.make(ns)
+    assert (args.frames, args.game, args.constraints, args.output_dir) == (
+        300, "MinAtar/Seaquest-v1", ("no-1d-dithering",), str(tmp_path))
+    assert args.overrides == {"lr": 1e-4}
+    configs = cli._run_configs(args)
+    assert {(c.total_frames, c.game, c.lr, c.output_dir) for c in configs} == {
+        (300, "MinAtar/Seaquest-v1", 1e-4, str(tmp_path))}
+    assert not list(tmp_path.iterdir())
+    # flags alone still give the defaults of RunArgs
+    ns = cli.build_parser().parse_args(["run"])
+    assert ns.make(ns) == cli.RunArgs()
+    # the Python API has one place for each option too
+    with pytest.raises(cli.UsageError, match="'game'.*RunArgs.game"):
+        cli.cmd_run(cli.RunArgs(overrides={"game": "MinAtar/Seaquest-v1"},
+                                output_dir=str(tmp_path)))
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("trained")
+    assert cli.main(["-q", "train", "--total-frames", "64", "--output-dir", str(out),
+                     *TINY]) == 0
+    return out / "MinAtar-Breakout-v1__baseline__no-1d-dithering__s0"
+
+
+def _destinations(tmp_path):
+    """Bad output paths (the folder and file they need are made here)."""
+    (tmp_path / "a-folder").mkdir()
+    (tmp_path / "a-file").write_text("kept\n")
+    return {"a folder": (tmp_path / "a-folder", "is a folder"),
+            "under a file": (tmp_path / "a-file" / "out.json", "which is a file"),
+            "empty": ("", "is empty")}
+
+
+def _tree(root):
+    return {str(p.relative_to(root)): p.read_bytes() if p.is_file() else None
+            for p in sorted(root.rglob("*"))}
+
+
+@pytest.mark.parametrize("case", ["a folder", "under a file", "empty"])
+@pytest.mark.parametrize("command", ["evaluate -o", "evaluate --plot", "plot -o",
+                                     "describe --dot", "describe --png"])
+def test_bad_destinations_are_refused_before_any_work(capsys, tmp_path, trained_run, command,
+                                                      case):
+    dest, words = _destinations(tmp_path)[case]
+    results = tmp_path / "results.json"
+    results.write_text("{}")
+    argv = {
+        "evaluate -o": ["evaluate", trained_run, "-o", dest],
+        "evaluate --plot": ["evaluate", trained_run, "-o", tmp_path / "r.json", "--plot", dest],
+        "plot -o": ["plot", results, "-o", dest],
+        "describe --dot": ["constraints", "describe", "no-1d-dithering", "--dot", dest],
+        "describe --png": ["constraints", "describe", "no-1d-dithering", "--png", dest],
+    }[command]
+    before, run_before = _tree(tmp_path), _tree(trained_run)
+    start = time.perf_counter()
+    rc, out, err = run_main(capsys, "-q", *argv)
+    assert rc == 2 and out == ""
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("torchrl-fl: error: ") and words in err
+    assert str(dest) in err
+    assert _tree(tmp_path) == before and _tree(trained_run) == run_before  # nothing lost
+    assert time.perf_counter() - start < 20  # refused before evaluating
+
+
+def test_evaluate_keeps_old_results_when_a_csv_cannot_be_written(capsys, tmp_path, trained_run):
+    (tmp_path / "results.json").write_text("old results\n")
+    (tmp_path / "results.csv").mkdir()  # where the summary CSV goes
+    rc, out, err = run_main(capsys, "evaluate", trained_run, "-o", tmp_path / "results.json")
+    assert rc == 2 and out == "" and len(err.splitlines()) == 1
+    assert "results.csv' is a folder" in err
+    assert (tmp_path / "results.json").read_text() == "old results\n"
+
+
+def test_read_only_destination(capsys, tmp_path, trained_run, monkeypatch):
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    if os.access(folder, os.W_OK):  # root writes anywhere: stand in for a read-only folder
+        real = os.access
+        monkeypatch.setattr(cli.os, "access", lambda p, mode: real(p, mode) and
+                            Path(p) != folder)
+    try:
+        rc, _, err = run_main(capsys, "evaluate", trained_run, "-o", folder / "results.json")
+        assert rc == 2 and len(err.splitlines()) == 1
+        assert f"{str(folder)!r} is not writable" in err
+        rc, _, err = run_main(capsys, "train", "--output-dir", folder / "runs", *TINY)
+        assert rc == 2 and len(err.splitlines()) == 1 and "is not writable" in err
+    finally:
+        folder.chmod(0o755)
+    assert not list(folder.iterdir())
+
+
+@pytest.mark.parametrize("command", ["train", "run"])
+def test_output_dir_that_is_a_file(capsys, tmp_path, command):
+    afile = tmp_path / "a-file"
+    afile.write_text("kept\n")
+    for dest, words in ((afile, "is a file"), (afile / "runs", "which is a file")):
+        rc, out, err = run_main(capsys, command, "--output-dir", dest, "--frames" if
+                                command == "run" else "--total-frames", 64)
+        assert rc == 2 and out == "" and len(err.splitlines()) == 1, err
+        assert words in err and str(dest) in err and "Traceback" not in err
+    assert afile.read_text() == "kept\n" and [p.name for p in tmp_path.iterdir()] == ["a-file"]
+
+
+def test_last_frames_reads_only_whole_rows(tmp_path):
+    path = tmp_path / "metrics.csv"
+    assert cli._last_frames(path) == 0
+    path.write_text("frames,updates\n")
+    assert cli._last_frames(path) == 0
+    path.write_text("frames,updates\n64,0\n128,16\n19")  # a row being written
+    assert cli._last_frames(path) == 128
+
+
+def test_training_progress_sums_the_runs_frames(tmp_path):
+    from torchrl_fl.training.config import TrainConfig
+
+    configs = [TrainConfig(seed=s, total_frames=100, output_dir=str(tmp_path)) for s in (0, 1)]
+    progress = cli._TrainingProgress(configs)
+    try:
+        assert progress.bar.total == 200 and progress.frames() == 0
+        (tmp_path / configs[0].name).mkdir()
+        (tmp_path / configs[0].name / "metrics.csv").write_text("frames\n64\n128\n")
+        assert progress.frames() == 100  # a run counts up to its own total
+    finally:
+        progress.bar.close()
+
+
+def test_gymnasium_warnings_are_one_plain_line():
+    proc = subprocess.run(
+        [sys.executable, "-c", "import sys; from torchrl_fl.cli import main; sys.exit(main())",
+         "constraints", "describe", "no-1d-dithering", "--game", "Breakout"],
+        capture_output=True, text=True, timeout=120, cwd=os.getcwd())
+    assert proc.returncode == 0, proc.stderr
+    assert "\x1b" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("torchrl-fl: warning: UserWarning: "), lines
+    assert "`Breakout-v4`" in lines[0]
 
 
 def test_bad_argument_through_the_entry_point():
@@ -222,3 +429,23 @@ def test_run_defaults_are_the_main_job():
         "MinAtar/Breakout-v1", ("no-1d-dithering",), ("baseline", "dfa-onehot"))
     assert args.device == "cpu" and args.preset == "minatar"
     assert len(args.seeds) >= 2  # a confidence interval needs two training seeds
+
+
+def test_run_shows_one_bar_over_all_agents_and_few_lines(capsys, tmp_path):
+    # Default logging (INFO) and the progress bar on, as the main job runs.
+    rc, out, err = run_main(capsys, "run", "--frames", 128, "--seeds", 0, "--episodes", 1,
+                            "--test-seeds", 0, 1, "--max-steps", 50, "--jobs", 1,
+                            "--output-dir", tmp_path, "--set", "num_envs=1",
+                            "--set", "frames_per_batch=16", "--set", "init_random_frames=32",
+                            "--set", "batch_size=16", "--set", "log='none'",
+                            "--set", "log_every_frames=32")
+    assert rc == 0, err
+    updates = err.replace("\r", "\n").splitlines()
+    training = [u for u in updates if u.startswith("training 2 agents:")]
+    assert training and "256/256" in training[-1]  # frames of both agents, one bar
+    assert "<" in training[-1]  # elapsed<remaining: the time estimate
+    evaluation = [u for u in updates if u.startswith("evaluating 2 agents:")]
+    assert evaluation and "8/8" in evaluation[-1]  # 2 agents x 2 enforcer x 2 seeds x 1
+    assert not [u for u in updates if " INFO " in u]  # no log line per metrics row
+    assert [line.split()[1:3] for line in out.splitlines()[1:5]] == [
+        ["baseline", "off"], ["baseline", "on"], ["dfa-onehot", "off"], ["dfa-onehot", "on"]]

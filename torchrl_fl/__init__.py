@@ -9,9 +9,14 @@ Example:
 
 from __future__ import annotations
 
+from importlib import metadata as _metadata
+
 from torchrl_fl._lazy import lazy_attributes
 
-__version__ = "0.1.0"
+try:
+    __version__: str = _metadata.version("torchrl_fl")
+except _metadata.PackageNotFoundError:  # pragma: no cover - run from a source tree
+    __version__ = "0+unknown"
 
 __all__ = [
     "ActionHistory",

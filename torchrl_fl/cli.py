@@ -21,8 +21,10 @@ so everything the CLI does is also a Python API:
   finished runs and resumes killed ones, so it runs across several sittings.
 
 Bad arguments (an unknown game, constraint, method or preset, a constraint
-that does not fit the game, a missing file) print one line on stderr and exit
-with status 2. Only the CLI configures logging and prints.
+that does not fit the game, a value out of range, a device this machine does
+not have, a missing file, an output path that cannot be written) print one
+line on stderr and exit with status 2, before anything is trained or written.
+Only the CLI configures logging, warnings and progress bars, and prints.
 """
 
 from __future__ import annotations
@@ -33,11 +35,14 @@ import dataclasses
 import inspect
 import logging
 import os
+import re
 import sys
 import textwrap
+import threading
 import time
 import types
 import typing
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,10 +71,22 @@ class UsageError(ValueError):
 
 
 class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors raise :class:`UsageError` instead of exiting."""
+    """An ArgumentParser whose errors raise :class:`UsageError` instead of exiting.
+
+    Negative numbers in any notation (``-1e3``, ``-.5``, ``-inf``) are values,
+    not options: ``--penalty -1e3`` works without ``=``.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message: str) -> typing.NoReturn:
         raise UsageError(f"{self.prog}: error: {message}")
+
+
+_NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$|^-inf(?:inity)?$",
+                              re.IGNORECASE)
 
 
 # --------------------------------------------------------------------------- arguments
@@ -173,8 +190,15 @@ class RunArgs:
         lookahead: Dead-end aware enforcer.
         output_dir: Folder of the runs, results and plot.
         device: Torch device.
-        overrides: Further TrainConfig fields (``--set KEY=VALUE``).
-        progress: Show a progress bar (when training one run at a time).
+        overrides: Further TrainConfig fields (``--set KEY=VALUE``). Fields
+            that have their own argument here are set there: on the command
+            line ``--set game=X`` sets ``game`` (so does ``--set
+            total_frames=N`` for ``frames``), and giving both ``--game`` and
+            ``--set game=...`` is an error; ``method``, ``seed``, ``preset``
+            and ``run_name`` cannot be overridden (every run has its own).
+        progress: Show one progress bar over all runs (frames trained by all
+            agents, with a time estimate) and then over the evaluation,
+            instead of a log line per metrics row.
         jobs: Runs trained at the same time, each in its own process.
     """
 
@@ -193,6 +217,14 @@ class RunArgs:
     overrides: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
     jobs: int = 2
+
+
+#: TrainConfig fields that ``run`` sets from its own arguments (field -> RunArgs attribute).
+_RUN_FIELDS = {"game": "game", "constraints": "constraints", "device": "device",
+               "output_dir": "output_dir", "total_frames": "frames"}
+#: TrainConfig fields that differ between the runs of ``run`` (field -> where they come from).
+_RUN_PER_RUN = {"method": "--methods", "seed": "--seeds", "preset": "--preset",
+                "run_name": "the run's own folder name"}
 
 
 @dataclass
@@ -235,6 +267,47 @@ def _check_game_constraints(game: str, constraints: Sequence[str]) -> None:
             raise UsageError(f"On {game!r}: {error}") from None
 
 
+def _check_destination(path: str | os.PathLike, what: str, *, folder: bool = False) -> Path:
+    """Refuse an output path that cannot be written, before any work is done.
+
+    Args:
+        path: The file (or, with ``folder``, the folder) to be written.
+        what: How the user gave it, for the message (``"-o/--output"``).
+        folder: The path is a folder to create or write into, not a file.
+
+    Returns:
+        The path.
+
+    Raises:
+        UsageError: If the path is empty, is a folder where a file is
+            expected (or the reverse), lies under a file, or lies in a
+            folder this process cannot write.
+    """
+    if not str(path).strip():
+        raise UsageError(f"{what} is empty: expected a {'folder' if folder else 'file'} path.")
+    target = Path(path)
+    kind = "folder" if folder else "file"
+    if target.exists() and target.is_dir() != folder:
+        raise UsageError(f"{what} {str(path)!r} is a {'file' if folder else 'folder'}: "
+                         f"expected a {kind} path.")
+    parent = target if folder else target.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{what} {str(path)!r} lies under {str(parent)!r}, which is a file: "
+                         "expected a path in a folder.")
+    writable = target if target.exists() else parent
+    if not os.access(writable, os.W_OK | (os.X_OK if writable.is_dir() else 0)):
+        raise UsageError(f"{what} {str(path)!r}: {str(writable)!r} is not writable.")
+    return target
+
+
+def _output_files(json_path: Path) -> list[Path]:
+    """The files :func:`_write_outputs` writes next to the results JSON."""
+    return [json_path, json_path.with_suffix(".csv"),
+            json_path.with_name(json_path.stem + "_episodes.csv")]
+
+
 def _config_from(preset: str, overrides: dict[str, Any]) -> Any:
     from torchrl_fl.training.config import TrainConfig
 
@@ -261,6 +334,9 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
     from torchrl_fl.automata import presets
 
     _check_game_constraints(args.game, [args.name])
+    for path, flag in ((args.dot, "--dot"), (args.png, "--png")):
+        if path is not None:
+            _check_destination(path, flag)
     alphabet = presets.alphabet_for(args.game)
     dfa = presets.build(args.name, alphabet)
     word = dfa.shortest_violating_word()
@@ -291,6 +367,8 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
 def cmd_train(args: TrainArgs) -> int:
     """Train one agent (resuming from its checkpoint)."""
     config = _config_from(args.preset, args.overrides)  # checked before importing torch
+    _check_destination(config.output_dir, "--output-dir", folder=True)
+    _check_destination(Path(config.output_dir) / config.name, "the run folder", folder=True)
     from torchrl_fl.training.dqn import train
 
     run_dir = train(config, progress=args.progress, resume=args.resume)
@@ -306,10 +384,10 @@ def _write_outputs(results: Any, json_path: Path, plot_path: Path | None) -> lis
         write_summary_csv,
     )
 
-    written = [write_results(results, json_path),
-               write_summary_csv(results.summary(), json_path.with_suffix(".csv")),
-               write_episodes_csv(results.episodes,
-                                  json_path.with_name(json_path.stem + "_episodes.csv"))]
+    json_file, summary_csv, episodes_csv = _output_files(json_path)
+    written = [write_results(results, json_file),
+               write_summary_csv(results.summary(), summary_csv),
+               write_episodes_csv(results.episodes, episodes_csv)]
     if plot_path is not None:
         written.append(plot_results(results, plot_path))
     return written
@@ -320,13 +398,19 @@ _ENFORCER_MODES = {"both": (False, True), "on": (True,), "off": (False,)}
 
 def cmd_evaluate(args: EvaluateArgs) -> int:
     """Evaluate trained runs and write the results."""
-    from torchrl_fl.training.evaluation import evaluate_runs
+    from torchrl_fl.training.evaluation import check_protocol, evaluate_runs
     from torchrl_fl.training.results import format_table
 
     for d in args.run_dirs:
         if not (Path(d) / "config.json").is_file():
             raise UsageError(f"Run folder {d!r} has no config.json: expected a folder written "
                              f"by 'torchrl-fl train'.")
+    for path in _output_files(_check_destination(args.output, "-o/--output")):
+        _check_destination(path, "-o/--output")
+    if args.plot is not None:
+        _check_destination(args.plot, "--plot")
+    check_protocol(args.test_seeds, args.episodes, args.max_steps, args.eval_epsilon,
+                   args.device)
     results = evaluate_runs(
         args.run_dirs, test_seeds=args.test_seeds, episodes=args.episodes,
         enforcer=_ENFORCER_MODES[args.enforcer], lookahead=args.lookahead,
@@ -342,31 +426,139 @@ def cmd_plot(args: PlotArgs) -> int:
     """Plot a results JSON file."""
     from torchrl_fl.training.plot import plot_results
 
-    output = args.output or str(Path(args.results).with_suffix(".png"))
+    output = str(Path(args.results).with_suffix(".png")) if args.output is None else args.output
+    if not Path(args.results).is_file():
+        raise UsageError(f"Results file {args.results!r} does not exist: expected a JSON file "
+                         "written by 'torchrl-fl evaluate' or 'run'.")
+    _check_destination(output, "-o/--output")
     print(f"wrote {plot_results(args.results, output)}")
     return 0
 
 
-def cmd_run(args: RunArgs) -> int:
-    """Train every method and seed, evaluate with and without the enforcer, print, plot."""
-    from torchrl_fl.training.evaluation import evaluate_runs
-    from torchrl_fl.training.results import format_table
-
-    out = Path(args.output_dir)
+def _run_configs(args: RunArgs) -> list[Any]:
+    """The configs of ``run``, every argument checked (before anything is trained)."""
+    for key in args.overrides:
+        if key in _RUN_FIELDS or key in _RUN_PER_RUN:
+            where = (f"--{_RUN_FIELDS[key].replace('_', '-')} (RunArgs.{_RUN_FIELDS[key]})"
+                     if key in _RUN_FIELDS else _RUN_PER_RUN[key])
+            raise UsageError(f"Cannot override {key!r} in run: it comes from {where}.")
+    if isinstance(args.jobs, bool) or not isinstance(args.jobs, int) or args.jobs < 1:
+        raise UsageError(f"--jobs must be an int >= 1, got {args.jobs!r}.")
+    for name, values in (("--methods", args.methods), ("--seeds", args.seeds)):
+        repeated = sorted({str(v) for v in values if list(values).count(v) > 1})
+        if repeated:
+            raise UsageError(f"{name} repeats {repeated[0]}: expected distinct values (each "
+                             "method and seed is one run folder).")
+    out = _check_destination(args.output_dir, "--output-dir", folder=True)
+    for path in (*_output_files(out / "results.json"), out / "results.png"):
+        _check_destination(path, "--output-dir")
     common = dict(args.overrides, game=args.game, constraints=tuple(args.constraints),
                   device=args.device, output_dir=str(out))
     if args.frames is not None:
         common["total_frames"] = args.frames
     configs = [_config_from(args.preset, dict(common, method=m, seed=s))
                for m in args.methods for s in args.seeds]
-    start = time.perf_counter()
+    from torchrl_fl.training.envs import check_device, check_game
+    from torchrl_fl.training.evaluation import check_protocol
+
+    check_game(configs[0].game)
+    check_device(configs[0].device)
+    check_protocol(args.test_seeds, args.episodes, args.max_steps, 0.0, args.device)
+    for c in configs:
+        _check_destination(Path(c.output_dir) / c.name, "the run folder", folder=True)
+    return configs
+
+
+class _TrainingProgress:
+    """One tqdm bar over the frames of all runs, read from their ``metrics.csv`` files.
+
+    The runs train in other processes; each appends a row (with its frame count)
+    every ``log_every_frames``, which this bar polls from a thread.
+    """
+
+    def __init__(self, configs: Sequence[Any], interval: float = 1.0) -> None:
+        from tqdm.auto import tqdm
+
+        self.paths = [Path(c.output_dir) / c.name / "metrics.csv" for c in configs]
+        self.totals = [c.total_frames for c in configs]
+        self.interval, self.stop = interval, threading.Event()
+        self.bar = tqdm(total=sum(self.totals), unit="frame", unit_scale=True,
+                        dynamic_ncols=True, smoothing=0.1,
+                        desc=f"training {len(configs)} agents")
+        self.thread = threading.Thread(target=self._poll, daemon=True)
+
+    def frames(self) -> int:
+        """Frames trained so far, over all runs."""
+        return sum(min(_last_frames(p), t) for p, t in zip(self.paths, self.totals, strict=True))
+
+    def _poll(self) -> None:
+        while not self.stop.wait(self.interval):
+            self.bar.update(self.frames() - self.bar.n)
+
+    def __enter__(self) -> _TrainingProgress:
+        self.bar.update(self.frames())
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.bar.update(self.frames() - self.bar.n)
+        self.bar.close()
+
+
+def _last_frames(metrics_csv: Path) -> int:
+    """The frame count of the last complete row of a ``metrics.csv`` (0 if none)."""
+    try:
+        text = metrics_csv.read_text()
+    except OSError:
+        return 0
+    lines = text.split("\n")[1:-1]  # after the header; the last piece is not a whole row yet
+    for line in reversed(lines):
+        try:
+            return int(float(line.split(",", 1)[0]))
+        except ValueError:
+            continue
+    return 0
+
+
+class _quiet_loggers:  # noqa: N801 - used as a context manager
+    """Raise some loggers to WARNING for a while (their INFO lines would break a progress bar)."""
+
+    def __init__(self, *names: str, enabled: bool = True) -> None:
+        self.loggers = [logging.getLogger(n) for n in names] if enabled else []
+        self.levels: list[int] = []
+
+    def __enter__(self) -> None:
+        self.levels = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.setLevel(max(lg.getEffectiveLevel(), logging.WARNING))
+
+    def __exit__(self, *exc: Any) -> None:
+        for lg, level in zip(self.loggers, self.levels, strict=True):
+            lg.setLevel(level)
+
+
+def cmd_run(args: RunArgs) -> int:
+    """Train every method and seed, evaluate with and without the enforcer, print, plot."""
+    configs = _run_configs(args)
+    from torchrl_fl.training.evaluation import evaluate_runs
+    from torchrl_fl.training.results import format_table
     from torchrl_fl.training.sweep import train_parallel
 
-    run_dirs = train_parallel(configs, jobs=args.jobs, progress=args.progress)
-    trained = time.perf_counter()
-    results = evaluate_runs(run_dirs, test_seeds=args.test_seeds, episodes=args.episodes,
-                            enforcer=(False, True), lookahead=args.lookahead,
-                            max_steps=args.max_steps, device=args.device)
+    out = Path(args.output_dir)
+    start = time.perf_counter()
+    with _quiet_loggers("torchrl_fl.training", enabled=args.progress):
+        if args.progress:
+            with _TrainingProgress(configs):
+                run_dirs = train_parallel(configs, jobs=args.jobs)
+        else:
+            run_dirs = train_parallel(configs, jobs=args.jobs)
+        trained = time.perf_counter()
+        results = evaluate_runs(run_dirs, test_seeds=args.test_seeds, episodes=args.episodes,
+                                enforcer=(False, True), lookahead=args.lookahead,
+                                max_steps=args.max_steps, device=args.device,
+                                progress=args.progress)
     done = time.perf_counter()
     print(format_table(results.summary()))
     for path in _write_outputs(results, out / "results.json", out / "results.png"):
@@ -509,7 +701,7 @@ def _add_config_flags(parser: argparse.ArgumentParser, cls: type, *, defaults: d
 
 
 def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs -> overrides, values read as Python literals when they parse."""
+    """``KEY=VALUE`` pairs -> overrides: Python literals, ``inf``/``nan``, else strings."""
     out: dict[str, Any] = {}
     for item in items or ():
         key, sep, value = item.partition("=")
@@ -518,14 +710,51 @@ def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
         try:
             out[key.replace("-", "_")] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            out[key.replace("-", "_")] = value
+            try:
+                out[key.replace("-", "_")] = float(value)  # inf, -inf, nan
+            except ValueError:
+                out[key.replace("-", "_")] = value
     return out
+
+
+def _run_args(ns: argparse.Namespace) -> RunArgs:
+    """``RunArgs`` from the ``run`` namespace: ``--set`` of an option with a flag sets it."""
+    d = RunArgs()
+    overrides = _parse_set(ns.set)
+    given = {}
+    for key, attr in _RUN_FIELDS.items():
+        if key not in overrides:
+            continue
+        flag = f"--{attr.replace('_', '-')}"
+        if hasattr(ns, attr):
+            raise UsageError(f"{flag} {_shown(getattr(ns, attr))} and --set {key}="
+                             f"{overrides[key]!r} both set {key}: give one of them.")
+        value = overrides.pop(key)
+        given[attr] = (value,) if attr == "constraints" and isinstance(value, str) else value
+    fields = {attr: getattr(ns, attr, getattr(d, attr)) for attr in _RUN_FIELDS.values()}
+    fields.update(given)
+    return RunArgs(
+        game=fields["game"], constraints=tuple(fields["constraints"]), methods=tuple(ns.methods),
+        seeds=tuple(ns.seeds), frames=fields["frames"], preset=ns.preset,
+        test_seeds=tuple(ns.test_seeds), episodes=ns.episodes, max_steps=ns.max_steps,
+        lookahead=ns.lookahead, output_dir=fields["output_dir"], device=fields["device"],
+        overrides=overrides, progress=ns.progress, jobs=ns.jobs)
+
+
+def _shown(value: Any) -> str:
+    return " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
 
 
 def _training_choices() -> tuple[tuple[str, ...], tuple[str, ...]]:
     from torchrl_fl.training.config import METHODS, PRESETS
 
     return tuple(METHODS), tuple(PRESETS)
+
+
+def _version() -> str:
+    from torchrl_fl import __version__
+
+    return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -546,6 +775,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-vv for debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}",
+                        help="print the version of torchrl_fl and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     # constraints
@@ -616,21 +847,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="PNG (default: the JSON's name with .png)")
     p.set_defaults(func=cmd_plot, make=lambda ns: PlotArgs(results=ns.results, output=ns.output))
 
-    # run
+    # run: the flags that set a RunArgs field default to absent, so that --set can tell
+    # whether one was given (see RunArgs.overrides); make() fills in RunArgs' defaults.
     d = RunArgs()
     p = sub.add_parser("run", help="the main job: train, evaluate with/without enforcer, plot",
                        description=RunArgs.__doc__.splitlines()[0].replace("``", ""))
-    p.add_argument("--game", default=d.game, help="env id (default: %(default)s)")
-    p.add_argument("--constraints", nargs="+", default=list(d.constraints),
+    absent = argparse.SUPPRESS
+    p.add_argument("--game", default=absent, help=f"env id (default: {d.game})")
+    p.add_argument("--constraints", nargs="+", default=absent,
                    choices=presets.names(), metavar="NAME",
-                   help="preset constraints (default: %(default)s)")
+                   help=f"preset constraints (default: {list(d.constraints)})")
     p.add_argument("--methods", nargs="+", default=list(d.methods), choices=methods,
                    metavar="METHOD", help=f"methods, of {', '.join(methods)} "
                    "(default: %(default)s)")
     p.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds),
                    help="training seeds (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=d.frames,
-                   help="training frames per agent (default: %(default)s, sized so that the "
+    p.add_argument("--frames", type=int, default=absent,
+                   help=f"training frames per agent (default: {d.frames}, sized so that the "
                    "default job takes under 15 minutes on 2 CPU cores)")
     p.add_argument("--preset", default=d.preset, choices=preset_names,
                    help="training preset (default: %(default)s)")
@@ -642,22 +875,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="step cap per evaluation episode (default: %(default)s)")
     p.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
                    help="dead-end aware enforcer (default: on)")
-    p.add_argument("--output-dir", default=d.output_dir,
-                   help="folder of the runs, results and plot (default: %(default)s)")
-    p.add_argument("--device", default=d.device, help="torch device (default: %(default)s)")
+    p.add_argument("--output-dir", default=absent,
+                   help=f"folder of the runs, results and plot (default: {d.output_dir})")
+    p.add_argument("--device", default=absent, help=f"torch device (default: {d.device})")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override any TrainConfig field, e.g. --set lr=1e-4 (repeatable)")
+                   help="override any other TrainConfig field, e.g. --set lr=1e-4 "
+                   "(repeatable); --set game=..., constraints=..., device=..., output_dir=... "
+                   "or total_frames=... sets that option as its own flag does (giving both is "
+                   "an error); method, seed, preset and run_name cannot be set")
     p.add_argument("--jobs", type=int, default=d.jobs,
                    help="runs trained at the same time, one process each (default: %(default)s, "
                    "the number of CPU cores it is meant for)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
-                   help="no progress bar (with --jobs 1)")
-    p.set_defaults(func=cmd_run, make=lambda ns: RunArgs(
-        game=ns.game, constraints=tuple(ns.constraints), methods=tuple(ns.methods),
-        seeds=tuple(ns.seeds), frames=ns.frames, preset=ns.preset,
-        test_seeds=tuple(ns.test_seeds), episodes=ns.episodes, max_steps=ns.max_steps,
-        lookahead=ns.lookahead, output_dir=ns.output_dir, device=ns.device,
-        overrides=_parse_set(ns.set), progress=ns.progress, jobs=ns.jobs))
+                   help="no progress bar: a log line per metrics row of each run instead")
+    p.set_defaults(func=cmd_run, make=_run_args)
 
     # sweep
     d = SweepArgs(study="")
@@ -703,6 +934,21 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
             ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def _format_warning(message: Warning | str, category: type[Warning], filename: str,
+                    lineno: int, line: str | None = None) -> str:
+    """``warnings.formatwarning`` for the CLI: one line, without terminal color codes.
+
+    Gymnasium colors its warnings with ANSI codes, which a log file (or a
+    terminal that is not one) shows as raw ``^[[33m``; the source line
+    Python adds is of no use to a user of the command.
+    """
+    text = " ".join(_ANSI.sub("", str(message)).split())
+    return f"{PROG}: warning: {category.__name__}: {text}\n"
+
+
 def _one_line(err: BaseException) -> str:
     lines = [line.strip() for line in str(err).splitlines() if line.strip()]
     return lines[0] if lines else type(err).__name__
@@ -722,6 +968,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         >>> main(["constraints", "describe", "no-such-constraint"])
         2
     """
+    formatwarning = warnings.formatwarning
+    warnings.formatwarning = _format_warning
     try:
         try:
             parser = build_parser()
@@ -741,6 +989,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = formatwarning
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -260,6 +260,7 @@ def evaluate_runs(
     max_steps: int = 10_000,
     eval_epsilon: float = 0.0,
     device: str = "cpu",
+    progress: bool = False,
 ) -> Results:
     """Evaluate several trained runs, with and/or without the enforcer.
 
@@ -272,6 +273,7 @@ def evaluate_runs(
         max_steps: Step cap per episode.
         eval_epsilon: Probability of a random action per step.
         device: Torch device.
+        progress: Show a tqdm progress bar over the episodes of all runs.
 
     Returns:
         The :class:`~torchrl_fl.training.results.Results`, with every run's
@@ -294,14 +296,29 @@ def evaluate_runs(
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     episodes_out: list[EpisodeRecord] = []
     runs = []
-    for d in run_dirs:
-        config, q_actor = load_agent(d, device=device)
-        runs.append({"run": d.name, "run_dir": str(d), "config": config.to_dict()})
-        for on in enforcer:
-            recs = evaluate_agent((config, q_actor), test_seeds=test_seeds, episodes=episodes,
-                                  enforcer=bool(on), lookahead=lookahead, max_steps=max_steps,
-                                  eval_epsilon=eval_epsilon, device=device)
-            episodes_out += [dataclasses.replace(r, run=d.name) for r in recs]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(run_dirs) * len(enforcer) * len(test_seeds) * episodes,
+                   unit="episode", dynamic_ncols=True,
+                   desc=f"evaluating {len(run_dirs)} agents")
+    try:
+        for d in run_dirs:
+            config, q_actor = load_agent(d, device=device)
+            runs.append({"run": d.name, "run_dir": str(d), "config": config.to_dict()})
+            for on in enforcer:
+                for seed in test_seeds:
+                    recs = evaluate_agent(
+                        (config, q_actor), test_seeds=(seed,), episodes=episodes,
+                        enforcer=bool(on), lookahead=lookahead, max_steps=max_steps,
+                        eval_epsilon=eval_epsilon, device=device)
+                    episodes_out += [dataclasses.replace(r, run=d.name) for r in recs]
+                    if bar is not None:
+                        bar.update(len(recs))
+    finally:
+        if bar is not None:
+            bar.close()
     protocol = {"test_seeds": [int(s) for s in test_seeds], "episodes": episodes,
                 "enforcer": [bool(e) for e in enforcer], "lookahead": lookahead,
                 "max_steps": max_steps, "eval_epsilon": eval_epsilon, "reset": "partial",
