@@ -180,3 +180,11 @@ def test_a_long_pattern_within_the_nfa_limit_stops_at_the_dfa_limit() -> None:
     err = _limit_error(pattern, max_states=10_000)
     assert (err.stage, err.states, err.limit, err.part) == ("DFA", 10_001, 10_000, None)
     assert "(100000 characters)" in str(err)
+
+
+def test_copies_of_a_large_complement_count_towards_the_nfa_limit() -> None:
+    # The pattern under "~" is short, but its DFA has 2**7 states, copied 400 times.
+    assert compile_regex("~(.* l .{6})", LR).num_states == 128
+    err = _limit_error("(~(.* l .{6})){400}", max_states=1000)
+    assert err.stage == "NFA" and err.limit == 20_000 < err.states
+    assert (err.part, err.position) == ("(~(.* l .{6})){400}", 0)

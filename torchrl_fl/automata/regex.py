@@ -543,16 +543,31 @@ class _Compiler:
 
     def build_repeat(self, node: _Repeat, b: NFABuilder) -> Fragment:
         low, high, child = node.low, node.high, node.child
+
+        def copies(count: int) -> list[Fragment]:
+            # The size check before building is an estimate: a part under "~"
+            # or "&" is copied as its DFA, which may be larger than its pattern.
+            out = []
+            for _ in range(count):
+                out.append(self.build(child, b))
+                if b.num_states > NFA_STATES_PER_STATE * self.max_states:
+                    start, end = node.span
+                    raise StateLimitError(
+                        b.num_states, NFA_STATES_PER_STATE * self.max_states, stage="NFA",
+                        pattern=self.pattern, part=self.pattern[start:end], position=start,
+                    )
+            return out
+
         if high is None:
             if low == 0:
                 return b.star(self.build(child, b))
-            parts = [self.build(child, b) for _ in range(low - 1)]
-            start, end = self.build(child, b)
+            parts = copies(low)
+            start, end = parts[-1]
             b.eps[end].append(start)  # "x+": loop back once x is read
-            return b.concat([*parts, (start, end)])
-        parts = [self.build(child, b) for _ in range(low)]
+            return b.concat(parts)
+        parts = copies(low)
         if high > low:  # x{0,k}: stop after any of k copies
-            parts.append(b.upto([self.build(child, b) for _ in range(high - low)]))
+            parts.append(b.upto(copies(high - low)))
         return b.concat(parts)
 
 
