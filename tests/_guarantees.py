@@ -1,0 +1,612 @@
+"""A property harness for the masking guarantee, shared by the tests and the benchmark.
+
+A *scenario* is a random stack: one to three monitors (random regexes over a
+small alphabet, jointly contradictory ones included, every reset mode), on a
+single env, a ``SerialEnv``/``ParallelEnv`` (monitors outside or inside the
+workers), a natively vectorized env (``GymEnv(num_envs=N)`` or a batched toy
+env), with or without an env's own mask, with or without ``ActionMask()``
+outermost, after random ``.to(dtype)`` calls, driven by ``env.rand_action`` or
+by a :class:`~torchrl_fl.ConstraintEnforcer` over random Q-values, with random
+partial resets.
+
+Every step is checked against an offline replay in plain Python
+(``dfa.step`` over symbols, and a lookahead computed here from ``dfa.step``,
+never from the library's tables):
+
+- ``violation``: a violation although the policy took an action of the
+  combined mask and the mask-fallback flag was False (guarantee a);
+- ``unflagged``: an enforced violation without the enforcer's no-allowed
+  flag (guarantee b; the violation flags themselves are ``replay``);
+- ``empty-mask``: a combined mask with no allowed action (guarantee c);
+- ``replay``: a DFA state or violation flag that differs from the replay, or
+  a full-mode violation that did not end the episode (guarantee d);
+- ``mask``/``flag``: the combined mask or the fallback flag differ from the
+  rule (the AND of every monitor's lookahead row and the env's mask; where
+  that is empty, among the env's legal actions, fewest violating constraints
+  then least severe, and the flag True);
+- ``outside-mask``: a policy that should respect the mask (``rand_action``
+  under ``ActionMask()``, or the enforcer) took an action outside it;
+- ``env-mask``: the env's own mask entry no longer holds what the env wrote;
+- ``error``: the stack raised.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import random
+from collections import Counter
+from collections.abc import Iterator
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import Binary, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import (
+    ActionMask,
+    Compose,
+    EnvBase,
+    GymEnv,
+    ParallelEnv,
+    SerialEnv,
+    TransformedEnv,
+)
+from torchrl.modules import QValueActor
+
+from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor
+
+MASK_KEY = "action_mask"
+FLAG_KEY = ("constraints", "mask_fallback")
+ENV_MASK_KEY = "env_mask"
+ENFORCER_MASK_KEY = ("enforcer", "mask")
+NO_ALLOWED_KEY = "enforcer_no_allowed"
+CATEGORIES = (
+    "violation", "unflagged", "empty-mask", "replay", "mask", "flag", "outside-mask",
+    "env-mask", "error",
+)
+
+class SyncVecGymEnv(GymEnv):
+    """``GymEnv(env_id, num_envs=N)`` over gymnasium's ``SyncVectorEnv``.
+
+    The same TorchRL wrapper (``VecGymEnvTransform``, native auto-reset) as the
+    default ``AsyncVectorEnv``, without starting N processes (seconds each on
+    a loaded machine); the benchmark can run the async one (``vec-async``).
+    """
+
+    def _async_env(self, *args, **kwargs):
+        import gymnasium
+
+        return gymnasium.vector.SyncVectorEnv(*args, **kwargs)
+
+
+CARTPOLE_SYMBOLS = ("l", "r")  # CartPole: 0 pushes left, 1 pushes right
+TOY_SYMBOLS = ("a", "b", "c")
+
+
+# ----------------------------------------------------------------- a masked env
+def toy_mask(obs: torch.Tensor) -> torch.Tensor:
+    """The toy env's legal actions, a pure function of its observation ``[*B, 2]``.
+
+    Never all False; often a single action, so that it conflicts with the
+    constraints.
+    """
+    key, t = obs[..., 0], obs[..., 1]
+    bits = (key * 2654435761 + t * 40503 + (key ^ t) * 97) % 8
+    single = torch.remainder(key + t, 3)
+    one = torch.nn.functional.one_hot(single, 3).bool()
+    out = ((bits.unsqueeze(-1) >> torch.arange(3)) & 1).bool()
+    return torch.where(out.any(-1, keepdim=True), out, one)
+
+
+class MaskedToyEnv(EnvBase):
+    """A natively batched env with its own action mask at ``"env_mask"``.
+
+    The observation is ``(episode key, t)`` (int64); the legal actions are
+    :func:`toy_mask` of it; an episode ends with probability ``end_prob`` at
+    each step. Any action is accepted (the mask is the env's advice).
+    """
+
+    def __init__(self, batch_size=(), categorical: bool = True, end_prob: float = 0.08,
+                 seed: int = 0):
+        super().__init__(batch_size=torch.Size(batch_size))
+        b = self.batch_size
+        self.categorical = categorical
+        self.end_prob = end_prob
+        self.action_spec = (Categorical(3, shape=b) if categorical
+                            else OneHot(3, shape=(*b, 3)))
+        self.observation_spec = Composite(
+            observation=Unbounded((*b, 2), dtype=torch.int64),
+            env_mask=Binary(3, shape=(*b, 3), dtype=torch.bool),
+            shape=b,
+        )
+        self.reward_spec = Unbounded((*b, 1))
+        self._gen = torch.Generator().manual_seed(seed)
+        self._obs = torch.zeros((*b, 2), dtype=torch.int64)
+
+    def _set_seed(self, seed):
+        self._gen.manual_seed(int(seed) if seed is not None else 0)
+
+    def _out(self, done=None):
+        obs = self._obs.clone()
+        td = TensorDict({"observation": obs, ENV_MASK_KEY: toy_mask(obs)}, self.batch_size)
+        if done is not None:
+            td.set("reward", torch.zeros((*self.batch_size, 1)))
+            td.set("done", done)
+            td.set("terminated", done.clone())
+        return td
+
+    def _reset(self, tensordict=None):
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        shape = self.batch_size
+        keys = torch.randint(0, 1 << 20, shape, generator=self._gen)
+        if reset is None:
+            self._obs = torch.stack([keys, torch.zeros_like(keys)], -1)
+        else:
+            r = reset.reshape(shape)
+            self._obs = torch.where(r.unsqueeze(-1),
+                                    torch.stack([keys, torch.zeros_like(keys)], -1), self._obs)
+        return self._out()
+
+    def _step(self, tensordict):
+        self._obs = self._obs + torch.tensor([0, 1])
+        done = torch.rand((*self.batch_size, 1), generator=self._gen) < self.end_prob
+        return self._out(done)
+
+
+# ------------------------------------------------------------------ scenarios
+@dataclasses.dataclass
+class Scenario:
+    """One random stack. ``seed`` draws it; the rest is what was drawn."""
+
+    seed: int
+    # gym | vec | vec-async | serial-out | serial-in | parallel-out | parallel-in | toy | toy-serial
+    env: str
+    categorical: bool
+    patterns: list[tuple[str, str, float]]  # (regex, reset mode, penalty)
+    action_mask: bool  # ActionMask() outermost
+    policy: str  # rand | enforced
+    lookahead: bool | str  # the enforcer's
+    casts: list[str]  # dtypes the transforms are moved to, in order
+    batch: int
+    steps: int
+    reset_prob: float
+
+    @property
+    def symbols(self) -> tuple[str, ...]:
+        return TOY_SYMBOLS if self.env.startswith("toy") else CARTPOLE_SYMBOLS
+
+    @property
+    def env_mask(self) -> bool:
+        return self.env.startswith("toy")
+
+    def constraints(self) -> list[Constraint]:
+        return [
+            Constraint.from_regex(f"c{i}", p, list(self.symbols), reset=mode, penalty=pen)
+            for i, (p, mode, pen) in enumerate(self.patterns)
+        ]
+
+
+def _random_pattern(rng: random.Random, symbols) -> str:
+    def atom():
+        kind = rng.random()
+        if kind < 0.45:
+            return rng.choice(symbols)
+        if kind < 0.65:
+            a, b = rng.sample(symbols, 2)
+            return f"({a}|{b})"
+        if kind < 0.85:
+            return f"{rng.choice(symbols)}{{{rng.randint(2, 3)}}}"
+        return "."
+
+    templates = [
+        lambda: ".* " + " ".join(atom() for _ in range(rng.randint(1, 3))),
+        lambda: ".* " + " ".join(atom() for _ in range(rng.randint(2, 4))),
+        lambda: f"({symbols[-1]}* {rng.choice(symbols)}){{{rng.randint(2, 4)}}}",
+        lambda: f".* {rng.choice(symbols)} .",  # a dead end
+        lambda: ".+",  # every action violates
+    ]
+    weights = [5, 3, 1, 1, 0.3]
+    return rng.choices(templates, weights)[0]()
+
+
+def draw(seed: int, *, steps: int = 60, envs: tuple[str, ...] | None = None,
+         max_batch: int = 4) -> Scenario:
+    """A random scenario; ``envs`` limits the env kinds drawn from.
+
+    ``max_batch`` bounds the batch of the natively batched kinds (``toy``,
+    ``vec``); batches of single envs stay at 4 at most.
+    """
+    rng = random.Random(seed)
+    kinds = envs or ("gym", "vec", "serial-out", "serial-in", "toy", "toy-serial")
+    env = rng.choice(kinds)
+    symbols = TOY_SYMBOLS if env.startswith("toy") else CARTPOLE_SYMBOLS
+    n = rng.choice([1, 2, 2, 3])
+    vec = env.startswith("vec")  # full mode is refused there, partial resets too
+    modes = ["partial", "none"] + ([] if vec else ["full"])
+    patterns = [(_random_pattern(rng, symbols), rng.choice(modes), rng.choice([0.0, -1.0, -2.5]))
+                for _ in range(n)]
+    if n >= 2 and rng.random() < 0.3:  # jointly contradictory: every action violates one
+        first, rest = symbols[0], "|".join(symbols[1:])
+        patterns[:2] = [(f".* {first}", rng.choice(modes), -1.0),
+                        (f".* ({rest})", rng.choice(modes), -2.0)]
+    single = env in ("gym",) or (env == "toy" and rng.random() < 0.3)
+    return Scenario(
+        seed=seed,
+        env=env,
+        categorical=rng.random() < 0.5,
+        patterns=patterns,
+        action_mask=rng.random() < 0.6,
+        policy=rng.choice(["rand", "enforced"]),
+        lookahead=rng.choice([True, False, "per-constraint"]),
+        casts=rng.choice([[], [], ["float64"], ["float16", "float32"], ["float64", "bfloat16"]]),
+        # a batch of single envs costs per env: large batches only where the env is native
+        batch=1 if single else rng.randint(2, max_batch if env in ("toy", "vec") else
+                                           min(4, max_batch)),
+        steps=steps,
+        reset_prob=0.0 if vec else rng.choice([0.0, 0.05, 0.15]),
+    )
+
+
+# ------------------------------------------------------------------- building
+def _monitors(constraints, env_mask: bool, casts=()):
+    kw = {"env_mask_key": ENV_MASK_KEY} if env_mask else {}
+    monitors = [ConstraintMonitor(c, **kw) for c in constraints]
+    for m in monitors:
+        for dtype in casts:
+            m.to(getattr(torch, dtype))
+    return monitors
+
+
+def _gym(categorical: bool):
+    return GymEnv("CartPole-v1", categorical_action_encoding=categorical)
+
+
+def _toy(categorical: bool, seed: int = 0):
+    return MaskedToyEnv(categorical=categorical, seed=seed)
+
+
+def _monitored(make, constraints, env_mask, casts):
+    return TransformedEnv(make(), Compose(*_monitors(constraints, env_mask, casts)))
+
+
+def build(s: Scenario) -> EnvBase:
+    """The env stack of a scenario (the caller closes it)."""
+    constraints = s.constraints()
+    single = functools.partial(_toy if s.env_mask else _gym, s.categorical)
+    inside = s.env.endswith("-in")
+    if s.env.startswith("vec"):
+        make_vec = GymEnv if s.env == "vec-async" else SyncVecGymEnv
+        base = make_vec("CartPole-v1", num_envs=s.batch, categorical_action_encoding=s.categorical)
+    elif s.env == "toy":
+        base = (MaskedToyEnv((s.batch,), s.categorical, seed=s.seed) if s.batch > 1
+                else _toy(s.categorical, s.seed))
+    elif s.env == "gym":
+        base = single()
+    else:
+        batched = SerialEnv if s.env.startswith(("serial", "toy-serial")) else ParallelEnv
+        make = (functools.partial(_monitored, single, constraints, s.env_mask, tuple(s.casts))
+                if inside else single)
+        base = batched(s.batch, make)
+    transforms = [] if inside else _monitors(constraints, s.env_mask)
+    if s.action_mask:
+        transforms.append(ActionMask(mask_key=MASK_KEY))
+    env = TransformedEnv(base, Compose(*transforms)) if transforms else base
+    if not inside and isinstance(env, TransformedEnv):
+        for dtype in s.casts:
+            env.transform.to(getattr(torch, dtype))
+    return env
+
+
+class _RandomValues(nn.Module):
+    def __init__(self, num_actions, seed):
+        super().__init__()
+        self.num_actions = num_actions
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def forward(self, obs):
+        return torch.randn(*obs.shape[:-1], self.num_actions, generator=self.gen)
+
+
+def make_policy(s: Scenario, env: EnvBase, constraints):
+    """``None`` for ``env.rand_action``, else the enforcer over random Q-values."""
+    if s.policy == "rand":
+        return None
+    n = len(s.symbols)
+    spec = Categorical(n) if s.categorical else OneHot(n)
+    q_actor = QValueActor(_RandomValues(n, s.seed), in_keys=["observation"], spec=spec)
+    return ConstraintEnforcer(
+        q_actor, constraints, lookahead=s.lookahead, action_mask_key=MASK_KEY,
+        mask_key=ENFORCER_MASK_KEY,
+    )
+
+
+# ------------------------------------------------------------------ the oracle
+class Oracle:
+    """Plain-Python semantics of the monitors: dfa.step, live states, the joint rule."""
+
+    def __init__(self, constraints, symbols):
+        self.constraints = constraints
+        self.symbols = list(symbols)
+        self.num_actions = len(self.symbols)
+        self.live = [self._live_states(c.dfa) for c in constraints]
+        self._cache: dict = {}
+
+    def _live_states(self, dfa) -> set[int]:
+        """States from which some infinite run over the alphabet never violates."""
+        live = {q for q in range(dfa.num_states) if q not in dfa.accepting}
+        changed = True
+        while changed:
+            changed = False
+            for q in list(live):
+                if not any(dfa.step(q, sym) in live for sym in self.symbols):
+                    live.discard(q)
+                    changed = True
+        return live
+
+    def step(self, states, action):
+        """Next stored states and violation flags, as the monitors' semantics say."""
+        out, flags = [], []
+        sym = self.symbols[action]
+        for c, q in zip(self.constraints, states, strict=True):
+            nxt = c.dfa.step(q, sym)
+            violated = nxt in c.dfa.accepting
+            if violated and c.reset == "partial":
+                nxt = c.dfa.start
+            out.append(nxt)
+            flags.append(violated)
+        return out, flags
+
+    def mask(self, states, legal) -> MaskRule:
+        """What the combined mask and the fallback flag may be, for states and legal actions."""
+        key = (tuple(states), tuple(legal))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        lookahead, one_step, cost = [], [], []
+        for a, sym in enumerate(self.symbols):
+            ok, count, severity = bool(legal[a]), 0, 0.0
+            for c, q, live in zip(self.constraints, states, self.live, strict=True):
+                nxt = c.dfa.step(q, sym)
+                ok = ok and nxt in live
+                if nxt in c.dfa.accepting:
+                    count += 1
+                    severity += abs(c.penalty)
+            lookahead.append(ok)
+            one_step.append(bool(legal[a]) and count == 0)
+            cost.append((count, severity))
+        least = min(cost[a] for a in range(self.num_actions) if legal[a])
+        joint = tuple(bool(legal[a]) and cost[a] == least for a in range(self.num_actions))
+        hit = MaskRule(tuple(lookahead), any(lookahead), any(one_step), joint)
+        self._cache[key] = hit
+        return hit
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskRule:
+    """The rule for one row.
+
+    Where the AND of the lookahead rows and the env's mask (``lookahead``) is
+    not empty (``safe``), the mask is exactly that AND and the flag is False.
+    Elsewhere the mask is a non-empty subset of the joint rule's candidates
+    (``joint``: legal, fewest violating constraints, then least severe); the
+    flag must be True where every legal action violates now
+    (``not one_step_safe``), and may be either where only a dead end lies ahead.
+    """
+
+    lookahead: tuple[bool, ...]
+    safe: bool
+    one_step_safe: bool
+    joint: tuple[bool, ...]
+
+
+# ------------------------------------------------------------------- the run
+@dataclasses.dataclass
+class Result:
+    """What a scenario covered and what it found."""
+
+    steps: int = 0  # env-steps (rows x steps)
+    violations: int = 0  # violations seen (per replay)
+    fallbacks: int = 0  # steps with the fallback flag (per oracle)
+    misses: Counter = dataclasses.field(default_factory=Counter)
+    examples: dict = dataclasses.field(default_factory=dict)
+
+    def miss(self, category: str, text: str) -> None:
+        self.misses[category] += 1
+        self.examples.setdefault(category, text)
+
+    def merge(self, other: Result) -> None:
+        self.steps += other.steps
+        self.violations += other.violations
+        self.fallbacks += other.fallbacks
+        self.misses.update(other.misses)
+        for k, v in other.examples.items():
+            self.examples.setdefault(k, v)
+
+
+def _rows(td: TensorDictBase, key, batch: int, default=None):
+    value = td.get(key, None)
+    if value is None:
+        return default
+    return value.reshape(batch, *value.shape[len(td.batch_size):]).tolist()
+
+
+class Checker:
+    """Replays every env of the batch alongside the run, step by step."""
+
+    def __init__(self, scenario: Scenario, constraints, batch: int, result: Result):
+        self.s = scenario
+        self.constraints = constraints
+        self.oracle = Oracle(constraints, scenario.symbols)
+        self.batch = batch
+        self.result = result
+        self.states = [[c.dfa.start for c in constraints] for _ in range(batch)]
+        self.all_legal = (True,) * len(scenario.symbols)
+        self.respects = scenario.policy == "enforced" or scenario.action_mask
+        self.flag_missing_reported = False
+
+    def _legal(self, td, which):
+        if not self.s.env_mask:
+            return [self.all_legal] * self.batch
+        legal = _rows(td, ENV_MASK_KEY, self.batch)
+        obs = td.get("observation").reshape(self.batch, 2)
+        want = toy_mask(obs).tolist()
+        for b in range(self.batch):
+            if legal is None or legal[b] != want[b]:
+                self.result.miss("env-mask", f"{which} env {b}: env mask {legal and legal[b]} "
+                                             f"but the env wrote {want[b]}")
+                return want
+        return [tuple(x) for x in legal]
+
+    def _check_mask(self, td, states, which):
+        masks = _rows(td, MASK_KEY, self.batch)
+        flags = _rows(td, FLAG_KEY, self.batch)
+        if flags is None:
+            if not self.flag_missing_reported:
+                self.result.miss("flag", f"{FLAG_KEY} missing from the {which} tensordict")
+                self.flag_missing_reported = True
+            flags = [[False]] * self.batch
+        legal = self._legal(td, which)
+        for b in range(self.batch):
+            rule = self.oracle.mask(states[b], legal[b])
+            if which == "root":
+                self.result.fallbacks += not rule.safe
+            got = masks[b] if masks is not None else None
+            flag = bool(flags[b][0])
+            where = f"{which} env {b} at states {states[b]}, legal {list(legal[b])}"
+            if got is None or not any(got):
+                self.result.miss("empty-mask", f"{where}: mask {got}")
+            elif rule.safe and tuple(got) != rule.lookahead:
+                self.result.miss("mask", f"{where}: mask {got}, expected {list(rule.lookahead)}")
+            elif not rule.safe and any(g and not j for g, j in zip(got, rule.joint, strict=True)):
+                self.result.miss("mask", f"{where}: fallback mask {got} is not within the joint "
+                                         f"rule's candidates {list(rule.joint)}")
+            if rule.safe and flag:
+                self.result.miss("flag", f"{where}: fallback flag True, a safe action exists")
+            elif not rule.one_step_safe and not flag:
+                self.result.miss("flag", f"{where}: fallback flag False, every legal action "
+                                         "violates now")
+        return masks, flags
+
+    def root(self, td: TensorDictBase, started):
+        """Check the tensordict the policy sees; ``started[b]``: env b was just reset."""
+        for b in range(self.batch):
+            if started[b]:
+                self.states[b] = [c.dfa.start for c in self.constraints]
+        for i, c in enumerate(self.constraints):
+            got = _rows(td, c.state_key, self.batch)
+            for b in range(self.batch):
+                if got is None or got[b] != self.states[b][i]:
+                    self.result.miss("replay", f"root env {b}: state of {c.name} "
+                                               f"{got and got[b]}, replay {self.states[b][i]}")
+        return self._check_mask(td, self.states, "root")
+
+    def step(self, root_masks, root_flags, td: TensorDictBase, action, enforcer_out):
+        """Check one step: ``td`` holds the action and ``next``."""
+        nxt = td.get("next")
+        result = self.result
+        result.steps += self.batch
+        actions = action.reshape(self.batch, -1)
+        actions = (actions.long().argmax(-1) if not self.s.categorical else actions[:, 0]).tolist()
+        new_states, violations = [], []
+        for b in range(self.batch):
+            s1, v = self.oracle.step(self.states[b], actions[b])
+            new_states.append(s1)
+            violations.append(v)
+        got_states = [_rows(nxt, c.state_key, self.batch) for c in self.constraints]
+        got_viol = [_rows(nxt, c.violation_key, self.batch) for c in self.constraints]
+        done = _rows(nxt, "done", self.batch)
+        no_allowed = None if enforcer_out is None else enforcer_out[0]
+        for b in range(self.batch):
+            a = actions[b]
+            in_mask = root_masks is not None and bool(root_masks[b][a])
+            violated = any(violations[b])
+            result.violations += sum(violations[b])
+            if self.respects and not in_mask:
+                result.miss("outside-mask", f"env {b}: action {a} outside the mask "
+                                            f"{root_masks and root_masks[b]} ({self.s.policy})")
+            if violated and in_mask and not root_flags[b][0]:
+                result.miss("violation", f"env {b}: action {a} of the mask "
+                                         f"{root_masks[b]} violates {violations[b]} at "
+                                         f"states {self.states[b]}, no fallback flag")
+            if violated and no_allowed is not None and not no_allowed[b][0]:
+                result.miss("unflagged", f"env {b}: enforced action {a} violates "
+                                         f"{violations[b]} without the no-allowed flag")
+            for i, c in enumerate(self.constraints):
+                gs, gv = got_states[i], got_viol[i]
+                if gs is None or gs[b] != new_states[b][i] or gv[b][0] != violations[b][i]:
+                    result.miss("replay", f"next env {b}: {c.name} state/violation "
+                                          f"{gs and gs[b]}/{gv and gv[b]}, replay "
+                                          f"{new_states[b][i]}/{violations[b][i]}")
+                if c.reset == "full" and violations[b][i] and not done[b][0]:
+                    result.miss("replay", f"env {b}: full-mode violation of {c.name} "
+                                          "did not end the episode")
+        self.states = new_states
+        self._check_mask(nxt, self.states, "next")
+
+
+def _batch_of(env) -> int:
+    return max(1, env.batch_size.numel())
+
+
+def run(s: Scenario, result: Result | None = None, *, stack: Scenario | None = None) -> Result:
+    """Run a scenario and check every step; errors are recorded, never raised.
+
+    ``stack``, if given, is the scenario whose env is built and run, while
+    ``s`` is the one checked (to show that the checks can fail).
+    """
+    result = Result() if result is None else result
+    env = None
+    try:
+        torch.manual_seed(s.seed)
+        gen = torch.Generator().manual_seed(s.seed)
+        constraints = s.constraints()
+        env = build(s if stack is None else stack)
+        env.set_seed(s.seed)
+        policy = make_policy(s, env, constraints)
+        batch = _batch_of(env)
+        checker = Checker(s, constraints, batch, result)
+        td = env.reset()
+        started = [True] * batch
+        for _ in range(s.steps):
+            masks, flags = checker.root(td, started)
+            if policy is None:
+                td = env.rand_action(td)
+                enforcer_out = None
+            else:
+                td = policy(td)
+                enforcer_out = (_rows(td, NO_ALLOWED_KEY, batch),)
+            action = td.get("action").clone()
+            td, root = env.step_and_maybe_reset(td)
+            checker.step(masks, flags, td, action, enforcer_out)
+            done = td.get(("next", "done")).reshape(batch)
+            reset = torch.rand(batch, generator=gen) < s.reset_prob
+            if batch == 1 or not env.batch_size:
+                if bool(reset.any()) and not bool(done.any()):
+                    root = env.reset()
+            elif bool((reset & ~done).any()):
+                root.set("_reset", (reset & ~done).reshape(*env.batch_size, 1))
+                root = env.reset(root)
+            started = (done | reset).tolist()
+            td = root
+    except Exception as err:  # noqa: BLE001  (the harness reports, the test asserts)
+        result.miss("error", f"{type(err).__name__}: {err}"[:400])
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001
+                pass
+    return result
+
+
+def scenarios(seeds, **kw) -> Iterator[Scenario]:
+    for seed in seeds:
+        yield draw(seed, **kw)
+
+
+def describe(s: Scenario) -> str:
+    return (f"seed={s.seed} env={s.env}x{s.batch} "
+            f"{'categorical' if s.categorical else 'one-hot'} monitors={s.patterns} "
+            f"ActionMask={s.action_mask} policy={s.policy}"
+            f"{'(' + str(s.lookahead) + ')' if s.policy == 'enforced' else ''} casts={s.casts} "
+            f"reset_prob={s.reset_prob}")
