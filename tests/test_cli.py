@@ -213,6 +213,23 @@ def test_evaluate_keeps_old_results_when_a_csv_cannot_be_written(capsys, tmp_pat
     assert (tmp_path / "results.json").read_text() == "old results\n"
 
 
+@pytest.mark.parametrize("argv,words", [
+    (["plot", "{d}/r.json", "-o", "{d}/r.json"], "'{d}/r.json' is also the input"),
+    (["evaluate", "{run}", "-o", "{d}/x.csv"], "summary CSV '{d}/x.csv' is also -o/--output"),
+    (["evaluate", "{run}", "-o", "{d}/x.json", "--plot", "{d}/x_episodes.csv"],
+     "--plot '{d}/x_episodes.csv' is also the episodes CSV"),
+])
+def test_outputs_that_overwrite_each_other_are_refused(capsys, tmp_path, trained_run, argv,
+                                                       words):
+    (tmp_path / "r.json").write_text("{}")
+    fill = {"d": tmp_path, "run": trained_run}
+    before = _tree(tmp_path)
+    rc, out, err = run_main(capsys, *(a.format(**fill) for a in argv))
+    assert rc == 2 and out == "" and len(err.splitlines()) == 1, err
+    assert words.format(**fill) in err and "Traceback" not in err
+    assert _tree(tmp_path) == before
+
+
 def test_read_only_destination(capsys, tmp_path, trained_run, monkeypatch):
     folder = tmp_path / "read-only"
     folder.mkdir()

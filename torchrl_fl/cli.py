@@ -308,6 +308,17 @@ def _output_files(json_path: Path) -> list[Path]:
             json_path.with_name(json_path.stem + "_episodes.csv")]
 
 
+def _check_distinct(outputs: Sequence[tuple[Path, str]], inputs: Sequence[Path] = ()) -> None:
+    """Refuse outputs that would overwrite one another or an input of the same command."""
+    seen: dict[Path, str] = {p.resolve(): "the input" for p in inputs}
+    for path, what in outputs:
+        key = path.resolve()
+        if key in seen:
+            raise UsageError(f"{what} {str(path)!r} is also {seen[key]}: writing it would "
+                             "overwrite that; expected distinct paths.")
+        seen[key] = what
+
+
 def _config_from(preset: str, overrides: dict[str, Any]) -> Any:
     from torchrl_fl.training.config import TrainConfig
 
@@ -405,10 +416,15 @@ def cmd_evaluate(args: EvaluateArgs) -> int:
         if not (Path(d) / "config.json").is_file():
             raise UsageError(f"Run folder {d!r} has no config.json: expected a folder written "
                              f"by 'torchrl-fl train'.")
-    for path in _output_files(_check_destination(args.output, "-o/--output")):
-        _check_destination(path, "-o/--output")
+    json_file, summary_csv, episodes_csv = _output_files(
+        _check_destination(args.output, "-o/--output"))
+    outputs = [(json_file, "-o/--output"), (summary_csv, "the summary CSV"),
+               (episodes_csv, "the episodes CSV")]
     if args.plot is not None:
-        _check_destination(args.plot, "--plot")
+        outputs.append((_check_destination(args.plot, "--plot"), "--plot"))
+    for path, what in outputs:
+        _check_destination(path, what)
+    _check_distinct(outputs)
     check_protocol(args.test_seeds, args.episodes, args.max_steps, args.eval_epsilon,
                    args.device)
     results = evaluate_runs(
@@ -430,7 +446,8 @@ def cmd_plot(args: PlotArgs) -> int:
     if not Path(args.results).is_file():
         raise UsageError(f"Results file {args.results!r} does not exist: expected a JSON file "
                          "written by 'torchrl-fl evaluate' or 'run'.")
-    _check_destination(output, "-o/--output")
+    _check_distinct([(_check_destination(output, "-o/--output"), "-o/--output")],
+                    [Path(args.results)])
     print(f"wrote {plot_results(args.results, output)}")
     return 0
 
