@@ -9,6 +9,13 @@ runs (more for fast calls); ``speedup`` is
 automata-lib's time over ours (>= 1 means ours is not slower). State counts
 are of the minimal DFAs (automata-lib's may omit the dead state).
 
+Two more sections check the limits of the front end: the time per symbol of
+a plain concatenation of 10,000 and of 80,000 symbols (their ratio is about 1
+when compiling is linear in the pattern's length), and how long a pattern
+whose DFA is exponentially large (``.* l .{20}``: 2**21 states) takes to stop
+at the default ``max_states``, next to the time for a DFA of about that many
+states that fits (so the limit costs what building its states costs, no more).
+
 Run: ``python benchmarks/bench_compile.py [--repeats 5]``.
 """
 
@@ -25,7 +32,8 @@ from dataclasses import dataclass
 from automata.fa.dfa import DFA as LibDFA
 from automata.fa.nfa import NFA as LibNFA
 
-from torchrl_fl.automata import compile_regex, presets
+from torchrl_fl.automata import StateLimitError, compile_regex, presets
+from torchrl_fl.automata.regex import DEFAULT_MAX_STATES
 
 
 @dataclass
@@ -117,11 +125,61 @@ def print_compile_table(rows: list[CompileRow]) -> None:
           + "".join(f"\n  {r.game} {r.preset}: {r.speedup:.2f}x" for r in slower))
 
 
+def best_time(repeats: int, fn: Callable[[], object]) -> float:
+    """Fastest of ``repeats`` runs (the least disturbed by other load)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def concat_scaling(repeats: int, sizes: tuple[int, int] = (10_000, 80_000)) -> None:
+    symbols = ("n", "f", "r", "l")
+    print("\nPlain concatenation 'l r l r ...' (fastest of runs): time per symbol")
+    per_symbol = []
+    for n in sizes:
+        pattern = " ".join(["l", "r"] * (n // 2))
+        seconds = best_time(repeats, functools.partial(compile_regex, pattern, symbols))
+        states = compile_regex(pattern, symbols).num_states
+        per_symbol.append(seconds / n)
+        print(f"  {n:>7} symbols: {seconds:7.3f} s, {seconds / n * 1e6:6.2f} us/symbol, "
+              f"{states} states")
+    print(f"  ratio of time per symbol, {sizes[1]} / {sizes[0]}: "
+          f"{per_symbol[1] / per_symbol[0]:.2f} (1 = linear, {sizes[1] // sizes[0]} = quadratic)")
+
+
+def _stops(pattern: str, symbols: tuple[str, ...]) -> StateLimitError:
+    try:
+        compile_regex(pattern, symbols)
+    except StateLimitError as err:
+        return err
+    raise AssertionError(f"{pattern!r} compiled within the default limit")
+
+
+def limit_section(repeats: int) -> None:
+    symbols = ("l", "r")
+    blow_up = ".* l .{20}"
+    fits = ".* l .{15}"  # 2**16 = 65,536 states: within the default limit
+    print(f"\nState limit (default max_states={DEFAULT_MAX_STATES}), fastest of runs")
+    stop_s = best_time(repeats, functools.partial(_stops, blow_up, symbols))
+    err = _stops(blow_up, symbols)
+    fit_s = best_time(repeats, functools.partial(compile_regex, fits, symbols))
+    fit_states = compile_regex(fits, symbols).num_states
+    print(f"  {blow_up!r:<16} stops in {stop_s:6.2f} s at {err.states} states "
+          f"(blames {err.part!r} at position {err.position}); its DFA has 2**21 = 2097152")
+    print(f"  {fits!r:<16} compiles in {fit_s:6.2f} s to {fit_states} states: "
+          f"{stop_s / err.states * 1e6:.1f} vs {fit_s / fit_states * 1e6:.1f} us per state")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="runs per measurement")
     args = parser.parse_args(argv)
     print_compile_table(compile_section(args.repeats))
+    concat_scaling(args.repeats)
+    limit_section(args.repeats)
     # Further sections (e.g. embedding time per preset DFA) are called from here.
 
 
