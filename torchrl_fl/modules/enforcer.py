@@ -46,8 +46,11 @@ joint-index modes (``lookahead=True``, and ``lookahead=False`` while the
 product has at most :data:`~torchrl_fl.automata.dfa.MAX_PRODUCT_STATES`
 joint states) the mask to choose from and the no-allowed flag are tabulated
 per joint state when the enforcer is built: a forward is then a joint index,
-one row lookup and a masked argmax. ``"per-constraint"`` (and a one-step
-product too large to tabulate) computes them per call. The no-allowed counter
+one row lookup and a masked argmax. With ``action_mask_key`` they also keep,
+per joint state, the allowed actions before any fallback and each action's rank
+under the no-allowed rule (int16), so that ANDing an env's mask costs two more
+row lookups and a masked min. ``"per-constraint"`` (and a one-step product too
+large to tabulate) computes them per call. The no-allowed counter
 is read on the host at most once per second (or per ``warn_interval_s`` if
 shorter), and never when no state lacks an allowed action.
 
@@ -685,7 +688,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         if self.action_mask_key is not None:
             env_mask = self._env_mask(tensordict, num, num_actions)
         stuck = not self._never_stuck or env_mask is not None
-        if self._tabulated:  # joint index, one row lookup
+        if self._tabulated and (env_mask is None or self._rank_table.numel()):  # one row lookup
             joint = states[-1]
             for state, stride in zip(states[-2::-1], self._joint_strides[-2::-1], strict=True):
                 joint = torch.add(joint, state, alpha=stride)
