@@ -10,7 +10,12 @@ import pytest
 
 from torchrl_fl.automata.alphabet import ActionAlphabet
 from torchrl_fl.automata.dfa import DFA, MAX_PRODUCT_STATES, product_allowed_table
-from torchrl_fl.automata.errors import AlphabetError, AutomataError, UnknownSymbolError
+from torchrl_fl.automata.errors import (
+    AlphabetError,
+    AutomataError,
+    StateLimitError,
+    UnknownSymbolError,
+)
 
 
 def ends_with_ll() -> DFA:
@@ -270,6 +275,21 @@ def test_complement():
     assert c == dfa.complement()
     assert c.accepts([]) and c.accepts(["l", "r"]) and not c.accepts(["l", "l"])
     assert ~c == dfa
+
+
+def _counter(n: int) -> DFA:
+    """Words over {a} whose length is a multiple of n."""
+    return DFA(symbols=["a"], transitions=[[(q + 1) % n] for q in range(n)], start=0,
+               accepting={0})  # fmt: skip
+
+
+def test_intersection_stops_past_max_states():
+    seven, eleven = _counter(7), _counter(11)
+    assert seven.intersection(eleven, max_states=77).num_states == 77
+    with pytest.raises(StateLimitError) as info:
+        seven.intersection(eleven, max_states=76)
+    assert info.value.limit == 76 and 76 < info.value.states <= 77
+    assert (seven & eleven).num_states == 77  # no limit by default
 
 
 def test_products_with_reordered_symbols():
