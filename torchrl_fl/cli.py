@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import logging
@@ -43,7 +44,7 @@ import time
 import types
 import typing
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -475,11 +476,10 @@ def _run_configs(args: RunArgs) -> list[Any]:
         common["total_frames"] = args.frames
     configs = [_config_from(args.preset, dict(common, method=m, seed=s))
                for m in args.methods for s in args.seeds]
-    from torchrl_fl.training.envs import check_device, check_game
+    from torchrl_fl.training.envs import check_game
     from torchrl_fl.training.evaluation import check_protocol
 
-    check_game(configs[0].game)
-    check_device(configs[0].device)
+    check_game(configs[0].game)  # one game for all runs
     check_protocol(args.test_seeds, args.episodes, args.max_steps, 0.0, args.device)
     for c in configs:
         _check_destination(Path(c.output_dir) / c.name, "the run folder", folder=True)
@@ -539,21 +539,20 @@ def _last_frames(metrics_csv: Path) -> int:
     return 0
 
 
-class _quiet_loggers:  # noqa: N801 - used as a context manager
-    """Raise some loggers to WARNING for a while (their INFO lines would break a progress bar)."""
+@contextlib.contextmanager
+def _quiet_logger(name: str, *, enabled: bool = True) -> Iterator[None]:
+    """Raise a logger to WARNING for a while (its INFO lines would break a progress bar).
 
-    def __init__(self, *names: str, enabled: bool = True) -> None:
-        self.loggers = [logging.getLogger(n) for n in names] if enabled else []
-        self.levels: list[int] = []
-
-    def __enter__(self) -> None:
-        self.levels = [lg.level for lg in self.loggers]
-        for lg in self.loggers:
-            lg.setLevel(max(lg.getEffectiveLevel(), logging.WARNING))
-
-    def __exit__(self, *exc: Any) -> None:
-        for lg, level in zip(self.loggers, self.levels, strict=True):
-            lg.setLevel(level)
+    Worker processes forked meanwhile inherit the level.
+    """
+    lg = logging.getLogger(name)
+    level = lg.level
+    if enabled:
+        lg.setLevel(max(lg.getEffectiveLevel(), logging.WARNING))
+    try:
+        yield
+    finally:
+        lg.setLevel(level)
 
 
 def cmd_run(args: RunArgs) -> int:
@@ -565,7 +564,7 @@ def cmd_run(args: RunArgs) -> int:
 
     out = Path(args.output_dir)
     start = time.perf_counter()
-    with _quiet_loggers("torchrl_fl.training", enabled=args.progress):
+    with _quiet_logger("torchrl_fl.training", enabled=args.progress):
         if args.progress:
             with _TrainingProgress(configs):
                 run_dirs = train_parallel(configs, jobs=args.jobs)
