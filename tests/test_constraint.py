@@ -142,3 +142,16 @@ def test_from_preset_accepts_a_torchrl_env_and_an_alphabet():
         Constraint.from_preset("no-1d-dithering")
     with pytest.raises(ValueError, match="no-1d-dithering"):
         Constraint.from_preset("no-such-preset", alphabet=["n", "f", "r", "l"])
+
+
+def test_severity_table_is_the_abs_penalty_of_the_state_entered_where_the_step_violates():
+    dfa = DFA(symbols=["a", "b"], transitions=[[1, 2], [1, 2], [1, 2]], start=0,
+              accepting=[1, 2])  # every step violates: a enters 1, b enters 2
+    c = Constraint("sev", dfa, ["a", "b", "b"], penalty={1: -2.0, 2: 7.5})
+    for q in range(3):
+        for action in range(3):
+            nxt = dfa.step(q, c.alphabet.symbol_of(action))
+            want = abs(c.penalty.get(nxt, 0.0)) if nxt in dfa.accepting else 0.0
+            assert c.severity_table[q, action].item() == want
+    quiet = Constraint.from_regex("ll", ".* l l", ["l", "r"], penalty=-3.0)
+    assert quiet.severity_table.tolist() == [[0.0, 0.0], [3.0, 0.0], [3.0, 0.0]]  # ll, then l

@@ -147,3 +147,14 @@ def test_state_dict_round_trip_of_embedding_transform():
     assert torch.equal(other(td.clone())["augmentation"], enc.table)
     with pytest.raises(ConstraintError, match="AugmentationModule"):
         AugmentationTransform(3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_a_cast_transform_declares_the_dtype_it_writes(dtype):
+    c = lr_constraint(".* (l r){2}")
+    env = make_augmented(c)
+    env.transform[-1].to(dtype)
+    check_env_specs(env)  # the spec's dtype is the vector's
+    td = env.reset()
+    assert td["augmentation"].dtype == dtype == env.observation_spec["augmentation"].dtype
+    assert td["augmentation"][: c.num_states].tolist() == [1.0] + [0.0] * (c.num_states - 1)

@@ -62,16 +62,17 @@ class PackedRows:
             f = fields[name].contiguous()
             rows[:, start : start + nbytes] = f.reshape(num, -1).view(torch.uint8)
         self.table = rows.view(torch.int64)  # [N, width // 8]
-        # per field, in the order given: dtype, [start, stop) in that dtype's units, shape
-        self._views = tuple(
-            (
+        # per field: dtype, [start, stop) in that dtype's units, shape of one row
+        self._layout = {
+            name: (
                 fields[name].dtype,
                 layout[name][0] // fields[name].element_size(),
                 (layout[name][0] + layout[name][1]) // fields[name].element_size(),
                 tuple(fields[name].shape[1:]),
             )
             for name in fields
-        )
+        }
+        self._all = tuple(self._layout.values())
 
     @property
     def device(self) -> torch.device:
@@ -88,14 +89,34 @@ class PackedRows:
         got = self.table.index_select(0, index.reshape(-1))
         return got.view(*index.shape, got.shape[-1])
 
-    def unpack(self, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The fields of ``rows`` (from :meth:`gather`), as views, in declaration order.
+    def reader(self, *names: str, squeeze: tuple[str, ...] = ()) -> tuple[tuple, ...]:
+        """What :meth:`unpack` reads: the fields ``names``, in that order.
 
-        A field of shape ``[N]`` comes back as ``[*I]``, one of shape
-        ``[N, *shape]`` as ``[*I, *shape]``.
+        A field in ``squeeze`` (of shape ``[N, 1]``) comes back without its last dim.
         """
         out = []
-        for dtype, start, stop, shape in self._views:
+        for name in names:
+            dtype, start, stop, shape = self._layout[name]
+            if name in squeeze and shape == (1,):
+                shape = ()
+            out.append((dtype, start, stop, shape))
+        return tuple(out)
+
+    def unpack(self, rows: torch.Tensor, reader: tuple[tuple, ...] | None = None
+               ) -> tuple[torch.Tensor, ...]:
+        """The fields of ``rows`` (from :meth:`gather`), as views.
+
+        Args:
+            rows: Rows ``[*I, W]`` from :meth:`gather`.
+            reader: The fields to read, from :meth:`reader`; all of them, in
+                declaration order, by default.
+
+        Returns:
+            One view per field: a field of shape ``[N]`` comes back as ``[*I]``,
+            one of shape ``[N, *shape]`` as ``[*I, *shape]``.
+        """
+        out = []
+        for dtype, start, stop, shape in self._all if reader is None else reader:
             view = rows.view(dtype)
             if not shape:
                 out.append(view[..., start])

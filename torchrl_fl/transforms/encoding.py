@@ -91,13 +91,23 @@ class AugmentationTransform(Transform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Declare the float vector ``[*B, out_features]``."""
+        """Declare the float vector ``[*B, out_features]``, in the encoders' float dtype.
+
+        The encoders' tables are float buffers, so ``.to(torch.float64)`` casts them
+        (and the vector); the spec follows.
+        """
         observation_spec[self.out_keys[0]] = Unbounded(
             shape=(*observation_spec.shape, self.module.out_features),
             device=observation_spec.device,
-            dtype=torch.float32,
+            dtype=self._dtype(),
         )
         return observation_spec
+
+    def _dtype(self) -> torch.dtype:
+        for tensor in (*self.module.parameters(), *self.module.buffers()):
+            if tensor.is_floating_point():
+                return tensor.dtype
+        return torch.float32
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(in_keys={self.in_keys}, out_keys={self.out_keys})"

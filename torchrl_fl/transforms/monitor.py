@@ -14,8 +14,15 @@ and in ``next``, where reset writes ``False`` / ``0``):
   this step;
 - ``("constraints", name, "episode_violations")``: int64 ``[*B, 1]``, the
   violations since the env reset (observation and state spec);
-- ``"action_mask"``: bool ``[*B, A]``, the allowed next actions, ANDed over
-  monitors;
+- ``"action_mask"`` (``mask_key``): bool ``[*B, A]``, the allowed next
+  actions, combined over monitors (and the env's own mask at
+  ``env_mask_key``, which is read and never written); never all False unless
+  the env's own mask is;
+- ``("constraints", "mask_fallback")``: bool ``[*B, 1]``, where the AND of
+  the masks was empty and the joint rule chose the mask;
+- ``("constraints", "mask_tally")``: float32 ``[*B, 2, A]``, per action the
+  number of constraints it would violate at once (``inf`` where the env's
+  mask forbids it) and their total severity, summed over monitors;
 - ``cost_key`` (off by default): float ``[*B, 1]``, the violation as a cost.
 """
 
@@ -87,6 +94,7 @@ class ActionFormat:
         self.weights = torch.stack(
             [torch.arange(self.num_actions), torch.ones(self.num_actions, dtype=torch.int64)], -1
         ).to(device)
+        self._row_weights: dict[int, torch.Tensor] = {}
 
     def indices(self, action: torch.Tensor) -> torch.Tensor:
         """Return the action indices ``[*B]`` (int64).
@@ -115,6 +123,46 @@ class ActionFormat:
         if bool(bad.any()):
             raise self._invalid(action, bad)
         return index
+
+    def rows(self, action: torch.Tensor, offset: torch.Tensor, stride: int) -> torch.Tensor:
+        """``index * stride + offset``, where an invalid action gives a row outside the table.
+
+        For a table of ``num_actions * stride`` rows indexed action-major (and
+        ``0 <= offset < stride``), a categorical index outside ``[0, A)``, or a
+        one-hot row whose number of ones is not 1, lands outside
+        ``[0, num_actions * stride)``, so the gather itself refuses it; on the CPU
+        no other check is made (:meth:`explain` names the action once the gather
+        failed). On other devices, where an out-of-range gather is a device-side
+        assert, the actions are checked first, as by :meth:`indices`.
+
+        Args:
+            action: The action entry.
+            offset: The offset of each row ``[*B]`` (int64), e.g. the DFA state.
+            stride: The rows per action.
+
+        Returns:
+            The row indices ``[*B]``.
+        """
+        if offset.device.type != "cpu":
+            return torch.add(offset, self.indices(action), alpha=stride)
+        if not self.one_hot:
+            index = action.squeeze(-1) if self.squeeze else action
+            return torch.add(offset, index, alpha=stride)
+        weights = self._row_weights.get(stride)
+        if weights is None:
+            big = self.num_actions * stride
+            weights = torch.arange(self.num_actions, device=self.weights.device) * stride + big
+            self._row_weights[stride] = weights
+        ints = action if action.dtype == torch.int64 else action.long()
+        return (ints @ weights).add_(offset).sub_(self.num_actions * stride)
+
+    def explain(self, action: torch.Tensor) -> ConstraintError | None:
+        """The error that names the first invalid action, or ``None`` if all are valid."""
+        try:
+            self.indices(action)
+        except ConstraintError as error:
+            return error
+        return None
 
     def _invalid(self, action: torch.Tensor, bad: torch.Tensor) -> ConstraintError:
         where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
@@ -331,8 +379,8 @@ class ConstraintMonitor(Transform):
         self._format: ActionFormat | None = None
         self._stop_keys: tuple[NestedKey, ...] = ()
         self._chained = False
-        self._reward_dtype: torch.dtype | None = None
         self.__dict__["_kept"] = None
+        self.__dict__["_no_fallback"] = torch.zeros(0, dtype=torch.bool)
 
     # --------------------------------------------------------------- tables
     def _build_tables(self) -> None:
@@ -347,8 +395,9 @@ class ConstraintMonitor(Transform):
         """
         c = self.constraint
         q, a = c.num_states, c.num_actions
-        nxt = c.transition_table.reshape(-1)
-        viol = c.violation_table.reshape(-1)
+        # action-major: row a * Q + q, so that an invalid action falls outside the table
+        nxt = c.transition_table.t().reshape(-1)
+        viol = c.violation_table.t().reshape(-1)
         stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
         mask = c.allowed_table(self.lookahead)
         tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
@@ -357,15 +406,23 @@ class ConstraintMonitor(Transform):
             state=stored, violation=viol.unsqueeze(-1), mask=mask.index_select(0, stored),
             tally=tally.index_select(0, stored), penalty=penalty,
         )
-        states = torch.arange(q)
-        self._reset_rows = PackedRows(
-            state=states, violation=torch.zeros(q, 1, dtype=torch.bool), mask=mask.clone(),
-            tally=tally, penalty=torch.zeros(q, 1),
-        )
+        self._reset_rows = PackedRows(state=torch.arange(q), mask=mask.clone(), tally=tally)
         self._start = torch.tensor(c.start, dtype=torch.int64)
         self._has_penalty = bool(penalty.any())
         self._num_letters = a
         self._num_states = q
+        self._plan_reads(reward_has_dim=True)
+
+    def _plan_reads(self, reward_has_dim: bool) -> None:
+        """Which fields a step and a reset read (no mask: no mask or tally)."""
+        fields = ["state", "violation"]
+        if self.mask_key is not None:
+            fields += ["mask", "tally"]
+        if self._has_penalty:
+            fields.append("penalty")
+        squeeze = () if reward_has_dim else ("penalty",)
+        self._step_reader = self._step_rows.reader(*fields, squeeze=squeeze)
+        self._reset_reader = self._reset_rows.reader("mask", "tally")
 
     def _tables_to(self, device: Any) -> None:
         self._step_rows.to(device)
@@ -439,7 +496,7 @@ class ConstraintMonitor(Transform):
                 f"not declare; expected one of {list(env.full_reward_spec.keys(True, True))}."
             )
         self._reward_has_dim = reward_spec is None or len(reward_spec.shape) > len(env.batch_size)
-        self._reward_dtype = None if reward_spec is None else reward_spec.dtype
+        self._plan_reads(self._reward_has_dim)
         if self.constraint.reset == "full" and _vectorized_gym(env):
             raise ConstraintError(
                 f"{who}: reset='full' cannot end single episodes of a GymEnv(num_envs=...), "
@@ -492,6 +549,15 @@ class ConstraintMonitor(Transform):
                 f"Keep them apart: ConstraintMonitor(..., env_mask_key={self.mask_key!r}, "
                 "mask_key=('constraints', 'action_mask')), and ActionMask(action_key="
                 f"{self.action_key!r}, mask_key=('constraints', 'action_mask'))."
+            )
+        if not upstream and any(
+            observation_spec.get(k, None) is not None for k in (self.tally_key,
+                                                                self.mask_fallback_key)
+        ):
+            raise ConstraintError(
+                f"{who}: {self.tally_key!r} or {self.mask_fallback_key!r} is already written "
+                f"upstream, by a monitor whose mask is not at {self.mask_key!r}; monitors with "
+                "separate masks need separate tally_key and mask_fallback_key."
             )
         self._chained = upstream
 
@@ -582,16 +648,25 @@ class ConstraintMonitor(Transform):
             if flag is None:
                 flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool, device=mask.device)
         if flag is None:
-            # a single constraint's own mask is never empty (its table falls back)
-            flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool, device=mask.device)
+            # a single constraint's own mask is never empty (its table falls back): a
+            # constant False, expanded (read-only) and shared from step to step
+            shape = mask.shape[:-1] + (1,)
+            flag = self._no_fallback
+            if flag.shape != shape or flag.device != mask.device:
+                flag = torch.zeros((), dtype=torch.bool, device=mask.device).expand(shape)
+                self.__dict__["_no_fallback"] = flag
         else:
             flag = flag | ~mask.any(-1, keepdim=True)
             # on the CPU, skip the rule when no row needs it; elsewhere never synchronize
             if flag.device.type != "cpu" or bool(flag.any()):
                 mask = torch.where(flag, _joint_rule(tally), mask)
         _set(out, self._mask_t, mask)
-        _set(out, self._tally_t, tally)
-        _set(out, self._flag_t, flag)
+        if self._tally_t[:-1] == self._flag_t[:-1]:
+            _set_group(out, self._tally_t[:-1], {self._tally_t[-1]: tally,
+                                                 self._flag_t[-1]: flag})
+        else:
+            _set(out, self._tally_t, tally)
+            _set(out, self._flag_t, flag)
 
     # ---------------------------------------------------------------- reset
     def _reset(
@@ -656,13 +731,14 @@ class ConstraintMonitor(Transform):
         self._write(tensordict_reset, values)
         self.__dict__["_kept"] = (state, values.get("count"))
         if self._mask_t is not None:
-            _, _, mask, tally, _ = self._reset_rows.unpack(self._reset_rows.gather(state))
+            rows = self._reset_rows
+            mask, tally = rows.unpack(rows.gather(state), self._reset_reader)
             self._combine(tensordict_reset, mask, tally)
         return tensordict_reset
 
     # ----------------------------------------------------------------- step
-    def _letter(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The input letter of this step, an index ``[*B]`` into the tables' columns.
+    def _letter_rows(self, tensordict: TensorDictBase, state: torch.Tensor) -> torch.Tensor:
+        """The step table's rows ``[*B]`` for this step's input letter and ``state``.
 
         Today the letter is the action index (the alphabet is folded into the
         tables). This is the one place a state-conditioned labeling would join.
@@ -673,7 +749,18 @@ class ConstraintMonitor(Transform):
                 f"ConstraintMonitor({self.constraint.name!r}): the action key "
                 f"{self.action_key!r} is missing from the step's input tensordict."
             )
-        return self._format.indices(action)
+        return self._format.rows(action, state, self._num_states)
+
+    def _out_of_range(self, tensordict: TensorDictBase, state: torch.Tensor) -> ConstraintError:
+        error = self._format.explain(_get(tensordict, self._action_t))
+        if error is not None:
+            return error
+        bad = (state < 0) | (state >= self._num_states)
+        where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() and bad.any() else ()
+        return ConstraintError(
+            f"{self._who}: invalid DFA state {state[where].item()} in env {where} at "
+            f"{self.state_key!r}; expected a state in [0, {self._num_states})."
+        )
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
@@ -687,9 +774,14 @@ class ConstraintMonitor(Transform):
                 "from the step's input; step from the output of env.reset() (or of "
                 "step_mdp on the previous step)."
             )
-        idx = torch.add(self._letter(tensordict), state, alpha=self._num_letters)
         rows = self._step_rows
-        state, violation, mask, tally, penalty = rows.unpack(rows.gather(idx))
+        idx = self._letter_rows(tensordict, state)
+        try:
+            got = rows.gather(idx)
+        except IndexError:
+            raise self._out_of_range(tensordict, state) from None
+        fields = rows.unpack(got, self._step_reader)
+        state, violation = fields[0], fields[1]
         values = {"state": state, "violation": violation}
         if "count" in self._entry_keys:
             count = _get(tensordict, self._entry_keys["count"])
@@ -700,8 +792,7 @@ class ConstraintMonitor(Transform):
         self.__dict__["_kept"] = (state, values.get("count"))
         if self._has_penalty:
             reward = _get(next_tensordict, self._reward_t)
-            if not self._reward_has_dim:
-                penalty = penalty.squeeze(-1)
+            penalty = fields[-1]
             if penalty.dtype != reward.dtype:
                 penalty = penalty.to(reward.dtype)
             _set(next_tensordict, self._reward_t, reward + penalty)
@@ -712,7 +803,7 @@ class ConstraintMonitor(Transform):
             if eol is not None:
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         if self._mask_t is not None:
-            self._combine(next_tensordict, mask, tally)
+            self._combine(next_tensordict, fields[2], fields[3])
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
