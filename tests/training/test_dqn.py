@@ -280,3 +280,8 @@ def test_a_run_too_short_to_learn_says_so(tmp_path, caplog):
     assert torch.load(run_dir / "final.pt", weights_only=True)["updates"] == 0
     assert any("total_frames=64 <= 64" in r.getMessage() and "no gradient update" in
                r.getMessage() for r in caplog.records)
+
+
+def test_load_agent_refuses_a_device_that_is_not_here(tmp_path):
+    with pytest.raises(ConfigError, match="device='meta' cannot run agents"):
+        load_agent(tmp_path, device="meta")

@@ -585,6 +585,7 @@ def load_agent(
 
     Raises:
         FileNotFoundError: If the folder has neither file.
+        ConfigError: If ``device`` is not available here.
 
     Example:
         >>> import tempfile
@@ -594,6 +595,7 @@ def load_agent(
         >>> config2 == config, type(actor).__name__
         (True, 'QValueActor')
     """
+    check_device(device)
     run_dir = Path(run_dir)
     final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
     if not final.exists() and not ckpt.exists():
