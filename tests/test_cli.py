@@ -244,9 +244,15 @@ def test_read_only_destination(capsys, tmp_path, trained_run, monkeypatch):
         assert f"{str(folder)!r} is not writable" in err
         rc, _, err = run_main(capsys, "train", "--output-dir", folder / "runs", *TINY)
         assert rc == 2 and len(err.splitlines()) == 1 and "is not writable" in err
+        folder.chmod(0o755)
+        (folder / "results.json").write_text("old\n")  # a file that is there, in that folder
+        folder.chmod(0o555)
+        rc, _, err = run_main(capsys, "evaluate", trained_run, "-o", folder / "results.json")
+        assert rc == 2 and f"{str(folder)!r} is not writable" in err
     finally:
         folder.chmod(0o755)
-    assert not list(folder.iterdir())
+    assert [p.name for p in folder.iterdir()] == ["results.json"]
+    assert (folder / "results.json").read_text() == "old\n"
 
 
 @pytest.mark.parametrize("command", ["train", "run"])

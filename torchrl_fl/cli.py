@@ -297,9 +297,10 @@ def _check_destination(path: str | os.PathLike, what: str, *, folder: bool = Fal
     if not parent.is_dir():
         raise UsageError(f"{what} {str(path)!r} lies under {str(parent)!r}, which is a file: "
                          "expected a path in a folder.")
-    writable = target if target.exists() else parent
-    if not os.access(writable, os.W_OK | (os.X_OK if writable.is_dir() else 0)):
-        raise UsageError(f"{what} {str(path)!r}: {str(writable)!r} is not writable.")
+    # Files are written atomically (a temp file in the same folder, then a rename), so it is
+    # the folder that must be writable, whether the file exists or not.
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{what} {str(path)!r}: {str(parent)!r} is not writable.")
     return target
 
 
