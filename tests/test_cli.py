@@ -472,3 +472,5 @@ def test_run_shows_one_bar_over_all_agents_and_few_lines(capsys, tmp_path):
     assert not [u for u in updates if " INFO " in u]  # no log line per metrics row
     assert [line.split()[1:3] for line in out.splitlines()[1:5]] == [
         ["baseline", "off"], ["baseline", "on"], ["dfa-onehot", "off"], ["dfa-onehot", "on"]]
+    # one agent per method: no interval, said as such
+    assert "nan" not in out and all("(n=1)" in line for line in out.splitlines()[1:5])
