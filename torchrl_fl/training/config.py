@@ -101,17 +101,18 @@ class TrainConfig:
 
     # ---------------------------------------------------------------- what
     game: str = "MinAtar/Breakout-v1"
-    """Gymnasium env id: a MinAtar game (``MinAtar/Breakout-v1``) or an Atari game
-    (``ALE/Breakout-v5``)."""
+    """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``) or an Atari game
+    (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network)."""
     constraints: tuple[str, ...] = ("no-1d-dithering",)
-    """Preset constraint names (see ``torchrl-fl constraints list``); monitored in every method."""
+    """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
+    method."""
     method: str = "baseline"
     """One of METHODS: baseline (no shaping, no augmentation), no-augmentation (shaping only),
     action-history, dfa-onehot, dfa-embedding (all three with shaping)."""
     preset: str = "minatar"
     """The preset the other values came from (recorded for reference)."""
     seed: int = 0
-    """Training seed (torch, numpy, random and the envs)."""
+    """Training seed (torch, numpy, random and the envs), in [0, 2**31 - 1]."""
     # ------------------------------------------------------------ how long
     total_frames: int = 1_000_000
     """Agent steps to train for, summed over envs."""
@@ -127,7 +128,7 @@ class TrainConfig:
     """Collector processes: 0 collects in the training process (Collector); n >= 1 uses n worker
     processes (MultiSyncCollector)."""
     device: str = "cpu"
-    """Torch device of the networks, the loss and the replay buffer."""
+    """Torch device of the networks, the loss and the replay buffer: cpu, cuda, cuda:N or mps."""
     num_threads: int = 1
     """torch.set_num_threads during training (0 keeps torch's default); 1 is fastest for MinAtar-
     sized networks."""
@@ -143,7 +144,7 @@ class TrainConfig:
     max_grad_norm: float | None = None
     """Clip the gradient norm to this value (None: no clipping)."""
     batch_size: int = 32
-    """Minibatch size of each gradient update."""
+    """Minibatch size of each gradient update (at most buffer_size)."""
     buffer_size: int = 100_000
     """Replay memory capacity, in transitions."""
     init_random_frames: int = 5_000
@@ -161,7 +162,8 @@ class TrainConfig:
     """Agent steps over which epsilon decays linearly from eps_start to eps_end."""
     # ------------------------------------------------------- the constraints
     penalty: float = -10.0
-    """Shaping reward on each violation (the paper: -1000); the baseline is trained without it."""
+    """Shaping reward on each violation, <= 0 (the paper: -1000); the baseline is trained without
+    it."""
     reset: str = "partial"
     """Monitor reset mode in training: full (a violation ends the episode), partial (the DFA
     restarts) or none."""
