@@ -19,6 +19,7 @@ so everything the CLI does is also a Python API:
 - ``torchrl-fl sweep STUDY.json``: a whole study (games x constraints x methods
   x seeds, :mod:`torchrl_fl.training.sweep`) on several processes; it skips
   finished runs and resumes killed ones, so it runs across several sittings.
+- ``torchrl-fl --version``: the installed version of ``torchrl_fl``.
 
 Bad arguments (an unknown game, constraint, method or preset, a constraint
 that does not fit the game, a value out of range, a device this machine does
