@@ -150,6 +150,8 @@ class Constraint:
             "penalty_table": torch.from_numpy(penalties),
             "severity_table": torch.from_numpy(severity),
             "mask_table": torch.from_numpy(lookahead_filled),
+            "lookahead_raw": torch.from_numpy(lookahead),
+            "one_step_raw": torch.from_numpy(one_step),
             "one_step_table": torch.from_numpy(one_step_filled),
             "mask_fallback": torch.from_numpy(lookahead_level),
             "one_step_fallback": torch.from_numpy(one_step_level),
@@ -365,24 +367,33 @@ class Constraint:
         """
         return self._tables["mask_fallback"]
 
-    def allowed_table(self, lookahead: bool = True) -> torch.Tensor:
+    def allowed_table(self, lookahead: bool = True, fallback: bool = True) -> torch.Tensor:
         """Allowed next actions per state, with the fallback rule of the Semantics page.
 
         Args:
             lookahead: If ``True``, forbid actions into states from which every
                 continuation violates; if ``False``, forbid only actions that
                 violate at once.
+            fallback: If ``True``, fill empty rows (see Returns); if ``False``,
+                return the rule's rows as they are, empty ones included (the
+                monitor combines those with other masks and applies the joint
+                rule itself).
 
         Returns:
-            BoolTensor ``[Q, A]``; an empty row falls back to the one-step row,
-            and an empty one-step row to all actions.
+            BoolTensor ``[Q, A]``; with ``fallback``, an empty row falls back to
+            the one-step row, and an empty one-step row to all actions.
 
         Example:
             >>> c = Constraint.from_regex("no-ll", ".* l l", ["l", "r"])
             >>> c.allowed_table(lookahead=False)[c.start].tolist()
             [True, True]
+            >>> every = Constraint.from_regex("any", ".+", ["l", "r"])
+            >>> every.allowed_table(fallback=False)[every.start].tolist()
+            [False, False]
         """
-        return self._tables["mask_table" if lookahead else "one_step_table"]
+        if fallback:
+            return self._tables["mask_table" if lookahead else "one_step_table"]
+        return self._tables["lookahead_raw" if lookahead else "one_step_raw"]
 
     @property
     def state_key(self) -> tuple[str, str, str]:

@@ -34,7 +34,9 @@ def joint_oracle(constraints, states, env_mask=None):
     """The combined mask and flag of one env, in plain Python, from the DFAs."""
     n = constraints[0].num_actions
     env_mask = [True] * n if env_mask is None else list(env_mask)
-    own = [c.mask_table[s].tolist() for c, s in zip(constraints, states, strict=True)]
+    # each constraint's raw lookahead row, from the automaton (empty rows stay empty)
+    own = [c.dfa.allowed_table(c.alphabet, lookahead=True)[s]
+           for c, s in zip(constraints, states, strict=True)]
     anded = [all(m[a] for m in own) and env_mask[a] for a in range(n)]
     if any(anded):
         return anded, False
@@ -174,6 +176,25 @@ def test_two_conflicting_monitors_never_give_an_all_false_mask():
     assert (rollout["action"].argmax(-1) == L).all()
 
 
+@pytest.mark.parametrize("patterns", [[".+"], [".* r ."], [".* .", ".* r ."],
+                                      [".* (l|r) . (l|r)"]])
+def test_an_empty_row_of_one_constraint_is_the_joint_rule_too(patterns):
+    # a single constraint's empty lookahead row (every action violates, or leads to a dead
+    # end) is where the AND is empty: the joint rule chooses, and the flag says so
+    cs = [lr_constraint(p, name=f"c{i}", reset="none", penalty=-1.0 - i)
+          for i, p in enumerate(patterns)]
+    env = TransformedEnv(make_gym(), Compose(*(ConstraintMonitor(c) for c in cs)))
+    env.set_seed(0)
+    torch.manual_seed(0)
+    rollout = env.rollout(40, break_when_any_done=False)
+    assert check_joint(cs, rollout) + check_joint(cs, rollout["next"]) > 0
+    # while every action taken is in the mask, a violation only comes with the flag
+    taken = rollout["action"].argmax(-1, keepdim=True)
+    inside = rollout["action_mask"].gather(-1, taken).squeeze(-1)
+    violated = torch.stack([rollout["next", c.violation_key] for c in cs]).any(0).squeeze(-1)
+    assert not (inside & violated & ~rollout[FLAG].squeeze(-1)).any()
+
+
 def test_the_flag_is_false_and_the_mask_the_and_when_some_action_is_allowed():
     a = lr_constraint(".* l{2}", name="a")
     b = lr_constraint(".* (r l){2}", name="b")
@@ -275,6 +296,32 @@ def test_an_env_that_reads_its_own_mask_keeps_it():
     refused = TransformedEnv(MaskedCountingEnv(), ConstraintMonitor(c))
     with pytest.raises(ConstraintError, match="declares 'action_mask' itself"):
         refused.reset()
+
+
+def make_counting():
+    return MaskedCountingEnv()
+
+
+def test_an_env_mask_across_partial_resets_of_a_batched_env():
+    # the batched env's reset output holds stale masks for the envs that do not reset:
+    # the monitor keeps what it wrote last for those rows
+    c = Constraint.from_regex("no-xx", ".* x x", ["x", "y", "z", "z"])
+    env = TransformedEnv(SerialEnv(2, make_counting), Compose(
+        ConstraintMonitor(c, env_mask_key="action_mask", mask_key=COMBINED),
+        ActionMask(mask_key=COMBINED)))
+    torch.manual_seed(0)
+    td = env.reset()
+    partial = 0
+    for t in range(120):
+        assert torch.equal(env.action_spec.mask, td[COMBINED]), t
+        assert check_joint([c], td, COMBINED, "action_mask") == 0
+        td = env.rand_action(td)
+        out, td = env.step_and_maybe_reset(td)
+        if t % 3 == 1:
+            td.set("done", torch.tensor([[True], [False]]))
+            td = env.maybe_reset(td)
+            partial += 1
+    assert partial > 10
 
 
 def test_a_missing_env_mask_key_is_an_error():

@@ -380,7 +380,6 @@ class ConstraintMonitor(Transform):
         self._stop_keys: tuple[NestedKey, ...] = ()
         self._chained = False
         self.__dict__["_kept"] = None
-        self.__dict__["_no_fallback"] = torch.zeros(0, dtype=torch.bool)
 
     # --------------------------------------------------------------- tables
     def _build_tables(self) -> None:
@@ -399,14 +398,17 @@ class ConstraintMonitor(Transform):
         nxt = c.transition_table.t().reshape(-1)
         viol = c.violation_table.t().reshape(-1)
         stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
-        mask = c.allowed_table(self.lookahead)
+        raw = c.allowed_table(self.lookahead, fallback=False)  # [Q, A], rows may be empty
         tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
+        empty = ~raw.any(-1, keepdim=True)  # [Q, 1]: the rule's row is empty
+        mask = torch.where(empty, _joint_rule(tally), raw)  # this constraint alone
         penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
         self._step_rows = PackedRows(
             state=stored, violation=viol.unsqueeze(-1), mask=mask.index_select(0, stored),
+            raw=raw.index_select(0, stored), fallback=empty.index_select(0, stored),
             tally=tally.index_select(0, stored), penalty=penalty,
         )
-        self._reset_rows = PackedRows(state=torch.arange(q), mask=mask.clone(), tally=tally)
+        self._reset_rows = PackedRows(mask=mask, raw=raw, fallback=empty, tally=tally)
         self._start = torch.tensor(c.start, dtype=torch.int64)
         self._has_penalty = bool(penalty.any())
         self._num_letters = a
@@ -414,15 +416,15 @@ class ConstraintMonitor(Transform):
         self._plan_reads(reward_has_dim=True)
 
     def _plan_reads(self, reward_has_dim: bool) -> None:
-        """Which fields a step and a reset read (no mask: no mask or tally)."""
+        """Which fields a step and a reset read (no mask: no mask, tally or flag)."""
         fields = ["state", "violation"]
         if self.mask_key is not None:
-            fields += ["mask", "tally"]
+            fields += ["mask", "raw", "fallback", "tally"]
         if self._has_penalty:
             fields.append("penalty")
         squeeze = () if reward_has_dim else ("penalty",)
         self._step_reader = self._step_rows.reader(*fields, squeeze=squeeze)
-        self._reset_reader = self._reset_rows.reader("mask", "tally")
+        self._reset_reader = self._reset_rows.reader("mask", "raw", "fallback", "tally")
 
     def _tables_to(self, device: Any) -> None:
         self._step_rows.to(device)
@@ -430,7 +432,7 @@ class ConstraintMonitor(Transform):
         self._start = self._start.to(device)
         kept = self.__dict__.get("_kept")
         if kept is not None:
-            self.__dict__["_kept"] = tuple(None if t is None else t.to(device) for t in kept)
+            self.__dict__["_kept"] = _tree_to(kept, device)
 
     def _apply(self, fn: Any, recurse: bool = True) -> ConstraintMonitor:
         # The tables are plain int64/bool attributes, not buffers: a dtype cast
@@ -613,49 +615,40 @@ class ConstraintMonitor(Transform):
         return specs
 
     # ----------------------------------------------------------------- masks
-    def _combine(
-        self, out: TensorDictBase, mask: torch.Tensor, tally: torch.Tensor
-    ) -> None:
+    def _combine(self, out: TensorDictBase, own: Sequence[torch.Tensor]) -> tuple:
         """Write the combined mask, tally and flag into ``out`` (reset output or ``next``).
 
-        ``mask`` and ``tally`` are this monitor's own. Monitors upstream wrote
-        theirs into ``out`` already; the env's own mask is in ``out`` too.
+        ``own`` is this monitor's ``(mask, raw, fallback, tally)``: its mask
+        alone (the joint rule already applied to its own empty rows), the raw
+        row of its rule, whether that row is empty, and its tally. Monitors
+        upstream wrote theirs into ``out`` already; the env's own mask is in
+        ``out`` too. Returns the written ``(mask, tally, flag)``.
         """
-        flag = None
-        if self._chained:
-            upstream = _get(out, self._mask_t)
-            if upstream is not None:
-                mask = mask & upstream
-                up_tally = _get(out, self._tally_t)
-                if up_tally is not None:
-                    tally = tally + up_tally
-                flag = _get(out, self._flag_t)
-                if flag is None:
-                    flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool,
-                                       device=mask.device)
-        if self._env_mask_t is not None:
-            env_mask = _get(out, self._env_mask_t)
-            if env_mask is None:
-                raise ConstraintError(
-                    f"{self._who}: the env's mask {self.env_mask_key!r} is missing from its "
-                    "output; expected the key the env declares (env_mask_key)."
-                )
-            if env_mask.dtype != torch.bool:
-                env_mask = env_mask.bool()
-            mask = mask & env_mask
-            count, severity = tally.unbind(-2)
-            tally = torch.stack([count.masked_fill(~env_mask, math.inf), severity], -2)
-            if flag is None:
-                flag = torch.zeros(mask.shape[:-1] + (1,), dtype=torch.bool, device=mask.device)
-        if flag is None:
-            # a single constraint's own mask is never empty (its table falls back): a
-            # constant False, expanded (read-only) and shared from step to step
-            shape = mask.shape[:-1] + (1,)
-            flag = self._no_fallback
-            if flag.shape != shape or flag.device != mask.device:
-                flag = torch.zeros((), dtype=torch.bool, device=mask.device).expand(shape)
-                self.__dict__["_no_fallback"] = flag
-        else:
+        mask, raw, flag, tally = own
+        if self._chained or self._env_mask_t is not None:
+            mask = raw
+            if self._chained:
+                upstream = _get(out, self._mask_t)
+                if upstream is not None:
+                    mask = mask & upstream
+                    up_tally = _get(out, self._tally_t)
+                    if up_tally is not None:
+                        tally = tally + up_tally
+                    up_flag = _get(out, self._flag_t)
+                    if up_flag is not None:
+                        flag = flag | up_flag
+            if self._env_mask_t is not None:
+                env_mask = _get(out, self._env_mask_t)
+                if env_mask is None:
+                    raise ConstraintError(
+                        f"{self._who}: the env's mask {self.env_mask_key!r} is missing from "
+                        "its output; expected the key the env declares (env_mask_key)."
+                    )
+                if env_mask.dtype != torch.bool:
+                    env_mask = env_mask.bool()
+                mask = mask & env_mask
+                count, severity = tally.unbind(-2)
+                tally = torch.stack([count.masked_fill(~env_mask, math.inf), severity], -2)
             flag = flag | ~mask.any(-1, keepdim=True)
             # on the CPU, skip the rule when no row needs it; elsewhere never synchronize
             if flag.device.type != "cpu" or bool(flag.any()):
@@ -667,6 +660,7 @@ class ConstraintMonitor(Transform):
         else:
             _set(out, self._tally_t, tally)
             _set(out, self._flag_t, flag)
+        return mask, tally, flag
 
     # ---------------------------------------------------------------- reset
     def _reset(
@@ -684,20 +678,25 @@ class ConstraintMonitor(Transform):
     def _restart(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        """Start state where the env resets; elsewhere the state carried on (partial resets).
+        """Start state where the env resets; elsewhere what was carried on (partial resets).
 
-        The rows that do not reset keep their state and count. They are read from
-        ``tensordict``, or, when TorchRL stripped them from it
-        (``maybe_reset``/``step_and_maybe_reset`` reset with only the ``_reset``
-        entries), from the values this monitor wrote last, so that the reset
-        output (and transforms after the monitor, such as ``ActionMask``) sees
-        every row's true state and mask.
+        The rows that do not reset keep their state, count and combined mask,
+        tally and flag. They are read from ``tensordict``, or, when TorchRL
+        stripped them from it (``maybe_reset``/``step_and_maybe_reset`` reset
+        with only the ``_reset`` entries), taken from what this monitor wrote
+        last; a batched env's reset output is not read for those rows (it may
+        hold what its workers wrote at their last reset). So the reset output,
+        and transforms after the monitor such as ``ActionMask``, see every row's
+        true state and mask.
         """
         self._ensure_configured()
         batch = tensordict_reset.batch_size
         reset = _get(tensordict, ("_reset",))
         if reset is not None and bool(reset.all()):
             reset = None
+        kept = self.__dict__.get("_kept")
+        if kept is not None and kept[0].shape != batch:
+            kept = None
         old: dict[str, torch.Tensor | None] = {}
         state = None
         if reset is not None:
@@ -705,12 +704,11 @@ class ConstraintMonitor(Transform):
             if state is not None:
                 old = {slot: _get(tensordict, self._entry_keys[slot])
                        for slot in self._DTYPES if slot in self._entry_keys}
-            else:
-                kept = self.__dict__.get("_kept")
-                if kept is not None and kept[0].shape == batch:
-                    state, old["count"] = kept
+            elif kept is not None:
+                state, old["count"] = kept[0], kept[1]
         values: dict[str, torch.Tensor] = {}
         if state is None:
+            reset = None
             state = self._start.expand(batch).clone()
             for slot, dtype in self._DTYPES.items():
                 if slot in self._entry_keys:
@@ -729,12 +727,28 @@ class ConstraintMonitor(Transform):
                     )
         values["state"] = state
         self._write(tensordict_reset, values)
-        self.__dict__["_kept"] = (state, values.get("count"))
+        combined = None
         if self._mask_t is not None:
             rows = self._reset_rows
-            mask, tally = rows.unpack(rows.gather(state), self._reset_reader)
-            self._combine(tensordict_reset, mask, tally)
+            combined = self._combine(tensordict_reset,
+                                     rows.unpack(rows.gather(state), self._reset_reader))
+            if reset is not None and kept is not None and kept[2] is not None:
+                # the input never holds the mask (not a state entry): the kept one
+                combined = self._keep_rows(tensordict_reset, reset, combined, kept[2])
+        self.__dict__["_kept"] = (state, values.get("count"), combined)
         return tensordict_reset
+
+    def _keep_rows(self, out: TensorDictBase, reset: torch.Tensor, fresh: tuple,
+                   previous: tuple) -> tuple:
+        """Fresh values where the env resets, the previous ones elsewhere; written to ``out``."""
+        mask_reset = reset.unsqueeze(-1)
+        mask = torch.where(mask_reset, fresh[0], previous[0])
+        tally = torch.where(mask_reset.unsqueeze(-1), fresh[1], previous[1])
+        flag = torch.where(mask_reset, fresh[2], previous[2])
+        _set(out, self._mask_t, mask)
+        _set(out, self._tally_t, tally)
+        _set(out, self._flag_t, flag)
+        return mask, tally, flag
 
     # ----------------------------------------------------------------- step
     def _letter_rows(self, tensordict: TensorDictBase, state: torch.Tensor) -> torch.Tensor:
@@ -789,7 +803,6 @@ class ConstraintMonitor(Transform):
         if "cost" in self._entry_keys:
             values["cost"] = violation.float()
         self._write(next_tensordict, values)
-        self.__dict__["_kept"] = (state, values.get("count"))
         if self._has_penalty:
             reward = _get(next_tensordict, self._reward_t)
             penalty = fields[-1]
@@ -802,8 +815,10 @@ class ConstraintMonitor(Transform):
             eol = next_tensordict.get(self.end_of_life_key, None)
             if eol is not None:
                 next_tensordict.set(self.end_of_life_key, eol | violation)
+        combined = None
         if self._mask_t is not None:
-            self._combine(next_tensordict, fields[2], fields[3])
+            combined = self._combine(next_tensordict, fields[2:6])
+        self.__dict__["_kept"] = (state, values.get("count"), combined)
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -818,6 +833,12 @@ class ConstraintMonitor(Transform):
             f"{type(self).__name__}(constraint={self.constraint.name!r}, "
             f"reset={self.constraint.reset!r}, mask_key={self.mask_key!r})"
         )
+
+
+def _tree_to(value: Any, device: Any) -> Any:
+    if isinstance(value, tuple):
+        return tuple(_tree_to(v, device) for v in value)
+    return None if value is None else value.to(device)
 
 
 def _joint_rule(tally: torch.Tensor) -> torch.Tensor:
