@@ -27,6 +27,7 @@ import torch  # noqa: E402
 from tests._guarantees import CATEGORIES, Result, describe, draw, run  # noqa: E402
 
 KINDS = ("gym", "vec", "serial-out", "serial-in", "toy", "toy-serial")
+NATIVE_KINDS = ("toy", "vec")
 SLOW_KINDS = ("parallel-out", "parallel-in", "vec-async")  # a process per worker
 
 
@@ -36,9 +37,9 @@ def main() -> None:
     parser.add_argument("--time-limit", type=float, default=300.0, help="seconds at most")
     parser.add_argument("--first-seed", type=int, default=1000, help="first scenario seed")
     parser.add_argument("--seed", type=int, default=None, help="run this one seed, verbose")
-    parser.add_argument("--scenario-steps", type=int, default=200, help="steps per scenario")
+    parser.add_argument("--scenario-steps", type=int, default=300, help="steps per scenario")
     parser.add_argument("--max-batch", type=int, default=256, help="largest batch drawn")
-    parser.add_argument("--slow-every", type=int, default=25,
+    parser.add_argument("--slow-every", type=int, default=60,
                         help="every N-th scenario uses a process-based env (0: never)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -56,10 +57,12 @@ def main() -> None:
     scenarios = 0
     while total.steps < args.steps and time.monotonic() - start < args.time_limit:
         slow = args.slow_every and scenarios % args.slow_every == args.slow_every - 1
-        envs = SLOW_KINDS if slow else KINDS
-        # small batches for the process-based and per-env kinds, large for the native ones
-        batch = args.max_batch if not slow and seed % 2 else 4
-        s = draw(seed, steps=args.scenario_steps, envs=envs, max_batch=batch)
+        if slow:  # process start dominates: few, short
+            s = draw(seed, steps=60, envs=SLOW_KINDS, max_batch=4)
+        elif scenarios % 3:  # natively batched envs, where large batches are cheap
+            s = draw(seed, steps=args.scenario_steps, envs=NATIVE_KINDS, max_batch=args.max_batch)
+        else:
+            s = draw(seed, steps=args.scenario_steps, envs=KINDS, max_batch=4)
         r = run(s)
         total.merge(r)
         kinds[s.env] += r.steps

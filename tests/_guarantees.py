@@ -330,6 +330,7 @@ class Oracle:
         self.num_actions = len(self.symbols)
         self.live = [self._live_states(c.dfa) for c in constraints]
         self._cache: dict = {}
+        self._steps: dict = {}
 
     def _live_states(self, dfa) -> set[int]:
         """States from which some infinite run over the alphabet never violates."""
@@ -344,7 +345,17 @@ class Oracle:
         return live
 
     def step(self, states, action):
-        """Next stored states and violation flags, as the monitors' semantics say."""
+        """Next stored states and violation flags, as the monitors' semantics say.
+
+        Memoized per ``(states, action)``: the replay of long runs is then a dict lookup.
+        """
+        key = (tuple(states), action)
+        hit = self._steps.get(key)
+        if hit is None:
+            hit = self._steps[key] = self._step(states, action)
+        return hit
+
+    def _step(self, states, action):
         out, flags = [], []
         sym = self.symbols[action]
         for c, q in zip(self.constraints, states, strict=True):
@@ -354,7 +365,7 @@ class Oracle:
                 nxt = c.dfa.start
             out.append(nxt)
             flags.append(violated)
-        return out, flags
+        return tuple(out), tuple(flags)
 
     def mask(self, states, legal) -> MaskRule:
         """What the combined mask and the fallback flag may be, for states and legal actions."""

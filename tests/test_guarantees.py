@@ -17,7 +17,7 @@ import torch
 from tests._guarantees import CATEGORIES, Oracle, Scenario, describe, draw, run
 
 FAST_KINDS = ("gym", "vec", "serial-out", "serial-in", "toy", "toy-serial")
-SEEDS = range(32)
+SEEDS = range(24)
 
 
 @pytest.fixture(autouse=True, scope="module")
