@@ -18,7 +18,7 @@ from automata.fa.nfa import NFA as LibNFA
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchrl_fl.automata import DFA, compile_regex, presets
+from torchrl_fl.automata import DFA, StateLimitError, _nfa, compile_regex, presets
 
 SYMBOLS = ("a", "b", "c")
 
@@ -279,6 +279,26 @@ def test_surface_syntax_does_not_change_the_table(tree) -> None:
     wrapped = compile_regex(f"(({render(tree, spaced=True)}){{1}}) | [^a b c]", SYMBOLS)
     assert tight == spaced == wrapped
     assert tight == tight.minimize()  # already minimal and canonically numbered
+
+
+def _compiled_or_stopped(pattern: str):
+    try:
+        return compile_regex(pattern, SYMBOLS, max_states=2000)
+    except StateLimitError as err:
+        return err.states, err.part
+
+
+@settings(max_examples=150, deadline=None)
+@given(tree=_trees(with_boolean_ops=True), repeat=st.integers(1, 12))
+def test_reading_dense_states_by_shifts_gives_the_same_dfa(tree, repeat) -> None:
+    # Every DFA state with high bits takes the shift path (DENSE_BITS = 0), or none does.
+    pattern = f".* ({render(tree, spaced=True)}){{{repeat}}} a"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(_nfa, "DENSE_BITS", 0)
+        shifted = _compiled_or_stopped(pattern)
+        patch.setattr(_nfa, "DENSE_BITS", 10**9)
+        one_by_one = _compiled_or_stopped(pattern)
+    assert shifted == one_by_one, pattern
 
 
 # ------------------------------------------------------------------ presets

@@ -188,3 +188,11 @@ def test_copies_of_a_large_complement_count_towards_the_nfa_limit() -> None:
     err = _limit_error("(~(.* l .{6})){400}", max_states=1000)
     assert err.stage == "NFA" and err.limit == 20_000 < err.states
     assert (err.part, err.position) == ("(~(.* l .{6})){400}", 0)
+
+
+def test_a_suffix_of_ten_thousand_repeats() -> None:
+    # Every DFA state holds up to 10,000 NFA states: read by shifts, not one by one.
+    dfa = compile_regex(".* l{10000}", LR)
+    assert dfa.num_states == 10_001
+    assert dfa.accepts(["r", "l"] + ["l"] * 9_999)
+    assert not dfa.accepts(["l"] * 9_999 + ["r"])

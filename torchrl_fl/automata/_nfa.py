@@ -24,6 +24,11 @@ from .errors import StateLimitError
 
 __all__ = ["Fragment", "NFABuilder", "determinize"]
 
+#: A DFA state with more high bits than this reads its "step" bits (a symbol,
+#: then just the next kernel state, as along ``l{1000}``) with shifts of whole
+#: masks rather than one by one.
+DENSE_BITS = 32
+
 #: ``(start, end)`` states of a sub-automaton inside an :class:`NFABuilder`.
 Fragment = tuple[int, int]
 
@@ -277,7 +282,46 @@ def determinize(
                 highs[s] = t_high | (high << (offsets[s] - t_offset))
                 offsets[s] = t_offset
 
+    steps: tuple[list[int], int] | None = None
+
+    def step_masks() -> tuple[list[int], int]:
+        """Step bits: per symbol, and for any symbol (built once).
+
+        A step bit's move reads the symbol and goes to the next bit only. The
+        masks are built from strings of digits, linear in the kernel's size.
+        """
+        nonlocal steps
+        if steps is None:
+            n = len(high_state)
+            per_symbol = [bytearray(b"0" * n) for _ in range(num_symbols)]
+            any_symbol = bytearray(b"0" * n)
+            for i, q in enumerate(high_state):
+                m = high_moves[i]
+                if m is None:
+                    m = high_moves[i] = move(q)
+                label, (t_low, t_offset, t_high) = m
+                if t_low == 0 and t_high == 1 and t_offset == low_width + i + 1:
+                    any_symbol[n - 1 - i] = 49  # "1"; the string is most significant first
+                    for symbol in label:
+                        per_symbol[symbol][n - 1 - i] = 49
+            steps = ([int(b, 2) if n else 0 for b in per_symbol], int(any_symbol, 2) if n else 0)
+        return steps
+
+    def add_steps(offset: int, high: int, lows, offsets, highs) -> int:
+        """Add the successors of the step bits of ``high``; return the other bits."""
+        per_symbol, any_symbol = step_masks()
+        base = offset - low_width
+        for s, mask in enumerate(per_symbol):
+            hits = high & (mask >> base)
+            if hits:
+                hits <<= 1  # each step bit moves to the next one
+                shift = (hits & -hits).bit_length() - 1
+                add((s,), (0, offset + shift, hits >> shift), lows, offsets, highs)
+        return high & ~(any_symbol >> base)
+
     def add_successors(low: int, offset: int, high: int, lows, offsets, highs) -> None:
+        if high.bit_count() > DENSE_BITS:
+            high = add_steps(offset, high, lows, offsets, highs)
         low &= ~(1 << final_bit)
         while low:
             lowest = low & -low
