@@ -72,7 +72,7 @@ class PackedRows:
             )
             for name in fields
         }
-        self._all = tuple(self._layout.values())
+        self._all = self.reader(*fields)
 
     @property
     def device(self) -> torch.device:
@@ -89,21 +89,40 @@ class PackedRows:
         got = self.table.index_select(0, index.reshape(-1))
         return got.view(*index.shape, got.shape[-1])
 
-    def reader(self, *names: str, squeeze: tuple[str, ...] = ()) -> tuple[tuple, ...]:
+    def reader(self, *names: str, squeeze: tuple[str, ...] = ()) -> tuple:
         """What :meth:`unpack` reads: the fields ``names``, in that order.
 
-        A field in ``squeeze`` (of shape ``[N, 1]``) comes back without its last dim.
-        """
-        out = []
-        for name in names:
-            dtype, start, stop, shape = self._layout[name]
-            if name in squeeze and shape == (1,):
-                shape = ()
-            out.append((dtype, start, stop, shape))
-        return tuple(out)
+        A field in ``squeeze`` (of shape ``[N, 1]``) comes back without its last
+        dim. The plan splits each dtype's view of a row once
+        (``split_with_sizes``), which is cheaper than one slice per field.
 
-    def unpack(self, rows: torch.Tensor, reader: tuple[tuple, ...] | None = None
-               ) -> tuple[torch.Tensor, ...]:
+        Returns:
+            An opaque plan for :meth:`unpack`.
+        """
+        width = self.table.shape[-1] * 8  # bytes
+        scalars, groups = [], {}
+        for pos, name in enumerate(names):
+            dtype, start, stop, shape = self._layout[name]
+            if not shape or (name in squeeze and shape == (1,)):
+                scalars.append((pos, dtype, start))
+            else:
+                groups.setdefault(dtype, []).append((start, stop, pos, shape))
+        plan = []
+        for dtype, fields in groups.items():
+            units = width // torch.empty((), dtype=dtype).element_size()
+            sizes, picks, at = [], [], 0
+            for start, stop, pos, shape in sorted(fields):
+                if start > at:
+                    sizes.append(start - at)
+                picks.append((len(sizes), pos, shape if len(shape) > 1 else None))
+                sizes.append(stop - start)
+                at = stop
+            if at < units:
+                sizes.append(units - at)
+            plan.append((dtype, sizes, tuple(picks)))
+        return len(names), tuple(scalars), tuple(plan)
+
+    def unpack(self, rows: torch.Tensor, reader: tuple | None = None) -> tuple[torch.Tensor, ...]:
         """The fields of ``rows`` (from :meth:`gather`), as views.
 
         Args:
@@ -115,13 +134,12 @@ class PackedRows:
             One view per field: a field of shape ``[N]`` comes back as ``[*I]``,
             one of shape ``[N, *shape]`` as ``[*I, *shape]``.
         """
-        out = []
-        for dtype, start, stop, shape in self._all if reader is None else reader:
-            view = rows.view(dtype)
-            if not shape:
-                out.append(view[..., start])
-            elif len(shape) == 1:
-                out.append(view[..., start:stop])
-            else:
-                out.append(view[..., start:stop].unflatten(-1, shape))
+        count, scalars, plan = self._all if reader is None else reader
+        out: list[Any] = [None] * count
+        for pos, dtype, start in scalars:
+            out[pos] = rows.view(dtype)[..., start]
+        for dtype, sizes, picks in plan:
+            pieces = torch.split_with_sizes(rows.view(dtype), sizes, -1)
+            for piece, pos, shape in picks:
+                out[pos] = pieces[piece] if shape is None else pieces[piece].unflatten(-1, shape)
         return tuple(out)

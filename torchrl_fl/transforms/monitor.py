@@ -379,6 +379,7 @@ class ConstraintMonitor(Transform):
         self._format: ActionFormat | None = None
         self._stop_keys: tuple[NestedKey, ...] = ()
         self._chained = False
+        self._alone = True
         self.__dict__["_kept"] = None
 
     # --------------------------------------------------------------- tables
@@ -413,18 +414,26 @@ class ConstraintMonitor(Transform):
         self._has_penalty = bool(penalty.any())
         self._num_letters = a
         self._num_states = q
-        self._plan_reads(reward_has_dim=True)
+        self._reward_has_dim = True
+        self._alone = True
+        self._plan_reads()
 
-    def _plan_reads(self, reward_has_dim: bool) -> None:
-        """Which fields a step and a reset read (no mask: no mask, tally or flag)."""
+    def _plan_reads(self) -> None:
+        """Which fields a step and a reset read.
+
+        No mask: no mask, tally or flag. Alone (no monitor upstream, no env mask):
+        the monitor's own mask, flag and tally, written as they are. Otherwise the
+        rule's raw row, to AND with the others, the flag and the tally.
+        """
         fields = ["state", "violation"]
+        own = ["mask" if self._alone else "raw", "fallback", "tally"]
         if self.mask_key is not None:
-            fields += ["mask", "raw", "fallback", "tally"]
+            fields += own
         if self._has_penalty:
             fields.append("penalty")
-        squeeze = () if reward_has_dim else ("penalty",)
+        squeeze = () if self._reward_has_dim else ("penalty",)
         self._step_reader = self._step_rows.reader(*fields, squeeze=squeeze)
-        self._reset_reader = self._reset_rows.reader("mask", "raw", "fallback", "tally")
+        self._reset_reader = self._reset_rows.reader(*own)
 
     def _tables_to(self, device: Any) -> None:
         self._step_rows.to(device)
@@ -498,7 +507,7 @@ class ConstraintMonitor(Transform):
                 f"not declare; expected one of {list(env.full_reward_spec.keys(True, True))}."
             )
         self._reward_has_dim = reward_spec is None or len(reward_spec.shape) > len(env.batch_size)
-        self._plan_reads(self._reward_has_dim)
+        self._plan_reads()
         if self.constraint.reset == "full" and _vectorized_gym(env):
             raise ConstraintError(
                 f"{who}: reset='full' cannot end single episodes of a GymEnv(num_envs=...), "
@@ -562,6 +571,8 @@ class ConstraintMonitor(Transform):
                 "separate masks need separate tally_key and mask_fallback_key."
             )
         self._chained = upstream
+        self._alone = not upstream and self.env_mask_key is None
+        self._plan_reads()
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Declare the state, violation, count, cost, mask, tally and flag entries."""
@@ -618,15 +629,14 @@ class ConstraintMonitor(Transform):
     def _combine(self, out: TensorDictBase, own: Sequence[torch.Tensor]) -> tuple:
         """Write the combined mask, tally and flag into ``out`` (reset output or ``next``).
 
-        ``own`` is this monitor's ``(mask, raw, fallback, tally)``: its mask
-        alone (the joint rule already applied to its own empty rows), the raw
-        row of its rule, whether that row is empty, and its tally. Monitors
+        ``own`` is this monitor's ``(mask, fallback, tally)``: alone, its mask
+        (the joint rule already applied to its own empty rows), otherwise the
+        raw row of its rule; whether that row is empty; and its tally. Monitors
         upstream wrote theirs into ``out`` already; the env's own mask is in
         ``out`` too. Returns the written ``(mask, tally, flag)``.
         """
-        mask, raw, flag, tally = own
-        if self._chained or self._env_mask_t is not None:
-            mask = raw
+        mask, flag, tally = own  # mask: the raw row unless alone
+        if not self._alone:
             if self._chained:
                 upstream = _get(out, self._mask_t)
                 if upstream is not None:
@@ -817,7 +827,7 @@ class ConstraintMonitor(Transform):
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         combined = None
         if self._mask_t is not None:
-            combined = self._combine(next_tensordict, fields[2:6])
+            combined = self._combine(next_tensordict, fields[2:5])
         self.__dict__["_kept"] = (state, values.get("count"), combined)
         return next_tensordict
 
