@@ -38,9 +38,13 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=1000, help="first scenario seed")
     parser.add_argument("--seed", type=int, default=None, help="run this one seed, verbose")
     parser.add_argument("--scenario-steps", type=int, default=300, help="steps per scenario")
-    parser.add_argument("--max-batch", type=int, default=256, help="largest batch drawn")
-    parser.add_argument("--slow-every", type=int, default=60,
-                        help="every N-th scenario uses a process-based env (0: never)")
+    parser.add_argument("--max-batch", type=int, default=1024, help="largest batch drawn")
+    parser.add_argument(
+        "--slow-every",
+        type=int,
+        default=60,
+        help="every N-th scenario uses a process-based env (0: never)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.seed is not None:
@@ -73,13 +77,17 @@ def main() -> None:
         now = time.monotonic()
         if now - last > 15:
             last = now
-            print(f"  {total.steps:>10} env-steps, {scenarios} scenarios, "
-                  f"{len(failing)} failing, {total.steps / (now - start):,.0f} env-steps/s",
-                  flush=True)
+            print(
+                f"  {total.steps:>10} env-steps, {scenarios} scenarios, "
+                f"{len(failing)} failing, {total.steps / (now - start):,.0f} env-steps/s",
+                flush=True,
+            )
     elapsed = time.monotonic() - start
-    print(f"env-steps covered: {total.steps} in {scenarios} scenarios (seeds "
-          f"{args.first_seed}..{seed - 1}), {elapsed:.0f} s, {total.steps / elapsed:,.0f} "
-          "env-steps/s")
+    print(
+        f"env-steps covered: {total.steps} in {scenarios} scenarios (seeds "
+        f"{args.first_seed}..{seed - 1}), {elapsed:.0f} s, {total.steps / elapsed:,.0f} "
+        "env-steps/s"
+    )
     print("env-steps per kind: " + ", ".join(f"{k} {n}" for k, n in kinds.most_common()))
     print(f"violations seen: {total.violations}; rows with no safe action: {total.fallbacks}")
     print(f"misses: {sum(total.misses.values())} in {len(failing)} failing scenarios")

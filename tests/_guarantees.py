@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import random
 from collections import Counter
 from collections.abc import Iterator
@@ -61,9 +62,17 @@ ENV_MASK_KEY = "env_mask"
 ENFORCER_MASK_KEY = ("enforcer", "mask")
 NO_ALLOWED_KEY = "enforcer_no_allowed"
 CATEGORIES = (
-    "violation", "unflagged", "empty-mask", "replay", "mask", "flag", "outside-mask",
-    "env-mask", "error",
+    "violation",
+    "unflagged",
+    "empty-mask",
+    "replay",
+    "mask",
+    "flag",
+    "outside-mask",
+    "env-mask",
+    "error",
 )
+
 
 class SyncVecGymEnv(GymEnv):
     """``GymEnv(env_id, num_envs=N)`` over gymnasium's ``SyncVectorEnv``.
@@ -106,14 +115,14 @@ class MaskedToyEnv(EnvBase):
     each step. Any action is accepted (the mask is the env's advice).
     """
 
-    def __init__(self, batch_size=(), categorical: bool = True, end_prob: float = 0.08,
-                 seed: int = 0):
+    def __init__(
+        self, batch_size=(), categorical: bool = True, end_prob: float = 0.08, seed: int = 0
+    ):
         super().__init__(batch_size=torch.Size(batch_size))
         b = self.batch_size
         self.categorical = categorical
         self.end_prob = end_prob
-        self.action_spec = (Categorical(3, shape=b) if categorical
-                            else OneHot(3, shape=(*b, 3)))
+        self.action_spec = Categorical(3, shape=b) if categorical else OneHot(3, shape=(*b, 3))
         self.observation_spec = Composite(
             observation=Unbounded((*b, 2), dtype=torch.int64),
             env_mask=Binary(3, shape=(*b, 3), dtype=torch.bool),
@@ -143,8 +152,9 @@ class MaskedToyEnv(EnvBase):
             self._obs = torch.stack([keys, torch.zeros_like(keys)], -1)
         else:
             r = reset.reshape(shape)
-            self._obs = torch.where(r.unsqueeze(-1),
-                                    torch.stack([keys, torch.zeros_like(keys)], -1), self._obs)
+            self._obs = torch.where(
+                r.unsqueeze(-1), torch.stack([keys, torch.zeros_like(keys)], -1), self._obs
+            )
         return self._out()
 
     def _step(self, tensordict):
@@ -209,8 +219,9 @@ def _random_pattern(rng: random.Random, symbols) -> str:
     return rng.choices(templates, weights)[0]()
 
 
-def draw(seed: int, *, steps: int = 60, envs: tuple[str, ...] | None = None,
-         max_batch: int = 4) -> Scenario:
+def draw(
+    seed: int, *, steps: int = 60, envs: tuple[str, ...] | None = None, max_batch: int = 4
+) -> Scenario:
     """A random scenario; ``envs`` limits the env kinds drawn from.
 
     ``max_batch`` bounds the batch of the natively batched kinds (``toy``,
@@ -223,12 +234,16 @@ def draw(seed: int, *, steps: int = 60, envs: tuple[str, ...] | None = None,
     n = rng.choice([1, 2, 2, 3])
     vec = env.startswith("vec")  # full mode is refused there, partial resets too
     modes = ["partial", "none"] + ([] if vec else ["full"])
-    patterns = [(_random_pattern(rng, symbols), rng.choice(modes), rng.choice([0.0, -1.0, -2.5]))
-                for _ in range(n)]
+    patterns = [
+        (_random_pattern(rng, symbols), rng.choice(modes), rng.choice([0.0, -1.0, -2.5]))
+        for _ in range(n)
+    ]
     if n >= 2 and rng.random() < 0.3:  # jointly contradictory: every action violates one
         first, rest = symbols[0], "|".join(symbols[1:])
-        patterns[:2] = [(f".* {first}", rng.choice(modes), -1.0),
-                        (f".* ({rest})", rng.choice(modes), -2.0)]
+        patterns[:2] = [
+            (f".* {first}", rng.choice(modes), -1.0),
+            (f".* ({rest})", rng.choice(modes), -2.0),
+        ]
     single = env in ("gym",) or (env == "toy" and rng.random() < 0.3)
     return Scenario(
         seed=seed,
@@ -240,8 +255,9 @@ def draw(seed: int, *, steps: int = 60, envs: tuple[str, ...] | None = None,
         lookahead=rng.choice([True, False, "per-constraint"]),
         casts=rng.choice([[], [], ["float64"], ["float16", "float32"], ["float64", "bfloat16"]]),
         # a batch of single envs costs per env: large batches only where the env is native
-        batch=1 if single else rng.randint(2, max_batch if env in ("toy", "vec") else
-                                           min(4, max_batch)),
+        batch=1
+        if single
+        else rng.randint(2, max_batch if env in ("toy", "vec") else min(4, max_batch)),
         steps=steps,
         reset_prob=0.0 if vec else rng.choice([0.0, 0.05, 0.15]),
     )
@@ -278,14 +294,20 @@ def build(s: Scenario) -> EnvBase:
         make_vec = GymEnv if s.env == "vec-async" else SyncVecGymEnv
         base = make_vec("CartPole-v1", num_envs=s.batch, categorical_action_encoding=s.categorical)
     elif s.env == "toy":
-        base = (MaskedToyEnv((s.batch,), s.categorical, seed=s.seed) if s.batch > 1
-                else _toy(s.categorical, s.seed))
+        base = (
+            MaskedToyEnv((s.batch,), s.categorical, seed=s.seed)
+            if s.batch > 1
+            else _toy(s.categorical, s.seed)
+        )
     elif s.env == "gym":
         base = single()
     else:
         batched = SerialEnv if s.env.startswith(("serial", "toy-serial")) else ParallelEnv
-        make = (functools.partial(_monitored, single, constraints, s.env_mask, tuple(s.casts))
-                if inside else single)
+        make = (
+            functools.partial(_monitored, single, constraints, s.env_mask, tuple(s.casts))
+            if inside
+            else single
+        )
         base = batched(s.batch, make)
     transforms = [] if inside else _monitors(constraints, s.env_mask)
     if s.action_mask:
@@ -315,7 +337,10 @@ def make_policy(s: Scenario, env: EnvBase, constraints):
     spec = Categorical(n) if s.categorical else OneHot(n)
     q_actor = QValueActor(_RandomValues(n, s.seed), in_keys=["observation"], spec=spec)
     return ConstraintEnforcer(
-        q_actor, constraints, lookahead=s.lookahead, action_mask_key=MASK_KEY,
+        q_actor,
+        constraints,
+        lookahead=s.lookahead,
+        action_mask_key=MASK_KEY,
         mask_key=ENFORCER_MASK_KEY,
     )
 
@@ -434,15 +459,15 @@ class Result:
             self.examples.setdefault(k, v)
 
 
-def _rows(td: TensorDictBase, key, batch: int, default=None):
-    value = td.get(key, None)
-    if value is None:
-        return default
-    return value.reshape(batch, *value.shape[len(td.batch_size):]).tolist()
-
-
 class Checker:
-    """Replays every env of the batch alongside the run, step by step."""
+    """Replays every env of the batch alongside the run, step by step.
+
+    The bookkeeping is vectorized: each step, the rows are grouped by their
+    replay key (DFA states, legal actions, action), the :class:`Oracle` answers
+    once per distinct key in plain Python, and the answers are compared with
+    the tensordict's entries for every row at once. A message quotes the first
+    row that fails a check.
+    """
 
     def __init__(self, scenario: Scenario, constraints, batch: int, result: Result):
         self.s = scenario
@@ -450,107 +475,230 @@ class Checker:
         self.oracle = Oracle(constraints, scenario.symbols)
         self.batch = batch
         self.result = result
-        self.states = [[c.dfa.start for c in constraints] for _ in range(batch)]
-        self.all_legal = (True,) * len(scenario.symbols)
+        self.num_actions = len(scenario.symbols)
+        sizes = [c.num_states for c in constraints]
+        self.sizes = sizes
+        self._strides = [math.prod(sizes[i + 1 :]) for i in range(len(sizes))]
+        self.strides = torch.tensor(self._strides)
+        self.start = torch.tensor([c.dfa.start for c in constraints])
+        self.states = self.start.expand(batch, -1).clone()  # [B, n], the replay
+        self.bits = 1 << torch.arange(self.num_actions)
         self.respects = scenario.policy == "enforced" or scenario.action_mask
+        self.full = torch.tensor([c.reset == "full" for c in constraints])
         self.flag_missing_reported = False
 
-    def _legal(self, td, which):
+    # -------------------------------------------------------------- helpers
+    def _get(self, td, key, trailing: tuple[int, ...]):
+        value = td.get(key, None)
+        return None if value is None else value.reshape(self.batch, *trailing)
+
+    def _miss(self, category, bad: torch.Tensor, text) -> None:
+        """Count the rows of ``bad`` [B]; ``text(b)`` describes the first one."""
+        n = int(bad.sum())
+        if n:
+            b = int(bad.nonzero()[0, 0])
+            self.result.misses[category] += n
+            self.result.examples.setdefault(category, text(b))
+
+    def _legal(self, td, which) -> torch.Tensor:
         if not self.s.env_mask:
-            return [self.all_legal] * self.batch
-        legal = _rows(td, ENV_MASK_KEY, self.batch)
-        obs = td.get("observation").reshape(self.batch, 2)
-        want = toy_mask(obs).tolist()
-        for b in range(self.batch):
-            if legal is None or legal[b] != want[b]:
-                self.result.miss("env-mask", f"{which} env {b}: env mask {legal and legal[b]} "
-                                             f"but the env wrote {want[b]}")
-                return want
-        return [tuple(x) for x in legal]
+            return torch.ones(self.batch, self.num_actions, dtype=torch.bool)
+        want = toy_mask(td.get("observation").reshape(self.batch, 2))
+        legal = self._get(td, ENV_MASK_KEY, (self.num_actions,))
+        if legal is None:
+            self._miss(
+                "env-mask",
+                torch.ones(self.batch, dtype=torch.bool),
+                lambda b: f"{which}: the env's mask {ENV_MASK_KEY!r} is missing",
+            )
+            return want
+        bad = (legal != want).any(-1)
+        self._miss(
+            "env-mask",
+            bad,
+            lambda b: (
+                f"{which} env {b}: env mask {legal[b].tolist()} "
+                f"but the env wrote {want[b].tolist()}"
+            ),
+        )
+        return want
+
+    def _decode(self, joint: int) -> list[int]:
+        return [(joint // s) % n for s, n in zip(self._strides, self.sizes, strict=True)]
+
+    def _rules(self, states: torch.Tensor, legal: torch.Tensor):
+        """The oracle's :class:`MaskRule` per row, as tensors."""
+        joint = (states * self.strides).sum(-1)
+        key = (joint << self.num_actions) | (legal.long() * self.bits).sum(-1)
+        keys, inverse = torch.unique(key, return_inverse=True)
+        rules = []
+        for k in keys.tolist():
+            joint, bits = k >> self.num_actions, k & ((1 << self.num_actions) - 1)
+            legal_row = [bool(bits >> a & 1) for a in range(self.num_actions)]
+            rules.append(self.oracle.mask(self._decode(joint), legal_row))
+        lookahead = torch.tensor([r.lookahead for r in rules])[inverse]
+        safe = torch.tensor([r.safe for r in rules])[inverse]
+        one_step_safe = torch.tensor([r.one_step_safe for r in rules])[inverse]
+        joint = torch.tensor([r.joint for r in rules])[inverse]
+        return lookahead, safe, one_step_safe, joint
 
     def _check_mask(self, td, states, which):
-        masks = _rows(td, MASK_KEY, self.batch)
-        flags = _rows(td, FLAG_KEY, self.batch)
+        a = self.num_actions
+        masks = self._get(td, MASK_KEY, (a,))
+        flags = self._get(td, FLAG_KEY, ())
         if flags is None:
             if not self.flag_missing_reported:
                 self.result.miss("flag", f"{FLAG_KEY} missing from the {which} tensordict")
                 self.flag_missing_reported = True
-            flags = [[False]] * self.batch
+            flags = torch.zeros(self.batch, dtype=torch.bool)
         legal = self._legal(td, which)
-        for b in range(self.batch):
-            rule = self.oracle.mask(states[b], legal[b])
-            if which == "root":
-                self.result.fallbacks += not rule.safe
-            got = masks[b] if masks is not None else None
-            flag = bool(flags[b][0])
-            where = f"{which} env {b} at states {states[b]}, legal {list(legal[b])}"
-            if got is None or not any(got):
-                self.result.miss("empty-mask", f"{where}: mask {got}")
-            elif rule.safe and tuple(got) != rule.lookahead:
-                self.result.miss("mask", f"{where}: mask {got}, expected {list(rule.lookahead)}")
-            elif not rule.safe and any(g and not j for g, j in zip(got, rule.joint, strict=True)):
-                self.result.miss("mask", f"{where}: fallback mask {got} is not within the joint "
-                                         f"rule's candidates {list(rule.joint)}")
-            if rule.safe and flag:
-                self.result.miss("flag", f"{where}: fallback flag True, a safe action exists")
-            elif not rule.one_step_safe and not flag:
-                self.result.miss("flag", f"{where}: fallback flag False, every legal action "
-                                         "violates now")
+        lookahead, safe, one_step_safe, joint = self._rules(states, legal)
+        if which == "root":
+            self.result.fallbacks += int((~safe).sum())
+
+        def where(b):
+            return f"{which} env {b} at states {states[b].tolist()}, legal {legal[b].tolist()}"
+
+        if masks is None:
+            self._miss(
+                "empty-mask",
+                torch.ones(self.batch, dtype=torch.bool),
+                lambda b: f"{where(b)}: no mask at {MASK_KEY!r}",
+            )
+            return None, flags
+        masks = masks.bool()
+        empty = ~masks.any(-1)
+        self._miss("empty-mask", empty, lambda b: f"{where(b)}: mask {masks[b].tolist()}")
+        wrong = ~empty & safe & (masks != lookahead).any(-1)
+        self._miss(
+            "mask",
+            wrong,
+            lambda b: f"{where(b)}: mask {masks[b].tolist()}, expected {lookahead[b].tolist()}",
+        )
+        outside = ~empty & ~safe & (masks & ~joint).any(-1)
+        self._miss(
+            "mask",
+            outside,
+            lambda b: (
+                f"{where(b)}: fallback mask {masks[b].tolist()} "
+                f"is not within the joint rule's candidates "
+                f"{joint[b].tolist()}"
+            ),
+        )
+        self._miss(
+            "flag", safe & flags, lambda b: f"{where(b)}: fallback flag True, a safe action exists"
+        )
+        self._miss(
+            "flag",
+            ~one_step_safe & ~flags,
+            lambda b: f"{where(b)}: fallback flag False, every legal action violates now",
+        )
         return masks, flags
 
+    def _replay(self, states: torch.Tensor, actions: torch.Tensor):
+        """Next replay states [B, n] and violation flags [B, n], from the oracle."""
+        key = (states * self.strides).sum(-1) * self.num_actions + actions
+        keys, inverse = torch.unique(key, return_inverse=True)
+        nxt, flags = [], []
+        for k in keys.tolist():
+            joint, action = divmod(k, self.num_actions)
+            s1, v = self.oracle.step(self._decode(joint), action)
+            nxt.append(s1)
+            flags.append(v)
+        return torch.tensor(nxt)[inverse], torch.tensor(flags)[inverse]
+
+    # ---------------------------------------------------------------- checks
     def root(self, td: TensorDictBase, started):
         """Check the tensordict the policy sees; ``started[b]``: env b was just reset."""
-        for b in range(self.batch):
-            if started[b]:
-                self.states[b] = [c.dfa.start for c in self.constraints]
+        started = torch.as_tensor(started, dtype=torch.bool).reshape(self.batch)
+        self.states = torch.where(started.unsqueeze(-1), self.start, self.states)
         for i, c in enumerate(self.constraints):
-            got = _rows(td, c.state_key, self.batch)
-            for b in range(self.batch):
-                if got is None or got[b] != self.states[b][i]:
-                    self.result.miss("replay", f"root env {b}: state of {c.name} "
-                                               f"{got and got[b]}, replay {self.states[b][i]}")
+            got = self._get(td, c.state_key, ())
+            if got is None:
+                self._miss(
+                    "replay",
+                    torch.ones(self.batch, dtype=torch.bool),
+                    lambda b, c=c: f"root: no state for {c.name}",
+                )
+                continue
+            bad = got != self.states[:, i]
+            self._miss(
+                "replay",
+                bad,
+                lambda b, c=c, got=got, i=i: (
+                    f"root env {b}: state of {c.name} {int(got[b])}, replay "
+                    f"{int(self.states[b, i])}"
+                ),
+            )
         return self._check_mask(td, self.states, "root")
 
     def step(self, root_masks, root_flags, td: TensorDictBase, action, enforcer_out):
         """Check one step: ``td`` holds the action and ``next``."""
         nxt = td.get("next")
-        result = self.result
-        result.steps += self.batch
+        self.result.steps += self.batch
         actions = action.reshape(self.batch, -1)
-        actions = (actions.long().argmax(-1) if not self.s.categorical else actions[:, 0]).tolist()
-        new_states, violations = [], []
-        for b in range(self.batch):
-            s1, v = self.oracle.step(self.states[b], actions[b])
-            new_states.append(s1)
-            violations.append(v)
-        got_states = [_rows(nxt, c.state_key, self.batch) for c in self.constraints]
-        got_viol = [_rows(nxt, c.violation_key, self.batch) for c in self.constraints]
-        done = _rows(nxt, "done", self.batch)
-        no_allowed = None if enforcer_out is None else enforcer_out[0]
-        for b in range(self.batch):
-            a = actions[b]
-            in_mask = root_masks is not None and bool(root_masks[b][a])
-            violated = any(violations[b])
-            result.violations += sum(violations[b])
-            if self.respects and not in_mask:
-                result.miss("outside-mask", f"env {b}: action {a} outside the mask "
-                                            f"{root_masks and root_masks[b]} ({self.s.policy})")
-            if violated and in_mask and not root_flags[b][0]:
-                result.miss("violation", f"env {b}: action {a} of the mask "
-                                         f"{root_masks[b]} violates {violations[b]} at "
-                                         f"states {self.states[b]}, no fallback flag")
-            if violated and no_allowed is not None and not no_allowed[b][0]:
-                result.miss("unflagged", f"env {b}: enforced action {a} violates "
-                                         f"{violations[b]} without the no-allowed flag")
-            for i, c in enumerate(self.constraints):
-                gs, gv = got_states[i], got_viol[i]
-                if gs is None or gs[b] != new_states[b][i] or gv[b][0] != violations[b][i]:
-                    result.miss("replay", f"next env {b}: {c.name} state/violation "
-                                          f"{gs and gs[b]}/{gv and gv[b]}, replay "
-                                          f"{new_states[b][i]}/{violations[b][i]}")
-                if c.reset == "full" and violations[b][i] and not done[b][0]:
-                    result.miss("replay", f"env {b}: full-mode violation of {c.name} "
-                                          "did not end the episode")
+        actions = actions.long().argmax(-1) if not self.s.categorical else actions[:, 0].long()
+        new_states, violations = self._replay(self.states, actions)
+        violated = violations.any(-1)
+        self.result.violations += int(violations.sum())
+        if root_masks is None:
+            in_mask = torch.zeros(self.batch, dtype=torch.bool)
+        else:
+            in_mask = root_masks.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        states = self.states
+
+        if self.respects:
+            self._miss(
+                "outside-mask",
+                ~in_mask,
+                lambda b: (
+                    f"env {b}: action {int(actions[b])} outside the mask "
+                    f"{None if root_masks is None else root_masks[b].tolist()} "
+                    f"({self.s.policy})"
+                ),
+            )
+        self._miss(
+            "violation",
+            violated & in_mask & ~root_flags,
+            lambda b: (
+                f"env {b}: action {int(actions[b])} of the mask {root_masks[b].tolist()} violates "
+                f"{violations[b].tolist()} at states {states[b].tolist()}, no fallback flag"
+            ),
+        )
+        if enforcer_out is not None:
+            no_allowed = enforcer_out.reshape(self.batch).bool()
+            self._miss(
+                "unflagged",
+                violated & ~no_allowed,
+                lambda b: (
+                    f"env {b}: enforced action {int(actions[b])} violates {violations[b].tolist()} "
+                    "without the no-allowed flag"
+                ),
+            )
+        for i, c in enumerate(self.constraints):
+            got_s = self._get(nxt, c.state_key, ())
+            got_v = self._get(nxt, c.violation_key, ())
+            if got_s is None or got_v is None:
+                self._miss(
+                    "replay",
+                    torch.ones(self.batch, dtype=torch.bool),
+                    lambda b, c=c: f"next: no state or violation for {c.name}",
+                )
+                continue
+            bad = (got_s != new_states[:, i]) | (got_v.bool() != violations[:, i])
+            self._miss(
+                "replay",
+                bad,
+                lambda b, c=c, got_s=got_s, got_v=got_v, i=i: (
+                    f"next env {b}: {c.name} state/violation {int(got_s[b])}/{bool(got_v[b])}, "
+                    f"replay {int(new_states[b, i])}/{bool(violations[b, i])}"
+                ),
+            )
+        done = self._get(nxt, "done", ()).bool()
+        unended = (violations & self.full).any(-1) & ~done
+        self._miss(
+            "replay", unended, lambda b: f"env {b}: a full-mode violation did not end the episode"
+        )
         self.states = new_states
         self._check_mask(nxt, self.states, "next")
 
@@ -585,7 +733,7 @@ def run(s: Scenario, result: Result | None = None, *, stack: Scenario | None = N
                 enforcer_out = None
             else:
                 td = policy(td)
-                enforcer_out = (_rows(td, NO_ALLOWED_KEY, batch),)
+                enforcer_out = td.get(NO_ALLOWED_KEY)
             action = td.get("action").clone()
             td, root = env.step_and_maybe_reset(td)
             checker.step(masks, flags, td, action, enforcer_out)
@@ -616,8 +764,10 @@ def scenarios(seeds, **kw) -> Iterator[Scenario]:
 
 
 def describe(s: Scenario) -> str:
-    return (f"seed={s.seed} env={s.env}x{s.batch} "
-            f"{'categorical' if s.categorical else 'one-hot'} monitors={s.patterns} "
-            f"ActionMask={s.action_mask} policy={s.policy}"
-            f"{'(' + str(s.lookahead) + ')' if s.policy == 'enforced' else ''} casts={s.casts} "
-            f"reset_prob={s.reset_prob}")
+    return (
+        f"seed={s.seed} env={s.env}x{s.batch} "
+        f"{'categorical' if s.categorical else 'one-hot'} monitors={s.patterns} "
+        f"ActionMask={s.action_mask} policy={s.policy}"
+        f"{'(' + str(s.lookahead) + ')' if s.policy == 'enforced' else ''} casts={s.casts} "
+        f"reset_prob={s.reset_prob}"
+    )
