@@ -415,3 +415,26 @@ def test_batched_invalid_index_names_the_env():
     with pytest.raises(ConstraintError, match=r"invalid action 5 in env \(2,\)"):
         env.transform._step(td, td.empty())  # CartPole itself would refuse 5 first
 
+
+
+def test_minatar_breakout_minus_one_is_the_last_action_when_asked_to_wrap():
+    # MinAtar indexes its action set with the action: -1 is the last action, "r" on Breakout
+    c = Constraint.from_preset("no-1d-dithering", env="MinAtar/Breakout-v1", reset="none")
+    out = {}
+    for last in (-1, 2):
+        env = TransformedEnv(make_gym("MinAtar/Breakout-v1", categorical=True), Compose(
+            ConstraintMonitor(c, wrap_negative_actions=True),
+            ActionHistory(4, wrap_negative_actions=True)))
+        env.set_seed(0)
+        td = env.reset()
+        for a in (1, 2, 1, last):
+            td = env.step(td.set("action", torch.tensor(a)))
+            nxt = td["next"]
+            td = step_mdp(td)
+        out[last] = nxt
+    assert [c.alphabet.symbol_of(a) for a in (1, 2, 1, 2)] == ["l", "r", "l", "r"]
+    assert out[-1][c.violation_key].item() and out[2][c.violation_key].item()
+    assert out[-1][c.state_key].item() == out[2][c.state_key].item()
+    assert out[-1]["action_history"].tolist() == [1, 2, 1, 2]
+    with pytest.raises(ConstraintError, match=r"invalid action -4 in env \(\).*\[-3, 3\)"):
+        env.transform[0]._step(td.set("action", torch.tensor(-4)), td.empty())  # MinAtar too

@@ -30,10 +30,14 @@ class ActionHistory(Transform):
             env's action spec, otherwise it must match it.
         action_key: Where the action is (one-hot or categorical).
         out_key: Where the history is written.
+        wrap_negative_actions: Read a categorical action ``i`` in ``[-A, 0)`` as
+            ``i + A`` (as :class:`~torchrl_fl.ConstraintMonitor` does); by
+            default an action outside the env's actions is an error.
 
     Raises:
         ConstraintError: If ``k`` is not a positive int; when the specs are
-            built, if the env's action space is not discrete or has another size.
+            built, if the env's action space is not discrete or has another size;
+            at a step, if an action is not one of the env's actions.
 
     Example:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -56,6 +60,7 @@ class ActionHistory(Transform):
         *,
         action_key: NestedKey = "action",
         out_key: NestedKey = "action_history",
+        wrap_negative_actions: bool = False,
     ) -> None:
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ConstraintError(f"k must be a positive int, got {k!r}.")
@@ -69,11 +74,13 @@ class ActionHistory(Transform):
         self.num_actions = num_actions
         self.action_key = unravel_key(action_key)
         self.out_key = unravel_key(out_key)
+        self.wrap_negative_actions = bool(wrap_negative_actions)
         super().__init__(in_keys=[self.action_key], out_keys=[self.out_key])
         self._format: ActionFormat | None = None
 
     def _configure(self, env: Any) -> None:
-        self._format = read_action_format(env, self.action_key, self.num_actions, "ActionHistory")
+        self._format = read_action_format(env, self.action_key, self.num_actions, "ActionHistory",
+                                          self.wrap_negative_actions)
         self.num_actions = self._format.num_actions
 
     def set_container(self, container: Any) -> None:  # noqa: D102

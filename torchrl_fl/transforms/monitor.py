@@ -58,7 +58,9 @@ class ActionFormat:
     outside ``[0, A)``, a one-hot row that is not exactly one 1 and zeros) raises
     a :class:`~torchrl_fl.constraint.ConstraintError` naming the value, the env
     and the valid range: it is never read as another action. The check is one
-    reduction over the batch.
+    reduction over the batch. With ``wrap_negative``, categorical indices in
+    ``[-A, 0)`` are read as ``index + A``, as envs that index a Python list or
+    numpy array with the action do (MinAtar, ALE).
 
     Args:
         num_actions: Number of discrete actions ``A``.
@@ -66,6 +68,7 @@ class ActionFormat:
         squeeze: Whether categorical actions carry a trailing dim of 1.
         device: Where the one-hot decoding vector lives.
         who: The transform's description, for error messages.
+        wrap_negative: Read a categorical index ``i`` in ``[-A, 0)`` as ``i + A``.
 
     Example:
         >>> fmt = ActionFormat(3, one_hot=True)
@@ -85,8 +88,10 @@ class ActionFormat:
         squeeze: bool = False,
         device: Any = None,
         who: str = "action",
+        wrap_negative: bool = False,
     ) -> None:
         self.num_actions = int(num_actions)
+        self.wrap_negative = bool(wrap_negative)
         self.one_hot = one_hot
         self.squeeze = squeeze
         self.who = who
@@ -119,6 +124,8 @@ class ActionFormat:
             index = action.squeeze(-1) if self.squeeze else action
             if index.dtype != torch.int64:
                 index = index.long()
+            if self.wrap_negative:
+                index = torch.where(index < 0, index + self.num_actions, index)
             bad = (index < 0) | (index >= self.num_actions)
         if bool(bad.any()):
             raise self._invalid(action, bad)
@@ -143,7 +150,7 @@ class ActionFormat:
         Returns:
             The row indices ``[*B]``.
         """
-        if offset.device.type != "cpu":
+        if offset.device.type != "cpu" or self.wrap_negative:
             return torch.add(offset, self.indices(action), alpha=stride)
         if not self.one_hot:
             index = action.squeeze(-1) if self.squeeze else action
@@ -171,14 +178,16 @@ class ActionFormat:
             expected = f"a one-hot vector of {self.num_actions} entries (one 1, zeros elsewhere)"
         else:
             value = action[where].item() if not self.squeeze else action[where].squeeze(-1).item()
-            expected = f"an index in [0, {self.num_actions})"
+            low = -self.num_actions if self.wrap_negative else 0
+            expected = f"an index in [{low}, {self.num_actions})"
         return ConstraintError(
             f"{self.who}: invalid action {value!r} in env {where}; expected {expected}."
         )
 
 
 def read_action_format(
-    env: Any, action_key: NestedKey, num_actions: int | None, who: str
+    env: Any, action_key: NestedKey, num_actions: int | None, who: str,
+    wrap_negative: bool = False,
 ) -> ActionFormat:
     """Check ``env``'s action spec at ``action_key`` and describe its encoding.
 
@@ -188,6 +197,7 @@ def read_action_format(
         num_actions: The number of actions the transform expects (``None``:
             accept any).
         who: The transform's description, for error messages.
+        wrap_negative: See :class:`ActionFormat` (categorical actions only).
 
     Returns:
         The :class:`ActionFormat` of the env's actions.
@@ -221,7 +231,8 @@ def read_action_format(
     if isinstance(spec, OneHot):
         return ActionFormat(n, one_hot=True, device=env.device, who=who)
     squeeze = len(spec.shape) == batch_ndim + 1 and spec.shape[-1] == 1
-    return ActionFormat(n, one_hot=False, squeeze=squeeze, device=env.device, who=who)
+    return ActionFormat(n, one_hot=False, squeeze=squeeze, device=env.device, who=who,
+                        wrap_negative=wrap_negative)
 
 
 class ConstraintMonitor(Transform):
@@ -285,6 +296,10 @@ class ConstraintMonitor(Transform):
             table) rather than only actions that violate at once.
         end_of_life_key: In ``"full"`` mode, the end-of-life key to OR the
             violation into when the step carries it.
+        wrap_negative_actions: Read a categorical action ``i`` in ``[-A, 0)``
+            as ``i + A``, for envs that accept negative actions and wrap them
+            that way (MinAtar and ALE index their action sets with it). By
+            default any action outside ``[0, A)`` is an error.
 
     Raises:
         ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
@@ -329,6 +344,7 @@ class ConstraintMonitor(Transform):
         violation_key: NestedKey | None = None,
         lookahead: bool = True,
         end_of_life_key: NestedKey = "end-of-life",
+        wrap_negative_actions: bool = False,
     ) -> None:
         if not isinstance(constraint, Constraint):
             raise ConstraintError(
@@ -372,6 +388,7 @@ class ConstraintMonitor(Transform):
             )
         self.constraint = constraint
         self.lookahead = bool(lookahead)
+        self.wrap_negative_actions = bool(wrap_negative_actions)
         in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
         super().__init__(in_keys=in_keys, out_keys=written)
         self._build_tables()
@@ -386,16 +403,18 @@ class ConstraintMonitor(Transform):
     def _build_tables(self) -> None:
         """One packed row per ``(state, action)`` for the step, one per state for resets.
 
-        Step row ``q * A + a`` holds the state to store after the step (the start
+        Step row ``a * Q + q`` (action-major, so that an invalid action falls
+        outside the table) holds the state to store after the step (the start
         state after a violation in ``"partial"`` mode), the violation flag, the
         penalty, and, for that stored state, the allowed actions and the tally
         (the number of constraints, here 0 or 1, and the severity each next
-        action would violate with). Reset row ``q`` holds the same for state
-        ``q`` (no violation, no penalty). See :class:`PackedRows`.
+        action would violate with): the rule's raw row, whether it is empty, and
+        the mask of this constraint alone (the joint rule where the raw row is
+        empty). Reset row ``q`` holds the mask fields for state ``q``. See
+        :class:`PackedRows`.
         """
         c = self.constraint
         q, a = c.num_states, c.num_actions
-        # action-major: row a * Q + q, so that an invalid action falls outside the table
         nxt = c.transition_table.t().reshape(-1)
         viol = c.violation_table.t().reshape(-1)
         stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
@@ -499,7 +518,8 @@ class ConstraintMonitor(Transform):
     def _configure(self, env: Any) -> None:
         """Read the parent's action and done specs once (never on the hot path)."""
         who = self._who
-        self._format = read_action_format(env, self.action_key, self.constraint.num_actions, who)
+        self._format = read_action_format(env, self.action_key, self.constraint.num_actions, who,
+                                          self.wrap_negative_actions)
         reward_spec = env.full_reward_spec.get(self.reward_key, None)
         if self._has_penalty and reward_spec is None:
             raise ConstraintError(
