@@ -438,3 +438,38 @@ def test_minatar_breakout_minus_one_is_the_last_action_when_asked_to_wrap():
     assert out[-1]["action_history"].tolist() == [1, 2, 1, 2]
     with pytest.raises(ConstraintError, match=r"invalid action -4 in env \(\).*\[-3, 3\)"):
         env.transform[0]._step(td.set("action", torch.tensor(-4)), td.empty())  # MinAtar too
+
+
+@pytest.mark.parametrize("reward_dtype", [torch.float64, torch.bfloat16])
+def test_the_penalty_is_added_in_the_env_reward_dtype(reward_dtype):
+    from torchrl.envs.transforms import DTypeCastTransform
+
+    c = lr_constraint(".* l l", penalty=-10.0)
+    env = TransformedEnv(make_gym(), Compose(
+        DTypeCastTransform(torch.float32, reward_dtype, in_keys=["reward"]),
+        ConstraintMonitor(c).to(torch.float64)))
+    check_env_specs(env)
+    td = env.reset()
+    eye = torch.eye(2, dtype=torch.int64)
+    rewards = []
+    for _ in range(2):
+        td = env.step(td.set("action", eye[L]))
+        assert td["next", "reward"].dtype == reward_dtype
+        rewards.append(td["next", "reward"].item())
+        td = step_mdp(td)
+    assert rewards == [1.0, -9.0]
+
+
+def test_monitors_with_separate_masks_need_separate_tally_and_flag_keys():
+    a, b = lr_constraint(".* l l", name="a"), lr_constraint(".* r r", name="b")
+    clash = TransformedEnv(make_gym(), Compose(
+        ConstraintMonitor(a), ConstraintMonitor(b, mask_key="other_mask")))
+    with pytest.raises(ConstraintError, match="already written upstream.*separate tally_key"):
+        clash.reset()
+    apart = TransformedEnv(make_gym(), Compose(
+        ConstraintMonitor(a), ConstraintMonitor(b, mask_key="other_mask",
+                                                tally_key="other_tally",
+                                                mask_fallback_key="other_flag")))
+    td = apart.reset()
+    assert td["action_mask"].tolist() == a.mask_table[a.start].tolist()
+    assert td["other_mask"].tolist() == b.mask_table[b.start].tolist()
