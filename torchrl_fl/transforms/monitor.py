@@ -57,8 +57,9 @@ class ActionFormat:
     last dims. An action that is no action of the spec (a categorical index
     outside ``[0, A)``, a one-hot row that is not exactly one 1 and zeros) raises
     a :class:`~torchrl_fl.constraint.ConstraintError` naming the value, the env
-    and the valid range: it is never read as another action. The check is one
-    reduction over the batch. With ``wrap_negative``, categorical indices in
+    and the valid range: it is never read as another action. :meth:`indices`
+    checks with one reduction over the batch; :meth:`rows`, the monitor's path,
+    lets the gather check on the CPU. With ``wrap_negative``, categorical indices in
     ``[-A, 0)`` are read as ``index + A``, as envs that index a Python list or
     numpy array with the action do (MinAtar, ALE).
 
