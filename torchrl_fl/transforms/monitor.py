@@ -75,10 +75,11 @@ class ActionFormat:
         >>> fmt = ActionFormat(3, one_hot=True)
         >>> fmt.indices(torch.tensor([[0, 0, 1], [1, 0, 0]]))
         tensor([2, 0])
-        >>> ActionFormat(3, one_hot=False).indices(torch.tensor([0, -1]))
-        Traceback (most recent call last):
-        ...
-        torchrl_fl.constraint.ConstraintError: action: invalid action -1 in env (1,); expected an index in [0, 3).
+        >>> try:
+        ...     ActionFormat(3, one_hot=False).indices(torch.tensor([0, -1]))
+        ... except ConstraintError as error:
+        ...     print(error)
+        action: invalid action -1 in env (1,); expected an index in [0, 3).
     """
 
     def __init__(
