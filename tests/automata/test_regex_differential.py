@@ -9,6 +9,7 @@ against the brute-force matcher and automata-lib's NFA/DFA operations.
 from __future__ import annotations
 
 import functools
+import itertools
 import random
 import re
 
@@ -290,15 +291,17 @@ def _compiled_or_stopped(pattern: str):
 
 @settings(max_examples=150, deadline=None)
 @given(tree=_trees(with_boolean_ops=True), repeat=st.integers(1, 12))
-def test_reading_dense_states_by_shifts_gives_the_same_dfa(tree, repeat) -> None:
-    # Every DFA state with high bits takes the shift path (DENSE_BITS = 0), or none does.
+def test_every_way_of_storing_dfa_states_gives_the_same_dfa(tree, repeat) -> None:
+    # High bits shifted (COMPACT_ABOVE = 0) or plain, and read by shifts
+    # whenever there are any (DENSE_BITS = 0) or one by one.
     pattern = f".* ({render(tree, spaced=True)}){{{repeat}}} a"
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(_nfa, "DENSE_BITS", 0)
-        shifted = _compiled_or_stopped(pattern)
-        patch.setattr(_nfa, "DENSE_BITS", 10**9)
-        one_by_one = _compiled_or_stopped(pattern)
-    assert shifted == one_by_one, pattern
+    results = []
+    for compact_above, dense_bits in itertools.product((0, 10**9), (0, 10**9)):
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(_nfa, "COMPACT_ABOVE", compact_above)
+            patch.setattr(_nfa, "DENSE_BITS", dense_bits)
+            results.append(_compiled_or_stopped(pattern))
+    assert all(r == results[0] for r in results), pattern
 
 
 # ------------------------------------------------------------------ presets

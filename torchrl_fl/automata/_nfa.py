@@ -12,8 +12,11 @@ Bitmasks stay short: the kernel states of the start closure and the final
 state get the low bits, and the other kernel states are stored as an offset
 and a mask shifted down to it. A DFA state deep in a long concatenation is
 then one or two bits, not a mask as long as the pattern, which keeps the
-construction linear in the pattern's length. The construction stops as soon
-as it finds more DFA states than allowed.
+construction linear in the pattern's length. The other way round, a DFA
+state with many bits (``.* l{1000}`` holds up to 1000 NFA states in each)
+reads its "step" bits, those whose move is a symbol and then the next kernel
+state, with one shift of the whole mask per symbol. The construction stops
+as soon as it finds more DFA states than allowed.
 """
 
 from __future__ import annotations
@@ -24,6 +27,10 @@ from .errors import StateLimitError
 
 __all__ = ["Fragment", "NFABuilder", "determinize"]
 
+#: Kernels with more labelled states than this store DFA states' high bits
+#: shifted (see the module docstring); smaller ones keep plain masks, which
+#: are faster to combine.
+COMPACT_ABOVE = 2048
 #: A DFA state with more high bits than this reads its "step" bits (a symbol,
 #: then just the next kernel state, as along ``l{1000}``) with shifts of whole
 #: masks rather than one by one.
@@ -221,10 +228,18 @@ def determinize(
 
     # Kernel bits: the labelled states of the start closure get the low bits
     # (in creation order), the final state the next one; the other labelled
-    # states follow, in creation order, and live in the shifted high part.
+    # states follow, in creation order, and live in the high part, shifted if
+    # the kernel is large. Then the closures one symbol after the start are
+    # pinned low too: a suffix constraint ".* X" keeps the start of X in play
+    # all along, and pinning it keeps the high part of a state deep in a long
+    # X short.
+    compact = sum(label is not None for label in labels) > COMPACT_ABOVE
     first_states = closure(start)
+    pinned_set = {q for q in first_states if q != final}
+    for q in list(pinned_set) if compact else ():
+        pinned_set.update(p for p in closure(targets[q]) if p != final)
     bit = [-1] * len(labels)
-    pinned = sorted(q for q in first_states if q != final)
+    pinned = sorted(pinned_set)
     for i, q in enumerate(pinned):
         bit[q] = i
     final_bit = len(pinned)
@@ -235,6 +250,10 @@ def determinize(
         if label is not None and bit[q] < 0:
             bit[q] = low_width + len(high_state)
             high_state.append(q)
+
+    # Shifted high parts: offset = the lowest high bit (0 if none). Plain ones:
+    # offset = low_width always, so masks combine with a single "|".
+    empty_offset = 0 if compact else low_width
 
     def encode(states: Iterable[int]) -> tuple[int, int, int]:
         """``(low, offset, high)``: the low bits, and the others shifted down by offset."""
@@ -247,41 +266,45 @@ def determinize(
             else:
                 highs.append(b)
         if not highs:
-            return low, 0, 0
-        offset = min(highs)
+            return low, empty_offset, 0
+        offset = min(highs) if compact else low_width
         high = 0
         for b in highs:
             high |= 1 << (b - offset)
         return low, offset, high
 
-    low_state = [0] * low_width  # low bit -> NFA state
-    for q in first_states:
-        low_state[bit[q]] = q
-    low_state[final_bit] = final
+    low_state = pinned + [final]  # low bit -> NFA state
     # Per kernel bit, lazily: the symbols it reads and the closure of its target.
-    low_moves: list[tuple[tuple[int, ...], tuple[int, int, int]] | None] = [None] * low_width
-    high_moves: list[tuple[tuple[int, ...], tuple[int, int, int]] | None] = [None] * len(
-        high_state
-    )
+    low_moves: list[tuple[tuple[int, ...], int, int, int] | None] = [None] * low_width
+    high_moves: list[tuple[tuple[int, ...], int, int, int] | None] = [None] * len(high_state)
 
-    def move(q: int) -> tuple[tuple[int, ...], tuple[int, int, int]]:
-        return labels[q], encode(closure(targets[q]))
+    def move(q: int) -> tuple[tuple[int, ...], int, int, int]:
+        return (labels[q], *encode(closure(targets[q])))
 
-    def add(label, target, lows, offsets, highs) -> None:
-        t_low, t_offset, t_high = target
-        for s in label:
-            lows[s] |= t_low
-            if not t_high:
-                continue
-            high = highs[s]
-            if not high:
-                offsets[s], highs[s] = t_offset, t_high
-            elif t_offset >= offsets[s]:
-                highs[s] = high | (t_high << (t_offset - offsets[s]))
-            else:
-                highs[s] = t_high | (high << (offsets[s] - t_offset))
-                offsets[s] = t_offset
+    def add_plain(moves, lows, offsets, highs) -> None:
+        """OR the target of each move into the successors of each symbol it reads."""
+        for label, t_low, _, t_high in moves:
+            for s in label:
+                lows[s] |= t_low
+                highs[s] |= t_high
 
+    def add_compact(moves, lows, offsets, highs) -> None:
+        """:func:`add_plain` for shifted high parts."""
+        for label, t_low, t_offset, t_high in moves:
+            for s in label:
+                lows[s] |= t_low
+                if not t_high:
+                    continue
+                high = highs[s]
+                if not high:
+                    offsets[s], highs[s] = t_offset, t_high
+                elif t_offset >= offsets[s]:
+                    highs[s] = high | (t_high << (t_offset - offsets[s]))
+                else:
+                    highs[s] = t_high | (high << (offsets[s] - t_offset))
+                    offsets[s] = t_offset
+
+    add = add_compact if compact else add_plain
     steps: tuple[list[int], int] | None = None
 
     def step_masks() -> tuple[list[int], int]:
@@ -299,8 +322,9 @@ def determinize(
                 m = high_moves[i]
                 if m is None:
                     m = high_moves[i] = move(q)
-                label, (t_low, t_offset, t_high) = m
-                if t_low == 0 and t_high == 1 and t_offset == low_width + i + 1:
+                label, t_low, t_offset, t_high = m
+                step = low_width + i + 1 - t_offset  # the next bit, shifted as stored
+                if t_low == 0 and step >= 0 and t_high == 1 << step:
                     any_symbol[n - 1 - i] = 49  # "1"; the string is most significant first
                     for symbol in label:
                         per_symbol[symbol][n - 1 - i] = 49
@@ -315,13 +339,14 @@ def determinize(
             hits = high & (mask >> base)
             if hits:
                 hits <<= 1  # each step bit moves to the next one
-                shift = (hits & -hits).bit_length() - 1
-                add((s,), (0, offset + shift, hits >> shift), lows, offsets, highs)
+                shift = (hits & -hits).bit_length() - 1 if compact else 0
+                add((((s,), 0, offset + shift, hits >> shift),), lows, offsets, highs)
         return high & ~(any_symbol >> base)
 
     def add_successors(low: int, offset: int, high: int, lows, offsets, highs) -> None:
         if high.bit_count() > DENSE_BITS:
             high = add_steps(offset, high, lows, offsets, highs)
+        moves = []  # with plain masks, each move is ORed in at once instead
         low &= ~(1 << final_bit)
         while low:
             lowest = low & -low
@@ -330,7 +355,12 @@ def determinize(
             m = low_moves[b]
             if m is None:
                 m = low_moves[b] = move(low_state[b])
-            add(m[0], m[1], lows, offsets, highs)
+            if compact:
+                moves.append(m)
+            else:
+                for s in m[0]:
+                    lows[s] |= m[1]
+                    highs[s] |= m[3]
         base = offset - low_width
         while high:
             lowest = high & -high
@@ -339,7 +369,14 @@ def determinize(
             m = high_moves[b]
             if m is None:
                 m = high_moves[b] = move(high_state[b])
-            add(m[0], m[1], lows, offsets, highs)
+            if compact:
+                moves.append(m)
+            else:
+                for s in m[0]:
+                    lows[s] |= m[1]
+                    highs[s] |= m[3]
+        if moves:
+            add(moves, lows, offsets, highs)
 
     first = encode(first_states)
     first_low = first[0] & ~(1 << final_bit)
@@ -347,7 +384,7 @@ def determinize(
     # of bits, in every DFA state: walk its bits once, not once per state.
     shortcut = first_low.bit_count() > 8
     if shortcut:
-        first_successors = ([0] * num_symbols, [0] * num_symbols, [0] * num_symbols)
+        first_successors = ([0] * num_symbols, [empty_offset] * num_symbols, [0] * num_symbols)
         add_successors(first_low, 0, 0, *first_successors)
     index = {first: 0}
     order = [first]
@@ -357,7 +394,8 @@ def determinize(
             lows, offsets, highs = (list(part) for part in first_successors)
             add_successors(low ^ first_low, offset, high, lows, offsets, highs)
         else:
-            lows, offsets, highs = [0] * num_symbols, [0] * num_symbols, [0] * num_symbols
+            lows, offsets = [0] * num_symbols, [empty_offset] * num_symbols
+            highs = [0] * num_symbols
             add_successors(low, offset, high, lows, offsets, highs)
         row = []
         for successor in zip(lows, offsets, highs, strict=True):
