@@ -9,10 +9,11 @@ only labelled states and the final state matter in a DFA state ("kernel"
 states), so DFA states are Python ``int`` bitmasks over the kernel.
 
 Bitmasks stay short: the kernel states of the start closure and the final
-state get the low bits, and the other kernel states are stored as an offset
-and a mask shifted down to it. A DFA state deep in a long concatenation is
-then one or two bits, not a mask as long as the pattern, which keeps the
-construction linear in the pattern's length. The other way round, a DFA
+state get the low bits, and in a large kernel (more than
+:data:`COMPACT_ABOVE` labelled states) the other kernel states are stored as
+an offset and a mask shifted down to it. A DFA state deep in a long
+concatenation is then one or two bits, not a mask as long as the pattern,
+which keeps the construction linear in the pattern's length. The other way round, a DFA
 state with many bits (``.* l{1000}`` holds up to 1000 NFA states in each)
 reads its "step" bits, those whose move is a symbol and then the next kernel
 state, with one shift of the whole mask per symbol. The construction stops
