@@ -171,6 +171,10 @@ def limit_section(repeats: int) -> None:
           f"(blames {err.part!r} at position {err.position}); its DFA has 2**21 = 2097152")
     print(f"  {fits!r:<16} compiles in {fit_s:6.2f} s to {fit_states} states: "
           f"{stop_s / err.states * 1e6:.1f} vs {fit_s / fit_states * 1e6:.1f} us per state")
+    dense = ".* l{10000}"  # few states, each holding up to 10,000 NFA states
+    dense_s = best_time(repeats, functools.partial(compile_regex, dense, symbols))
+    print(f"  {dense!r:<16} compiles in {dense_s:6.2f} s to "
+          f"{compile_regex(dense, symbols).num_states} states")
 
 
 def main(argv: list[str] | None = None) -> None:
