@@ -197,14 +197,16 @@ class Scenario:
 
 
 def _random_pattern(rng: random.Random, symbols) -> str:
+    # "." and, over two symbols, "(a|b)" make a suffix constraint unavoidable: kept rare, so
+    # that most rows have a safe action and guarantee (a) is tested where it bites
     def atom():
         kind = rng.random()
-        if kind < 0.45:
+        if kind < 0.6:
             return rng.choice(symbols)
-        if kind < 0.65:
+        if kind < 0.7:
             a, b = rng.sample(symbols, 2)
             return f"({a}|{b})"
-        if kind < 0.85:
+        if kind < 0.94:
             return f"{rng.choice(symbols)}{{{rng.randint(2, 3)}}}"
         return "."
 
