@@ -149,7 +149,7 @@ class ActionHistory(Transform):
                 f"ActionHistory: {missing!r} is missing from the step's input; step from "
                 "the output of env.reset() (or of step_mdp on the previous step)."
             )
-        action = self._format.indices(action).to(torch.int64)
+        action = self._format.checked(action)
         next_tensordict.set(
             self.out_key, torch.cat([history[..., 1:], action.unsqueeze(-1)], -1)
         )

@@ -58,8 +58,8 @@ class ActionFormat:
     outside ``[0, A)``, a one-hot row that is not exactly one 1 and zeros) raises
     a :class:`~torchrl_fl.constraint.ConstraintError` naming the value, the env
     and the valid range: it is never read as another action. :meth:`indices`
-    checks with one reduction over the batch; :meth:`rows`, the monitor's path,
-    lets the gather check on the CPU. With ``wrap_negative``, categorical indices in
+    checks with one reduction over the batch; :meth:`rows` (the monitor's path)
+    and :meth:`checked` let a gather check on the CPU. With ``wrap_negative``, categorical indices in
     ``[-A, 0)`` are read as ``index + A``, as envs that index a Python list or
     numpy array with the action do (MinAtar, ALE).
 
@@ -102,6 +102,8 @@ class ActionFormat:
             [torch.arange(self.num_actions), torch.ones(self.num_actions, dtype=torch.int64)], -1
         ).to(device)
         self._row_weights: dict[int, torch.Tensor] = {}
+        self._arange = torch.arange(self.num_actions, device=device)
+        self._shifted = self._arange + self.num_actions  # see rows()
 
     def indices(self, action: torch.Tensor) -> torch.Tensor:
         """Return the action indices ``[*B]`` (int64).
@@ -164,6 +166,24 @@ class ActionFormat:
             self._row_weights[stride] = weights
         ints = action if action.dtype == torch.int64 else action.long()
         return (ints @ weights).add_(offset).sub_(self.num_actions * stride)
+
+    def checked(self, action: torch.Tensor) -> torch.Tensor:
+        """The action indices ``[*B]``, as :meth:`indices`, checked by a gather on the CPU.
+
+        Raises:
+            ConstraintError: If an action is not one of the spec's actions.
+        """
+        if self.weights.device.type != "cpu" or self.wrap_negative:
+            return self.indices(action)
+        if self.one_hot:  # as rows() with stride 1 and no offset
+            ints = action if action.dtype == torch.int64 else action.long()
+            index = (ints @ self._shifted).sub_(self.num_actions)
+        else:
+            index = action.squeeze(-1) if self.squeeze else action
+        try:
+            return self._arange.index_select(0, index.reshape(-1)).view(index.shape)
+        except IndexError:
+            raise self.explain(action) from None
 
     def explain(self, action: torch.Tensor) -> ConstraintError | None:
         """The error that names the first invalid action, or ``None`` if all are valid."""
