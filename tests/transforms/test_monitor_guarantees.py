@@ -473,3 +473,36 @@ def test_monitors_with_separate_masks_need_separate_tally_and_flag_keys():
     td = apart.reset()
     assert td["action_mask"].tolist() == a.mask_table[a.start].tolist()
     assert td["other_mask"].tolist() == b.mask_table[b.start].tolist()
+
+
+def make_monitored_categorical(c):
+    return TransformedEnv(make_gym(categorical=True), ConstraintMonitor(c))
+
+
+@pytest.mark.parametrize("where", ["monitors-inside", "env-mask-inside"])
+def test_partial_reset_action_mask_for_masks_from_inside_a_batched_env(where):
+    from torchrl_fl.transforms.action_mask import PartialResetActionMask
+
+    c = lr_constraint(".* r r")
+    if where == "monitors-inside":
+        make, key = functools.partial(make_monitored_categorical, c), "action_mask"
+    else:  # no monitor at all: TorchRL's own masked env in a SerialEnv
+        make, key = make_counting, "action_mask"
+    outside = {}
+    for cls in (ActionMask, PartialResetActionMask):
+        env = TransformedEnv(SerialEnv(3, make), cls(mask_key=key))
+        env.set_seed(0)
+        torch.manual_seed(0)
+        td, bad = env.reset(), 0
+        for t in range(150):
+            assert cls is ActionMask or torch.equal(env.action_spec.mask, td[key]), t
+            mask = td[key].clone()
+            td = env.rand_action(td)
+            bad += int((~mask.gather(-1, td["action"].reshape(3, 1))).sum())
+            _, td = env.step_and_maybe_reset(td)
+            if t % 7 == 3:
+                td.set("_reset", torch.tensor([[True], [False], [False]]))
+                td = env.reset(td)
+        outside[cls.__name__] = bad
+    assert outside["ActionMask"] > 0  # TorchRL's ActionMask reads the stale rows
+    assert outside["PartialResetActionMask"] == 0

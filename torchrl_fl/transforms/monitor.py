@@ -59,9 +59,9 @@ class ActionFormat:
     a :class:`~torchrl_fl.constraint.ConstraintError` naming the value, the env
     and the valid range: it is never read as another action. :meth:`indices`
     checks with one reduction over the batch; :meth:`rows` (the monitor's path)
-    and :meth:`checked` let a gather check on the CPU. With ``wrap_negative``, categorical indices in
-    ``[-A, 0)`` are read as ``index + A``, as envs that index a Python list or
-    numpy array with the action do (MinAtar, ALE).
+    and :meth:`checked` let a gather check on the CPU. With ``wrap_negative``,
+    categorical indices in ``[-A, 0)`` are read as ``index + A``, as envs that
+    index a Python list or numpy array with the action do (MinAtar, ALE).
 
     Args:
         num_actions: Number of discrete actions ``A``.
