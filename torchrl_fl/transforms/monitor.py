@@ -733,13 +733,14 @@ class ConstraintMonitor(Transform):
         """Start state where the env resets; elsewhere what was carried on (partial resets).
 
         The rows that do not reset keep their state, count and combined mask,
-        tally and flag. They are read from ``tensordict``, or, when TorchRL
-        stripped them from it (``maybe_reset``/``step_and_maybe_reset`` reset
-        with only the ``_reset`` entries), taken from what this monitor wrote
-        last; a batched env's reset output is not read for those rows (it may
-        hold what its workers wrote at their last reset). So the reset output,
-        and transforms after the monitor such as ``ActionMask``, see every row's
-        true state and mask.
+        tally and flag. The state and count are read from ``tensordict``, or,
+        when TorchRL stripped them from it (``maybe_reset``/``step_and_maybe_reset``
+        reset with only the ``_reset`` entries), taken from what this monitor
+        wrote last; so are the combined mask, tally and flag (never part of the
+        reset input). A batched env's reset output is not read for those rows (it
+        may hold what its workers wrote at their last reset). So the reset
+        output, and transforms after the monitor such as ``ActionMask``, see
+        every row's true state and mask.
         """
         self._ensure_configured()
         batch = tensordict_reset.batch_size
