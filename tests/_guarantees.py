@@ -55,6 +55,7 @@ from torchrl.envs import (
 from torchrl.modules import QValueActor
 
 from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor
+from torchrl_fl.transforms import PartialResetActionMask
 
 MASK_KEY = "action_mask"
 FLAG_KEY = ("constraints", "mask_fallback")
@@ -313,7 +314,10 @@ def build(s: Scenario) -> EnvBase:
         base = batched(s.batch, make)
     transforms = [] if inside else _monitors(constraints, s.env_mask)
     if s.action_mask:
-        transforms.append(ActionMask(mask_key=MASK_KEY))
+        # TorchRL's ActionMask reads a batched env's stale reset rows when the masks come from
+        # inside the workers; PartialResetActionMask is the library's drop-in for that placement.
+        mask_transform = PartialResetActionMask if inside else ActionMask
+        transforms.append(mask_transform(mask_key=MASK_KEY))
     env = TransformedEnv(base, Compose(*transforms)) if transforms else base
     if not inside and isinstance(env, TransformedEnv):
         for dtype in s.casts:

@@ -28,27 +28,9 @@ def _one_thread():
     torch.set_num_threads(threads)
 
 
-def _known_hole(s: Scenario, result) -> bool:
-    """``rand_action`` under ``ActionMask()`` over a batched env of monitored envs.
-
-    After a partial reset, TorchRL's ``ActionMask`` takes the spec mask from the
-    batched env's reset output, whose rows that did not reset hold the mask of
-    their last reset; monitors inside the workers cannot correct it. Only that
-    miss is tolerated, and only for that stack.
-    """
-    return (
-        s.env.endswith("-in")
-        and s.action_mask
-        and s.policy == "rand"
-        and set(result.misses) == {"outside-mask"}
-    )
-
-
 def check(s: Scenario) -> None:
     result = run(s)
     report = "\n".join(f"  {k} x{n}: {result.examples[k]}" for k, n in result.misses.items())
-    if _known_hole(s, result):
-        pytest.xfail(f"ActionMask over monitored workers after partial resets\n{report}")
     assert not result.misses, f"{describe(s)}\n{report}"
     assert result.steps == s.steps * s.batch  # every step was checked
 

@@ -25,6 +25,7 @@ __all__ = [
     "ConstraintEnforcer",
     "ConstraintError",
     "ConstraintMonitor",
+    "PartialResetActionMask",
     "__version__",
 ]
 
@@ -38,6 +39,7 @@ _LAZY = {
     "ConstraintEnforcer": ".modules",
     "ConstraintError": ".constraint",
     "ConstraintMonitor": ".transforms",
+    "PartialResetActionMask": ".transforms",
 }
 
 

@@ -8,8 +8,14 @@ Example:
 
 from __future__ import annotations
 
+from .action_mask import PartialResetActionMask
 from .encoding import AugmentationTransform
 from .history import ActionHistory
 from .monitor import ConstraintMonitor
 
-__all__ = ["ActionHistory", "AugmentationTransform", "ConstraintMonitor"]
+__all__ = [
+    "ActionHistory",
+    "AugmentationTransform",
+    "ConstraintMonitor",
+    "PartialResetActionMask",
+]
