@@ -155,3 +155,13 @@ def test_severity_table_is_the_abs_penalty_of_the_state_entered_where_the_step_v
             assert c.severity_table[q, action].item() == want
     quiet = Constraint.from_regex("ll", ".* l l", ["l", "r"], penalty=-3.0)
     assert quiet.severity_table.tolist() == [[0.0, 0.0], [3.0, 0.0], [3.0, 0.0]]  # ll, then l
+
+
+def test_from_regex_passes_its_state_limit_to_the_compiler():
+    from torchrl_fl.automata import StateLimitError
+
+    with pytest.raises(StateLimitError) as info:
+        Constraint.from_regex("late-l", ".* l . . . . . .", ["l", "r"], max_states=50)
+    assert (info.value.limit, info.value.states) == (50, 51)
+    c = Constraint.from_regex("late-l", ".* l . . . . . .", ["l", "r"], max_states=200)
+    assert c.num_states == 2**7  # the last seven actions: an independent count

@@ -194,6 +194,7 @@ class Constraint:
         *,
         penalty: float | Mapping[int, float] = 0.0,
         reset: str = "partial",
+        max_states: int | None = None,
     ) -> Constraint:
         """Build a constraint from a regex over the alphabet's symbols.
 
@@ -204,6 +205,9 @@ class Constraint:
             alphabet: The env's actions as symbols.
             penalty: See :class:`Constraint`.
             reset: See :class:`Constraint`.
+            max_states: The most DFA states the compilation may build (default
+                :data:`torchrl_fl.automata.regex.DEFAULT_MAX_STATES`); passed to
+                :func:`~torchrl_fl.automata.regex.compile_regex`.
 
         Returns:
             The constraint, with the minimal DFA of ``pattern`` over the
@@ -211,6 +215,7 @@ class Constraint:
 
         Raises:
             RegexSyntaxError: If the pattern does not parse.
+            StateLimitError: If the DFA would need more than ``max_states`` states.
             ConstraintError: See :class:`Constraint`.
 
         Example:
@@ -218,10 +223,11 @@ class Constraint:
             >>> c.num_states, c.num_actions, c.reset
             (4, 2, 'none')
         """
-        from torchrl_fl.automata.regex import compile_regex
+        from torchrl_fl.automata.regex import DEFAULT_MAX_STATES, compile_regex
 
         alphabet = _as_alphabet(alphabet)
-        dfa = compile_regex(pattern, alphabet.symbols)
+        limit = DEFAULT_MAX_STATES if max_states is None else max_states
+        dfa = compile_regex(pattern, alphabet.symbols, max_states=limit)
         return cls(name, dfa, alphabet, penalty=penalty, reset=reset)
 
     @classmethod
