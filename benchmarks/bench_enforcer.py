@@ -24,9 +24,9 @@ import time
 
 import torch
 
+from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
 from torchrl_fl.modules import ConstraintEnforcer
-from torchrl_fl.training.config import TrainConfig
-from torchrl_fl.training.envs import make_agent, make_constraints, make_env
 
 CLOCK = time.process_time
 

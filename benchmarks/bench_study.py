@@ -1,7 +1,7 @@
 """Where the time of one study run goes: env, transforms, policy, replay, loss, optimizer.
 
 Trains one run of the study's settings (``studies/minatar.json``: the
-``minatar`` preset and the study's overrides) with :func:`torchrl_fl.training.dqn.train`
+``minatar`` preset and the study's overrides) with :func:`torchrl_fl.experiments.dqn.train`
 and profiles it with :mod:`cProfile` in steady state only: profiling starts at
 the first metrics row after ``--warmup`` frames (learning has started, start-up
 and imports are left out) and stops when training ends. It prints the share of
@@ -32,8 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from torchrl_fl.training.dqn import train
-from torchrl_fl.training.sweep import load_study
+from torchrl_fl.experiments.dqn import train
+from torchrl_fl.experiments.sweep import load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,13 +42,13 @@ PARTS = (
     ("collection (rollout)", "collectors/_single.py", "rollout"),
     ("  env step + transforms", "envs/common.py", "step_and_maybe_reset"),
     ("    MinAtar game (gymnasium)", "minatar/environment.py", "act"),
-    ("learning (all updates)", "torchrl_fl/training/dqn.py", "learn"),
+    ("learning (all updates)", "torchrl_fl/experiments/dqn.py", "learn"),
     ("  replay sample", "replay_buffers/replay_buffers/base.py", "sample"),
     ("  DQN loss forward", "torchrl/objectives/dqn.py", "forward"),
     ("    target value estimate", "objectives/value/advantages.py", "value_estimate"),
     ("  backward", "torch/_tensor.py", "backward"),
     ("  Adam step", "torch/optim/adam.py", "step"),
-    ("replay extend", "torchrl_fl/training/dqn.py", "add"),
+    ("replay extend", "torchrl_fl/experiments/dqn.py", "add"),
 )
 
 

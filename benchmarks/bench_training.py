@@ -5,7 +5,7 @@ median per side), on the same settings:
 
 1. constrained / unconstrained: ``dfa-onehot`` with the enforcer in training
    (masked exploration, masked targets, shaping, DFA one-hot augmentation)
-   against ``baseline``, both through :func:`torchrl_fl.training.dqn.train`
+   against ``baseline``, both through :func:`torchrl_fl.experiments.dqn.train`
    (target >= 0.95);
 2. pipeline / pure PyTorch: ``train()`` on the ``minatar`` preset against a
    minimal DQN loop written here: the gymnasium MinAtar env stepped
@@ -36,9 +36,9 @@ import torch
 import torch.nn.functional as F
 
 from torchrl_fl.automata import presets
+from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl.experiments.dqn import epsilon_at, train
 from torchrl_fl.modules import minatar_dqn
-from torchrl_fl.training.config import TrainConfig
-from torchrl_fl.training.dqn import epsilon_at, train
 
 
 def _clocks() -> tuple[float, float]:

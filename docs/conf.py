@@ -158,7 +158,7 @@ def _write_cli_help(app) -> None:
     import contextlib
     import io
 
-    from torchrl_fl.cli import build_parser
+    from torchrl_fl.experiments.cli import build_parser
 
     out = DOCS_DIR / "generated" / "cli"
     out.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ def pytest_configure(config):
 
 @pytest.fixture
 def restore_cli_state():
-    """Undo what ``torchrl_fl.cli.main`` configures: logging and TorchRL's env variables."""
+    """Undo what the CLI's ``main`` configures: logging and TorchRL's env variables."""
     root = logging.getLogger()
     handlers, level, env = root.handlers[:], root.level, dict(os.environ)
     yield

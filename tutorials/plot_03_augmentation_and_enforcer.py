@@ -65,12 +65,12 @@ print(f"{FRAMES} frames per agent, runs in {RUN_DIR}")
 # One configuration per method
 # ----------------------------
 #
-# :class:`~torchrl_fl.training.config.TrainConfig` holds every setting of a
+# :class:`~torchrl_fl.experiments.config.TrainConfig` holds every setting of a
 # run. The ``minatar`` preset is DQN sized for MinAtar on a CPU; here we only
 # shorten it. The random warm-up and the epsilon schedule scale with the
 # budget so that a short run still reaches its greedy phase.
 
-from torchrl_fl.training import METHODS, TrainConfig
+from torchrl_fl.experiments import METHODS, TrainConfig
 
 GAME = "MinAtar/Breakout-v1"
 CONSTRAINTS = ("no-1d-dithering",)
@@ -98,15 +98,15 @@ for config in configs:
 # What each network sees
 # ----------------------
 #
-# :func:`~torchrl_fl.training.envs.make_env` builds the env stack (a
+# :func:`~torchrl_fl.experiments.envs.make_env` builds the env stack (a
 # :class:`~torchrl_fl.ConstraintMonitor` per constraint, an
 # :class:`~torchrl_fl.ActionHistory` for ``action-history``) and
-# :func:`~torchrl_fl.training.envs.make_agent` the Q-value actor of each
+# :func:`~torchrl_fl.experiments.envs.make_agent` the Q-value actor of each
 # method. Its input keys show the augmentation: the DFA methods read the
 # monitor's integer DFA state, ``action-history`` the last actions; the
 # features are computed inside the model, so the replay buffer stores ints.
 
-from torchrl_fl.training.envs import make_agent, make_constraints, make_env
+from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
 
 for config in configs:
     constraints = make_constraints(config)
@@ -119,7 +119,7 @@ for config in configs:
 # Train
 # -----
 #
-# :func:`~torchrl_fl.training.dqn.train` runs TorchRL's collector, replay
+# :func:`~torchrl_fl.experiments.dqn.train` runs TorchRL's collector, replay
 # buffer and ``DQNLoss``, and writes the run folder: ``config.json``, a
 # resumable ``checkpoint.pt``, the final weights and a CSV learning curve.
 # Calling it again on a finished run returns at once, so rerunning this
@@ -127,7 +127,7 @@ for config in configs:
 
 import time
 
-from torchrl_fl.training.dqn import train
+from torchrl_fl.experiments.dqn import train
 
 run_dirs = []
 for config in configs:
@@ -139,13 +139,13 @@ for config in configs:
 # Evaluate with and without the enforcer
 # --------------------------------------
 #
-# :func:`~torchrl_fl.training.evaluation.evaluate_runs` follows the paper's
+# :func:`~torchrl_fl.experiments.evaluation.evaluate_runs` follows the paper's
 # protocol: greedy agents, the constraint counted in ``partial`` reset mode,
 # the raw game reward (no shaping), each agent on several test seeds, once as
 # trained and once wrapped in the :class:`~torchrl_fl.ConstraintEnforcer`.
 
-from torchrl_fl.training.evaluation import evaluate_runs
-from torchrl_fl.training.results import format_table
+from torchrl_fl.experiments.evaluation import evaluate_runs
+from torchrl_fl.experiments.results import format_table
 
 results = evaluate_runs(
     run_dirs,
@@ -178,7 +178,7 @@ for row in enforced:
 # The violations-versus-reward plot
 # ---------------------------------
 #
-# :func:`~torchrl_fl.training.plot.make_figure` draws the paper's figure:
+# :func:`~torchrl_fl.experiments.plot.make_figure` draws the paper's figure:
 # mean violations per episode against mean reward, with 95% confidence
 # intervals over training seeds (none here: one seed per method), enforcer
 # runs circled. The CLI writes the same plot with
@@ -186,7 +186,7 @@ for row in enforced:
 
 import matplotlib.pyplot as plt
 
-from torchrl_fl.training.plot import make_figure
+from torchrl_fl.experiments.plot import make_figure
 
 make_figure(rows, figure=plt.figure(figsize=(5, 5), layout="constrained"))
 plt.show()

@@ -24,7 +24,7 @@ produced by the study, it never recomputes or invents them.
 # versions for Seaquest (section 5.1). MinAtar has the same three games at
 # 10x10, small enough for a CPU.
 
-from torchrl_fl.training import METHODS
+from torchrl_fl.experiments import METHODS
 
 CELLS = {
     "MinAtar/Breakout-v1": ("no-1d-dithering", "no-1d-overactuating"),
@@ -41,12 +41,12 @@ print(f"{len(CELLS)} games x 2 constraints x {len(METHODS)} methods x {len(SEEDS
 # ----------------------
 #
 # Each step is one command; each command is a thin layer over a library call
-# (:func:`~torchrl_fl.training.dqn.train`,
-# :func:`~torchrl_fl.training.evaluation.evaluate_runs`,
-# :func:`~torchrl_fl.training.plot.plot_results`).
+# (:func:`~torchrl_fl.experiments.dqn.train`,
+# :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`,
+# :func:`~torchrl_fl.experiments.plot.plot_results`).
 #
 # 1. ``torchrl-fl train`` trains one agent per method and seed. Every
-#    :class:`~torchrl_fl.training.config.TrainConfig` field is a flag. A run
+#    :class:`~torchrl_fl.experiments.config.TrainConfig` field is a flag. A run
 #    folder is named after its game, method, constraints and seed, so running
 #    the same command again resumes a killed run from its last checkpoint.
 # 2. ``torchrl-fl evaluate`` tests every agent of the cell with the paper's
@@ -83,7 +83,7 @@ print(f"torchrl-fl plot {cell}/results.json")
 # and the results; ``--dry-run`` lists what is left). The study file
 # expands to the paper's matrix:
 
-from torchrl_fl.training.sweep import Study
+from torchrl_fl.experiments.sweep import Study
 
 study = Study.from_dict({"name": "minatar", "games": CELLS, "methods": list(METHODS),
                          "train_seeds": list(SEEDS), "overrides": {"total_frames": 150_000}})
@@ -93,7 +93,7 @@ print(f"{len(study.cells())} cells, {len(study.runs())} runs; the first: {study.
 # The command line itself is documented on the :doc:`/api/cli` page; its
 # ``constraints`` command describes the DFA of a cell's constraint:
 
-from torchrl_fl.cli import main
+from torchrl_fl.experiments.cli import main
 
 main(["constraints", "describe", "no-2d-overactuating", "--game", "MinAtar/Seaquest-v1"])
 
@@ -107,7 +107,7 @@ main(["constraints", "describe", "no-2d-overactuating", "--game", "MinAtar/Seaqu
 # epsilon from 1 to 0.1 over 10M steps, a minibatch every 4 steps, the target
 # network updated every 10K steps, a penalty of -1000, 10M steps per agent:
 
-from torchrl_fl.training import PRESETS, TrainConfig
+from torchrl_fl.experiments import PRESETS, TrainConfig
 
 paper = TrainConfig.from_preset("paper-atari")
 for name in ("game", "loss", "lr", "gamma", "buffer_size", "batch_size", "train_every",
@@ -153,7 +153,7 @@ for key in ("game", "loss", "total_frames", "eps_frames", "buffer_size", "penalt
 import os
 from pathlib import Path
 
-from torchrl_fl.training.results import ResultsError, format_table, read_results
+from torchrl_fl.experiments.results import ResultsError, format_table, read_results
 
 candidates = [Path(os.environ["TORCHRL_FL_RESULTS_DIR"])] if "TORCHRL_FL_RESULTS_DIR" in (
     os.environ) else [Path("../results"), Path("results")]
@@ -181,7 +181,7 @@ else:
 
 import matplotlib.pyplot as plt
 
-from torchrl_fl.training.plot import figure_size, make_figure
+from torchrl_fl.experiments.plot import figure_size, make_figure
 
 for path, results in loaded.items():
     rows = results.summary()

@@ -14,8 +14,8 @@ from torchrl.objectives import DQNLoss
 
 from torchrl_fl.automata import ActionAlphabet
 from torchrl_fl.constraint import Constraint
+from torchrl_fl.experiments.dqn import _ParamsView
 from torchrl_fl.modules import ConstraintEnforcer
-from torchrl_fl.training.dqn import _ParamsView
 
 GAMMA = 0.9
 PRED = 100.0  # every current Q-value; above every target, so target = PRED - sqrt(td_error)

@@ -6,7 +6,7 @@ import pytest
 from matplotlib.container import ErrorbarContainer
 
 from torchrl_fl.automata import DFA
-from torchrl_fl.training.plot import (
+from torchrl_fl.experiments.plot import (
     ENFORCER_GID,
     METHOD_STYLES,
     draw_dfa,
@@ -14,7 +14,7 @@ from torchrl_fl.training.plot import (
     plot_results,
     save_figure,
 )
-from torchrl_fl.training.results import EpisodeRecord, Results, aggregate, write_results
+from torchrl_fl.experiments.results import EpisodeRecord, Results, aggregate, write_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

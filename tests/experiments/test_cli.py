@@ -13,16 +13,19 @@ import pytest
 import torch
 
 import torchrl_fl
-from torchrl_fl import cli
 from torchrl_fl.automata import presets
-from torchrl_fl.training.config import METHODS
-from torchrl_fl.training.results import read_results
+from torchrl_fl.experiments import cli
+from torchrl_fl.experiments.config import METHODS
+from torchrl_fl.experiments.results import read_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Tiny budgets: learning starts after 64 random frames, a few hundred frames in all.
 TINY = ["--num-envs", "1", "--frames-per-batch", "16", "--init-random-frames", "64",
         "--batch-size", "16", "--log", "none", "--log-every-frames", "64",
         "--checkpoint-every-frames", "10000", "--no-progress"]
+
+#: A ``python -c`` program that runs the CLI in a fresh process.
+MAIN = "import sys; from torchrl_fl.experiments.cli import main; sys.exit(main())"
 
 
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
@@ -277,7 +280,7 @@ def test_last_frames_reads_only_whole_rows(tmp_path):
 
 
 def test_training_progress_sums_the_runs_frames(tmp_path):
-    from torchrl_fl.training.config import TrainConfig
+    from torchrl_fl.experiments.config import TrainConfig
 
     configs = [TrainConfig(seed=s, total_frames=100, output_dir=str(tmp_path)) for s in (0, 1)]
     progress = cli._TrainingProgress(configs)
@@ -292,7 +295,7 @@ def test_training_progress_sums_the_runs_frames(tmp_path):
 
 def test_gymnasium_warnings_are_one_plain_line():
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys; from torchrl_fl.cli import main; sys.exit(main())",
+        [sys.executable, "-c", MAIN,
          "constraints", "describe", "no-1d-dithering", "--game", "Breakout"],
         capture_output=True, text=True, timeout=120, cwd=os.getcwd())
     assert proc.returncode == 0, proc.stderr
@@ -305,7 +308,7 @@ def test_gymnasium_warnings_are_one_plain_line():
 def test_bad_argument_through_the_entry_point():
     # The real process: also no ALE banner or TorchRL log lines on stderr.
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys; from torchrl_fl.cli import main; sys.exit(main())",
+        [sys.executable, "-c", MAIN,
          "constraints", "describe", "no-2d-dithering", "--game", "ALE/Breakout-v5"],
         capture_output=True, text=True, timeout=120, cwd=os.getcwd())
     assert proc.returncode == 2

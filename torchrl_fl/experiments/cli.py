@@ -4,10 +4,10 @@ Each subcommand is a dataclass of arguments and one call into the library,
 so everything the CLI does is also a Python API:
 
 - ``torchrl-fl train``: train one DQN agent (every
-  :class:`~torchrl_fl.training.config.TrainConfig` field is a flag; ``--preset``
+  :class:`~torchrl_fl.experiments.config.TrainConfig` field is a flag; ``--preset``
   picks the base settings). Rerunning it in the same run folder resumes.
 - ``torchrl-fl evaluate RUN_DIR ...``: the paper's evaluation protocol
-  (:func:`~torchrl_fl.training.evaluation.evaluate_runs`), results as JSON and CSV.
+  (:func:`~torchrl_fl.experiments.evaluation.evaluate_runs`), results as JSON and CSV.
 - ``torchrl-fl plot RESULTS.json``: violations against reward, like the paper's
   Figures 3-5.
 - ``torchrl-fl constraints list`` / ``constraints describe NAME --game ID``: the
@@ -17,7 +17,7 @@ so everything the CLI does is also a Python API:
   ``dfa-onehot`` on MinAtar Breakout under no-1D-dithering, evaluates both with
   and without the enforcer, prints the table and writes the plot.
 - ``torchrl-fl sweep STUDY.json``: a whole study (games x constraints x methods
-  x seeds, :mod:`torchrl_fl.training.sweep`) on several processes; it skips
+  x seeds, :mod:`torchrl_fl.experiments.sweep`) on several processes; it skips
   finished runs and resumes killed ones, so it runs across several sittings.
 - ``torchrl-fl --version``: the installed version of ``torchrl_fl``.
 
@@ -63,7 +63,7 @@ __all__ = [
     "main",
 ]
 
-logger = logging.getLogger("torchrl_fl.cli")
+logger = logging.getLogger("torchrl_fl.experiments.cli")
 
 PROG = "torchrl-fl"
 
@@ -323,7 +323,7 @@ def _check_distinct(outputs: Sequence[tuple[Path, str]], inputs: Sequence[Path] 
 
 
 def _config_from(preset: str, overrides: dict[str, Any]) -> Any:
-    from torchrl_fl.training.config import TrainConfig
+    from torchrl_fl.experiments.config import TrainConfig
 
     config = TrainConfig.from_preset(preset, **overrides)  # ConfigError names a bad value
     _check_game_constraints(config.game, tuple(config.constraints))
@@ -367,11 +367,11 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
     print(f"dead-end states: {sorted(dfa.dead_ends())}")
     print("shortest violating word: " + ("none" if word is None else " ".join(word)))
     if args.dot:
-        from torchrl_fl.training.results import atomic_write_text
+        from torchrl_fl.experiments.results import atomic_write_text
 
         print(f"wrote {atomic_write_text(args.dot, dfa.to_dot() + chr(10))}")
     if args.png:
-        from torchrl_fl.training.plot import draw_dfa, save_figure
+        from torchrl_fl.experiments.plot import draw_dfa, save_figure
 
         fig = draw_dfa(dfa, title=f"{args.name} on {args.game}: {dfa.num_states} states")
         print(f"wrote {save_figure(fig, args.png)}")
@@ -383,7 +383,7 @@ def cmd_train(args: TrainArgs) -> int:
     config = _config_from(args.preset, args.overrides)  # checked before importing torch
     _check_destination(config.output_dir, "--output-dir", folder=True)
     _check_destination(Path(config.output_dir) / config.name, "the run folder", folder=True)
-    from torchrl_fl.training.dqn import train
+    from torchrl_fl.experiments.dqn import train
 
     run_dir = train(config, progress=args.progress, resume=args.resume)
     print(f"run: {run_dir}")
@@ -391,8 +391,8 @@ def cmd_train(args: TrainArgs) -> int:
 
 
 def _write_outputs(results: Any, json_path: Path, plot_path: Path | None) -> list[Path]:
-    from torchrl_fl.training.plot import plot_results
-    from torchrl_fl.training.results import (
+    from torchrl_fl.experiments.plot import plot_results
+    from torchrl_fl.experiments.results import (
         write_episodes_csv,
         write_results,
         write_summary_csv,
@@ -412,8 +412,8 @@ _ENFORCER_MODES = {"both": (False, True), "on": (True,), "off": (False,)}
 
 def cmd_evaluate(args: EvaluateArgs) -> int:
     """Evaluate trained runs and write the results."""
-    from torchrl_fl.training.evaluation import check_protocol, evaluate_runs
-    from torchrl_fl.training.results import format_table
+    from torchrl_fl.experiments.evaluation import check_protocol, evaluate_runs
+    from torchrl_fl.experiments.results import format_table
 
     for d in args.run_dirs:
         if not (Path(d) / "config.json").is_file():
@@ -443,7 +443,7 @@ def cmd_evaluate(args: EvaluateArgs) -> int:
 
 def cmd_plot(args: PlotArgs) -> int:
     """Plot a results JSON file."""
-    from torchrl_fl.training.plot import plot_results
+    from torchrl_fl.experiments.plot import plot_results
 
     output = str(Path(args.results).with_suffix(".png")) if args.output is None else args.output
     if not Path(args.results).is_file():
@@ -478,8 +478,8 @@ def _run_configs(args: RunArgs) -> list[Any]:
         common["total_frames"] = args.frames
     configs = [_config_from(args.preset, dict(common, method=m, seed=s))
                for m in args.methods for s in args.seeds]
-    from torchrl_fl.training.envs import check_game
-    from torchrl_fl.training.evaluation import check_protocol
+    from torchrl_fl.experiments.envs import check_game
+    from torchrl_fl.experiments.evaluation import check_protocol
 
     check_game(configs[0].game)  # one game for all runs
     check_protocol(args.test_seeds, args.episodes, args.max_steps, 0.0, args.device)
@@ -560,13 +560,13 @@ def _quiet_logger(name: str, *, enabled: bool = True) -> Iterator[None]:
 def cmd_run(args: RunArgs) -> int:
     """Train every method and seed, evaluate with and without the enforcer, print, plot."""
     configs = _run_configs(args)
-    from torchrl_fl.training.evaluation import evaluate_runs
-    from torchrl_fl.training.results import format_table
-    from torchrl_fl.training.sweep import train_parallel
+    from torchrl_fl.experiments.evaluation import evaluate_runs
+    from torchrl_fl.experiments.results import format_table
+    from torchrl_fl.experiments.sweep import train_parallel
 
     out = Path(args.output_dir)
     start = time.perf_counter()
-    with _quiet_logger("torchrl_fl.training", enabled=args.progress):
+    with _quiet_logger("torchrl_fl.experiments", enabled=args.progress):
         if args.progress:
             with _TrainingProgress(configs):
                 run_dirs = train_parallel(configs, jobs=args.jobs)
@@ -589,7 +589,7 @@ def cmd_sweep(args: SweepArgs) -> int:
     """Run (or continue) a study; print what was done; exit 1 if a run failed."""
     import signal
 
-    from torchrl_fl.training.sweep import aggregate_study, load_study, run_sweep
+    from torchrl_fl.experiments.sweep import aggregate_study, load_study, run_sweep
 
     study = load_study(args.study)
     if args.jobs < 1:
@@ -646,7 +646,7 @@ def _print_verdicts(study: Any) -> None:
     path = Path(study.results_dir) / "claims.json"
     if not path.exists():
         return
-    from torchrl_fl.training._checkpoint import read_json
+    from torchrl_fl.experiments.checkpoint import read_json
 
     for claim in read_json(path)["claims"]:
         print(f"claim {claim['number']}: {claim['verdict']:<18} {claim['claim']}")
@@ -764,7 +764,7 @@ def _shown(value: Any) -> str:
 
 
 def _training_choices() -> tuple[tuple[str, ...], tuple[str, ...]]:
-    from torchrl_fl.training.config import METHODS, PRESETS
+    from torchrl_fl.experiments.config import METHODS, PRESETS
 
     return tuple(METHODS), tuple(PRESETS)
 
@@ -816,7 +816,7 @@ def build_parser() -> argparse.ArgumentParser:
     methods, preset_names = _training_choices()
     p = sub.add_parser("train", help="train one DQN agent (resumes a killed run)",
                        description="Train one DQN agent; every TrainConfig field is a flag.")
-    from torchrl_fl.training import config as cfg
+    from torchrl_fl.experiments import config as cfg
 
     p.add_argument("--preset", default="minatar", choices=preset_names,
                    help="base settings (default: %(default)s)")

@@ -41,7 +41,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from torchrl_fl.training._checkpoint import (
+from torchrl_fl.experiments.checkpoint import (
     CheckpointError,
     ResultsError,
     atomic_write_bytes,
@@ -423,7 +423,7 @@ def aggregate(records: Iterable[EpisodeRecord], confidence: float = 0.95) -> lis
 
     Args:
         records: Episode records, e.g. from
-            :func:`torchrl_fl.training.evaluation.evaluate_agent`.
+            :func:`torchrl_fl.experiments.evaluation.evaluate_agent`.
         confidence: Coverage of the intervals.
 
     Returns:

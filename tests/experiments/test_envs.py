@@ -4,15 +4,15 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_fl.modules import ConstraintEnforcer
-from torchrl_fl.training.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.training.envs import (
+from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
+from torchrl_fl.experiments.envs import (
     check_device,
     check_game,
     make_agent,
     make_constraints,
     make_env,
 )
+from torchrl_fl.modules import ConstraintEnforcer
 
 MINATAR = "MinAtar/Breakout-v1"  # actions n l r
 ALE = "ALE/Breakout-v5"  # actions NOOP FIRE RIGHT LEFT

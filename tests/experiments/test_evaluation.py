@@ -7,9 +7,9 @@ from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.modules import QValueActor
 
 from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor
-from torchrl_fl.training.config import TrainConfig
-from torchrl_fl.training.envs import make_constraints, make_env
-from torchrl_fl.training.evaluation import evaluate_agent, evaluate_runs, run_episodes
+from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl.experiments.envs import make_constraints, make_env
+from torchrl_fl.experiments.evaluation import evaluate_agent, evaluate_runs, run_episodes
 
 GAME = "MinAtar/Breakout-v1"
 DITHER = "no-1d-dithering"

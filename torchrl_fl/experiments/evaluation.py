@@ -3,7 +3,7 @@
 Each trained agent plays ``episodes`` episodes on each of several test seeds,
 once as trained and once with the :class:`~torchrl_fl.ConstraintEnforcer`
 wrapped around its greedy Q-value actor. The evaluation env is built with
-:func:`~torchrl_fl.training.envs.make_env` with ``shaping=False``, so the
+:func:`~torchrl_fl.experiments.envs.make_env` with ``shaping=False``, so the
 recorded reward is the raw game reward; every constraint is monitored in
 ``partial`` reset mode (a violation is counted and the DFA restarts, the
 episode goes on), whatever the agent was trained with. Per episode we record
@@ -41,8 +41,8 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
-from torchrl_fl.training.config import MAX_SEED
-from torchrl_fl.training.results import EpisodeRecord, Results
+from torchrl_fl.experiments.config import MAX_SEED
+from torchrl_fl.experiments.results import EpisodeRecord, Results
 
 __all__ = ["EpisodeRecord", "check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
 
@@ -54,7 +54,7 @@ _INTERVENTION_KEY = "enforcer_intervention"
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
     """(config, q_actor, run name) from a run folder or a ``(config, q_actor)`` pair."""
     if isinstance(agent, str | os.PathLike):
-        from torchrl_fl.training.dqn import load_agent
+        from torchrl_fl.experiments.dqn import load_agent
 
         config, q_actor = load_agent(agent, device=device)
         return config, q_actor, Path(agent).name
@@ -87,7 +87,7 @@ def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
         ...
         ValueError: episodes must be a positive int, got 0.
     """
-    from torchrl_fl.training.envs import check_device
+    from torchrl_fl.experiments.envs import check_device
 
     if not test_seeds:
         raise ValueError("Expected at least one test seed, got none.")
@@ -194,9 +194,9 @@ def evaluate_agent(
     """Evaluate one trained agent with the paper's protocol.
 
     Args:
-        agent: A run folder written by :func:`~torchrl_fl.training.dqn.train`,
+        agent: A run folder written by :func:`~torchrl_fl.experiments.dqn.train`,
             or a ``(config, q_actor)`` pair (``q_actor`` the greedy Q-value
-            actor, as :func:`~torchrl_fl.training.dqn.load_agent` returns).
+            actor, as :func:`~torchrl_fl.experiments.dqn.load_agent` returns).
         test_seeds: Seeds of the evaluation env.
         episodes: Episodes per test seed.
         enforcer: Wrap the greedy actor in a
@@ -216,7 +216,7 @@ def evaluate_agent(
         TypeError: If ``agent`` is neither a folder nor a pair.
     """
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
-    from torchrl_fl.training.envs import make_constraints, make_env
+    from torchrl_fl.experiments.envs import make_constraints, make_env
 
     config, q_actor, run = _load(agent, device)
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
@@ -276,14 +276,14 @@ def evaluate_runs(
         progress: Show a tqdm progress bar over the episodes of all runs.
 
     Returns:
-        The :class:`~torchrl_fl.training.results.Results`, with every run's
+        The :class:`~torchrl_fl.experiments.results.Results`, with every run's
         full config and the protocol settings.
 
     Raises:
         ValueError: If there are no runs or no enforcer settings, or two runs
             share a folder name.
     """
-    from torchrl_fl.training.dqn import load_agent
+    from torchrl_fl.experiments.dqn import load_agent
 
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:

@@ -1,14 +1,14 @@
 """Study results: the paper's :data:`CLAIMS` judged on a study, and its ``report.rst``.
 
-Private module behind :mod:`torchrl_fl.training.sweep`, which re-exports its
+Private module behind :mod:`torchrl_fl.experiments.sweep`, which re-exports its
 public names (import them from there). :func:`evaluate_claims` turns the
 summary rows of a study into one :class:`ClaimVerdict` per claim; ``_report``
 writes the Sphinx fragment that
-:func:`~torchrl_fl.training.sweep.aggregate_study` saves as
+:func:`~torchrl_fl.experiments.sweep.aggregate_study` saves as
 ``results_dir/report.rst``.
 
 Example:
-    >>> from torchrl_fl.training.sweep import CLAIMS, Study, evaluate_claims
+    >>> from torchrl_fl.experiments.sweep import CLAIMS, Study, evaluate_claims
     >>> study = Study.from_dict({"name": "x", "games": {"MinAtar/Breakout-v1": [
     ...     "no-1d-dithering"]}, "methods": ["baseline"], "train_seeds": [0]})
     >>> len(evaluate_claims(study, [])) == len(CLAIMS)
@@ -28,9 +28,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from torchrl_fl.training._checkpoint import read_json
-from torchrl_fl.training._study_config import Run, Study, StudyError, _short_game
-from torchrl_fl.training.results import MeanCI, SummaryRow, mean_ci
+from torchrl_fl.experiments.checkpoint import read_json
+from torchrl_fl.experiments.results import MeanCI, SummaryRow, mean_ci
+from torchrl_fl.experiments.study import Run, Study, StudyError, _short_game
 
 __all__ = ["CLAIMS", "ClaimVerdict", "evaluate_claims"]
 
@@ -296,7 +296,7 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
 
     Args:
         study: The study (its panels and methods).
-        rows: Summary rows (:func:`~torchrl_fl.training.results.aggregate`).
+        rows: Summary rows (:func:`~torchrl_fl.experiments.results.aggregate`).
         late: Violations and reward late in training, per cell (the sweep
             reads them from the learning curves). Claim 2 falls back on them
             on a panel where the greedy test episodes tie.
@@ -563,7 +563,7 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     planned = len(study.train_seeds)
     complete = sum(n == planned for n in done.values())
     lines = [
-        ".. This file is written by torchrl_fl.training.sweep.aggregate_study; do not edit.",
+        ".. This file is written by torchrl_fl.experiments.sweep.aggregate_study; do not edit.",
         "",
         f"*Generated from {len(agents)} agent files on {_now()}.*",
         "",

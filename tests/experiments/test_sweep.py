@@ -13,11 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_fl import cli
-from torchrl_fl.training import dqn, evaluation, sweep
-from torchrl_fl.training.config import METHODS, TrainConfig
-from torchrl_fl.training.results import EpisodeRecord, aggregate, read_results
-from torchrl_fl.training.sweep import Study, StudyError, evaluate_claims, load_study, run_sweep
+from torchrl_fl.experiments import cli, dqn, evaluation, sweep
+from torchrl_fl.experiments.config import METHODS, TrainConfig
+from torchrl_fl.experiments.results import EpisodeRecord, aggregate, read_results
+from torchrl_fl.experiments.sweep import Study, StudyError, evaluate_claims, load_study, run_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -194,7 +193,7 @@ def test_aggregation_has_every_cell(finished):
 
 
 def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
-    from torchrl_fl.training._study_report import _resumes
+    from torchrl_fl.experiments.report import _resumes
 
     def curve(updates):
         path = tmp_path / "metrics.csv"
@@ -210,7 +209,7 @@ def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
 
 
 def test_late_training_averages_the_last_fifth_of_the_curve(tmp_path):
-    from torchrl_fl.training._study_report import _late_training
+    from torchrl_fl.experiments.report import _late_training
 
     path = tmp_path / "metrics.csv"
     # 10 intervals of 10 frames; the last fifth is frames 90 and 100 (frame 80 is not > 80)
@@ -344,7 +343,8 @@ def test_sweep_killed_and_resumed_by_the_command(tmp_path):
                  "log_every_frames": 128}
     path.write_text(json.dumps(tiny_dict(tmp_path, methods=["dfa-onehot"], train_seeds=[0],
                                          overrides=overrides)))
-    command = [sys.executable, "-m", "torchrl_fl.cli", "-q", "sweep", str(path), "--jobs", "2"]
+    command = [sys.executable, "-m", "torchrl_fl.experiments.cli", "-q", "sweep", str(path),
+               "--jobs", "2"]
     proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     run_dir = tmp_path / "runs" / "MinAtar-Breakout-v1__dfa-onehot__no-1d-dithering__s0"
@@ -474,7 +474,7 @@ def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
 
 
 def test_claim_2_ranks_on_late_training_where_the_test_ties(tmp_path):
-    from torchrl_fl.training.results import mean_ci
+    from torchrl_fl.experiments.results import mean_ci
 
     study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
     cells = _augmented_at_zero()

@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-from torchrl_fl.training import results as R
-from torchrl_fl.training.results import (
+from torchrl_fl.experiments import results as R
+from torchrl_fl.experiments.results import (
     EpisodeRecord,
     Results,
     ResultsError,

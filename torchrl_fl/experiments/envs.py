@@ -63,9 +63,9 @@ from torchrl.envs import (
 from torchrl.modules import EGreedyModule
 
 from torchrl_fl.constraint import Constraint
+from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
-from torchrl_fl.training.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.transforms import ActionHistory, ConstraintMonitor
 
 __all__ = [
@@ -120,7 +120,7 @@ def check_device(device: str) -> torch.device:
         >>> check_device("meta")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_fl.training.config.ConfigError: device='meta' cannot run agents: expected ...
+        torchrl_fl.experiments.config.ConfigError: device='meta' cannot run agents: expected ...
     """
     expected = "expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
     try:
@@ -183,7 +183,7 @@ def check_game(game: str) -> None:
         >>> check_game("Breakout-v4")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_fl.training.config.ConfigError: game='Breakout-v4' has observations of shape (210, 160, 3), ...
+        torchrl_fl.experiments.config.ConfigError: game='Breakout-v4' has observations of shape (210, 160, 3), ...
     """  # noqa: E501
     _alphabet(game)  # registers the ids; a ValueError naming an unknown game
     if not is_atari(game):
@@ -206,7 +206,7 @@ def make_constraints(
     """The preset constraints of a run, over the game's own action alphabet.
 
     Args:
-        config: A :class:`~torchrl_fl.training.config.TrainConfig` (its
+        config: A :class:`~torchrl_fl.experiments.config.TrainConfig` (its
             ``game``, ``constraints``, ``penalty`` and ``reset`` are used; the
             other arguments must be left out), or a game id.
         names: Preset names, when ``config`` is a game id.
@@ -335,7 +335,7 @@ def make_env(
         game: A MinAtar (``"MinAtar/Breakout-v1"``) or ALE (``"ALE/Breakout-v5"``) id.
         constraints: The constraints to monitor (any penalty they carry is
             applied only with ``shaping=True``).
-        method: One of :data:`~torchrl_fl.training.config.METHODS`; only
+        method: One of :data:`~torchrl_fl.experiments.config.METHODS`; only
             ``"action-history"`` changes the env (it adds ``ActionHistory``).
         seed: Seed of the env(s) (env ``i`` of a batch gets ``seed + i``); ``None``
             leaves them unseeded.

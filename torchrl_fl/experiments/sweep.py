@@ -9,9 +9,9 @@ training seed; :func:`run_sweep` does the work that is missing:
 
 1. **train** each run on one of ``jobs`` worker processes (each with one torch
    thread), resuming a killed run from its checkpoint
-   (:func:`~torchrl_fl.training.dqn.train`);
+   (:func:`~torchrl_fl.experiments.dqn.train`);
 2. **evaluate** each trained agent with and without the enforcer (the paper's
-   protocol, :func:`~torchrl_fl.training.evaluation.evaluate_runs`) and write
+   protocol, :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`) and write
    its *agent file* at once, atomically;
 3. **aggregate** every agent file into the study's tables, figures, claim
    verdicts and report (:func:`aggregate_study`), after each finished run.
@@ -33,7 +33,7 @@ Files (paths relative to the working directory):
 
 - ``runs_dir/<run>/``: the run folders (checkpoints; keep them out of git);
 - ``results_dir/agents/<run>.json``: per-agent evaluation (:data:`AGENT_SCHEMA`:
-  the :class:`~torchrl_fl.training.results.Results` document with the config,
+  the :class:`~torchrl_fl.experiments.results.Results` document with the config,
   protocol and versions, plus timings);
 - ``results_dir/curves/<run>.csv``: the run's learning curve (``metrics.csv``);
 - ``results_dir/results.json``, ``results.csv``: every agent merged and the
@@ -81,15 +81,15 @@ from typing import Any
 
 # The study file (config) and the claims/report code live in private modules;
 # their public names are re-exported here.
-from torchrl_fl.training._checkpoint import (
+from torchrl_fl.experiments.checkpoint import (
     CheckpointError,
     ResultsError,
     atomic_write_json,
     read_json,
     remove_stale_temp_files,
 )
-from torchrl_fl.training._study_config import Cell, Run, Study, StudyError, _slug, load_study
-from torchrl_fl.training._study_report import (
+from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.report import (
     CLAIMS,
     ClaimVerdict,
     LateTable,
@@ -101,8 +101,7 @@ from torchrl_fl.training._study_report import (
     evaluate_claims,
     late_training_table,
 )
-from torchrl_fl.training.config import ConfigError, TrainConfig
-from torchrl_fl.training.results import (
+from torchrl_fl.experiments.results import (
     EpisodeRecord,
     MeanCI,
     Results,
@@ -112,6 +111,7 @@ from torchrl_fl.training.results import (
     write_results,
     write_summary_csv,
 )
+from torchrl_fl.experiments.study import Cell, Run, Study, StudyError, _slug, load_study
 
 __all__ = [
     "AGENT_SCHEMA",
@@ -255,7 +255,7 @@ def _saved(path: Path) -> tuple[int, dict[str, Any]] | None:
     """
     if not path.exists():
         return None
-    from torchrl_fl.training._checkpoint import load_checkpoint
+    from torchrl_fl.experiments.checkpoint import load_checkpoint
 
     state = load_checkpoint(path)
     return int(state["frames"]), dict(state["config"])
@@ -389,7 +389,7 @@ class _LogProgress:
 
 
 def _train_task(config: TrainConfig) -> Path:
-    from torchrl_fl.training import dqn
+    from torchrl_fl.experiments import dqn
 
     return dqn.train(config, progress=False, resume=True,
                      callback=_LogProgress(f"{config.method} s{config.seed}"))
@@ -415,7 +415,7 @@ def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
     Raises:
         Exception: The first failure of a run (after the other runs finished).
     """
-    from torchrl_fl.training import dqn
+    from torchrl_fl.experiments import dqn
 
     jobs = max(1, min(jobs, len(configs)))
     for i, c in enumerate(configs, 1):
@@ -490,7 +490,7 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
     """Train (or resume) one run if needed, evaluate it, write its curve and agent file."""
     import torch
 
-    from torchrl_fl.training import dqn, evaluation
+    from torchrl_fl.experiments import dqn, evaluation
 
     study, run = task
     with _run_lock(run) as locked:
@@ -702,7 +702,7 @@ def run_sweep(
     if tasks:
         # Import the training code once, here: every forked worker of this sitting then runs
         # the same code, even if the files change on disk while the study runs.
-        from torchrl_fl.training import dqn, evaluation  # noqa: F401
+        from torchrl_fl.experiments import dqn, evaluation  # noqa: F401
     if jobs == 1:
         for i, task in enumerate(tasks):
             try:
@@ -757,7 +757,7 @@ def aggregate_study(study: Study) -> list[Path]:
     for game, constraint in study.panels():
         panel_rows = [r for r in rows if r.game == game and r.constraints == (constraint,)]
         if panel_rows:
-            from torchrl_fl.training.plot import make_figure, save_figure
+            from torchrl_fl.experiments.plot import make_figure, save_figure
 
             path = out / "figures" / f"{_slug(game)}__{constraint}.png"
             figures[(game, constraint)] = save_figure(make_figure(panel_rows), path)
@@ -765,7 +765,7 @@ def aggregate_study(study: Study) -> list[Path]:
     for game in study.games:
         fig = _curves_figure(study, game)
         if fig is not None:
-            from torchrl_fl.training.plot import save_figure
+            from torchrl_fl.experiments.plot import save_figure
 
             curves[game] = save_figure(fig, out / "figures" / f"curves__{_slug(game)}.png")
     claims = evaluate_claims(study, rows, late)
@@ -813,7 +813,7 @@ def _curves_figure(study: Study, game: str):
     """Learning curves of one game (reward and violations against frames, mean over seeds)."""
     from matplotlib.figure import Figure
 
-    from torchrl_fl.training.plot import METHOD_STYLES
+    from torchrl_fl.experiments.plot import METHOD_STYLES
 
     constraints = study.games[game]
     data: dict[tuple[str, str], dict[int, list[tuple[float, float]]]] = {}

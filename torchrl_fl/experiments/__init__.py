@@ -1,10 +1,10 @@
 """DQN training (config, envs, the training loop) and the paper's evaluation protocol.
 
 The config is imported eagerly (it is plain Python); the training functions are
-loaded on first use, so ``import torchrl_fl.training.results`` stays light.
+loaded on first use, so ``import torchrl_fl.experiments.results`` stays light.
 
 Example:
-    >>> from torchrl_fl.training import METHODS, TrainConfig
+    >>> from torchrl_fl.experiments import METHODS, TrainConfig
     >>> METHODS[0], TrainConfig.from_preset("paper-atari").loss
     ('baseline', 'l1')
 """
@@ -12,7 +12,7 @@ Example:
 from __future__ import annotations
 
 from torchrl_fl._lazy import lazy_attributes
-from torchrl_fl.training.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
 
 __all__ = [
     "METHODS",

@@ -21,17 +21,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_fl import cli
-from torchrl_fl.training import dqn, sweep
-from torchrl_fl.training._checkpoint import (
+from torchrl_fl.experiments import cli, dqn, sweep
+from torchrl_fl.experiments.checkpoint import (
     CheckpointError,
     atomic_save,
     atomic_write_bytes,
     load_checkpoint,
     remove_stale_temp_files,
 )
-from torchrl_fl.training.results import EpisodeRecord, aggregate, format_table
-from torchrl_fl.training.sweep import RunStatus, Study, StudyError, load_study, run_sweep
+from torchrl_fl.experiments.results import EpisodeRecord, aggregate, format_table
+from torchrl_fl.experiments.sweep import RunStatus, Study, StudyError, load_study, run_sweep
 
 TINY = {"total_frames": 64, "init_random_frames": 32, "batch_size": 8, "num_envs": 1,
         "frames_per_batch": 8, "log": "none", "log_every_frames": 16,
@@ -155,7 +154,7 @@ def test_train_refuses_a_damaged_checkpoint(copy, capsys):
 
 
 def _write_forever(path: str, ready: str) -> None:
-    from torchrl_fl.training._checkpoint import _atomic_replace
+    from torchrl_fl.experiments.checkpoint import _atomic_replace
 
     def write(f):
         f.write(b"x" * 4096)

@@ -7,10 +7,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_fl.training._checkpoint import atomic_save, load_checkpoint
-from torchrl_fl.training.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.training.dqn import _loss, epsilon_at, load_agent, train
-from torchrl_fl.training.envs import make_agent, make_constraints, make_env
+from torchrl_fl.experiments.checkpoint import atomic_save, load_checkpoint
+from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
+from torchrl_fl.experiments.dqn import _loss, epsilon_at, load_agent, train
+from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
 
 
 def tiny(tmp_path, **changes) -> TrainConfig:
@@ -207,7 +207,7 @@ def test_atomic_save_keeps_the_old_file_on_error(tmp_path):
 
 def test_worker_processes_follow_the_trained_policy(tmp_path):
     """With collector processes, weights *and* epsilon reach the workers."""
-    from torchrl_fl.training.dqn import _collector, _EnvFactory
+    from torchrl_fl.experiments.dqn import _collector, _EnvFactory
 
     config = tiny(tmp_path, num_workers=1, frames_per_batch=32)
     cs = make_constraints(config)
@@ -275,7 +275,7 @@ def test_train_refuses_before_writing_anything(tmp_path, changes, match):
 
 def test_a_run_too_short_to_learn_says_so(tmp_path, caplog):
     config = tiny(tmp_path, total_frames=64, log="none")  # learning starts at 64 transitions
-    with caplog.at_level("WARNING", logger="torchrl_fl.training.dqn"):
+    with caplog.at_level("WARNING", logger="torchrl_fl.experiments.dqn"):
         run_dir = train(config)
     assert torch.load(run_dir / "final.pt", weights_only=True)["updates"] == 0
     assert any("total_frames=64 <= 64" in r.getMessage() and "no gradient update" in

@@ -1,7 +1,7 @@
 """DQN training with TorchRL parts, under action-sequence constraints.
 
-:func:`train` reads top to bottom: envs from :func:`~torchrl_fl.training.envs.make_env`,
-networks from :func:`~torchrl_fl.training.envs.make_agent`, a TorchRL
+:func:`train` reads top to bottom: envs from :func:`~torchrl_fl.experiments.envs.make_env`,
+networks from :func:`~torchrl_fl.experiments.envs.make_agent`, a TorchRL
 ``Collector`` (``MultiSyncCollector`` with worker processes), a replay buffer
 on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates, Adam,
 epsilon-greedy exploration, TorchRL loggers, checkpoints.
@@ -64,15 +64,15 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from torchrl_fl.training._checkpoint import (
+from torchrl_fl.experiments.checkpoint import (
     _atomic_replace,
     atomic_save,
     atomic_write_json,
     load_checkpoint,
     verify_checkpoint,
 )
-from torchrl_fl.training.config import ConfigError, TrainConfig
-from torchrl_fl.training.envs import (
+from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.envs import (
     check_device,
     check_game,
     is_atari,
@@ -559,7 +559,7 @@ def _progress_bar(config: TrainConfig, frames: int):
 
 
 def _versions() -> dict[str, str]:
-    from torchrl_fl.training.results import package_versions
+    from torchrl_fl.experiments.results import package_versions
 
     return package_versions()
 
@@ -580,7 +580,7 @@ def load_agent(
 
     Returns:
         ``(config, q_actor)``: ``q_actor`` is the unmasked Q-value actor for envs
-        from :func:`~torchrl_fl.training.envs.make_env` with the config's game,
+        from :func:`~torchrl_fl.experiments.envs.make_env` with the config's game,
         constraints and method (wrap it in a ``ConstraintEnforcer`` to enforce).
 
     Raises:
@@ -600,7 +600,7 @@ def load_agent(
     final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
     if not final.exists() and not ckpt.exists():
         raise FileNotFoundError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                                "folder written by torchrl_fl.training.train.")
+                                "folder written by torchrl_fl.experiments.train.")
     saved = load_checkpoint(final if final.exists() else ckpt, device=device)
     config = TrainConfig.from_dict(saved["config"])
     constraints = make_constraints(config)

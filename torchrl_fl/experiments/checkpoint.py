@@ -46,8 +46,8 @@ class ResultsError(ValueError):
     """A results, run or study-record file that is missing, unreadable or has another layout."""
 
 
-# Public as ``torchrl_fl.training.results.ResultsError`` (tracebacks name it so).
-ResultsError.__module__ = "torchrl_fl.training.results"
+# Public as ``torchrl_fl.experiments.results.ResultsError`` (tracebacks name it so).
+ResultsError.__module__ = "torchrl_fl.experiments.results"
 
 
 class CheckpointError(ResultsError):
@@ -57,7 +57,7 @@ class CheckpointError(ResultsError):
     """
 
 
-CheckpointError.__module__ = "torchrl_fl.training.results"
+CheckpointError.__module__ = "torchrl_fl.experiments.results"
 
 
 #: What each file of a run folder must hold, and what to do when it is damaged.
@@ -345,7 +345,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
         >>> load_checkpoint(p)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_fl.training.results.CheckpointError: Checkpoint '...c.pt' is unreadable ...
+        torchrl_fl.experiments.results.CheckpointError: Checkpoint '...c.pt' is unreadable ...
     """
     import pickle
 

@@ -1,13 +1,13 @@
 """Study files: the :class:`Study` matrix, its cells and runs, and :func:`load_study`.
 
-Private module behind :mod:`torchrl_fl.training.sweep`, which re-exports its
+Private module behind :mod:`torchrl_fl.experiments.sweep`, which re-exports its
 public names (import them from there). It reads and checks a study's settings
 (every bad key or value raises :class:`StudyError` naming the file, the key
 and what was expected) and expands the matrix into one :class:`Run` per game,
 constraint, method and training seed.
 
 Example:
-    >>> from torchrl_fl.training.sweep import Study
+    >>> from torchrl_fl.experiments.sweep import Study
     >>> study = Study.from_dict({
     ...     "name": "demo", "games": {"MinAtar/Breakout-v1": ["no-1d-dithering"]},
     ...     "methods": ["baseline"], "train_seeds": [0, 1]})
@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_fl.training._checkpoint import read_json
-from torchrl_fl.training.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.checkpoint import read_json
+from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
 
 __all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]
 
@@ -39,8 +39,8 @@ class StudyError(ValueError):
     """A bad study file or setting; the message names the key, the value and what was expected."""
 
 
-# Public as ``torchrl_fl.training.sweep.StudyError`` (tracebacks name it so).
-StudyError.__module__ = "torchrl_fl.training.sweep"
+# Public as ``torchrl_fl.experiments.sweep.StudyError`` (tracebacks name it so).
+StudyError.__module__ = "torchrl_fl.experiments.sweep"
 
 
 # --------------------------------------------------------------------------- the matrix
@@ -195,7 +195,7 @@ class Study:
             ... # doctest: +ELLIPSIS
             Traceback (most recent call last):
             ...
-            torchrl_fl.training.sweep.StudyError: <study>: games['MinAtar/Breakout-v1']: ...
+            torchrl_fl.experiments.sweep.StudyError: <study>: games['MinAtar/Breakout-v1']: ...
         """
 
         def bad(key: str, message: str) -> StudyError:

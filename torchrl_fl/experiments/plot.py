@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from torchrl_fl.training.results import Results, SummaryRow, atomic_write_bytes, read_results
+from torchrl_fl.experiments.results import Results, SummaryRow, atomic_write_bytes, read_results
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -79,7 +79,7 @@ def figure_size(rows: Sequence[SummaryRow], panel_size: float = 4.5) -> tuple[fl
     it to size a figure of your own for ``make_figure(rows, figure=...)``.
 
     Example:
-        >>> from torchrl_fl.training.results import EpisodeRecord, aggregate
+        >>> from torchrl_fl.experiments.results import EpisodeRecord, aggregate
         >>> rows = aggregate([EpisodeRecord("r", "G", "baseline", ("a", "b"), 0, False, 0, 0,
         ...                                 1.0, {"a": 0, "b": 0}, 0, 5, False)])
         >>> figure_size(rows)  # two panels on one line
@@ -103,7 +103,7 @@ def make_figure(
     """Draw violations against reward, one panel per (game, constraint).
 
     Args:
-        rows: Summary rows (:func:`torchrl_fl.training.results.aggregate`). A
+        rows: Summary rows (:func:`torchrl_fl.experiments.results.aggregate`). A
             row monitoring several constraints appears in the panel of each,
             labelled with its constraint set.
         panel_size: Width and height of one panel, in inches (of a new figure;
@@ -122,7 +122,7 @@ def make_figure(
         ValueError: If ``rows`` is empty.
 
     Example:
-        >>> from torchrl_fl.training.results import EpisodeRecord, aggregate
+        >>> from torchrl_fl.experiments.results import EpisodeRecord, aggregate
         >>> rows = aggregate([EpisodeRecord("r", "G", "baseline", ("c",), 0, e, 0, 0, 1.0,
         ...                                 {"c": 0}, 0, 5, False) for e in (False, True)])
         >>> fig = make_figure(rows)

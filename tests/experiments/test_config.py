@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_fl.training.config import MAX_SEED, METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.config import MAX_SEED, METHODS, PRESETS, ConfigError, TrainConfig
 
 # The paper's section 5.1, field by field.
 PAPER_5_1 = {
