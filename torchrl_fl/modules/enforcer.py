@@ -82,6 +82,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, OneHot, TensorSpec
 
+from torchrl_fl import _fast
 from torchrl_fl.automata import AlphabetError, product_allowed_table
 from torchrl_fl.automata.dfa import MAX_PRODUCT_STATES
 from torchrl_fl.constraint import Constraint, ConstraintError
@@ -171,21 +172,12 @@ def _action_spec(q_actor: TensorDictModuleBase, action_key: NestedKey, spec, num
 
 
 def _writer(tensordict: TensorDictBase, device: torch.device) -> Callable:
-    """``tensordict.set``, minus its validation where the values need none.
-
-    The enforcer's outputs are shaped from ``action_value``, which ``q_actor``
-    already wrote (and ``tensordict`` validated), so for a plain unlocked
-    ``TensorDict`` on their device a string key is stored directly.
-    """
-    if (
-        type(tensordict) is TensorDict
-        and not tensordict.is_locked
-        and (tensordict.device is None or tensordict.device == device)
-    ):
+    """``tensordict.set``, through the fast path of :mod:`torchrl_fl._fast` for string keys."""
+    if _fast.enabled and type(tensordict) is TensorDict:
 
         def write(key, value):
             if type(key) is str:
-                tensordict._set_str(key, value, inplace=False, validated=True)
+                _fast.set_str(tensordict, key, value)
             else:
                 tensordict.set(key, value)
 

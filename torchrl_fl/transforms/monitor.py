@@ -34,12 +34,15 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.data.tensor_specs import MultiCategorical, MultiOneHot
 from torchrl.envs.transforms import Compose, Transform, VecGymEnvTransform
 
+from torchrl_fl._fast import get as _get
+from torchrl_fl._fast import set_entries as _set_group
+from torchrl_fl._fast import set_entry as _set
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.transforms._rows import PackedRows
 
@@ -919,50 +922,3 @@ def _vectorized_gym(env: Any) -> bool:
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
     return (key,) if isinstance(key, str) else tuple(key)
-
-
-# Fast TensorDict access for the hot path. The public get/set re-validate keys,
-# shapes and devices on every call, which costs more than the monitor's tensor
-# ops at small batch sizes; on a plain TensorDict these helpers use its private
-# (tensordict 0.14) accessors, and fall back on the public API otherwise.
-def _get(td: TensorDictBase, key: tuple[str, ...]) -> Any:
-    if type(td) is not TensorDict:
-        return td.get(key, None)
-    node: Any = td
-    for k in key:
-        node = node._get_str(k, None)
-        if node is None:
-            return None
-    return node
-
-
-def _set(td: TensorDictBase, key: tuple[str, ...], value: torch.Tensor) -> None:
-    if type(td) is TensorDict:
-        td._set_tuple(key, value, inplace=False, validated=True)
-    else:
-        td.set(key, value)
-
-
-def _set_group(td: TensorDictBase, prefix: tuple[str, ...], entries: dict[str, Any]) -> None:
-    """Set ``prefix + (leaf,)`` for each entry, building missing sub-tensordicts at once."""
-    if type(td) is not TensorDict:
-        for leaf, value in entries.items():
-            td.set((*prefix, leaf), value)
-        return
-    node = td
-    for depth, k in enumerate(prefix):
-        child = node._get_str(k, None)
-        if child is None:
-            names = td._maybe_names() if td._has_names() else None
-            sub = TensorDict._new_unsafe(
-                entries, batch_size=td.batch_size, device=td.device, names=names
-            )
-            for outer in reversed(prefix[depth + 1 :]):
-                sub = TensorDict._new_unsafe(
-                    {outer: sub}, batch_size=td.batch_size, device=td.device, names=names
-                )
-            node._set_str(k, sub, inplace=False, validated=True)
-            return
-        node = child
-    for leaf, value in entries.items():
-        node._set_str(leaf, value, inplace=False, validated=True)
