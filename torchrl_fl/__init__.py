@@ -26,6 +26,7 @@ __all__ = [
     "ConstraintError",
     "ConstraintMonitor",
     "PartialResetActionMask",
+    "TorchrlFLError",
     "__version__",
 ]
 
@@ -40,6 +41,7 @@ _LAZY = {
     "ConstraintError": ".constraint",
     "ConstraintMonitor": ".transforms",
     "PartialResetActionMask": ".transforms",
+    "TorchrlFLError": ".errors",
 }
 
 

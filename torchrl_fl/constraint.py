@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchrl_fl.automata.alphabet import ActionAlphabet
+from torchrl_fl.automata.alphabet import ActionAlphabet, check_symbols
 from torchrl_fl.automata.dfa import DFA
+from torchrl_fl.errors import TorchrlFLError
 
 __all__ = ["RESET_MODES", "Constraint", "ConstraintError"]
 
@@ -32,19 +33,14 @@ logger = logging.getLogger(__name__)
 RESET_MODES: tuple[str, ...] = ("full", "partial", "none")
 
 
-class ConstraintError(ValueError):
+class ConstraintError(TorchrlFLError):
     """A constraint, or a transform built on one, got a value it cannot use."""
 
 
 def _as_alphabet(alphabet: ActionAlphabet | Sequence[str]) -> ActionAlphabet:
     if isinstance(alphabet, ActionAlphabet):
         return alphabet
-    if isinstance(alphabet, str) or not isinstance(alphabet, Sequence):
-        raise ConstraintError(
-            f"alphabet must be an ActionAlphabet or a sequence of action symbols, "
-            f"got {alphabet!r}."
-        )
-    return ActionAlphabet(list(alphabet))
+    return ActionAlphabet(check_symbols(alphabet, "alphabet", per_action=True))
 
 
 def _with_fallback(allowed: np.ndarray, one_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

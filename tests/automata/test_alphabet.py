@@ -93,7 +93,7 @@ def test_from_action_meanings_unknown_meaning():
     ("symbols", "match"),
     [
         ([], r"Invalid action_symbols \[\]: expected at least one action"),
-        ("nflr", r"Invalid action_symbols 'nflr': expected a sequence of strings"),
+        ("nflr", r"Invalid action_symbols 'nflr': expected a sequence of symbol names"),
         (["n", ""], r"Invalid symbol of action 1 '': expected a non-empty string"),
         (["n", "l r"], r"Invalid symbol of action 1 'l r'"),
         (["n", 3], r"Invalid symbol of action 1 3"),

@@ -88,7 +88,7 @@ def test_accepts_numpy_ints():
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"symbols": []}, AlphabetError, r"Invalid symbols \(\): expected at least one"),
+        ({"symbols": []}, AlphabetError, r"Invalid symbols \[\]: expected at least one"),
         ({"symbols": "ab"}, AlphabetError, r"Invalid symbols 'ab': expected a sequence"),
         ({"symbols": ["a", "a"]}, AlphabetError, r"Duplicate symbol 'a' at positions 0 and 1"),
         ({"symbols": ["a", ""]}, AlphabetError, r"Invalid symbol ''"),

@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import AlphabetError, UnknownSymbolError
 
-__all__ = ["ALE_SYMBOL_MAP", "ActionAlphabet", "check_symbol"]
+__all__ = ["ALE_SYMBOL_MAP", "ActionAlphabet", "check_symbol", "check_symbols"]
 
 _NAME = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -60,6 +60,61 @@ def check_symbol(symbol: object, what: str = "symbol") -> str:
     return symbol
 
 
+def check_symbols(
+    symbols: Sequence[str] | ActionAlphabet, what: str = "symbols", *, per_action: bool = False
+) -> tuple[str, ...]:
+    """Check a sequence of symbols: the one check of every alphabet, regex and DFA.
+
+    Args:
+        symbols: Symbol names, or an :class:`ActionAlphabet` (its distinct
+            symbols; with ``per_action``, the symbol of each action).
+        what: How to call the sequence in error messages.
+        per_action: The symbol of each action, in action order: several actions
+            may share a symbol. Otherwise the symbols must be distinct (the
+            symbols of a regex or a DFA).
+
+    Returns:
+        The symbols as a tuple.
+
+    Raises:
+        AlphabetError: If ``symbols`` is not a sequence (a string is not one),
+            is empty, holds a symbol that is not a string of name characters,
+            or repeats a symbol that must be distinct.
+
+    Example:
+        >>> check_symbols(["n", "f", "r", "l"])
+        ('n', 'f', 'r', 'l')
+        >>> check_symbols(["l", "r", "l"], per_action=True)
+        ('l', 'r', 'l')
+        >>> check_symbols(["l", "r", "l"])
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.automata.errors.AlphabetError: Duplicate symbol 'l' at positions 0 and 2 \
+of ['l', 'r', 'l']: expected distinct symbols.
+    """
+    if isinstance(symbols, ActionAlphabet):
+        return symbols.action_symbols if per_action else symbols.symbols
+    if isinstance(symbols, str) or not isinstance(symbols, Sequence):
+        raise AlphabetError(
+            f"Invalid {what} {symbols!r}: expected a sequence of symbol names "
+            "(e.g. ['n', 'f', 'r', 'l'])."
+        )
+    symbols = tuple(symbols)
+    if not symbols:
+        one = "action" if per_action else "symbol"
+        raise AlphabetError(f"Invalid {what} []: expected at least one {one}.")
+    first: dict[str, int] = {}
+    for i, symbol in enumerate(symbols):
+        check_symbol(symbol, f"symbol of action {i}" if per_action else "symbol")
+        if not per_action and symbol in first:
+            raise AlphabetError(
+                f"Duplicate symbol {symbol!r} at positions {first[symbol]} and {i} of "
+                f"{list(symbols)}: expected distinct symbols."
+            )
+        first.setdefault(symbol, i)
+    return symbols
+
+
 def _as_str_sequence(values: object, what: str) -> tuple:
     if isinstance(values, str) or not isinstance(values, Sequence):
         raise AlphabetError(
@@ -94,11 +149,7 @@ class ActionAlphabet:
     def __init__(
         self, action_symbols: Sequence[str], action_names: Sequence[str] | None = None
     ) -> None:
-        symbols = _as_str_sequence(action_symbols, "action_symbols")
-        if not symbols:
-            raise AlphabetError("Invalid action_symbols []: expected at least one action.")
-        for action, symbol in enumerate(symbols):
-            check_symbol(symbol, f"symbol of action {action}")
+        symbols = check_symbols(action_symbols, "action_symbols", per_action=True)
         if action_names is None:
             names = symbols
         else:

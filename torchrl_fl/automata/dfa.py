@@ -28,7 +28,7 @@ from ._graph import (
     _reachable,
     _reversed_edges,
 )
-from .alphabet import ActionAlphabet, check_symbol
+from .alphabet import ActionAlphabet, check_symbols
 from .errors import AlphabetError, AutomataError, UnknownSymbolError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -82,23 +82,8 @@ class DFA:
     _hash: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        symbols = self.symbols
-        if isinstance(symbols, str) or not isinstance(symbols, Sequence):
-            raise AlphabetError(
-                f"Invalid symbols {symbols!r}: expected a sequence of symbol strings."
-            )
-        symbols = tuple(symbols)
-        if not symbols:
-            raise AlphabetError("Invalid symbols (): expected at least one symbol.")
-        index: dict[str, int] = {}
-        for i, symbol in enumerate(symbols):
-            check_symbol(symbol)
-            if symbol in index:
-                raise AlphabetError(
-                    f"Duplicate symbol {symbol!r} at positions {index[symbol]} and {i} of "
-                    f"{list(symbols)}: expected distinct symbols."
-                )
-            index[symbol] = i
+        symbols = check_symbols(self.symbols)
+        index = {symbol: i for i, symbol in enumerate(symbols)}
         table = _as_table(self.transitions, len(symbols))
         num_states = table.shape[0]
         start = _as_state(self.start, num_states, "start state")

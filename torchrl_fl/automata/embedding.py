@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from .dfa import DFA
+from .errors import AutomataError
 
 __all__ = ["MAX_STATES", "clear_cache", "node2vec_embedding"]
 
@@ -108,7 +109,7 @@ def node2vec_embedding(
         Each call returns a fresh copy.
 
     Raises:
-        ValueError: If a parameter is out of range (the message names it and its value),
+        AutomataError: If a parameter is out of range (the message names it and its value),
             ``dfa`` is not a :class:`DFA`, or it has more than :data:`MAX_STATES` states.
 
     Example:
@@ -124,9 +125,9 @@ def node2vec_embedding(
         p=p, q=q, negative=negative, epochs=epochs, lr=lr, seed=seed,
     )
     if not isinstance(dfa, DFA):
-        raise ValueError(f"Expected a DFA, got {type(dfa).__name__}.")
+        raise AutomataError(f"Expected a DFA, got {type(dfa).__name__}.")
     if dfa.num_states > MAX_STATES:
-        raise ValueError(
+        raise AutomataError(
             f"The DFA has {dfa.num_states} states: expected at most {MAX_STATES} "
             "(training is dense in states x states)."
         )
@@ -175,13 +176,13 @@ def _validate(**params: Any) -> dict[str, Any]:
     for name, low in minimum.items():
         value = params[name]
         if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
-            raise ValueError(f"{name} must be an int >= {low}, got {value!r}.")
+            raise AutomataError(f"{name} must be an int >= {low}, got {value!r}.")
         out[name] = int(value)
     for name in ("p", "q", "lr"):
         value = params[name]
         if (isinstance(value, bool) or not isinstance(value, Real)
                 or not math.isfinite(value) or value <= 0):
-            raise ValueError(f"{name} must be a finite number > 0, got {value!r}.")
+            raise AutomataError(f"{name} must be a finite number > 0, got {value!r}.")
         out[name] = float(value)
     return out
 

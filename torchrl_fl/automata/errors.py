@@ -1,12 +1,14 @@
 """Errors raised by the automata core.
 
-Every error is a :class:`ValueError` subclass whose message names the bad
-value and says what was expected.
+Every error is a :class:`~torchrl_fl.TorchrlFLError` (so a :class:`ValueError`)
+whose message names the bad value and says what was expected.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+
+from ..errors import TorchrlFLError
 
 __all__ = [
     "AlphabetError",
@@ -42,7 +44,7 @@ def _caret(pattern: str, position: int) -> str:
     return f"  {before}{shown}{after}\n  {' ' * (len(before) + position - lo)}^"
 
 
-class AutomataError(ValueError):
+class AutomataError(TorchrlFLError):
     """Base class of every error raised by :mod:`torchrl_fl.automata`."""
 
 

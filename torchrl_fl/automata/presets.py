@@ -34,8 +34,9 @@ import functools
 import itertools
 from collections.abc import Callable, Mapping, Sequence
 
-from .alphabet import ActionAlphabet
+from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
+from .errors import AlphabetError, AutomataError
 from .regex import compile_regex
 
 __all__ = [
@@ -72,19 +73,8 @@ _GAMES = (
 _MINATAR_NAMES = {"n": "NOOP", "l": "LEFT", "u": "UP", "r": "RIGHT", "d": "DOWN", "f": "FIRE"}
 
 
-def _symbols_of(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
-    if isinstance(symbols, ActionAlphabet):
-        return symbols.symbols
-    if isinstance(symbols, str) or not isinstance(symbols, Sequence):
-        raise ValueError(
-            f"Invalid symbols {symbols!r}: expected an ActionAlphabet or a sequence of "
-            "symbol names (e.g. ['n', 'f', 'r', 'l'])."
-        )
-    return tuple(symbols)
-
-
-def _cannot_apply(name: str, symbols: tuple[str, ...], needs: str) -> ValueError:
-    return ValueError(
+def _cannot_apply(name: str, symbols: tuple[str, ...], needs: str) -> AlphabetError:
+    return AlphabetError(
         f"Preset {name!r} cannot apply to the symbols {list(symbols)}: expected {needs}."
     )
 
@@ -178,7 +168,7 @@ def _preset(name: str) -> tuple[str, Callable[[tuple[str, ...]], str]]:
     try:
         return _PRESETS[name]
     except (KeyError, TypeError):
-        raise ValueError(f"Unknown preset {name!r}: expected one of {list(names())}.") from None
+        raise AutomataError(f"Unknown preset {name!r}: expected one of {list(names())}.") from None
 
 
 def applicable(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
@@ -196,12 +186,12 @@ def applicable(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
         >>> applicable(["n", "f", "r", "l"])
         ('no-1d-dithering', 'no-1d-overactuating')
     """
-    symbols = _symbols_of(symbols)
+    symbols = check_symbols(symbols)
     fits = []
     for name in names():
         try:
             _preset(name)[1](symbols)
-        except ValueError:
+        except AlphabetError:
             continue
         fits.append(name)
     return tuple(fits)
@@ -217,7 +207,7 @@ def describe(name: str) -> str:
         The description.
 
     Raises:
-        ValueError: If ``name`` is not a preset (the message lists them).
+        AutomataError: If ``name`` is not a preset (the message lists them).
 
     Example:
         >>> describe("no-1d-dithering")
@@ -237,14 +227,14 @@ def pattern(name: str, symbols: Sequence[str] | ActionAlphabet) -> str:
         A pattern for :func:`~torchrl_fl.automata.regex.compile_regex`.
 
     Raises:
-        ValueError: If ``name`` is not a preset, or the preset cannot apply to
+        AutomataError: If ``name`` is not a preset, or the preset cannot apply to
             these symbols (e.g. ``no-1d-dithering`` without both ``l`` and ``r``).
 
     Example:
         >>> pattern("no-1d-overactuating", ["n", "f", "r", "l"])
         '.* (l{4} | r{4})'
     """
-    return _preset(name)[1](_symbols_of(symbols))
+    return _preset(name)[1](check_symbols(symbols))
 
 
 def build(name: str, symbols: Sequence[str] | ActionAlphabet) -> DFA:
@@ -259,13 +249,13 @@ def build(name: str, symbols: Sequence[str] | ActionAlphabet) -> DFA:
         The minimal complete DFA whose accepting states are violations.
 
     Raises:
-        ValueError: As :func:`pattern`, or if ``symbols`` is not a valid alphabet.
+        AutomataError: As :func:`pattern`, or if ``symbols`` is not a valid alphabet.
 
     Example:
         >>> build("no-2d-dithering", ["n", "l", "u", "r", "d", "f"]).accepts("u r d l".split())
         True
     """
-    return _build(name, _symbols_of(symbols))
+    return _build(name, check_symbols(symbols))
 
 
 @functools.lru_cache(maxsize=64)
@@ -314,7 +304,7 @@ def _alphabet_of_env(env: object) -> ActionAlphabet:
     if action_map is not None and action_set is not None:  # MinAtar
         symbols = [action_map[int(a)] for a in action_set]
         return ActionAlphabet(symbols, [_MINATAR_NAMES.get(s, s) for s in symbols])
-    raise ValueError(
+    raise AlphabetError(
         f"Cannot read the action meanings of {env!r}: expected an ALE env "
         "(get_action_meanings()) or a MinAtar env (game.env.action_map); for another env, "
         "build an ActionAlphabet from its actions' symbols."
@@ -329,7 +319,7 @@ def _alphabet_of_id(env_id: str) -> ActionAlphabet:
     try:
         env = gymnasium.make(env_id)
     except gymnasium.error.Error as err:
-        raise ValueError(
+        raise AutomataError(
             f"Unknown game {env_id!r}: expected one of {list(games())} "
             "(or another registered ALE or MinAtar env id)."
         ) from err
@@ -357,7 +347,7 @@ def alphabet_for(env: str | object) -> ActionAlphabet:
         The alphabet, with the env's action meanings as action names.
 
     Raises:
-        ValueError: If the id is unknown (the message lists :func:`games`) or
+        AutomataError: If the id is unknown (the message lists :func:`games`) or
             the env's action meanings cannot be read.
 
     Example:

@@ -84,10 +84,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from ._nfa import Fragment, NFABuilder, determinize
-from .alphabet import ActionAlphabet, check_symbol
+from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
 from .errors import (
-    AlphabetError,
     AutomataError,
     RegexSyntaxError,
     StateLimitError,
@@ -571,28 +570,6 @@ class _Compiler:
         return b.concat(parts)
 
 
-def _check_symbols(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
-    if isinstance(symbols, ActionAlphabet):
-        return symbols.symbols
-    if isinstance(symbols, str) or not isinstance(symbols, Sequence):
-        raise AlphabetError(
-            f"Invalid symbols {symbols!r}: expected a sequence of symbol names "
-            "(e.g. ['n', 'f', 'r', 'l'])."
-        )
-    symbols = tuple(symbols)
-    if not symbols:
-        raise AlphabetError("Invalid symbols []: expected at least one symbol.")
-    seen = set()
-    for symbol in symbols:
-        check_symbol(symbol)
-        if symbol in seen:
-            raise AlphabetError(
-                f"Duplicate symbol {symbol!r} in {list(symbols)}: expected distinct symbols."
-            )
-        seen.add(symbol)
-    return symbols
-
-
 def _check_max_states(max_states: object) -> int:
     if isinstance(max_states, bool) or not isinstance(max_states, int) or max_states < 1:
         raise AutomataError(
@@ -660,7 +637,7 @@ multiplies them. Lower its count, or raise the limit with compile_regex(..., max
           .* l .{20}
                ^
     """
-    symbols = _check_symbols(symbols)
+    symbols = check_symbols(symbols)
     if not isinstance(pattern, str):
         raise AutomataError(f"Invalid pattern {pattern!r}: expected a str.")
     max_states = _check_max_states(max_states)
