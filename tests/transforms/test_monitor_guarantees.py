@@ -230,6 +230,46 @@ def test_the_joint_rule_holds_across_seams(nesting):
         env.close()
 
 
+
+TALLY = ("constraints", "mask_tally")
+
+
+def test_a_monitor_alone_writes_no_tally_unless_asked():
+    a = lr_constraint(".* l l", name="a", penalty=-2.0)
+    alone = TransformedEnv(make_gym(), ConstraintMonitor(a))
+    rollout = alone.rollout(20, break_when_any_done=False)
+    assert TALLY not in rollout.keys(True) and ("next", *TALLY) not in rollout.keys(True)
+    assert TALLY not in alone.observation_spec.keys(True)
+    assert check_joint([a], rollout["next"]) == 0  # mask and flag are still written
+    asked = TransformedEnv(make_gym(), ConstraintMonitor(a, write_tally=True))
+    check_env_specs(asked)
+    rollout = asked.rollout(20, break_when_any_done=False)["next"]
+    # row 0: whether each next action violates, row 1: its severity (|penalty|), per state
+    states = rollout[a.state_key]
+    want = torch.stack([a.violation_table[states].float(), a.severity_table[states]], -2)
+    assert torch.equal(rollout[TALLY], want)
+
+
+@pytest.mark.parametrize("placement", ["nested", "serial-inside"])
+def test_a_monitor_alone_upstream_gives_its_tally_to_the_one_after_it(placement):
+    a = lr_constraint(".* l l", name="a", penalty=-2.0, reset="none")
+    b = lr_constraint(".* r", name="b", penalty=-1.0, reset="none")
+    inner = functools.partial(monitored_by, [a])
+    if placement == "nested":  # in this process: the monitor after it asks for it
+        env = TransformedEnv(inner(), ConstraintMonitor(b), auto_unwrap=False)
+    else:  # out of reach in the workers: refused, unless the worker's monitor writes it
+        with pytest.raises(ConstraintError, match="without its tally.*write_tally=True"):
+            TransformedEnv(SerialEnv(2, inner), ConstraintMonitor(b)).reset()
+        def inner():
+            return TransformedEnv(make_gym(), ConstraintMonitor(a, write_tally=True))
+
+        env = TransformedEnv(SerialEnv(2, inner), ConstraintMonitor(b))
+    check_env_specs(env)
+    env.set_seed(0)
+    torch.manual_seed(0)
+    rollout = env.rollout(60, break_when_any_done=False)
+    assert check_joint([a, b], rollout) + check_joint([a, b], rollout["next"]) > 0
+
 def monitored_by(constraints):
     return TransformedEnv(make_gym(), Compose(*(ConstraintMonitor(x) for x in constraints)))
 

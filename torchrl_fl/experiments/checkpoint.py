@@ -28,6 +28,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
+from torchrl_fl.errors import TorchrlFLError
+
 __all__ = [
     "CheckpointError",
     "ResultsError",
@@ -42,7 +44,7 @@ __all__ = [
 ]
 
 
-class ResultsError(ValueError):
+class ResultsError(TorchrlFLError):
     """A results, run or study-record file that is missing, unreadable or has another layout."""
 
 
@@ -332,8 +334,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
         The saved dictionary.
 
     Raises:
-        FileNotFoundError: If ``path`` does not exist.
-        CheckpointError: If the file is truncated, corrupt, a folder, or lacks a
+        CheckpointError: If the file does not exist, is truncated, corrupt, a folder, or lacks a
             field (the message names the file and what to do about it).
 
     Example:
@@ -353,7 +354,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
 
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"Checkpoint {str(path)!r} does not exist.")
+        raise CheckpointError(f"Checkpoint {str(path)!r} does not exist.")
     if path.is_dir():
         raise _damaged(path, "is a folder, not a checkpoint file")
     try:

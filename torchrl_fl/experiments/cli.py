@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_fl.errors import TorchrlFLError
+
 __all__ = [
     "ConstraintsDescribeArgs",
     "ConstraintsListArgs",
@@ -68,7 +70,7 @@ logger = logging.getLogger("torchrl_fl.experiments.cli")
 PROG = "torchrl-fl"
 
 
-class UsageError(ValueError):
+class UsageError(TorchrlFLError):
     """A bad command-line argument (reported in one line, exit status 2)."""
 
 
@@ -979,8 +981,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: Arguments without the program name (default: ``sys.argv[1:]``).
 
     Returns:
-        The exit status: 0 on success, 2 for a bad argument (one line on
-        stderr), 130 when interrupted.
+        The exit status: 0 on success, 2 for a bad argument or value (a
+        :class:`~torchrl_fl.TorchrlFLError`, one line on stderr), 130 when
+        interrupted. Any other exception propagates with its traceback (the
+        ``torchrl-fl`` command then exits with status 1).
 
     Example:
         >>> main(["constraints", "describe", "no-such-constraint"])
@@ -998,7 +1002,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _configure_logging(ns.verbose, ns.quiet)
         func: Callable[[Any], int] = ns.func
         return func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except TorchrlFLError as err:  # ours: one line; anything else keeps its traceback
         message = _one_line(err)
         if not message.startswith(PROG):
             message = f"{PROG}: error: {message}"

@@ -46,6 +46,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from torchrl_fl.errors import TorchrlFLError
+
 __all__ = [
     "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
@@ -74,7 +76,7 @@ _GAME_ID = re.compile(r"(?:[A-Za-z0-9_.-]+/)?[A-Za-z0-9_.-]+-v\d+")
 _DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
 
 
-class ConfigError(ValueError):
+class ConfigError(TorchrlFLError):
     """A training setting has a bad value; the message names it and what was expected."""
 
 

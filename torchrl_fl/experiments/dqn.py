@@ -65,6 +65,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from torchrl_fl.experiments.checkpoint import (
+    CheckpointError,
     _atomic_replace,
     atomic_save,
     atomic_write_json,
@@ -584,7 +585,7 @@ def load_agent(
         constraints and method (wrap it in a ``ConstraintEnforcer`` to enforce).
 
     Raises:
-        FileNotFoundError: If the folder has neither file.
+        CheckpointError: If the folder has neither file, or the file is damaged.
         ConfigError: If ``device`` is not available here.
 
     Example:
@@ -599,8 +600,8 @@ def load_agent(
     run_dir = Path(run_dir)
     final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
     if not final.exists() and not ckpt.exists():
-        raise FileNotFoundError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                                "folder written by torchrl_fl.experiments.train.")
+        raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
+                              "folder written by torchrl_fl.experiments.train.")
     saved = load_checkpoint(final if final.exists() else ckpt, device=device)
     config = TrainConfig.from_dict(saved["config"])
     constraints = make_constraints(config)

@@ -41,7 +41,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
-from torchrl_fl.experiments.config import MAX_SEED
+from torchrl_fl.experiments.config import MAX_SEED, ConfigError
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 
 __all__ = ["EpisodeRecord", "check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
@@ -79,30 +79,30 @@ def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
         device: Torch device (present on this machine).
 
     Raises:
-        ValueError: If a setting is out of range; the message names it.
+        ConfigError: If a setting is out of range; the message names it.
 
     Example:
         >>> check_protocol([0, 1], episodes=0, max_steps=100)
         Traceback (most recent call last):
         ...
-        ValueError: episodes must be a positive int, got 0.
+        torchrl_fl.experiments.config.ConfigError: episodes must be a positive int, got 0.
     """
     from torchrl_fl.experiments.envs import check_device
 
     if not test_seeds:
-        raise ValueError("Expected at least one test seed, got none.")
+        raise ConfigError("Expected at least one test seed, got none.")
     for seed in test_seeds:
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-            raise ValueError(f"test seed {seed!r} must be an int in [0, {MAX_SEED}].")
+            raise ConfigError(f"test seed {seed!r} must be an int in [0, {MAX_SEED}].")
     if len(set(test_seeds)) != len(test_seeds):
-        raise ValueError(f"test seeds {list(test_seeds)} repeat a seed: expected distinct "
+        raise ConfigError(f"test seeds {list(test_seeds)} repeat a seed: expected distinct "
                          "seeds (a repeated one replays the same episodes).")
     if not (isinstance(episodes, int) and episodes >= 1):
-        raise ValueError(f"episodes must be a positive int, got {episodes!r}.")
+        raise ConfigError(f"episodes must be a positive int, got {episodes!r}.")
     if not (isinstance(max_steps, int) and max_steps >= 1):
-        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}.")
+        raise ConfigError(f"max_steps must be a positive int, got {max_steps!r}.")
     if isinstance(eval_epsilon, bool) or not 0.0 <= eval_epsilon <= 1.0:
-        raise ValueError(f"eval_epsilon must be in [0, 1], got {eval_epsilon!r}.")
+        raise ConfigError(f"eval_epsilon must be in [0, 1], got {eval_epsilon!r}.")
     check_device(device)
 
 
@@ -130,7 +130,7 @@ def run_episodes(
         ``interventions``, ``steps``, ``truncated``.
 
     Raises:
-        ValueError: If the env does not write a constraint's violation flag.
+        ConfigError: If the env does not write a constraint's violation flag.
     """
     out = []
     for _ in range(episodes):
@@ -147,7 +147,7 @@ def run_episodes(
             for c in constraints:
                 flag = nxt.get(c.violation_key, None)
                 if flag is None:
-                    raise ValueError(
+                    raise ConfigError(
                         f"The evaluation env wrote no {c.violation_key!r}: expected a "
                         f"ConstraintMonitor for constraint {c.name!r}.")
                 violations[c.name] += int(flag.any())
@@ -212,7 +212,7 @@ def evaluate_agent(
         ``len(test_seeds) * episodes`` records, test seed by test seed.
 
     Raises:
-        ValueError: If a protocol setting is out of range.
+        ConfigError: If a protocol setting is out of range.
         TypeError: If ``agent`` is neither a folder nor a pair.
     """
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
@@ -280,19 +280,19 @@ def evaluate_runs(
         full config and the protocol settings.
 
     Raises:
-        ValueError: If there are no runs or no enforcer settings, or two runs
+        ConfigError: If there are no runs or no enforcer settings, or two runs
             share a folder name.
     """
     from torchrl_fl.experiments.dqn import load_agent
 
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:
-        raise ValueError("Expected at least one run folder, got none.")
+        raise ConfigError("Expected at least one run folder, got none.")
     if not enforcer:
-        raise ValueError("Expected at least one enforcer setting (False and/or True), got none.")
+        raise ConfigError("Expected at least one enforcer setting (False and/or True), got none.")
     names = [d.name for d in run_dirs]
     if len(set(names)) != len(names):
-        raise ValueError(f"Run folders must have distinct names, got {names}.")
+        raise ConfigError(f"Run folders must have distinct names, got {names}.")
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     episodes_out: list[EpisodeRecord] = []
     runs = []

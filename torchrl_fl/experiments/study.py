@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.checkpoint import read_json
 from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
 
@@ -35,7 +36,7 @@ __all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]
 _SET_BY_SWEEP = ("game", "constraints", "method", "seed", "output_dir", "run_name", "preset")
 
 
-class StudyError(ValueError):
+class StudyError(TorchrlFLError):
     """A bad study file or setting; the message names the key, the value and what was expected."""
 
 

@@ -22,7 +22,10 @@ and in ``next``, where reset writes ``False`` / ``0``):
   the masks was empty and the joint rule chose the mask;
 - ``("constraints", "mask_tally")``: float32 ``[*B, 2, A]``, per action the
   number of constraints it would violate at once (``inf`` where the env's
-  mask forbids it) and their total severity, summed over monitors;
+  mask forbids it) and their total severity, summed over monitors; written
+  only where the joint rule of a monitor after this one needs it (every
+  monitor after the first, the first when a monitor after it in this process
+  asks for it, or with ``write_tally=True``);
 - ``cost_key`` (off by default): float ``[*B, 1]``, the violation as a cost.
 """
 
@@ -38,7 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.data.tensor_specs import MultiCategorical, MultiOneHot
-from torchrl.envs.transforms import Compose, Transform, VecGymEnvTransform
+from torchrl.envs.transforms import Compose, Transform, TransformedEnv, VecGymEnvTransform
 
 from torchrl_fl._fast import get as _get
 from torchrl_fl._fast import set_entries as _set_group
@@ -307,7 +310,10 @@ class ConstraintMonitor(Transform):
         tally_key: The per-action tally float32 ``[*B, 2, A]`` carried from
             monitor to monitor: row 0 counts the constraints each action would
             violate at once (``inf`` where the env's mask forbids it), row 1 sums
-            their severities. The joint rule reads it.
+            their severities. The joint rule reads it. A monitor that chains on
+            the mask of monitors before it writes it; the first one writes it
+            only if a monitor after it in the same process asks for it (which
+            happens when the specs are built) or with ``write_tally``.
         cost_key: If given, also write each violation there as a float cost
             ``[*B, 1]``.
         count_key: The per-episode violation count: ``True`` for
@@ -325,6 +331,10 @@ class ConstraintMonitor(Transform):
             as ``i + A``, for envs that accept negative actions and wrap them
             that way (MinAtar and ALE index their action sets with it). By
             default any action outside ``[0, A)`` is an error.
+        write_tally: Write the tally even when no monitor in this process
+            follows: needed by the one monitor inside a batched env's workers
+            when another monitor outside chains on its mask (that one refuses a
+            mask without its tally, with a message that says so).
 
     Raises:
         ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
@@ -370,6 +380,7 @@ class ConstraintMonitor(Transform):
         lookahead: bool = True,
         end_of_life_key: NestedKey = "end-of-life",
         wrap_negative_actions: bool = False,
+        write_tally: bool = False,
     ) -> None:
         if not isinstance(constraint, Constraint):
             raise ConstraintError(
@@ -416,6 +427,10 @@ class ConstraintMonitor(Transform):
         self.wrap_negative_actions = bool(wrap_negative_actions)
         in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
         super().__init__(in_keys=in_keys, out_keys=written)
+        self._written = written
+        self._write_tally = bool(write_tally)
+        self._tally_wanted = self._write_tally  # or asked for downstream, or carried on
+        self._set_tally_wanted(self._write_tally)
         self._build_tables()
         self._plan_writes()
         self._format: ActionFormat | None = None
@@ -448,12 +463,13 @@ class ConstraintMonitor(Transform):
         empty = ~raw.any(-1, keepdim=True)  # [Q, 1]: the rule's row is empty
         mask = torch.where(empty, _joint_rule(tally), raw)  # this constraint alone
         penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
-        self._step_rows = PackedRows(
-            state=stored, violation=viol.unsqueeze(-1), mask=mask.index_select(0, stored),
-            raw=raw.index_select(0, stored), fallback=empty.index_select(0, stored),
-            tally=tally.index_select(0, stored), penalty=penalty,
-        )
-        self._reset_rows = PackedRows(mask=mask, raw=raw, fallback=empty, tally=tally)
+        # the fields on the CPU; _plan_reads packs the ones a step and a reset read
+        self._step_fields = {
+            "state": stored, "violation": viol.unsqueeze(-1), "mask": mask.index_select(0, stored),
+            "raw": raw.index_select(0, stored), "fallback": empty.index_select(0, stored),
+            "tally": tally.index_select(0, stored), "penalty": penalty,
+        }
+        self._reset_fields = {"mask": mask, "raw": raw, "fallback": empty, "tally": tally}
         self._start = torch.tensor(c.start, dtype=torch.int64)
         self._has_penalty = bool(penalty.any())
         self._num_letters = a
@@ -462,27 +478,38 @@ class ConstraintMonitor(Transform):
         self._alone = True
         self._plan_reads()
 
+    @property
+    def _needs_tally(self) -> bool:
+        """Whether the rows hold the tally (to write it, or for the joint rule over masks)."""
+        return self.mask_key is not None and (self._tally_wanted or not self._alone)
+
     def _plan_reads(self) -> None:
-        """Which fields a step and a reset read.
+        """Which fields a step and a reset read, packed into the rows they gather.
 
         No mask: no mask, tally or flag. Alone (no monitor upstream, no env mask):
-        the monitor's own mask, flag and tally, written as they are. Otherwise the
-        rule's raw row, to AND with the others, the flag and the tally.
+        the monitor's own mask and flag, written as they are, and its tally only if
+        it writes it. Otherwise the rule's raw row, to AND with the others, the
+        flag and the tally. The rows hold those fields only, so that a gather
+        fetches no more bytes than the step uses.
         """
         fields = ["state", "violation"]
-        own = ["mask" if self._alone else "raw", "fallback", "tally"]
+        own = ["mask" if self._alone else "raw", "fallback"]
+        if self._needs_tally:
+            own.append("tally")
         if self.mask_key is not None:
             fields += own
         if self._has_penalty:
             fields.append("penalty")
         squeeze = () if self._reward_has_dim else ("penalty",)
+        device = self._start.device
+        self._step_rows = PackedRows(**{f: self._step_fields[f] for f in fields}).to(device)
+        self._reset_rows = PackedRows(**{f: self._reset_fields[f] for f in own}).to(device)
         self._step_reader = self._step_rows.reader(*fields, squeeze=squeeze)
         self._reset_reader = self._reset_rows.reader(*own)
 
     def _tables_to(self, device: Any) -> None:
-        self._step_rows.to(device)
-        self._reset_rows.to(device)
         self._start = self._start.to(device)
+        self._plan_reads()
         kept = self.__dict__.get("_kept")
         if kept is not None:
             self.__dict__["_kept"] = _tree_to(kept, device)
@@ -594,9 +621,8 @@ class ConstraintMonitor(Transform):
                 f"spec; expected one of {list(observation_spec.keys(True, True))}."
             )
         existing = observation_spec.get(self.mask_key, None)
-        upstream = existing is not None and all(
-            observation_spec.get(k, None) is not None for k in (self.tally_key,
-                                                                self.mask_fallback_key)
+        upstream = existing is not None and (
+            observation_spec.get(self.mask_fallback_key, None) is not None
         )
         if existing is not None and not upstream:
             raise ConstraintError(
@@ -615,9 +641,43 @@ class ConstraintMonitor(Transform):
                 f"upstream, by a monitor whose mask is not at {self.mask_key!r}; monitors with "
                 "separate masks need separate tally_key and mask_fallback_key."
             )
+        if upstream and observation_spec.get(self.tally_key, None) is None:
+            self._ask_upstream_for_tally()
         self._chained = upstream
         self._alone = not upstream and self.env_mask_key is None
+        # a monitor after another carries the tally on (one further on may need it)
+        self._set_tally_wanted(self._write_tally or upstream or self.__dict__.get("_asked", False))
         self._plan_reads()
+
+    def _ask_upstream_for_tally(self) -> None:
+        """Make the monitors upstream that write this mask write their tally too.
+
+        A monitor alone writes no tally; the first monitor after it asks for it
+        here, when it reads the specs. Only monitors in this process can be asked.
+        """
+        keys = (self.mask_key, self.tally_key, self.mask_fallback_key)
+        found = [m for m in _monitors_before(self)
+                 if (m.mask_key, m.tally_key, m.mask_fallback_key) == keys]
+        if not found:
+            raise ConstraintError(
+                f"{self._who}: the mask {self.mask_key!r} written upstream comes without its "
+                f"tally {self.tally_key!r}, which the joint rule needs, and the monitor that "
+                "writes it is out of reach (inside a batched env's workers?). Pass "
+                "write_tally=True to that monitor."
+            )
+        for monitor in found:
+            monitor._request_tally()
+
+    def _request_tally(self) -> None:
+        self.__dict__["_asked"] = True
+        if not self._tally_wanted:
+            self._set_tally_wanted(True)
+            self._plan_reads()
+
+    def _set_tally_wanted(self, wanted: bool) -> None:
+        """Write the tally or not; ``out_keys`` lists it only when written."""
+        self._tally_wanted = wanted
+        self.out_keys = [k for k in self._written if wanted or k != self.tally_key]
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Declare the state, violation, count, cost, mask, tally and flag entries."""
@@ -630,9 +690,10 @@ class ConstraintMonitor(Transform):
             observation_spec[self.mask_key] = Binary(
                 n=n, shape=(*batch, n), device=device, dtype=torch.bool
             )
-            observation_spec[self.tally_key] = Unbounded(
-                shape=(*batch, 2, n), device=device, dtype=torch.float32
-            )
+            if self._tally_wanted:
+                observation_spec[self.tally_key] = Unbounded(
+                    shape=(*batch, 2, n), device=device, dtype=torch.float32
+                )
             observation_spec[self.mask_fallback_key] = Categorical(
                 2, shape=(*batch, 1), device=device, dtype=torch.bool
             )
@@ -680,7 +741,8 @@ class ConstraintMonitor(Transform):
         upstream wrote theirs into ``out`` already; the env's own mask is in
         ``out`` too. Returns the written ``(mask, tally, flag)``.
         """
-        mask, flag, tally = own  # mask: the raw row unless alone
+        mask, flag = own[0], own[1]  # mask: the raw row unless alone
+        tally = own[2] if len(own) > 2 else None
         if not self._alone:
             if self._chained:
                 upstream = _get(out, self._mask_t)
@@ -709,7 +771,10 @@ class ConstraintMonitor(Transform):
             if flag.device.type != "cpu" or bool(flag.any()):
                 mask = torch.where(flag, _joint_rule(tally), mask)
         _set(out, self._mask_t, mask)
-        if self._tally_t[:-1] == self._flag_t[:-1]:
+        if not self._tally_wanted:
+            tally = None
+            _set(out, self._flag_t, flag)
+        elif self._tally_t[:-1] == self._flag_t[:-1]:
             _set_group(out, self._tally_t[:-1], {self._tally_t[-1]: tally,
                                                  self._flag_t[-1]: flag})
         else:
@@ -799,10 +864,13 @@ class ConstraintMonitor(Transform):
         """Fresh values where the env resets, the previous ones elsewhere; written to ``out``."""
         mask_reset = reset.unsqueeze(-1)
         mask = torch.where(mask_reset, fresh[0], previous[0])
-        tally = torch.where(mask_reset.unsqueeze(-1), fresh[1], previous[1])
+        tally = fresh[1]
+        if tally is not None and previous[1] is not None:
+            tally = torch.where(mask_reset.unsqueeze(-1), tally, previous[1])
         flag = torch.where(mask_reset, fresh[2], previous[2])
         _set(out, self._mask_t, mask)
-        _set(out, self._tally_t, tally)
+        if tally is not None:
+            _set(out, self._tally_t, tally)
         _set(out, self._flag_t, flag)
         return mask, tally, flag
 
@@ -873,7 +941,7 @@ class ConstraintMonitor(Transform):
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         combined = None
         if self._mask_t is not None:
-            combined = self._combine(next_tensordict, fields[2:5])
+            combined = self._combine(next_tensordict, fields[2:5 if self._needs_tally else 4])
         self.__dict__["_kept"] = (state, values.get("count"), combined)
         return next_tensordict
 
@@ -909,6 +977,32 @@ def _joint_rule(tally: torch.Tensor) -> torch.Tensor:
     best = best & (count < math.inf)
     severity = severity.masked_fill(~best, math.inf)
     return best & (severity == severity.amin(-1, keepdim=True))
+
+
+def _monitors_before(monitor: ConstraintMonitor) -> list[ConstraintMonitor]:
+    """The monitors of this process that come before ``monitor`` in its env stack.
+
+    Walks the env that contains it (its ``Compose`` in order, up to it) and then
+    the transformed envs it wraps (``parent`` would give clones).
+    """
+
+    def flat(transform: Any) -> list[Any]:
+        if isinstance(transform, Compose):
+            return [leaf for t in transform for leaf in flat(t)]
+        return [transform]
+
+    found: list[ConstraintMonitor] = []
+    env = monitor.container
+    first = True
+    while isinstance(env, TransformedEnv):
+        for t in flat(env.transform):
+            if first and t is monitor:
+                break
+            if isinstance(t, ConstraintMonitor):
+                found.append(t)
+        first = False
+        env = env.base_env
+    return found
 
 
 def _vectorized_gym(env: Any) -> bool:
