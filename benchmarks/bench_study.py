@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from torchrl_fl.experiments.dqn import train
-from torchrl_fl.experiments.sweep import load_study
+from torchrl_fl.experiments.study import load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -83,7 +83,7 @@ print(f"torchrl-fl plot {cell}/results.json")
 # and the results; ``--dry-run`` lists what is left). The study file
 # expands to the paper's matrix:
 
-from torchrl_fl.experiments.sweep import Study
+from torchrl_fl.experiments.study import Study
 
 study = Study.from_dict({"name": "minatar", "games": CELLS, "methods": list(METHODS),
                          "train_seeds": list(SEEDS), "overrides": {"total_frames": 150_000}})

@@ -30,7 +30,8 @@ from torchrl_fl.experiments.checkpoint import (
     remove_stale_temp_files,
 )
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate, format_table
-from torchrl_fl.experiments.sweep import RunStatus, Study, StudyError, load_study, run_sweep
+from torchrl_fl.experiments.study import Study, StudyError, load_study
+from torchrl_fl.experiments.sweep import RunStatus, run_sweep
 
 TINY = {"total_frames": 64, "init_random_frames": 32, "batch_size": 8, "num_envs": 1,
         "frames_per_batch": 8, "log": "none", "log_every_frames": 16,
@@ -338,7 +339,7 @@ def test_sittings_started_in_the_same_second_are_both_kept(copy, monkeypatch):
     study, _ = copy
     path = Path(study.results_dir) / "sittings.json"
     before = json.loads(path.read_text())
-    monkeypatch.setattr(sweep, "_now", lambda: "2026-01-01T00:00:00+00:00")
+    monkeypatch.setattr(sweep, "utc_now", lambda: "2026-01-01T00:00:00+00:00")
     run_sweep(study, jobs=1)
     run_sweep(study, jobs=1)
     after = json.loads(path.read_text())

@@ -13,12 +13,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_fl.experiments import cli, dqn, evaluation, sweep
+from torchrl_fl.experiments import cli, dqn, evaluation, fields, sweep
+from torchrl_fl.experiments.claims import evaluate_claims
 from torchrl_fl.experiments.config import METHODS, TrainConfig
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate, read_results
-from torchrl_fl.experiments.sweep import Study, StudyError, evaluate_claims, load_study, run_sweep
+from torchrl_fl.experiments.study import Study, StudyError, load_study
+from torchrl_fl.experiments.sweep import run_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
+#: The claims of the paper's study, in its order.
+PAPER_CLAIMS = list(json.loads((ROOT / "studies" / "minatar.json").read_text())["claims"])
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TINY = {"total_frames": 64, "init_random_frames": 32, "batch_size": 8, "num_envs": 1,
         "frames_per_batch": 8, "log": "none", "log_every_frames": 16,
@@ -30,7 +34,7 @@ def tiny_dict(base: Path, **changes) -> dict:
          "methods": ["baseline", "dfa-onehot"], "train_seeds": [0, 1], "test_seeds": [0],
          "episodes": 1, "max_steps": 25, "overrides": dict(TINY),
          "runs_dir": str(base / "runs"), "results_dir": str(base / "results"),
-         "docs_dir": str(base)}
+         "docs_dir": str(base), "claims": PAPER_CLAIMS}
     d.update(changes)
     return d
 
@@ -96,7 +100,8 @@ def test_runs_fill_one_panel_at_a_time():
 
 
 def test_not_learned_fields_follow_dqn():
-    assert sweep._NOT_LEARNED == dqn.RESUMABLE_FIELDS - {"total_frames"}
+    assert dqn.RESUMABLE_FIELDS == fields.NOT_LEARNED | {"total_frames"}
+    assert "total_frames" not in fields.NOT_LEARNED
 
 
 BAD = [

@@ -31,31 +31,35 @@ Only the CLI configures logging, warnings and progress bars, and prints.
 from __future__ import annotations
 
 import argparse
-import ast
 import contextlib
 import dataclasses
+import functools
 import inspect
 import logging
 import os
 import re
 import sys
-import textwrap
 import threading
 import time
-import types
 import typing
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, NamedTuple
 
+from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
+from torchrl_fl.experiments.options import add_options, from_namespace, option
 
 __all__ = [
+    "COMMANDS",
+    "Command",
     "ConstraintsDescribeArgs",
     "ConstraintsListArgs",
     "EvaluateArgs",
+    "GlobalArgs",
     "PlotArgs",
     "RunArgs",
     "SweepArgs",
@@ -94,6 +98,23 @@ _NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$|^-inf(?:
 
 
 # --------------------------------------------------------------------------- arguments
+# Each field is one option of its command (torchrl_fl.experiments.options): the flag comes
+# from its name, the argparse type from its type, and the help from the docstring under it.
+
+
+def _preset_configs() -> dict[str, TrainConfig]:
+    """Each preset's config, whose values ``train --help`` shows as the defaults."""
+    return {name: TrainConfig.from_preset(name) for name in PRESETS}
+
+
+@dataclass
+class GlobalArgs:
+    """Options of every command (given before it)."""
+
+    verbose: int = option(0, flags=("-v", "--verbose"), count=True)
+    """More log output (-vv for debug)."""
+    quiet: bool = option(False, flags=("-q", "--quiet"))
+    """Only warnings and errors."""
 
 
 @dataclass
@@ -103,124 +124,111 @@ class ConstraintsListArgs:
 
 @dataclass
 class ConstraintsDescribeArgs:
-    """Arguments of ``constraints describe``.
+    """Arguments of ``constraints describe``."""
 
-    Attributes:
-        name: Preset constraint name.
-        game: Env id whose action meanings give the alphabet.
-        dot: Write the DFA as Graphviz DOT to this file.
-        png: Draw the DFA (networkx + matplotlib) to this PNG file.
-    """
-
-    name: str
+    name: str = option(choices=presets.names, metavar="NAME")
+    """Preset constraint name (see ``torchrl-fl constraints list``)."""
     game: str = "MinAtar/Breakout-v1"
-    dot: str | None = None
-    png: str | None = None
+    """Env id whose action meanings give the alphabet."""
+    dot: str | None = option(None, metavar="FILE")
+    """Write the DFA as Graphviz DOT to this file."""
+    png: str | None = option(None, metavar="FILE")
+    """Draw the DFA (networkx + matplotlib, no graphviz needed) to this PNG file."""
 
 
 @dataclass
 class TrainArgs:
-    """Arguments of ``train``.
+    """Arguments of ``train``."""
 
-    Attributes:
-        preset: Base settings (``TrainConfig.from_preset``).
-        overrides: TrainConfig fields given on the command line.
-        resume: Resume from the run folder's checkpoint when there is one.
-        progress: Show a progress bar.
-    """
-
-    preset: str
-    overrides: dict[str, Any] = field(default_factory=dict)
+    preset: str = option("minatar", choices=PRESETS)
+    """Base settings (TrainConfig.from_preset)."""
+    overrides: dict[str, Any] = option(default_factory=dict, fields_of=TrainConfig,
+                                       skip=("preset",), presets=_preset_configs)
+    """TrainConfig fields given on the command line (each field is a flag)."""
     resume: bool = True
+    """Resume from the run folder's checkpoint when there is one (--no-resume: start over)."""
     progress: bool = True
+    """Show a progress bar."""
 
 
 @dataclass
 class EvaluateArgs:
-    """Arguments of ``evaluate``.
+    """Arguments of ``evaluate``."""
 
-    Attributes:
-        run_dirs: Trained run folders (each with ``config.json`` and ``final.pt``).
-        test_seeds: Seeds of the evaluation envs.
-        episodes: Episodes per test seed.
-        enforcer: ``"both"``, ``"on"`` or ``"off"``.
-        lookahead: Dead-end aware enforcer (else the paper's one-step rule).
-        max_steps: Step cap per episode (the episode is then counted as truncated).
-        eval_epsilon: Probability of a random action at each step (0: greedy).
-        output: Results JSON; the CSV tables go next to it.
-        plot: Also write the plot to this PNG.
-        device: Torch device of the agents.
-    """
-
-    run_dirs: list[str]
+    run_dirs: list[str] = option(metavar="RUN_DIR")
+    """Trained run folders (each with ``config.json`` and ``final.pt``)."""
     test_seeds: tuple[int, ...] = (0, 1, 2)
+    """Seeds of the evaluation envs."""
     episodes: int = 10
-    enforcer: str = "both"
+    """Episodes per test seed."""
+    enforcer: Literal["both", "on", "off"] = option("both", const="on", negated="off")
+    """Evaluate with the enforcer (on; also ``--enforcer`` alone), without it (off), or both."""
     lookahead: bool = True
+    """Dead-end aware enforcer (--no-lookahead: the paper's one-step rule)."""
     max_steps: int = 10_000
+    """Step cap per episode (the episode is then counted as truncated)."""
     eval_epsilon: float = 0.0
-    output: str = "results.json"
-    plot: str | None = None
+    """Probability of a random action at each step (0: greedy)."""
+    output: str = option("results.json", flags=("-o", "--output"))
+    """Results JSON; the CSV tables go next to it."""
+    plot: str | None = option(None, metavar="PNG")
+    """Also write the plot to this PNG."""
     device: str = "cpu"
+    """Torch device of the agents."""
 
 
 @dataclass
 class PlotArgs:
-    """Arguments of ``plot``.
-
-    Attributes:
-        results: Results JSON written by ``evaluate`` or ``run``.
-        output: Destination PNG (default: next to the JSON).
-    """
+    """Arguments of ``plot``."""
 
     results: str
-    output: str | None = None
+    """Results JSON written by ``evaluate`` or ``run``."""
+    output: str | None = option(None, flags=("-o", "--output"))
+    """Destination PNG (default: the JSON's name with .png)."""
 
 
 @dataclass
 class RunArgs:
-    """Arguments of ``run`` (the main job).
-
-    Attributes:
-        game: Env id.
-        constraints: Preset constraint names.
-        methods: Training methods to compare.
-        seeds: Training seeds (one agent per method and seed).
-        frames: Training frames per agent (``None``: the preset's ``total_frames``).
-        preset: Training preset.
-        test_seeds: Seeds of the evaluation envs.
-        episodes: Episodes per test seed.
-        max_steps: Step cap per evaluation episode.
-        lookahead: Dead-end aware enforcer.
-        output_dir: Folder of the runs, results and plot.
-        device: Torch device.
-        overrides: Further TrainConfig fields (``--set KEY=VALUE``). Fields
-            that have their own argument here are set there: on the command
-            line ``--set game=X`` sets ``game`` (so does ``--set
-            total_frames=N`` for ``frames``), and giving both ``--game`` and
-            ``--set game=...`` is an error; ``method``, ``seed``, ``preset``
-            and ``run_name`` cannot be overridden (every run has its own).
-        progress: Show one progress bar over all runs (frames trained by all
-            agents, with a time estimate) and then over the evaluation,
-            instead of a log line per metrics row.
-        jobs: Runs trained at the same time, each in its own process.
-    """
+    """Arguments of ``run`` (the main job)."""
 
     game: str = "MinAtar/Breakout-v1"
-    constraints: tuple[str, ...] = ("no-1d-dithering",)
-    methods: tuple[str, ...] = ("baseline", "dfa-onehot")
+    """Env id."""
+    constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=presets.names,
+                                          metavar="NAME")
+    """Preset constraint names."""
+    methods: tuple[str, ...] = option(("baseline", "dfa-onehot"), choices=METHODS,
+                                      metavar="METHOD")
+    """Training methods to compare."""
     seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds (one agent per method and seed)."""
     frames: int | None = 100_000
-    preset: str = "minatar"
+    """Training frames per agent (None: the preset's total_frames); the default is sized so that
+    the default job takes under 15 minutes on 2 CPU cores."""
+    preset: str = option("minatar", choices=PRESETS)
+    """Training preset."""
     test_seeds: tuple[int, ...] = (0, 1, 2)
+    """Seeds of the evaluation envs."""
     episodes: int = 10
+    """Episodes per test seed."""
     max_steps: int = 5_000
+    """Step cap per evaluation episode."""
     lookahead: bool = True
+    """Dead-end aware enforcer."""
     output_dir: str = "runs/main"
+    """Folder of the runs, results and plot."""
     device: str = "cpu"
-    overrides: dict[str, Any] = field(default_factory=dict)
+    """Torch device."""
+    overrides: dict[str, Any] = option(default_factory=dict, flags=("--set",))
+    """Further TrainConfig fields, e.g. --set lr=1e-4 (repeatable). Fields that have their own
+    argument here are set there: on the command line --set game=X sets game (so does --set
+    total_frames=N for frames), and giving both --game and --set game=... is an error; method,
+    seed, preset and run_name cannot be overridden (every run has its own)."""
     progress: bool = True
+    """Show one progress bar over all runs (frames trained by all agents, with a time estimate)
+    and then over the evaluation, instead of a log line per metrics row."""
     jobs: int = 2
+    """Runs trained at the same time, each in its own process (the default: the number of CPU
+    cores it is meant for)."""
 
 
 #: TrainConfig fields that ``run`` sets from its own arguments (field -> RunArgs attribute).
@@ -233,21 +241,20 @@ _RUN_PER_RUN = {"method": "--methods", "seed": "--seeds", "preset": "--preset",
 
 @dataclass
 class SweepArgs:
-    """Arguments of ``sweep``.
+    """Arguments of ``sweep``."""
 
-    Attributes:
-        study: Study JSON file (e.g. ``studies/minatar.json``).
-        jobs: Runs worked on at the same time, one process (and one torch thread) each.
-        only_games: Only these games of the study (env ids or short names).
-        dry_run: Print each run's status and what is left; train nothing.
-        aggregate_only: Only rebuild the tables, figures and report from the agent files.
-    """
-
-    study: str
+    study: str = option(metavar="STUDY.json")
+    """Study JSON file (e.g. ``studies/minatar.json``)."""
     jobs: int = 2
-    only_games: tuple[str, ...] | None = None
+    """Runs worked on at the same time, one process (and one torch thread) each (the default:
+    one per CPU core of the machine it is meant for)."""
+    only_games: tuple[str, ...] | None = option(None, flags=("--only-game",), metavar="GAME")
+    """Only these games of the study (env ids or short names, e.g. Breakout)."""
     dry_run: bool = False
+    """Print each run's status and the frames left; train nothing."""
     aggregate_only: bool = False
+    """Only rebuild the tables (results.json/csv), figures, claims and report from the agent
+    files."""
 
 
 # --------------------------------------------------------------------------- checks
@@ -255,8 +262,6 @@ class SweepArgs:
 
 def _check_game_constraints(game: str, constraints: Sequence[str]) -> None:
     """Reject an unknown game or constraint, or a constraint that does not fit the game."""
-    from torchrl_fl.automata import presets
-
     unknown = [c for c in constraints if c not in presets.names()]
     if unknown:
         raise UsageError(f"Unknown constraint {unknown[0]!r}: expected one of "
@@ -324,9 +329,7 @@ def _check_distinct(outputs: Sequence[tuple[Path, str]], inputs: Sequence[Path] 
         seen[key] = what
 
 
-def _config_from(preset: str, overrides: dict[str, Any]) -> Any:
-    from torchrl_fl.experiments.config import TrainConfig
-
+def _config_from(preset: str, overrides: dict[str, Any]) -> TrainConfig:
     config = TrainConfig.from_preset(preset, **overrides)  # ConfigError names a bad value
     _check_game_constraints(config.game, tuple(config.constraints))
     return config
@@ -336,9 +339,7 @@ def _config_from(preset: str, overrides: dict[str, Any]) -> Any:
 
 
 def cmd_constraints_list(args: ConstraintsListArgs) -> int:
-    """Print every preset constraint with its description."""
-    from torchrl_fl.automata import presets
-
+    """List the preset constraints, each with its description."""
     width = max(len(n) for n in presets.names())
     for name in presets.names():
         print(f"{name:<{width}}  {presets.describe(name)}")
@@ -346,9 +347,7 @@ def cmd_constraints_list(args: ConstraintsListArgs) -> int:
 
 
 def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
-    """Describe a preset's DFA on a game; optionally write DOT or PNG."""
-    from torchrl_fl.automata import presets
-
+    """Describe the DFA of a preset on a game; optionally write it as DOT or PNG."""
     _check_game_constraints(args.game, [args.name])
     for path, flag in ((args.dot, "--dot"), (args.png, "--png")):
         if path is not None:
@@ -381,7 +380,11 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
 
 
 def cmd_train(args: TrainArgs) -> int:
-    """Train one agent (resuming from its checkpoint)."""
+    """Train one DQN agent (rerun in the same run folder to resume).
+
+    Every TrainConfig field is a flag, with the field's docstring as its help;
+    ``--preset`` picks the values of the fields not given.
+    """
     config = _config_from(args.preset, args.overrides)  # checked before importing torch
     _check_destination(config.output_dir, "--output-dir", folder=True)
     _check_destination(Path(config.output_dir) / config.name, "the run folder", folder=True)
@@ -413,7 +416,7 @@ _ENFORCER_MODES = {"both": (False, True), "on": (True,), "off": (False,)}
 
 
 def cmd_evaluate(args: EvaluateArgs) -> int:
-    """Evaluate trained runs and write the results."""
+    """Evaluate trained runs (the paper's protocol); write the results as JSON and CSV."""
     from torchrl_fl.experiments.evaluation import check_protocol, evaluate_runs
     from torchrl_fl.experiments.results import format_table
 
@@ -444,7 +447,7 @@ def cmd_evaluate(args: EvaluateArgs) -> int:
 
 
 def cmd_plot(args: PlotArgs) -> int:
-    """Plot a results JSON file."""
+    """Plot violations against reward from a results JSON."""
     from torchrl_fl.experiments.plot import plot_results
 
     output = str(Path(args.results).with_suffix(".png")) if args.output is None else args.output
@@ -560,7 +563,10 @@ def _quiet_logger(name: str, *, enabled: bool = True) -> Iterator[None]:
 
 
 def cmd_run(args: RunArgs) -> int:
-    """Train every method and seed, evaluate with and without the enforcer, print, plot."""
+    """The main job: train, evaluate with and without the enforcer, print the table, plot.
+
+    One agent per method and seed; each is evaluated with and without the enforcer.
+    """
     configs = _run_configs(args)
     from torchrl_fl.experiments.evaluation import evaluate_runs
     from torchrl_fl.experiments.results import format_table
@@ -588,10 +594,16 @@ def cmd_run(args: RunArgs) -> int:
 
 
 def cmd_sweep(args: SweepArgs) -> int:
-    """Run (or continue) a study; print what was done; exit 1 if a run failed."""
+    """Run a whole study (resumable, on several processes); exit 1 if a run failed.
+
+    Train every missing run of the study file (resuming killed ones), evaluate each
+    agent with and without the enforcer, and aggregate tables, figures and the report.
+    Run it again to continue.
+    """
     import signal
 
-    from torchrl_fl.experiments.sweep import aggregate_study, load_study, run_sweep
+    from torchrl_fl.experiments.study import load_study
+    from torchrl_fl.experiments.sweep import aggregate_study, run_sweep
 
     study = load_study(args.study)
     if args.jobs < 1:
@@ -657,118 +669,25 @@ def _print_verdicts(study: Any) -> None:
 # --------------------------------------------------------------------------- parser
 
 
-def _field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of a dataclass, by field name."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError, SyntaxError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for node, nxt in zip(body, body[1:], strict=False):
-            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)):
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
-def _flag_kwargs(tp: Any) -> dict[str, Any]:
-    """The argparse keyword arguments for a field type (bool, numbers, str, tuples, optionals)."""
-    origin, targs = typing.get_origin(tp), typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        rest = [a for a in targs if a is not type(None)]
-        return _flag_kwargs(rest[0]) if len(rest) == 1 else {"type": str}
-    if tp is bool:
-        return {"action": argparse.BooleanOptionalAction}
-    if origin in (tuple, list) and targs:
-        item = targs[0]
-        return {"nargs": "+", "type": item if item in (int, float, str) else str}
-    if origin is typing.Literal:
-        return {"choices": list(targs), "type": type(targs[0])}
-    if tp in (int, float, str):
-        return {"type": tp}
-    return {"type": str}
-
-
-def _add_config_flags(parser: argparse.ArgumentParser, cls: type, *, defaults: dict[str, Any],
-                      choices: dict[str, Sequence[str]], skip: Sequence[str] = ()) -> list[str]:
-    """Add one ``--field-name`` flag per dataclass field; values default to absent.
-
-    ``defaults`` maps a preset name to its config, for the help text.
-    """
-    hints = typing.get_type_hints(cls)
-    docs = _field_docs(cls)
-    names = []
-    for f in dataclasses.fields(cls):
-        if f.name in skip or not f.init:
-            continue
-        kwargs = _flag_kwargs(hints.get(f.name, str))
-        if f.name in choices:
-            kwargs.update(choices=tuple(choices[f.name]), metavar=f.name.upper())
-        values = {name: getattr(config, f.name) for name, config in defaults.items()}
-        if len(set(map(repr, values.values()))) == 1:
-            shown = f"default: {next(iter(values.values()))!r}"
-        else:
-            shown = "default: " + ", ".join(f"{v!r} ({k})" for k, v in values.items())
-        help_text = docs.get(f.name, "").replace("``", "")
-        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name,
-                            default=argparse.SUPPRESS,
-                            help=f"{help_text} ({shown})".replace("%", "%%"), **kwargs)
-        names.append(f.name)
-    return names
-
-
-def _parse_set(items: Sequence[str] | None) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs -> overrides: Python literals, ``inf``/``nan``, else strings."""
-    out: dict[str, Any] = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--set expects KEY=VALUE, got {item!r}.")
-        try:
-            out[key.replace("-", "_")] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            try:
-                out[key.replace("-", "_")] = float(value)  # inf, -inf, nan
-            except ValueError:
-                out[key.replace("-", "_")] = value
-    return out
-
-
 def _run_args(ns: argparse.Namespace) -> RunArgs:
     """``RunArgs`` from the ``run`` namespace: ``--set`` of an option with a flag sets it."""
-    d = RunArgs()
-    overrides = _parse_set(ns.set)
-    given = {}
+    args = from_namespace(RunArgs, ns)
+    overrides, given = dict(args.overrides), {}
     for key, attr in _RUN_FIELDS.items():
         if key not in overrides:
             continue
-        flag = f"--{attr.replace('_', '-')}"
-        if hasattr(ns, attr):
-            raise UsageError(f"{flag} {_shown(getattr(ns, attr))} and --set {key}="
-                             f"{overrides[key]!r} both set {key}: give one of them.")
+        if hasattr(ns, attr):  # given as a flag too
+            raise UsageError(f"--{attr.replace('_', '-')} {_shown(getattr(ns, attr))} and --set "
+                             f"{key}={overrides[key]!r} both set {key}: give one of them.")
         value = overrides.pop(key)
-        given[attr] = (value,) if attr == "constraints" and isinstance(value, str) else value
-    fields = {attr: getattr(ns, attr, getattr(d, attr)) for attr in _RUN_FIELDS.values()}
-    fields.update(given)
-    return RunArgs(
-        game=fields["game"], constraints=tuple(fields["constraints"]), methods=tuple(ns.methods),
-        seeds=tuple(ns.seeds), frames=fields["frames"], preset=ns.preset,
-        test_seeds=tuple(ns.test_seeds), episodes=ns.episodes, max_steps=ns.max_steps,
-        lookahead=ns.lookahead, output_dir=fields["output_dir"], device=fields["device"],
-        overrides=overrides, progress=ns.progress, jobs=ns.jobs)
+        if attr == "constraints":
+            value = (value,) if isinstance(value, str) else tuple(value)
+        given[attr] = value
+    return dataclasses.replace(args, overrides=overrides, **given)
 
 
 def _shown(value: Any) -> str:
     return " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
-
-
-def _training_choices() -> tuple[tuple[str, ...], tuple[str, ...]]:
-    from torchrl_fl.experiments.config import METHODS, PRESETS
-
-    return tuple(METHODS), tuple(PRESETS)
 
 
 def _version() -> str:
@@ -777,8 +696,41 @@ def _version() -> str:
     return __version__
 
 
+class Command(NamedTuple):
+    """A subcommand: its argument dataclass and the call that runs it."""
+
+    args: type
+    """The argument dataclass; each field is an option."""
+    run: Callable[[Any], int]
+    """Runs the command; its docstring is the command's help."""
+    make: Callable[[argparse.Namespace], Any] | None = None
+    """Builds ``args`` from the parsed namespace (default: ``from_namespace``)."""
+
+
+#: The subcommands, by their words on the command line.
+COMMANDS: dict[tuple[str, ...], Command] = {
+    ("constraints", "list"): Command(ConstraintsListArgs, cmd_constraints_list),
+    ("constraints", "describe"): Command(ConstraintsDescribeArgs, cmd_constraints_describe),
+    ("train",): Command(TrainArgs, cmd_train),
+    ("evaluate",): Command(EvaluateArgs, cmd_evaluate),
+    ("plot",): Command(PlotArgs, cmd_plot),
+    ("run",): Command(RunArgs, cmd_run, _run_args),
+    ("sweep",): Command(SweepArgs, cmd_sweep),
+}
+#: The help of the words that group subcommands.
+_GROUPS = {("constraints",): "List and describe the preset constraints."}
+
+
+def _subparsers(groups: dict[tuple[str, ...], Any], words: tuple[str, ...]) -> Any:
+    """The subparsers that ``words`` (a command's words but the last) lead to, made once."""
+    if words not in groups:
+        group = _subparsers(groups, words[:-1]).add_parser(words[-1], help=_GROUPS[words])
+        groups[words] = group.add_subparsers(dest="action", required=True, metavar="ACTION")
+    return groups[words]
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The ``torchrl-fl`` argument parser.
+    """The ``torchrl-fl`` argument parser, generated from :data:`COMMANDS`.
 
     Returns:
         The parser; ``parse_args`` sets ``func`` (the command) and ``make``
@@ -789,148 +741,19 @@ def build_parser() -> argparse.ArgumentParser:
         >>> ns.make(ns)
         ConstraintsDescribeArgs(name='no-1d-dithering', game='MinAtar/Breakout-v1', dot=None, png=None)
     """  # noqa: E501
-    from torchrl_fl.automata import presets
-
     parser = _Parser(prog=PROG, description=__doc__.split("\n\n")[0].replace("``", ""))
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log output (-vv for debug)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    add_options(parser, GlobalArgs)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}",
-                        help="print the version of torchrl_fl and exit")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    # constraints
-    p_con = sub.add_parser("constraints", help="list and describe the preset constraints")
-    con_sub = p_con.add_subparsers(dest="action", required=True, metavar="ACTION")
-    p = con_sub.add_parser("list", help="list the preset constraints")
-    p.set_defaults(func=cmd_constraints_list, make=lambda ns: ConstraintsListArgs())
-    p = con_sub.add_parser("describe", help="describe the DFA of a preset on a game")
-    p.add_argument("name", choices=presets.names(), metavar="NAME",
-                   help=f"preset constraint, one of {', '.join(presets.names())}")
-    p.add_argument("--game", default=ConstraintsDescribeArgs.game,
-                   help="env id whose actions give the alphabet (default: %(default)s)")
-    p.add_argument("--dot", metavar="FILE", help="write the DFA as Graphviz DOT")
-    p.add_argument("--png", metavar="FILE", help="draw the DFA to a PNG (no graphviz needed)")
-    p.set_defaults(func=cmd_constraints_describe, make=lambda ns: ConstraintsDescribeArgs(
-        name=ns.name, game=ns.game, dot=ns.dot, png=ns.png))
-
-    # train
-    methods, preset_names = _training_choices()
-    p = sub.add_parser("train", help="train one DQN agent (resumes a killed run)",
-                       description="Train one DQN agent; every TrainConfig field is a flag.")
-    from torchrl_fl.experiments import config as cfg
-
-    p.add_argument("--preset", default="minatar", choices=preset_names,
-                   help="base settings (default: %(default)s)")
-    defaults = {name: cfg.TrainConfig.from_preset(name) for name in preset_names}
-    fields = _add_config_flags(p, cfg.TrainConfig, skip=("preset",), defaults=defaults, choices={
-        "method": cfg.METHODS, "loss": cfg.LOSSES, "reset": cfg.RESETS, "log": cfg.LOGGERS,
-        "constraints": presets.names()})
-    p.add_argument("--no-resume", dest="resume", action="store_false",
-                   help="start over even when the run folder has a checkpoint")
-    p.add_argument("--no-progress", dest="progress", action="store_false",
-                   help="no progress bar")
-    p.set_defaults(func=cmd_train, make=lambda ns: TrainArgs(
-        preset=ns.preset, overrides={k: getattr(ns, k) for k in fields if hasattr(ns, k)},
-        resume=ns.resume, progress=ns.progress))
-
-    # evaluate
-    p = sub.add_parser("evaluate", help="evaluate trained runs (paper protocol)")
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="trained run folders")
-    p.add_argument("--test-seeds", nargs="+", type=int, default=list(EvaluateArgs.test_seeds),
-                   help="seeds of the evaluation envs (default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=EvaluateArgs.episodes,
-                   help="episodes per test seed (default: %(default)s)")
-    p.add_argument("--enforcer", choices=tuple(_ENFORCER_MODES), default="both", nargs="?",
-                   const="on", help="evaluate with the enforcer (--enforcer or --enforcer on), "
-                   "without (--no-enforcer), or both (default)")
-    p.add_argument("--no-enforcer", dest="enforcer", action="store_const", const="off",
-                   help="same as --enforcer off")
-    p.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
-                   help="dead-end aware enforcer; --no-lookahead is the paper's one-step rule")
-    p.add_argument("--max-steps", type=int, default=EvaluateArgs.max_steps,
-                   help="step cap per episode, counted as truncated (default: %(default)s)")
-    p.add_argument("--eval-epsilon", type=float, default=0.0,
-                   help="probability of a random action per step (default: 0, greedy)")
-    p.add_argument("-o", "--output", default=EvaluateArgs.output,
-                   help="results JSON; CSVs are written next to it (default: %(default)s)")
-    p.add_argument("--plot", metavar="PNG", help="also write the plot")
-    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
-    p.set_defaults(func=cmd_evaluate, make=lambda ns: EvaluateArgs(
-        run_dirs=ns.run_dirs, test_seeds=tuple(ns.test_seeds), episodes=ns.episodes,
-        enforcer=ns.enforcer, lookahead=ns.lookahead, max_steps=ns.max_steps,
-        eval_epsilon=ns.eval_epsilon, output=ns.output, plot=ns.plot, device=ns.device))
-
-    # plot
-    p = sub.add_parser("plot", help="plot violations against reward from a results JSON")
-    p.add_argument("results", help="results JSON")
-    p.add_argument("-o", "--output", help="PNG (default: the JSON's name with .png)")
-    p.set_defaults(func=cmd_plot, make=lambda ns: PlotArgs(results=ns.results, output=ns.output))
-
-    # run: the flags that set a RunArgs field default to absent, so that --set can tell
-    # whether one was given (see RunArgs.overrides); make() fills in RunArgs' defaults.
-    d = RunArgs()
-    p = sub.add_parser("run", help="the main job: train, evaluate with/without enforcer, plot",
-                       description=RunArgs.__doc__.splitlines()[0].replace("``", ""))
-    absent = argparse.SUPPRESS
-    p.add_argument("--game", default=absent, help=f"env id (default: {d.game})")
-    p.add_argument("--constraints", nargs="+", default=absent,
-                   choices=presets.names(), metavar="NAME",
-                   help=f"preset constraints (default: {list(d.constraints)})")
-    p.add_argument("--methods", nargs="+", default=list(d.methods), choices=methods,
-                   metavar="METHOD", help=f"methods, of {', '.join(methods)} "
-                   "(default: %(default)s)")
-    p.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds),
-                   help="training seeds (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=absent,
-                   help=f"training frames per agent (default: {d.frames}, sized so that the "
-                   "default job takes under 15 minutes on 2 CPU cores)")
-    p.add_argument("--preset", default=d.preset, choices=preset_names,
-                   help="training preset (default: %(default)s)")
-    p.add_argument("--test-seeds", nargs="+", type=int, default=list(d.test_seeds),
-                   help="evaluation seeds (default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=d.episodes,
-                   help="episodes per test seed (default: %(default)s)")
-    p.add_argument("--max-steps", type=int, default=d.max_steps,
-                   help="step cap per evaluation episode (default: %(default)s)")
-    p.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
-                   help="dead-end aware enforcer (default: on)")
-    p.add_argument("--output-dir", default=absent,
-                   help=f"folder of the runs, results and plot (default: {d.output_dir})")
-    p.add_argument("--device", default=absent, help=f"torch device (default: {d.device})")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override any other TrainConfig field, e.g. --set lr=1e-4 "
-                   "(repeatable); --set game=..., constraints=..., device=..., output_dir=... "
-                   "or total_frames=... sets that option as its own flag does (giving both is "
-                   "an error); method, seed, preset and run_name cannot be set")
-    p.add_argument("--jobs", type=int, default=d.jobs,
-                   help="runs trained at the same time, one process each (default: %(default)s, "
-                   "the number of CPU cores it is meant for)")
-    p.add_argument("--no-progress", dest="progress", action="store_false",
-                   help="no progress bar: a log line per metrics row of each run instead")
-    p.set_defaults(func=cmd_run, make=_run_args)
-
-    # sweep
-    d = SweepArgs(study="")
-    p = sub.add_parser("sweep", help="run a whole study (resumable, several processes)",
-                       description="Run the matrix of a study file: train every missing run "
-                       "(resuming killed ones), evaluate each agent with and without the "
-                       "enforcer, and aggregate tables, figures and the report. Run it again to "
-                       "continue.")
-    p.add_argument("study", metavar="STUDY.json", help="study file, e.g. studies/minatar.json")
-    p.add_argument("--jobs", type=int, default=d.jobs,
-                   help="runs at the same time, one process and one torch thread each "
-                   "(default: %(default)s, one per CPU core of the machine it is meant for)")
-    p.add_argument("--only-game", dest="only_games", nargs="+", metavar="GAME",
-                   help="only these games of the study (env id or short name, e.g. Breakout)")
-    p.add_argument("--dry-run", action="store_true",
-                   help="print each run's status and the frames left; train nothing")
-    p.add_argument("--aggregate-only", action="store_true",
-                   help="only rebuild results.json/csv, figures, claims and report.rst")
-    p.set_defaults(func=cmd_sweep, make=lambda ns: SweepArgs(
-        study=ns.study, jobs=ns.jobs,
-        only_games=tuple(ns.only_games) if ns.only_games else None, dry_run=ns.dry_run,
-        aggregate_only=ns.aggregate_only))
+                        help="Print the version of torchrl_fl and exit.")
+    groups = {(): parser.add_subparsers(dest="command", required=True, metavar="COMMAND")}
+    for words, command in COMMANDS.items():
+        doc = inspect.getdoc(command.run) or ""
+        p = _subparsers(groups, words[:-1]).add_parser(
+            words[-1], help=doc.split("\n\n")[0].replace("%", "%%"),
+            description=doc.replace("``", ""))
+        add_options(p, command.args)
+        p.set_defaults(func=command.run,
+                       make=command.make or functools.partial(from_namespace, command.args))
     return parser
 
 
@@ -999,7 +822,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = ns.make(ns)
         except SystemExit as exit_:  # --help / --version
             return int(exit_.code or 0)
-        _configure_logging(ns.verbose, ns.quiet)
+        options = from_namespace(GlobalArgs, ns)
+        _configure_logging(options.verbose, options.quiet)
         func: Callable[[Any], int] = ns.func
         return func(args)
     except TorchrlFLError as err:  # ours: one line; anything else keeps its traceback

@@ -1,7 +1,8 @@
 """The training configuration: one dataclass, two presets, JSON round trip.
 
 :class:`TrainConfig` holds every setting of a DQN run; each field has a
-docstring (the CLI turns them into ``--help``). Two presets give the base
+docstring, which is its ``--help`` in ``torchrl-fl train`` (the CLI is generated
+from the fields: :mod:`torchrl_fl.experiments.options`). Two presets give the base
 values and every field can be overridden:
 
 - ``"paper-atari"``: the paper's section 5.1 settings, exactly: Atari
@@ -47,6 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.experiments.options import option
 
 __all__ = [
     "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
@@ -74,6 +76,13 @@ MAX_SEED: int = 2**31 - 1
 
 _GAME_ID = re.compile(r"(?:[A-Za-z0-9_.-]+/)?[A-Za-z0-9_.-]+-v\d+")
 _DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
+
+
+def _constraint_names() -> tuple[str, ...]:
+    """The preset constraint names (the choices of ``constraints``)."""
+    from torchrl_fl.automata import presets
+
+    return tuple(presets.names())
 
 
 class ConfigError(TorchrlFLError):
@@ -105,10 +114,10 @@ class TrainConfig:
     game: str = "MinAtar/Breakout-v1"
     """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``) or an Atari game
     (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network)."""
-    constraints: tuple[str, ...] = ("no-1d-dithering",)
+    constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names)
     """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
     method."""
-    method: str = "baseline"
+    method: str = option("baseline", choices=METHODS)
     """One of METHODS: baseline (no shaping, no augmentation), no-augmentation (shaping only),
     action-history, dfa-onehot, dfa-embedding (all three with shaping)."""
     preset: str = "minatar"
@@ -139,7 +148,7 @@ class TrainConfig:
     """Adam learning rate."""
     gamma: float = 0.99
     """Discount factor."""
-    loss: str = "smooth_l1"
+    loss: str = option("smooth_l1", choices=LOSSES)
     """DQNLoss distance: l1 (mean absolute error, the paper), smooth_l1 (Huber) or l2."""
     double_dqn: bool = False
     """Double DQN targets (not in the paper)."""
@@ -166,7 +175,7 @@ class TrainConfig:
     penalty: float = -10.0
     """Shaping reward on each violation, <= 0 (the paper: -1000); the baseline is trained without
     it."""
-    reset: str = "partial"
+    reset: str = option("partial", choices=RESETS)
     """Monitor reset mode in training: full (a violation ends the episode), partial (the DFA
     restarts) or none."""
     history_k: int = 10
@@ -204,7 +213,7 @@ class TrainConfig:
     transitions instead of refilling an empty buffer (the whole storage: at buffer_size 100K,
     85 MB per checkpoint for MinAtar Breakout and 205 MB for Seaquest; tens of GB for the paper's
     Atari 1M)."""
-    log: str = "csv"
+    log: str = option("csv", choices=LOGGERS)
     """Logger: csv (TorchRL CSVLogger), tensorboard (needs the tensorboard package) or none."""
     log_every_frames: int = 5_000
     """Agent steps between two rows of training metrics."""

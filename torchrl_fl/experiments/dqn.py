@@ -81,16 +81,12 @@ from torchrl_fl.experiments.envs import (
     make_constraints,
     make_env,
 )
+from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
 logger = logging.getLogger(__name__)
 
-#: Config fields that may change when a run is resumed (they do not change what is learned).
-RESUMABLE_FIELDS: frozenset[str] = frozenset({
-    "total_frames", "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames",
-    "device", "num_workers", "parallel_envs", "num_threads", "output_dir",
-})
 _FORMAT = 1
 
 
@@ -320,10 +316,9 @@ class _Metrics:
 
 
 def _check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
-    current = config.to_dict()
-    diff = sorted(k for k in current if k not in RESUMABLE_FIELDS and saved.get(k) != current[k])
+    diff = config_differences(saved, config, ignore=RESUMABLE_FIELDS)
     if diff:
-        details = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs {current[k]!r}" for k in diff)
+        details = ", ".join(f"{k}: checkpoint {old!r} vs {new!r}" for k, old, new in diff)
         raise ConfigError(
             f"Cannot resume the run with a different config ({details}); pass resume=False to "
             f"start over, or change only {sorted(RESUMABLE_FIELDS)}."

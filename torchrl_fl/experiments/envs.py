@@ -64,6 +64,7 @@ from torchrl.modules import EGreedyModule
 
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
+from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.transforms import ActionHistory, ConstraintMonitor
@@ -74,16 +75,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: The augmentation each method feeds to the network's penultimate layer.
-_AUGMENTATION = {
-    "baseline": None,
-    "no-augmentation": None,
-    "action-history": "history",
-    "dfa-onehot": "one-hot",
-    "dfa-embedding": "embedding",
-}
-
 
 def is_atari(game: str) -> bool:
     """Whether ``game`` is an ALE id (``ALE/...``) rather than a MinAtar one.
@@ -403,7 +394,7 @@ def make_env(
     for c in constraints:
         transforms.append(
             ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead))
-    if method == "action-history":
+    if get_method(method).augmentation == "history":
         transforms.append(ActionHistory(history_k, alphabet.num_actions))
     transforms.append(StepCounter())
     if isinstance(base, TransformedEnv):  # Atari's per-env transforms: extend that stack
@@ -443,7 +434,7 @@ def _network(config: TrainConfig, env: EnvBase, num_actions: int, aug_dim: int):
 
 
 def _augmentation(config: TrainConfig, constraints: Sequence[Constraint], num_actions: int):
-    kind = _AUGMENTATION[config.method]
+    kind = get_method(config.method).augmentation
     if kind is None:
         return None
     if kind == "history":

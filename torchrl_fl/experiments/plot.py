@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from torchrl_fl.experiments.methods import METHODS
 from torchrl_fl.experiments.results import Results, SummaryRow, atomic_write_bytes, read_results
 
 if TYPE_CHECKING:
@@ -37,12 +38,7 @@ __all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "make_fig
            "plot_results", "save_figure"]
 
 METHOD_STYLES: dict[str, tuple[str, str]] = {
-    "baseline": ("s", "#4d4d4d"),
-    "no-augmentation": ("^", "#1f77b4"),
-    "action-history": ("D", "#ff7f0e"),
-    "dfa-onehot": ("X", "#2ca02c"),
-    "dfa-embedding": ("v", "#d62728"),
-}
+    m.name: (m.marker, m.colour) for m in METHODS.values()}
 """Marker and colour of each training method; other methods cycle through spares."""
 
 _SPARE_STYLES = (("P", "#9467bd"), ("*", "#8c564b"), ("h", "#e377c2"), ("<", "#17becf"))

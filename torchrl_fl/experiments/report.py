@@ -1,17 +1,21 @@
-"""Study results: the paper's :data:`CLAIMS` judged on a study, and its ``report.rst``.
+"""A study's ``report.rst``, and the files it is built from (learning curves, sittings).
 
-Private module behind :mod:`torchrl_fl.experiments.sweep`, which re-exports its
-public names (import them from there). :func:`evaluate_claims` turns the
-summary rows of a study into one :class:`ClaimVerdict` per claim; ``_report``
-writes the Sphinx fragment that
+:func:`render_report` writes the Sphinx fragment that
 :func:`~torchrl_fl.experiments.sweep.aggregate_study` saves as
-``results_dir/report.rst``.
+``results_dir/report.rst``: progress, the verdicts of the study's claims
+(:mod:`torchrl_fl.experiments.claims`), every cell, the late-training table,
+figures and learning curves. :func:`late_training_table` reads the
+late-training measure from the learning curves; :func:`read_curve` and
+:func:`read_sittings` read and check the files the sweep writes.
 
 Example:
-    >>> from torchrl_fl.experiments.sweep import CLAIMS, Study, evaluate_claims
+    >>> from torchrl_fl.experiments.claims import evaluate_claims
+    >>> from torchrl_fl.experiments.study import Study
     >>> study = Study.from_dict({"name": "x", "games": {"MinAtar/Breakout-v1": [
-    ...     "no-1d-dithering"]}, "methods": ["baseline"], "train_seeds": [0]})
-    >>> len(evaluate_claims(study, [])) == len(CLAIMS)
+    ...     "no-1d-dithering"]}, "methods": ["baseline"], "train_seeds": [0],
+    ...     "claims": ["enforcer-zero-violations"], "results_dir": "/nonexistent/x"})
+    >>> text = render_report(study, [], [], evaluate_claims(study, []), {}, {}, {})
+    >>> "Verdict: **not yet measured**" in text
     True
 """
 
@@ -19,35 +23,26 @@ from __future__ import annotations
 
 import csv
 import math
-import operator
 import os
 import statistics
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from datetime import datetime, timezone
+from collections.abc import Mapping, Sequence
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from torchrl_fl.experiments.checkpoint import read_json
-from torchrl_fl.experiments.results import MeanCI, SummaryRow, mean_ci
-from torchrl_fl.experiments.study import Run, Study, StudyError, _short_game
+from torchrl_fl.experiments.claims import (
+    LATE_FRACTION,
+    ClaimVerdict,
+    LateTable,
+    format_mean,
+    row_table,
+)
+from torchrl_fl.experiments.names import short_game, utc_now
+from torchrl_fl.experiments.results import SummaryRow, mean_ci
+from torchrl_fl.experiments.study import Run, Study, StudyError
 
-__all__ = ["CLAIMS", "ClaimVerdict", "evaluate_claims"]
-
-
-# --------------------------------------------------------------------------- formatting
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _fmt(m: MeanCI | None, digits: int = 2) -> str:
-    if m is None or math.isnan(m.mean):
-        return "—"
-    if math.isnan(m.ci):  # one agent: no interval
-        return f"{m.mean:.{digits}f} (n={m.n})"
-    return f"{m.mean:.{digits}f} ± {m.ci:.{digits}f}"
+__all__ = ["late_training_table", "read_curve", "read_sittings", "render_report"]
 
 
 # --------------------------------------------------------------------------- files read
@@ -61,7 +56,7 @@ def _curve_advice(path: Path) -> str:
             "folder to train it again")
 
 
-def _read_curve(path: Path, ints: Sequence[str] = ("frames",)) -> list[dict[str, str]]:
+def read_curve(path: Path, ints: Sequence[str] = ("frames",)) -> list[dict[str, str]]:
     """The rows of a learning curve (a run's ``metrics.csv`` or its copy), checked.
 
     Args:
@@ -102,7 +97,7 @@ def _read_curve(path: Path, ints: Sequence[str] = ("frames",)) -> list[dict[str,
     return rows
 
 
-def _read_sittings(path: Path) -> list[dict[str, Any]]:
+def read_sittings(path: Path) -> list[dict[str, Any]]:
     """The sittings recorded in ``sittings.json`` (none when it does not exist), checked.
 
     Raises:
@@ -130,124 +125,6 @@ def _read_sittings(path: Path) -> list[dict[str, Any]]:
     return sittings
 
 
-def _row_table(rows: Sequence[SummaryRow]) -> dict[tuple[str, str, str, bool], SummaryRow]:
-    return {(r.game, r.constraints[0], r.method, r.enforcer): r for r in rows
-            if len(r.constraints) == 1}
-
-
-# --------------------------------------------------------------------------- claims
-
-
-CLAIMS: tuple[str, ...] = (
-    "Every shaped method has fewer violations than baseline without the enforcer.",
-    "dfa-onehot is the most effective at reducing violations, then dfa-embedding, then "
-    "action-history.",
-    "With the enforcer, violations are zero.",
-    "In Breakout, baseline plus the enforcer earns the most reward.",
-    "In Seaquest, constrained training raises reward over baseline.",
-    "In Space Invaders with no-overactuating, the enforcer slightly raises reward.",
-)
-"""The paper's claims (sections 5.2 and 5.3) that :func:`evaluate_claims` judges."""
-
-_NOT_MEASURED = "not yet measured"
-_TIED = "cannot tell (tied)"
-
-
-@dataclass(frozen=True)
-class ClaimVerdict:
-    """The verdict on one of :data:`CLAIMS`, with the numbers behind it.
-
-    Attributes:
-        number: 1-based index into :data:`CLAIMS`.
-        claim: The claim.
-        rule: How the verdict is decided from the table.
-        verdict: ``"holds"``, ``"partly holds"``, ``"does not hold"``,
-            ``"not yet measured"`` (the cells it needs have no agents yet) or
-            ``"cannot tell (tied)"``: on every measured panel the numbers it
-            compares are equal by construction (claim 2: the methods it orders
-            all have the same mean, typically zero violations; claim 6: the
-            enforcer never intervened).
-        evidence: One line of numbers per panel (means ± 95% CI half-widths
-            over training seeds).
-        measured: Panels (or, for claim 3, cells) with the cells the claim needs.
-        expected: Panels (or cells) the claim needs in the full study.
-        fewest_agents: The fewest training seeds behind a cell the verdict used
-            (below the study's seeds, the verdict is provisional).
-        tied: Measured panels that decide nothing (see ``verdict``); the
-            verdict rests on the others.
-    """
-
-    number: int
-    claim: str
-    rule: str
-    verdict: str
-    evidence: tuple[str, ...]
-    measured: int
-    expected: int
-    fewest_agents: int = 0
-    tied: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-safe dict."""
-        return {"number": self.number, "claim": self.claim, "rule": self.rule,
-                "verdict": self.verdict, "evidence": list(self.evidence),
-                "measured": self.measured, "expected": self.expected,
-                "fewest_agents": self.fewest_agents, "tied": self.tied}
-
-
-def _separated(a: MeanCI, b: MeanCI) -> bool:
-    """Whether the two 95% intervals do not overlap (False when one is undefined)."""
-    if math.isnan(a.ci) or math.isnan(b.ci):
-        return False
-    return a.high < b.low or b.high < a.low
-
-
-def _overall(panel_results: Sequence[str]) -> str:
-    """The verdict over panels: tied panels decide nothing, the others must all agree.
-
-    ``holds`` if every deciding panel holds, ``does not hold`` if none does, else
-    ``partly holds``; every panel tied: ``cannot tell (tied)``.
-    """
-    if not panel_results:
-        return _NOT_MEASURED
-    decided = [p for p in panel_results if p != _TIED]
-    if not decided:
-        return _TIED
-    if all(p == "holds" for p in decided):
-        return "holds"
-    if all(p == "does not hold" for p in decided):
-        return "does not hold"
-    return "partly holds"
-
-
-def _ranking(stats: Mapping[str, MeanCI], digits: int = 2) -> str:
-    """``method mean ± ci`` for each method, fewest first (ties by name)."""
-    return "; ".join(f"{m} {_fmt(stats[m], digits)}"
-                     for m in sorted(stats, key=lambda m: (stats[m].mean, m)))
-
-
-def _order(stats: Mapping[str, MeanCI]) -> tuple[bool, bool, bool]:
-    """(dfa-onehot has the fewest, onehot <= embedding <= history, the three tie)."""
-    v = {m: x.mean for m, x in stats.items()}
-    return (all(v["dfa-onehot"] <= x for x in v.values()),
-            v["dfa-onehot"] <= v["dfa-embedding"] <= v["action-history"],
-            v["dfa-onehot"] == v["dfa-embedding"] == v["action-history"])
-
-
-def _against_baseline(base: MeanCI, others: Mapping[str, MeanCI],
-                      better: Callable[[float, float], bool],
-                      word: str) -> tuple[dict[str, bool], str]:
-    """Which methods beat baseline on one statistic, and the evidence for it."""
-    wins = {m: better(x.mean, base.mean) for m, x in others.items()}
-    return wins, f"baseline {_fmt(base)}; " + "; ".join(
-        f"{m} {_fmt(x)} ({word if wins[m] else 'not ' + word}"
-        f"{', clear' if _separated(x, base) else ''})" for m, x in others.items())
-
-
-#: The share of training at the end that :func:`_late_training` averages over.
-LATE_FRACTION = 0.2
-
-
 def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[float, float]:
     """(violations, reward) per training episode over the last :data:`LATE_FRACTION` of frames.
 
@@ -256,17 +133,13 @@ def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[flo
     recovers from the random actions that epsilon forces on it.
     """
     start = total_frames * (1 - LATE_FRACTION)
-    rows = [r for r in _read_curve(curve)
+    rows = [r for r in read_curve(curve)
             if int(r["frames"]) > start and r.get("episode_reward")
             and r.get(f"violations/{constraint}")]
     if not rows:
         return math.nan, math.nan
     return (math.fsum(float(r[f"violations/{constraint}"]) for r in rows) / len(rows),
             math.fsum(float(r["episode_reward"]) for r in rows) / len(rows))
-
-
-LateTable = dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]
-"""(game, constraint, method) -> (violations, reward) per training episode late in training."""
 
 
 def late_training_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> LateTable:
@@ -284,211 +157,13 @@ def late_training_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]
             for key, got in per_cell.items()}
 
 
-def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
-                    late: LateTable | None = None) -> list[ClaimVerdict]:
-    """Judge each of :data:`CLAIMS` on the summary rows of ``study``.
-
-    A claim is judged on the panels (game, constraint) that have every cell
-    it compares; the others count as not measured yet, and a claim with no
-    measured panel is ``"not yet measured"``. Means are compared as they are;
-    each evidence line says which differences are clear of the 95% intervals
-    ("clear") and which are within them.
-
-    Args:
-        study: The study (its panels and methods).
-        rows: Summary rows (:func:`~torchrl_fl.experiments.results.aggregate`).
-        late: Violations and reward late in training, per cell (the sweep
-            reads them from the learning curves). Claim 2 falls back on them
-            on a panel where the greedy test episodes tie.
-
-    Returns:
-        One :class:`ClaimVerdict` per claim, in order.
-
-    Example:
-        >>> study = Study.from_dict({"name": "x", "games": {"MinAtar/Breakout-v1": [
-        ...     "no-1d-dithering"]}, "methods": ["baseline"], "train_seeds": [0]})
-        >>> [c.verdict for c in evaluate_claims(study, [])][:2]
-        ['not yet measured', 'not yet measured']
-    """
-    table = _row_table(rows)
-    shaped = [m for m in study.methods if m != "baseline"]
-
-    def get(game: str, constraint: str, method: str, enforcer: bool) -> SummaryRow | None:
-        return table.get((game, constraint, method, enforcer))
-
-    def fewest(panels: list[tuple[str, str]]) -> int:
-        """The fewest agents behind a cell of the measured panels (0: none measured)."""
-        return min((r.n_agents for r in rows if (r.game, r.constraints[0]) in panels),
-                   default=0)
-
-    def label(game: str, constraint: str) -> str:
-        return f"{_short_game(game)} / {constraint}"
-
-    verdicts = []
-    panels = study.panels()
-
-    # 1. fewer violations than baseline (enforcer off)
-    results, evidence, used = [], [], []
-    for game, c in panels:
-        base = get(game, c, "baseline", False)
-        others = {m: get(game, c, m, False) for m in shaped}
-        if base is None or not shaped or any(r is None for r in others.values()):
-            continue
-        fewer, line = _against_baseline(
-            base.violations_total, {m: r.violations_total for m, r in others.items()},
-            operator.lt, "fewer")
-        used.append((game, c))
-        results.append("holds" if all(fewer.values()) else
-                       "does not hold" if not any(fewer.values()) else "partly holds")
-        evidence.append(f"{label(game, c)}: {line}")
-    verdicts.append(ClaimVerdict(
-        1, CLAIMS[0], "Per panel, each shaped method's mean violations per episode (enforcer "
-        "off) against baseline's; holds where every shaped method is below baseline.",
-        _overall(results), tuple(evidence), len(results), len(panels), fewest(used)))
-
-    # 2. dfa-onehot < dfa-embedding < action-history
-    order = [m for m in ("dfa-onehot", "dfa-embedding", "action-history") if m in study.methods]
-    results, evidence, used = [], [], []
-    for game, c in panels:
-        got = {m: get(game, c, m, False) for m in shaped}
-        if len(order) < 3 or any(r is None for r in got.values()):
-            continue
-        stats = {m: r.violations_total for m, r in got.items()}
-        lowest, ordered, tie = _order(stats)
-        clear = None  # whether the ranking used the training measure, and how clearly
-        used.append((game, c))
-        line = f"{label(game, c)}, test, fewest first: {_ranking(stats)}"
-        trained = {m: (late or {}).get((game, c, m)) for m in shaped}
-        if tie and all(t is not None for t in trained.values()):
-            # the greedy test episodes cannot rank: rank on the training episodes
-            stats = {m: t[0] for m, t in trained.items()}
-            lowest, ordered, tie = _order(stats)
-            clear = _separated(stats["dfa-onehot"], stats["action-history"])
-            line += ("; all tied, so ranked late in training (violations per training "
-                     f"episode), fewest first: {_ranking(stats, 3)}")
-        results.append(_TIED if tie else "holds" if lowest and ordered else
-                       "partly holds" if lowest or ordered else "does not hold")
-        found = (f"tied: {', '.join(order)} all at {stats['dfa-onehot'].mean:.2f}, no order "
-                 "to test" if tie else f"dfa-onehot lowest: {'yes' if lowest else 'no'}; order "
-                 f"onehot <= embedding <= history: {'yes' if ordered else 'no'}")
-        if clear is not None and not tie:
-            found += ("; onehot and history " + ("clear of each other's 95% intervals" if clear
-                                                  else "within each other's 95% intervals"))
-        evidence.append(f"{line} ({found})")
-    verdicts.append(ClaimVerdict(
-        2, CLAIMS[1], "Per panel (enforcer off): holds where dfa-onehot has the fewest "
-        "violations of the shaped methods and onehot <= embedding <= history; partly where one "
-        "of the two is true; ties count as in order. Where dfa-onehot, dfa-embedding and "
-        "action-history all tie in the greedy test episodes (typically at zero), the panel "
-        "is ranked on the violations per training episode over the last "
-        f"{LATE_FRACTION:.0%} of training (epsilon at its floor) instead; a panel tied on "
-        "both decides nothing.",
-        _overall(results), tuple(evidence), len(results), len(panels), fewest(used),
-        tied=results.count(_TIED)))
-
-    # 3. zero violations with the enforcer
-    on_rows = [r for r in rows if r.enforcer and len(r.constraints) == 1]
-    evidence = []
-    if on_rows:
-        worst = max(on_rows, key=lambda r: r.violations_total.mean)
-        nonzero = [r for r in on_rows if r.violations_total.mean > 0]
-        where = f"{label(worst.game, worst.constraints[0])}, {worst.method}"
-        evidence.append(f"{len(on_rows)} cells with the enforcer; largest mean violations "
-                        f"{worst.violations_total.mean:g} ({where}); cells above zero: "
-                        f"{len(nonzero)}")
-        evidence += [f"{label(r.game, r.constraints[0])}, {r.method}: "
-                     f"{_fmt(r.violations_total)}" for r in nonzero]
-        rates = [r.intervention_rate.mean for r in on_rows]
-        evidence.append(f"enforcer interventions per step: {min(rates):.3f} to {max(rates):.3f}")
-    verdict = _NOT_MEASURED if not on_rows else (
-        "holds" if all(r.violations_total.mean == 0 for r in on_rows) else "does not hold")
-    verdicts.append(ClaimVerdict(
-        3, CLAIMS[2], "Every cell evaluated with the enforcer has exactly zero violations.",
-        verdict, tuple(evidence), len(on_rows), len(study.cells()),
-        min((r.n_agents for r in on_rows), default=0)))
-
-    # 4. Breakout: baseline + enforcer has the most reward
-    selected = [(g, c) for g, c in panels if _short_game(g) == "Breakout"]
-    results, evidence, used = [], [], []
-    for game, c in selected:
-        base = get(game, c, "baseline", True)
-        others = {(m, e): get(game, c, m, e) for m in study.methods for e in (False, True)
-                  if (m, e) != ("baseline", True)}
-        if base is None or any(r is None for r in others.values()):
-            continue
-        (bm, be), best = max(others.items(), key=lambda kv: kv[1].reward.mean)
-        wins = base.reward.mean > best.reward.mean
-        used.append((game, c))
-        results.append("holds" if wins else "does not hold")
-        rank = 1 + sum(r.reward.mean > base.reward.mean for r in others.values())
-        tied = any(r.reward.mean == base.reward.mean for r in others.values())
-        evidence.append(
-            f"{label(game, c)}: baseline + enforcer {_fmt(base.reward)} (rank {rank} of "
-            f"{len(others) + 1}{', tied' if tied else ''}); best other: "
-            f"{bm}{' + enforcer' if be else ''} "
-            f"{_fmt(best.reward)}{' (clear)' if _separated(base.reward, best.reward) else ''}")
-    verdicts.append(ClaimVerdict(
-        4, CLAIMS[3], "Per Breakout panel: baseline with the enforcer has a higher mean reward "
-        "than every other method, with or without the enforcer.",
-        _overall(results), tuple(evidence), len(results), len(selected), fewest(used)))
-
-    # 5. Seaquest: constrained training raises reward over baseline (enforcer off)
-    selected = [(g, c) for g, c in panels if _short_game(g) == "Seaquest"]
-    results, evidence, used = [], [], []
-    for game, c in selected:
-        base = get(game, c, "baseline", False)
-        others = {m: get(game, c, m, False) for m in shaped}
-        if base is None or not shaped or any(r is None for r in others.values()):
-            continue
-        wins, line = _against_baseline(base.reward, {m: r.reward for m, r in others.items()},
-                                       operator.gt, "higher")
-        higher = [m for m, won in wins.items() if won]
-        used.append((game, c))
-        results.append("holds" if wins.get("dfa-onehot") and len(higher) * 2 > len(shaped) else
-                       "does not hold" if not higher else "partly holds")
-        evidence.append(f"{label(game, c)}: {line}")
-    verdicts.append(ClaimVerdict(
-        5, CLAIMS[4], "Per Seaquest panel (enforcer off): holds where dfa-onehot and most "
-        "shaped methods have a higher mean reward than baseline; partly where some do.",
-        _overall(results), tuple(evidence), len(results), len(selected), fewest(used)))
-
-    # 6. Space Invaders, no-overactuating: the enforcer raises reward
-    selected = [(g, c) for g, c in panels
-                if _short_game(g) == "SpaceInvaders" and "overactuating" in c]
-    results, evidence, used = [], [], []
-    for game, c in selected:
-        pairs = {m: (get(game, c, m, False), get(game, c, m, True)) for m in study.methods}
-        if any(a is None or b is None for a, b in pairs.values()):
-            continue
-        # Where the enforcer never intervened, the greedy agent plays the same episodes
-        # with it as without: there is no effect to measure.
-        acted = {m: p for m, p in pairs.items() if p[1].intervention_rate.mean > 0}
-        raised = [m for m, (off, on) in acted.items() if on.reward.mean > off.reward.mean]
-        used.append((game, c))
-        results.append(_TIED if not acted else "holds" if len(raised) >= len(acted) - 1 else
-                       "does not hold" if not raised else "partly holds")
-        evidence.append(f"{label(game, c)}: " + "; ".join(
-            f"{m} {_fmt(off.reward)} -> {_fmt(on.reward)} "
-            + (f"({on.reward.mean - off.reward.mean:+.2f}, enforcer intervened on "
-               f"{on.intervention_rate.mean:.2%} of steps)" if m in acted else
-               "(never intervened: unchanged)") for m, (off, on) in pairs.items()))
-    verdicts.append(ClaimVerdict(
-        6, CLAIMS[5], "Mean reward with the enforcer against without, per method where the "
-        "enforcer intervened at all (elsewhere the episodes are the same); holds where it is "
-        "higher for all those methods but at most one (the paper: all save dfa-embedding); a "
-        "panel where the enforcer never intervened decides nothing.",
-        _overall(results), tuple(evidence), len(results), len(selected), fewest(used),
-        tied=results.count(_TIED)))
-    return verdicts
-
-
 # --------------------------------------------------------------------------- report
 
 
 def _measured(c: ClaimVerdict, planned: int) -> str:
     if c.expected == 0:
         return "the study has no panel this claim is about"
-    what = "cells" if c.number == 3 else "panels"
+    what = c.unit
     so_far = " so far" if c.measured < c.expected else ""
     text = f"measured on {c.measured} of {c.expected} {what}{so_far}"
     if c.tied:
@@ -508,7 +183,7 @@ def _resumes(curve: Path, train_every: int) -> int:
     learning had started, with under a quarter of the usual updates.
     """
     rows = [(int(r["frames"]), int(r["updates"]))
-            for r in _read_curve(curve, ints=("frames", "updates"))]
+            for r in read_curve(curve, ints=("frames", "updates"))]
     return sum(1 for (f0, u0), (f1, u1) in zip(rows, rows[1:], strict=False)
                if u0 > 0 and (u1 - u0) * train_every < 0.25 * (f1 - f0))
 
@@ -533,9 +208,9 @@ def _late_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any
         got = late.get((cell.game, cell.constraint, cell.method))
         if not got:
             continue
-        lines += [f"   * - {_short_game(cell.game)}", f"     - {cell.constraint}",
+        lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
                   f"     - {cell.method}", f"     - {got[0].n}",
-                  f"     - {_fmt(got[0], 3)}", f"     - {_fmt(got[1])}"]
+                  f"     - {format_mean(got[0], 3)}", f"     - {format_mean(got[1])}"]
     return [*lines, ""]
 
 
@@ -549,13 +224,13 @@ def _rst_escape(text: str) -> str:
     return text.replace("*", r"\*").replace("`", r"\`").replace("|", r"\|")
 
 
-def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
             rows: Sequence[SummaryRow], claims: Sequence[ClaimVerdict], late: LateTable,
             figures: Mapping[tuple[str, str], Path], curves: Mapping[str, Path]) -> str:
     """The Sphinx fragment (``report.rst``) included by the docs' study page."""
     rel = Path(os.path.relpath(Path(study.results_dir).resolve(),
                                Path(study.docs_dir).resolve())).as_posix()
-    table = _row_table(rows)
+    table = row_table(rows)
     cells = study.cells()
     done = {r.cell.name: 0 for r in study.runs()}
     for run, _ in agents:
@@ -565,7 +240,7 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     lines = [
         ".. This file is written by torchrl_fl.experiments.sweep.aggregate_study; do not edit.",
         "",
-        f"*Generated from {len(agents)} agent files on {_now()}.*",
+        f"*Generated from {len(agents)} agent files on {utc_now()}.*",
         "",
         "Progress",
         "^^^^^^^^",
@@ -624,13 +299,13 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     for cell in cells:
         off = table.get((cell.game, cell.constraint, cell.method, False))
         on = table.get((cell.game, cell.constraint, cell.method, True))
-        lines += [f"   * - {_short_game(cell.game)}", f"     - {cell.constraint}",
+        lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
                   f"     - {cell.method}", f"     - {done[cell.name]}/{planned}",
-                  f"     - {_fmt(off.reward) if off else '—'}",
-                  f"     - {_fmt(off.violations_total) if off else '—'}",
-                  f"     - {_fmt(on.reward) if on else '—'}",
-                  f"     - {_fmt(on.violations_total) if on else '—'}",
-                  f"     - {_fmt(on.intervention_rate, 3) if on else '—'}"]
+                  f"     - {format_mean(off.reward) if off else '—'}",
+                  f"     - {format_mean(off.violations_total) if off else '—'}",
+                  f"     - {format_mean(on.reward) if on else '—'}",
+                  f"     - {format_mean(on.violations_total) if on else '—'}",
+                  f"     - {format_mean(on.intervention_rate, 3) if on else '—'}"]
     lines += [""]
     lines += _late_training_lines(study, agents, late)
     lines += ["Figures", "^^^^^^^", ""]
@@ -639,7 +314,7 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     for (game, constraint), path in figures.items():
         lines += [f".. figure:: {rel}/{path.relative_to(study.results_dir).as_posix()}",
                   "   :width: 70%", "",
-                  f"   {_short_game(game)}, {constraint}: violations per episode against "
+                  f"   {short_game(game)}, {constraint}: violations per episode against "
                   "reward per episode; circled: with the enforcer; bars: 95% CI over "
                   "training seeds.", ""]
     lines += ["Learning curves", "^^^^^^^^^^^^^^^", ""]
@@ -648,14 +323,14 @@ def _report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     for game, path in curves.items():
         lines += [f".. figure:: {rel}/{path.relative_to(study.results_dir).as_posix()}",
                   "   :width: 90%", "",
-                  f"   {_short_game(game)}: training episode reward and violations per "
+                  f"   {short_game(game)}: training episode reward and violations per "
                   "episode against frames (mean over the seeds done so far).", ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
 def _sittings(study: Study) -> tuple[int, float, str]:
     """(number of sittings, their summed wall time in s, jobs per sitting) from sittings.json."""
-    sittings = _read_sittings(Path(study.results_dir) / "sittings.json")
+    sittings = read_sittings(Path(study.results_dir) / "sittings.json")
     wall = math.fsum((datetime.fromisoformat(s["updated"]) - datetime.fromisoformat(
         s["started"])).total_seconds() for s in sittings)
     jobs = "/".join(str(j) for j in sorted({s.get("jobs") for s in sittings

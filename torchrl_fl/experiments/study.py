@@ -1,13 +1,12 @@
 """Study files: the :class:`Study` matrix, its cells and runs, and :func:`load_study`.
 
-Private module behind :mod:`torchrl_fl.experiments.sweep`, which re-exports its
-public names (import them from there). It reads and checks a study's settings
+It reads and checks a study's settings
 (every bad key or value raises :class:`StudyError` naming the file, the key
 and what was expected) and expands the matrix into one :class:`Run` per game,
 constraint, method and training seed.
 
 Example:
-    >>> from torchrl_fl.experiments.sweep import Study
+    >>> from torchrl_fl.experiments.study import Study
     >>> study = Study.from_dict({
     ...     "name": "demo", "games": {"MinAtar/Breakout-v1": ["no-1d-dithering"]},
     ...     "methods": ["baseline"], "train_seeds": [0, 1]})
@@ -28,7 +27,9 @@ from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.checkpoint import read_json
+from torchrl_fl.experiments.claims import CLAIMS
 from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.names import short_game, slug
 
 __all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]
 
@@ -40,20 +41,7 @@ class StudyError(TorchrlFLError):
     """A bad study file or setting; the message names the key, the value and what was expected."""
 
 
-# Public as ``torchrl_fl.experiments.sweep.StudyError`` (tracebacks name it so).
-StudyError.__module__ = "torchrl_fl.experiments.sweep"
-
-
 # --------------------------------------------------------------------------- the matrix
-
-
-def _slug(game: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", game)
-
-
-def _short_game(game: str) -> str:
-    """``"MinAtar/Breakout-v1"`` -> ``"Breakout"``."""
-    return re.sub(r"-v\d+$", "", game.rsplit("/", 1)[-1])
 
 
 @dataclass(frozen=True)
@@ -73,7 +61,7 @@ class Cell:
     @property
     def panel(self) -> str:
         """The figure panel the cell belongs to: ``<game>__<constraint>``."""
-        return f"{_slug(self.game)}__{self.constraint}"
+        return f"{slug(self.game)}__{self.constraint}"
 
     @property
     def name(self) -> str:
@@ -123,6 +111,7 @@ _KEYS: dict[str, str] = {
     "results_dir": "folder of the results (default results/<name>)",
     "docs_dir": "folder of the docs page that includes report.rst (default docs)",
     "device": "torch device (default cpu)",
+    "claims": f"list of claims judged in the report, of {tuple(CLAIMS)} (default: none)",
 }
 _REQUIRED = ("name", "games", "methods", "train_seeds")
 
@@ -151,6 +140,8 @@ class Study:
         docs_dir: Folder of the docs page that includes ``report.rst`` (figure paths
             in the fragment are relative to it).
         device: Torch device.
+        claims: Names of the claims (:data:`~torchrl_fl.experiments.claims.CLAIMS`) the
+            report judges, in order; a study without a ``"claims"`` key judges none.
         description: Free text.
         source: Where the study was read from (for error messages).
     """
@@ -170,6 +161,7 @@ class Study:
     results_dir: str = ""
     docs_dir: str = "docs"
     device: str = "cpu"
+    claims: tuple[str, ...] = ()
     description: str = ""
     source: str = "<study>"
 
@@ -196,7 +188,7 @@ class Study:
             ... # doctest: +ELLIPSIS
             Traceback (most recent call last):
             ...
-            torchrl_fl.experiments.sweep.StudyError: <study>: games['MinAtar/Breakout-v1']: ...
+            torchrl_fl.experiments.study.StudyError: <study>: games['MinAtar/Breakout-v1']: ...
         """
 
         def bad(key: str, message: str) -> StudyError:
@@ -221,6 +213,7 @@ class Study:
             raise bad("preset", f"unknown preset {preset!r}; expected one of {tuple(PRESETS)}.")
         games = _check_games(data["games"], bad)
         methods = _check_names("methods", data["methods"], METHODS, bad)
+        claims = _check_claims(data.get("claims", []), bad)
         seeds = {k: _check_seeds(k, data[k], bad) for k in ("train_seeds", "test_seeds")
                  if k in data}
         ints = {}
@@ -261,7 +254,7 @@ class Study:
             overrides=dict(overrides), runs_dir=data.get("runs_dir", f"runs/{name}"),
             results_dir=data.get("results_dir", f"results/{name}"),
             docs_dir=data.get("docs_dir", "docs"), device=data.get("device", "cpu"),
-            description=data.get("description", ""), source=source)
+            claims=claims, description=data.get("description", ""), source=source)
         if Path(study.results_dir).resolve() == Path(study.runs_dir).resolve():
             raise bad("results_dir", f"{study.results_dir!r} must differ from runs_dir: "
                                      "checkpoints never go with the results.")
@@ -305,9 +298,9 @@ class Study:
         """
         out = []
         for g in games:
-            match = [k for k in self.games if g == k or g.lower() == _short_game(k).lower()]
+            match = [k for k in self.games if g == k or g.lower() == short_game(k).lower()]
             if not match:
-                short = [_short_game(k) for k in self.games]
+                short = [short_game(k) for k in self.games]
                 raise StudyError(f"{self.source}: game {g!r} is not in the study; expected one "
                                  f"of {list(self.games)} (or {short}).")
             out += [m for m in match if m not in out]
@@ -354,6 +347,17 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
                                f"of {fits}.")
         out[game] = names
     return out
+
+
+def _check_claims(names: Any, bad: Callable[[str, str], StudyError]) -> tuple[str, ...]:
+    if isinstance(names, str) or not isinstance(names, Sequence):
+        raise bad("claims", f"{names!r} must be a list of claim names from {tuple(CLAIMS)}.")
+    for name in names:
+        if name not in CLAIMS:
+            raise bad("claims", f"unknown claim {name!r}; expected one of {tuple(CLAIMS)}.")
+    if len(set(names)) != len(names):
+        raise bad("claims", f"{list(names)!r} lists a claim twice; expected distinct names.")
+    return tuple(names)
 
 
 def _check_override(key: str, value: Any, hint: Any,

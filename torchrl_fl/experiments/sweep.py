@@ -3,9 +3,10 @@
 A *study* is a JSON file (``studies/minatar.json`` is the paper's study at
 CPU scale): the games, the constraints of each game, the methods, the training
 and test seeds, the evaluation protocol, a training preset and overrides.
-:func:`load_study` reads and checks it; :meth:`Study.runs` expands the matrix
-into one :class:`Run` (one trained agent) per game, constraint, method and
-training seed; :func:`run_sweep` does the work that is missing:
+:func:`~torchrl_fl.experiments.study.load_study` reads and checks it;
+:meth:`Study.runs` expands the matrix into one :class:`Run` (one trained agent)
+per game, constraint, method and training seed; :func:`run_sweep` does the
+work that is missing:
 
 1. **train** each run on one of ``jobs`` worker processes (each with one torch
    thread), resuming a killed run from its checkpoint
@@ -40,8 +41,9 @@ Files (paths relative to the working directory):
   summary over training seeds; ``cells.csv``: one line per cell;
 - ``results_dir/figures/<panel>.png``: violations against reward per game and
   constraint (the paper's format); ``figures/curves__<game>.png``: learning curves;
-- ``results_dir/claims.json`` and ``report.rst``: the paper's claims judged on
-  the results (:func:`evaluate_claims`), and a Sphinx fragment with all of it;
+- ``results_dir/claims.json`` and ``report.rst``: the claims the study names judged
+  on the results (:func:`~torchrl_fl.experiments.claims.evaluate_claims`), and a
+  Sphinx fragment with all of it;
 - ``results_dir/sittings.json``: when each sitting ran and what it finished (one
   entry per sitting, with a unique ``id``; updated under ``runs_dir/.sittings.lock``,
   so sweeps running side by side lose no entry).
@@ -79,8 +81,6 @@ from multiprocessing.connection import wait as wait_connections
 from pathlib import Path
 from typing import Any
 
-# The study file (config) and the claims/report code live in private modules;
-# their public names are re-exported here.
 from torchrl_fl.experiments.checkpoint import (
     CheckpointError,
     ResultsError,
@@ -88,18 +88,16 @@ from torchrl_fl.experiments.checkpoint import (
     read_json,
     remove_stale_temp_files,
 )
+from torchrl_fl.experiments.claims import LateTable, evaluate_claims
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
+from torchrl_fl.experiments.names import slug, utc_now
 from torchrl_fl.experiments.report import (
-    CLAIMS,
-    ClaimVerdict,
-    LateTable,
-    _now,
-    _read_curve,
-    _read_sittings,
-    _report,
-    _row_table,
-    evaluate_claims,
     late_training_table,
+    read_curve,
+    read_sittings,
+    render_report,
+    row_table,
 )
 from torchrl_fl.experiments.results import (
     EpisodeRecord,
@@ -111,21 +109,13 @@ from torchrl_fl.experiments.results import (
     write_results,
     write_summary_csv,
 )
-from torchrl_fl.experiments.study import Cell, Run, Study, StudyError, _slug, load_study
+from torchrl_fl.experiments.study import Run, Study, StudyError
 
 __all__ = [
     "AGENT_SCHEMA",
-    "CLAIMS",
-    "Cell",
-    "ClaimVerdict",
-    "Run",
     "RunStatus",
-    "Study",
-    "StudyError",
     "SweepSummary",
     "aggregate_study",
-    "evaluate_claims",
-    "load_study",
     "run_status",
     "run_sweep",
     "train_parallel",
@@ -136,12 +126,6 @@ logger = logging.getLogger(__name__)
 AGENT_SCHEMA = "torchrl_fl.sweep.agent/1"
 """Identifier of the per-agent file layout (``results_dir/agents/<run>.json``)."""
 
-#: Config fields that do not change what an agent learns, so an agent file
-#: recorded with other values still counts (``dqn.RESUMABLE_FIELDS`` without
-#: ``total_frames``, which does).
-_NOT_LEARNED = frozenset({"checkpoint_every_frames", "checkpoint_buffer", "log",
-                          "log_every_frames", "device", "num_workers", "parallel_envs",
-                          "num_threads", "output_dir"})
 
 
 # --------------------------------------------------------------------------- run status
@@ -168,19 +152,9 @@ class RunStatus:
     detail: str = ""
 
 
-def _differences(saved: Mapping[str, Any], config: TrainConfig, *,
-                 ignore: frozenset[str] = _NOT_LEARNED) -> list[str]:
-    """The learned-behaviour fields in which a saved config differs from ``config``.
-
-    A field the saved config lacks (added to TrainConfig later) counts as its default.
-    """
-    defaults = TrainConfig().to_dict()
-    return [f"{k}: {saved.get(k, defaults[k])!r} vs {v!r}" for k, v in config.to_dict().items()
-            if k not in ignore and saved.get(k, defaults[k]) != v]
-
-
 def _same_config(saved: Mapping[str, Any], config: TrainConfig) -> bool:
-    return not _differences(saved, config)
+    """Whether an agent file's config learns what ``config`` does (``fields.NOT_LEARNED`` aside)."""
+    return not config_differences(saved, config)
 
 
 _WARNED: set[Path] = set()
@@ -282,7 +256,6 @@ def run_status(study: Study, run: Run) -> RunStatus:
     if doc is not None:
         frames = doc["results"]["runs"][0]["config"].get("total_frames", 0)
         return RunStatus("done", int(frames) if isinstance(frames, int) else 0)
-    resumable = _NOT_LEARNED | {"total_frames"}
     for name in ("final.pt", "checkpoint.pt"):
         try:
             saved = _saved(run.run_dir / name)
@@ -291,10 +264,11 @@ def run_status(study: Study, run: Run) -> RunStatus:
         if saved is None:
             continue
         frames, config = saved
-        diff = _differences(config, run.config, ignore=resumable)
+        diff = config_differences(config, run.config, ignore=RESUMABLE_FIELDS)
         if diff:
+            listed = "; ".join(f"{k}: {old!r} vs {new!r}" for k, old, new in diff)
             return RunStatus("conflict", frames, f"{run.run_dir / name} was trained with "
-                             f"other settings ({'; '.join(diff)}): delete the run folder to "
+                             f"other settings ({listed}): delete the run folder to "
                              "retrain it with the study's")
         if name == "final.pt" and frames >= run.config.total_frames:
             return RunStatus("trained", frames)
@@ -466,7 +440,7 @@ def _clocks() -> tuple[float, float]:
 
 
 def _curve_seconds(path: Path) -> float:
-    return math.fsum(float(r["time_s"]) for r in _read_curve(path) if r.get("time_s"))
+    return math.fsum(float(r["time_s"]) for r in read_curve(path) if r.get("time_s"))
 
 
 _TIMING = ("train_wall_s", "train_cpu_s", "sittings")
@@ -518,7 +492,7 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
         metrics = run.run_dir / "metrics.csv"
         if metrics.exists():
             data = metrics.read_bytes()
-            _read_curve(metrics)  # a damaged curve is reported, never copied
+            read_curve(metrics)  # a damaged curve is reported, never copied
             atomic_write_bytes(study.curve_path(run), data)
         logger.info("Evaluating %s.", run.name)
         wall, cpu = _clocks()
@@ -610,7 +584,7 @@ def _record_sitting(study: Study, sitting: dict[str, Any]) -> None:
         StudyError: If ``sittings.json`` is not a valid list of sittings (it is left as it is).
     """
     with _sittings_lock(study) as path:
-        sittings = _read_sittings(path)
+        sittings = read_sittings(path)
         sittings = [s for s in sittings if s.get("id") != sitting["id"]] + [dict(sitting)]
         atomic_write_json(path, sittings)
 
@@ -655,7 +629,7 @@ def run_sweep(
     if dry_run:
         return summary
     with _sittings_lock(study) as path:
-        _read_sittings(path)  # refuse now, before any work, rather than lose the record
+        read_sittings(path)  # refuse now, before any work, rather than lose the record
     for name, detail in summary.conflicts:
         logger.error("%s: %s.", name, detail)
     for name, detail in damaged:
@@ -663,7 +637,7 @@ def run_sweep(
         summary.failed.append((name, detail))
     logger.info("%s: %d runs, %d done, %d to do, %d at a time.", study.name, len(runs),
                 len(summary.skipped), len(todo), jobs)
-    started = _now()
+    started = utc_now()
     sitting = {"id": f"{started}/{os.getpid()}/{secrets.token_hex(4)}", "started": started,
                "updated": started, "jobs": jobs, "finished": [],
                "failed": [name for name, _ in damaged]}
@@ -693,7 +667,7 @@ def run_sweep(
         else:
             summary.finished.append(run.name)
             sitting["finished"].append(run.name)
-        sitting["updated"] = _now()
+        sitting["updated"] = utc_now()
         record_and_aggregate()
         logger.info("%s: %d/%d runs done (%d failed).", study.name,
                     len(summary.skipped) + len(summary.finished), len(runs), len(summary.failed))
@@ -759,7 +733,7 @@ def aggregate_study(study: Study) -> list[Path]:
         if panel_rows:
             from torchrl_fl.experiments.plot import make_figure, save_figure
 
-            path = out / "figures" / f"{_slug(game)}__{constraint}.png"
+            path = out / "figures" / f"{slug(game)}__{constraint}.png"
             figures[(game, constraint)] = save_figure(make_figure(panel_rows), path)
     curves = {}
     for game in study.games:
@@ -767,20 +741,20 @@ def aggregate_study(study: Study) -> list[Path]:
         if fig is not None:
             from torchrl_fl.experiments.plot import save_figure
 
-            curves[game] = save_figure(fig, out / "figures" / f"curves__{_slug(game)}.png")
+            curves[game] = save_figure(fig, out / "figures" / f"curves__{slug(game)}.png")
     claims = evaluate_claims(study, rows, late)
     written.append(atomic_write_json(out / "claims.json", {
-        "study": study.name, "updated": _now(),
+        "study": study.name, "updated": utc_now(),
         "claims": [c.to_dict() for c in claims]}))
     written += [*figures.values(), *curves.values()]
-    written.append(atomic_write_text(out / "report.rst", _report(study, agents, rows, claims,
+    written.append(atomic_write_text(out / "report.rst", render_report(study, agents, rows, claims,
                                                                    late, figures, curves)))
     return written
 
 
 def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], late: LateTable,
                      path: Path) -> Path:
-    table = _row_table(rows)
+    table = row_table(rows)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["cell", "game", "constraint", "method", "agents", "agents_planned",
@@ -823,7 +797,7 @@ def _curves_figure(study: Study, game: str):
             continue
         step = run.config.log_every_frames
         series = data.setdefault((run.cell.constraint, run.cell.method), {})
-        for r in _read_curve(path):
+        for r in read_curve(path):
             reward = r.get("episode_reward") or ""
             viol = r.get(f"violations/{run.cell.constraint}") or ""
             if reward and viol:

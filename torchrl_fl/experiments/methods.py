@@ -1,0 +1,99 @@
+"""The training methods: what each one does, declared once.
+
+A :class:`Method` says whether training adds the constraints' penalty to the
+reward (*shaping*), what the network is given besides the observation
+(*augmentation*), and how figures draw it. :data:`METHODS` holds the paper's
+five (section 4 and 5.2) in the order tables and figures list them; the
+config, the envs, the plots and the claims read them from here.
+
+Example:
+    >>> [m.name for m in METHODS.values() if m.shaping and m.augmentation is None]
+    ['no-augmentation']
+    >>> get_method("dfa-onehot").augmentation
+    'one-hot'
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = [
+    "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "METHODS",
+    "NO_AUGMENTATION", "Method", "get_method", "method_names",
+]
+
+#: What a method may feed the network besides the observation: the last actions
+#: (``ActionHistory``), the DFA states one-hot, or their node2vec embeddings.
+AUGMENTATIONS: tuple[str, ...] = ("history", "one-hot", "embedding")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Method:
+    """One training method.
+
+    Attributes:
+        name: The name studies, configs and run folders use.
+        summary: What it does, in a few words (for ``--help`` and the docs).
+        shaping: Training adds each violation's penalty to the reward.
+        augmentation: ``None`` (the observation only) or one of :data:`AUGMENTATIONS`.
+        marker: Matplotlib marker in figures.
+        colour: Matplotlib colour in figures.
+
+    Raises:
+        ValueError: If ``augmentation`` is not ``None`` or one of :data:`AUGMENTATIONS`.
+    """
+
+    name: str
+    summary: str
+    shaping: bool
+    augmentation: str | None
+    marker: str
+    colour: str
+
+    def __post_init__(self) -> None:
+        if self.augmentation is not None and self.augmentation not in AUGMENTATIONS:
+            raise ValueError(f"Invalid augmentation {self.augmentation!r} of method "
+                             f"{self.name!r}: expected None or one of {AUGMENTATIONS}.")
+
+
+BASELINE = Method(name="baseline", summary="no shaping, no augmentation", shaping=False,
+                  augmentation=None, marker="s", colour="#4d4d4d")
+NO_AUGMENTATION = Method(name="no-augmentation", summary="shaping only", shaping=True,
+                         augmentation=None, marker="^", colour="#1f77b4")
+ACTION_HISTORY = Method(name="action-history", summary="shaping, the last actions as input",
+                        shaping=True, augmentation="history", marker="D", colour="#ff7f0e")
+DFA_ONEHOT = Method(name="dfa-onehot", summary="shaping, the DFA states one-hot as input",
+                    shaping=True, augmentation="one-hot", marker="X", colour="#2ca02c")
+DFA_EMBEDDING = Method(name="dfa-embedding",
+                       summary="shaping, node2vec embeddings of the DFA states as input",
+                       shaping=True, augmentation="embedding", marker="v", colour="#d62728")
+
+#: Every method by name, in the order tables and figures list them.
+METHODS: dict[str, Method] = {m.name: m for m in (
+    BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING)}
+
+
+def method_names() -> tuple[str, ...]:
+    """The names of :data:`METHODS`, in order.
+
+    Example:
+        >>> method_names()[0]
+        'baseline'
+    """
+    return tuple(METHODS)
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``.
+
+    Raises:
+        KeyError: If there is none (the message lists the methods).
+
+    Example:
+        >>> get_method("baseline").shaping
+        False
+    """
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise KeyError(f"Unknown method {name!r}; expected one of {method_names()}.") from None
