@@ -51,6 +51,7 @@ from typing import Any, Literal, NamedTuple
 from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
+from torchrl_fl.experiments.methods import BASELINE, DFA_ONEHOT
 from torchrl_fl.experiments.options import add_options, from_namespace, option
 
 __all__ = [
@@ -196,7 +197,7 @@ class RunArgs:
     constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=presets.names,
                                           metavar="NAME")
     """Preset constraint names."""
-    methods: tuple[str, ...] = option(("baseline", "dfa-onehot"), choices=METHODS,
+    methods: tuple[str, ...] = option((BASELINE.name, DFA_ONEHOT.name), choices=METHODS,
                                       metavar="METHOD")
     """Training methods to compare."""
     seeds: tuple[int, ...] = (0, 1, 2)

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
-from torchrl_fl.experiments.methods import get_method, method_names
+from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
@@ -112,7 +112,7 @@ class TrainConfig:
     constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names)
     """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
     method."""
-    method: str = option("baseline", choices=METHODS)
+    method: str = option(BASELINE.name, choices=METHODS)
     """One of METHODS: baseline (no shaping, no augmentation), no-augmentation (shaping only),
     action-history, dfa-onehot, dfa-embedding (all three with shaping)."""
     preset: str = "minatar"

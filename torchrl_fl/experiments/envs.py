@@ -64,7 +64,7 @@ from torchrl.modules import EGreedyModule
 
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.experiments.methods import get_method
+from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.transforms import ActionHistory, ConstraintMonitor
@@ -305,7 +305,7 @@ def make_env(
     game: str,
     constraints: Sequence[Constraint],
     *,
-    method: str = "baseline",
+    method: str = BASELINE.name,
     seed: int | None = None,
     num_envs: int = 1,
     parallel: bool = False,
