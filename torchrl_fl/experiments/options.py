@@ -222,6 +222,8 @@ def add_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
             parser.add_argument(prefix + f.name, help=help_text, **kwargs)
             continue
         help_text += _default_help(f, presets or {}).replace("%", "%%")
+        if prefix and "action" not in kwargs:
+            kwargs.setdefault("metavar", f.name.upper())
         flags = opt.flags or (f"--{f.name.replace('_', '-')}",)
         dest = prefix + f.name
         parser.add_argument(*flags, dest=dest, default=argparse.SUPPRESS, help=help_text,
