@@ -48,20 +48,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
     "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
 
-#: The paper's training methods (section 4 and 5.2).
-METHODS: tuple[str, ...] = (
-    "baseline",
-    "no-augmentation",
-    "action-history",
-    "dfa-onehot",
-    "dfa-embedding",
-)
+#: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
+METHODS: tuple[str, ...] = method_names()
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
 LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
 #: Loggers: TorchRL's ``CSVLogger``, ``TensorboardLogger`` (needs tensorboard), or none.
@@ -117,7 +112,7 @@ class TrainConfig:
     constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names)
     """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
     method."""
-    method: str = option("baseline", choices=METHODS)
+    method: str = option(BASELINE.name, choices=METHODS)
     """One of METHODS: baseline (no shaping, no augmentation), no-augmentation (shaping only),
     action-history, dfa-onehot, dfa-embedding (all three with shaping)."""
     preset: str = "minatar"
@@ -270,7 +265,7 @@ class TrainConfig:
         for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}={getattr(self, name)!r} must be True or False.")
-        if not self.constraints and (self.method != "baseline" or self.enforce_train):
+        if not self.constraints and (self.shaping or self.enforce_train):
             raise ConfigError(
                 f"method={self.method!r} (enforce_train={self.enforce_train}) needs at least one "
                 "constraint; got constraints=()."
@@ -290,8 +285,8 @@ class TrainConfig:
     # ------------------------------------------------------------ derived
     @property
     def shaping(self) -> bool:
-        """Whether the training reward gets the penalty (every method but the baseline)."""
-        return self.method != "baseline"
+        """Whether the training reward gets the penalty (the method's ``shaping``)."""
+        return get_method(self.method).shaping
 
     @property
     def name(self) -> str:
