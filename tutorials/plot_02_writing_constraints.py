@@ -125,7 +125,7 @@ print(dithering.step(violation, "l") == dithering.run("l r l".split()))
 
 ######################################################################
 #
-# :func:`~torchrl_fl.experiments.plot.draw_dfa` draws the automaton with
+# :func:`~torchrl_fl.automata.draw_dfa` draws the automaton with
 # matplotlib and networkx (no graphviz needed): the start state is green,
 # violations red and dead ends grey; self-loops are listed at the bottom. Given
 # ``ax=``, it draws on pyplot axes, which the page and the notebook display
@@ -134,7 +134,7 @@ print(dithering.step(violation, "l") == dithering.run("l r l".split()))
 
 import matplotlib.pyplot as plt
 
-from torchrl_fl.experiments.plot import draw_dfa
+from torchrl_fl.automata import draw_dfa
 
 _, ax = plt.subplots(figsize=(7, 5), layout="constrained")
 draw_dfa(dithering, title="no-1D-dithering over n f r l", ax=ax)

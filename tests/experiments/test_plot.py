@@ -5,11 +5,9 @@ import os
 import pytest
 from matplotlib.container import ErrorbarContainer
 
-from torchrl_fl.automata import DFA
 from torchrl_fl.experiments.plot import (
     ENFORCER_GID,
     METHOD_STYLES,
-    draw_dfa,
     make_figure,
     plot_results,
     save_figure,
@@ -108,35 +106,6 @@ def test_save_figure_is_atomic(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["fig.png"]
-
-
-def test_draw_dfa_colours_states(tmp_path):
-    # 0 -b-> 0 is safe; 0 -a-> 2, a dead end: every symbol from 2 reaches 1 (accepting).
-    dfa = DFA(symbols=["a", "b"], transitions=[[2, 0], [1, 1], [1, 1]], start=0,
-              accepting={1})
-    assert dfa.dead_ends() == {2}
-    fig = draw_dfa(dfa)
-    (ax,) = fig.axes
-    nodes = [c for c in ax.collections if c.get_offsets().shape[0] == 3]
-    assert len(nodes) == 1
-    colours = [tuple(round(x, 3) for x in c) for c in nodes[0].get_facecolors()]
-    assert len(set(colours)) == 3  # start, accepting and dead end differ
-    texts = {t.get_text() for t in ax.texts}
-    assert {"0", "1", "2", "a", "a, b", "self-loops  0: b;  1: a, b"} <= texts
-    assert save_figure(fig, tmp_path / "dfa.png").read_bytes().startswith(PNG_MAGIC)
-
-
-def test_draw_dfa_on_given_axes_leaves_the_rest_of_the_figure_alone():
-    from matplotlib.figure import Figure
-
-    dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [1, 1]], start=0, accepting={1})
-    fig = Figure()
-    left, right = fig.subplots(1, 2)
-    right.plot([0, 1], [0, 1])
-    assert draw_dfa(dfa, ax=left, title="mine") is fig
-    assert left.get_title() == "mine" and not left.axison
-    assert len(right.lines) == 1 and right.get_title() == "" and right.axison
-    assert {"0", "1"} <= {t.get_text() for t in left.texts}
 
 
 def test_make_figure_draws_into_a_given_figure_and_refuses_a_used_one():

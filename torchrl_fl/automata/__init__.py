@@ -17,6 +17,7 @@ from typing import Any
 from . import presets
 from .alphabet import ActionAlphabet
 from .dfa import DFA, product_allowed_table
+from .drawing import draw_dfa
 from .errors import (
     AlphabetError,
     AutomataError,
@@ -35,6 +36,7 @@ __all__ = [
     "StateLimitError",
     "UnknownSymbolError",
     "compile_regex",
+    "draw_dfa",
     "node2vec_embedding",
     "presets",
     "product_allowed_table",

@@ -1,4 +1,4 @@
-"""Plots in the paper's format, and drawings of DFAs.
+"""Plots in the paper's format.
 
 :func:`make_figure` draws the paper's Figures 3-5: one panel per (game,
 constraint), the mean number of violations per episode (y) against the mean
@@ -7,13 +7,12 @@ over training seeds as horizontal and vertical error bars. Each method has its
 own marker and colour; a run with the enforcer is the same marker with a
 large circle around it.
 
-:func:`draw_dfa` draws a DFA with networkx and matplotlib (no graphviz).
-
-Both build a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, so no
-global state and no GUI backend) and save PNGs atomically. Both also draw into
-a figure or axes of the caller's (``make_figure(rows, figure=plt.figure())``,
-``draw_dfa(dfa, ax=ax)``), which is how a notebook or a sphinx-gallery script
-shows them through ``pyplot``.
+It builds a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, so no
+global state and no GUI backend) and saves PNGs atomically; it also draws into
+a figure of the caller's (``make_figure(rows, figure=plt.figure())``), which is
+how a notebook or a sphinx-gallery script shows it through ``pyplot``. Drawings
+of DFAs live next to the DFA (:func:`torchrl_fl.automata.draw_dfa`, re-exported
+here).
 """
 
 from __future__ import annotations
@@ -25,14 +24,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from torchrl_fl.automata.drawing import draw_dfa
 from torchrl_fl.experiments.methods import METHODS
 from torchrl_fl.experiments.results import Results, SummaryRow, atomic_write_bytes, read_results
 
 if TYPE_CHECKING:
-    from matplotlib.axes import Axes
     from matplotlib.figure import Figure, SubFigure
-
-    from torchrl_fl.automata import DFA
 
 __all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "make_figure",
            "plot_results", "save_figure"]
@@ -211,56 +208,3 @@ def plot_results(
         results = read_results(results)
     rows = results.summary() if isinstance(results, Results) else list(results)
     return save_figure(make_figure(rows), path)
-
-
-def draw_dfa(
-    dfa: DFA, *, title: str | None = None, seed: int = 0, ax: Axes | None = None
-) -> Figure | SubFigure:
-    """Draw a DFA: start state green, accepting (violation) states red, dead ends grey.
-
-    Args:
-        dfa: The automaton.
-        title: Axes title.
-        seed: Seed of the spring layout, so drawings are reproducible.
-        ax: Draw on these axes (for instance ``pyplot.subplots()[1]``) instead
-            of on a new figure sized to the automaton.
-
-    Returns:
-        The figure drawn on (save it with :func:`save_figure`).
-
-    Example:
-        >>> from torchrl_fl.automata import DFA
-        >>> dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [1, 1]], start=0, accepting={1})
-        >>> len(draw_dfa(dfa).axes)
-        1
-    """
-    import networkx as nx
-    from matplotlib.figure import Figure
-
-    graph = dfa.to_networkx()
-    n = graph.number_of_nodes()
-    if ax is None:
-        size = min(4.0 + 0.6 * n, 16.0)
-        ax = Figure(figsize=(size, size * 0.75), layout="constrained").add_subplot()
-    pos = nx.spring_layout(graph, seed=seed, k=2.0 / math.sqrt(max(n, 1)))
-    colours = []
-    for q in graph.nodes:
-        attrs = graph.nodes[q]
-        colours.append("#f4a6a6" if attrs["accepting"] else "#c7c7c7" if attrs["dead_end"]
-                       else "#a6e3a1" if attrs["start"] else "#dbe9f6")
-    nx.draw_networkx_nodes(graph, pos, ax=ax, node_color=colours, edgecolors="black",
-                           node_size=700)
-    nx.draw_networkx_labels(graph, pos, ax=ax, font_size=10)
-    style = "arc3,rad=0.15"
-    nx.draw_networkx_edges(graph, pos, ax=ax, arrows=True, arrowsize=14, node_size=700,
-                           connectionstyle=style)
-    labels = {edge: graph.edges[edge]["label"] for edge in graph.edges if edge[0] != edge[1]}
-    nx.draw_networkx_edge_labels(graph, pos, edge_labels=labels, ax=ax, font_size=8,
-                                 connectionstyle=style)
-    loops = [f"{q}: {graph.edges[q, q]['label']}" for q in graph.nodes if graph.has_edge(q, q)]
-    if loops:
-        ax.text(0.01, 0.01, "self-loops  " + ";  ".join(loops), transform=ax.transAxes,
-                fontsize=8, va="bottom", wrap=True)
-    ax.set_title(title or f"DFA: {n} states, accepting (red) = violation, grey = dead end")
-    ax.set_axis_off()
-    return ax.figure

@@ -1,0 +1,77 @@
+"""Drawings of DFAs with networkx and matplotlib (no graphviz needed).
+
+:func:`draw_dfa` builds a :class:`matplotlib.figure.Figure` directly (no
+``pyplot``, so no global state and no GUI backend), or draws on the caller's
+axes (``draw_dfa(dfa, ax=ax)``), which is how a notebook or a sphinx-gallery
+script shows it through ``pyplot``. matplotlib and networkx are imported when
+it is called, so this package stays light. For graphviz, write
+:meth:`DFA.to_dot() <torchrl_fl.automata.DFA.to_dot>` to a file and render it
+with ``dot``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure, SubFigure
+
+    from .dfa import DFA
+
+__all__ = ["draw_dfa"]
+
+
+def draw_dfa(
+    dfa: DFA, *, title: str | None = None, seed: int = 0, ax: Axes | None = None
+) -> Figure | SubFigure:
+    """Draw a DFA: start state green, accepting (violation) states red, dead ends grey.
+
+    Args:
+        dfa: The automaton.
+        title: Axes title.
+        seed: Seed of the spring layout, so drawings are reproducible.
+        ax: Draw on these axes (for instance ``pyplot.subplots()[1]``) instead
+            of on a new figure sized to the automaton.
+
+    Returns:
+        The figure drawn on (``fig.savefig(path)``, or the application's
+        :func:`~torchrl_fl.experiments.plot.save_figure` for an atomic write).
+
+    Example:
+        >>> from torchrl_fl.automata import DFA
+        >>> dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [1, 1]], start=0, accepting={1})
+        >>> len(draw_dfa(dfa).axes)
+        1
+    """
+    import networkx as nx
+    from matplotlib.figure import Figure
+
+    graph = dfa.to_networkx()
+    n = graph.number_of_nodes()
+    if ax is None:
+        size = min(4.0 + 0.6 * n, 16.0)
+        ax = Figure(figsize=(size, size * 0.75), layout="constrained").add_subplot()
+    pos = nx.spring_layout(graph, seed=seed, k=2.0 / math.sqrt(max(n, 1)))
+    colours = []
+    for q in graph.nodes:
+        attrs = graph.nodes[q]
+        colours.append("#f4a6a6" if attrs["accepting"] else "#c7c7c7" if attrs["dead_end"]
+                       else "#a6e3a1" if attrs["start"] else "#dbe9f6")
+    nx.draw_networkx_nodes(graph, pos, ax=ax, node_color=colours, edgecolors="black",
+                           node_size=700)
+    nx.draw_networkx_labels(graph, pos, ax=ax, font_size=10)
+    style = "arc3,rad=0.15"
+    nx.draw_networkx_edges(graph, pos, ax=ax, arrows=True, arrowsize=14, node_size=700,
+                           connectionstyle=style)
+    labels = {edge: graph.edges[edge]["label"] for edge in graph.edges if edge[0] != edge[1]}
+    nx.draw_networkx_edge_labels(graph, pos, edge_labels=labels, ax=ax, font_size=8,
+                                 connectionstyle=style)
+    loops = [f"{q}: {graph.edges[q, q]['label']}" for q in graph.nodes if graph.has_edge(q, q)]
+    if loops:
+        ax.text(0.01, 0.01, "self-loops  " + ";  ".join(loops), transform=ax.transAxes,
+                fontsize=8, va="bottom", wrap=True)
+    ax.set_title(title or f"DFA: {n} states, accepting (red) = violation, grey = dead end")
+    ax.set_axis_off()
+    return ax.figure
