@@ -373,7 +373,8 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
 
         print(f"wrote {atomic_write_text(args.dot, dfa.to_dot() + chr(10))}")
     if args.png:
-        from torchrl_fl.experiments.plot import draw_dfa, save_figure
+        from torchrl_fl.automata import draw_dfa
+        from torchrl_fl.experiments.plot import save_figure
 
         fig = draw_dfa(dfa, title=f"{args.name} on {args.game}: {dfa.num_states} states")
         print(f"wrote {save_figure(fig, args.png)}")
