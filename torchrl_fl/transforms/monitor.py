@@ -109,7 +109,7 @@ class ActionFormat:
         ).to(device)
         self._row_weights: dict[int, torch.Tensor] = {}
         self._arange = torch.arange(self.num_actions, device=device)
-        self._shifted = self._arange + self.num_actions  # see rows()
+        self._zero = torch.zeros((), dtype=torch.int64, device=device)  # see checked()
 
     def indices(self, action: torch.Tensor) -> torch.Tensor:
         """Return the action indices ``[*B]`` (int64).
@@ -167,11 +167,21 @@ class ActionFormat:
             return torch.add(offset, index, alpha=stride)
         weights = self._row_weights.get(stride)
         if weights is None:
-            big = self.num_actions * stride
-            weights = torch.arange(self.num_actions, device=self.weights.device) * stride + big
+            weights = self._weights(stride)
             self._row_weights[stride] = weights
+        if action.dtype == torch.bool and weights[1] is not None:
+            # exact in int32 (0/1 entries, sums below 2**31), and about twice as fast
+            return offset.add((action.int() @ weights[1]).sub_(self.num_actions * stride))
         ints = action if action.dtype == torch.int64 else action.long()
-        return (ints @ weights).add_(offset).sub_(self.num_actions * stride)
+        return (ints @ weights[0]).add_(offset).sub_(self.num_actions * stride)
+
+    def _weights(self, stride: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``arange(A) * stride + A * stride`` in int64, and in int32 where bool rows fit it."""
+        big = self.num_actions * stride
+        weights = torch.arange(self.num_actions, device=self.weights.device) * stride + big
+        # a bool row sums at most A weights, each below 2 * A * stride
+        fits = 2 * self.num_actions * big < 2**31
+        return weights, weights.int() if fits else None
 
     def checked(self, action: torch.Tensor) -> torch.Tensor:
         """The action indices ``[*B]``, as :meth:`indices`, checked by a gather on the CPU.
@@ -182,8 +192,7 @@ class ActionFormat:
         if self.weights.device.type != "cpu" or self.wrap_negative:
             return self.indices(action)
         if self.one_hot:  # as rows() with stride 1 and no offset
-            ints = action if action.dtype == torch.int64 else action.long()
-            index = (ints @ self._shifted).sub_(self.num_actions)
+            index = self.rows(action, self._zero, 1)
         else:
             index = action.squeeze(-1) if self.squeeze else action
         try:
