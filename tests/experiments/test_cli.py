@@ -1,6 +1,8 @@
 from __future__ import annotations
 
+import argparse
 import csv
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -14,8 +16,8 @@ import torch
 
 import torchrl_fl
 from torchrl_fl.automata import presets
-from torchrl_fl.experiments import cli
-from torchrl_fl.experiments.config import METHODS
+from torchrl_fl.experiments import cli, options
+from torchrl_fl.experiments.config import METHODS, TrainConfig
 from torchrl_fl.experiments.results import read_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -323,6 +325,81 @@ def test_help_exits_0(capsys):
     # every TrainConfig field is a flag, with its docstring as help
     assert "--total-frames" in out and "Agent steps to train for" in out
     assert "--enforce-train" in out and "--no-enforce-train" in out
+
+
+def _subparser(parser, *words):
+    for word in words:
+        (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        parser = sub.choices[word]
+    return parser
+
+
+def _squashed(text):
+    return "".join(text.replace("``", "").split())
+
+
+def test_each_train_config_field_is_one_flag_with_its_doc_as_help():
+    train = _subparser(cli.build_parser(), "train")
+    docs = options.field_docs(TrainConfig)
+    actions = {}
+    for action in train._actions:
+        actions.setdefault(action.dest, []).append(action)
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    assert {d for d in actions if d.startswith("overrides.")} == {
+        f"overrides.{name}" for name in names if name != "preset"}
+    assert [a.option_strings for a in actions["preset"]] == [["--preset"]]  # train's own
+    for name in names:
+        assert docs.get(name), f"TrainConfig.{name} has no docstring"
+        if name == "preset":
+            continue
+        (action,) = actions[f"overrides.{name}"]
+        flag = "--" + name.replace("_", "-")
+        assert action.option_strings in ([flag], [flag, "--no-" + flag[2:]])
+        assert action.help.replace("%%", "%").startswith(docs[name].replace("``", ""))
+
+
+def test_train_help_lists_the_field_docs(capsys):
+    rc, out, _ = run_main(capsys, "train", "--help")
+    assert rc == 0
+    docs = options.field_docs(TrainConfig)
+    for name, doc in docs.items():
+        if name != "preset":  # --preset is train's own (TrainArgs.preset)
+            assert _squashed(doc) in _squashed(out)
+    assert _squashed(options.field_docs(cli.TrainArgs)["preset"]) in _squashed(out)
+    # values that differ between presets are shown per preset
+    assert _squashed("(default: 10000000 (paper-atari), 100000 (minatar))") in _squashed(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class _WarmupConfig(TrainConfig):
+    warmup_frames: int = 7
+    """Agent steps of learning-rate warm-up."""
+
+
+@dataclasses.dataclass
+class _WarmupTrainArgs(cli.TrainArgs):
+    overrides: dict = options.option(default_factory=dict, fields_of=_WarmupConfig,
+                                     skip=("preset",))
+    """Fields of the config with a warm-up."""
+
+
+def test_a_new_config_field_is_a_flag_with_no_other_edit(capsys, monkeypatch):
+    monkeypatch.setitem(cli.COMMANDS, ("train",), cli.Command(_WarmupTrainArgs, cli.cmd_train))
+    rc, out, _ = run_main(capsys, "train", "--help")
+    assert rc == 0 and "Agent steps of learning-rate warm-up. (default: 7)" in " ".join(
+        out.split())
+    ns = cli.build_parser().parse_args(["train", "--warmup-frames", "3", "--lr", "0.1"])
+    assert ns.make(ns).overrides == {"warmup_frames": 3, "lr": 0.1}
+
+
+def test_each_command_is_its_dataclass_and_call():
+    parser = cli.build_parser()
+    for words, command in cli.COMMANDS.items():
+        sub = _subparser(parser, *words)
+        assert sub.get_default("func") is command.run
+        flags = {a.dest for a in sub._actions if a.dest != "help"}
+        fields = {f.name for f in dataclasses.fields(command.args)}
+        assert {d.split(".")[0] for d in flags} == fields  # no option outside the dataclass
 
 
 def test_constraints_list(capsys):

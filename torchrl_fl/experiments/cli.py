@@ -1,7 +1,11 @@
 """The ``torchrl-fl`` command line: a thin layer over the library.
 
-Each subcommand is a dataclass of arguments and one call into the library,
-so everything the CLI does is also a Python API:
+Each subcommand is a dataclass of arguments and one call into the library
+(:data:`COMMANDS`), so everything the CLI does is also a Python API. The
+parser is generated from those dataclasses
+(:mod:`torchrl_fl.experiments.options`): each field is one option, with its
+flag from the name, its type and default, and the docstring under it as its
+help; a new field of ``TrainConfig`` is a ``train`` flag with no other edit.
 
 - ``torchrl-fl train``: train one DQN agent (every
   :class:`~torchrl_fl.experiments.config.TrainConfig` field is a flag; ``--preset``
@@ -628,33 +632,43 @@ def cmd_sweep(args: SweepArgs) -> int:
     finally:
         signal.signal(signal.SIGTERM, before)
     if args.dry_run:
-        width = max(len(name) for name in summary.runs)
-        counts: dict[str, int] = {}
-        frames_left = 0
-        for run in study.runs(games=args.only_games):
-            status = summary.status[run.name]
-            counts[status.state] = counts.get(status.state, 0) + 1
-            if status.state in ("pending", "partial"):
-                frames_left += run.config.total_frames - status.frames
-            print(f"{run.name:<{width}}  {status.state:<8} {status.frames:>9} / "
-                  f"{run.config.total_frames} frames")
-        print(f"{len(summary.runs)} runs: " + ", ".join(
-            f"{counts.get(k, 0)} {k}" for k in ("done", "trained", "partial", "pending"))
-            + f"; {frames_left} frames left to train")
-        for name, detail in summary.conflicts:
-            print(f"conflict: {name}: {detail}")
+        _print_dry_run(study, summary, args.only_games)
         return 0
+    _print_sweep(study, summary, time.perf_counter() - start)
+    return 1 if summary.failed or summary.conflicts else 0
+
+
+def _print_dry_run(study: Any, summary: Any, games: Sequence[str] | None) -> None:
+    """Each run's status and frames, the counts by status and the frames left to train."""
+    width = max(len(name) for name in summary.runs)
+    counts: dict[str, int] = {}
+    frames_left = 0
+    for run in study.runs(games=games):
+        status = summary.status[run.name]
+        counts[status.state] = counts.get(status.state, 0) + 1
+        if status.state in ("pending", "partial"):
+            frames_left += run.config.total_frames - status.frames
+        print(f"{run.name:<{width}}  {status.state:<8} {status.frames:>9} / "
+              f"{run.config.total_frames} frames")
+    print(f"{len(summary.runs)} runs: " + ", ".join(
+        f"{counts.get(k, 0)} {k}" for k in ("done", "trained", "partial", "pending"))
+        + f"; {frames_left} frames left to train")
+    for name, detail in summary.conflicts:
+        print(f"conflict: {name}: {detail}")
+
+
+def _print_sweep(study: Any, summary: Any, seconds: float) -> None:
+    """What a sitting of ``sweep`` did, its failures and conflicts, and the claims."""
     print(f"{study.name}: {len(summary.runs)} runs, {len(summary.skipped)} already done, "
           f"{len(summary.finished)} finished now, {len(summary.busy)} busy elsewhere, "
           f"{len(summary.failed)} failed, {len(summary.conflicts)} in conflict "
-          f"({time.perf_counter() - start:.0f} s)")
+          f"({seconds:.0f} s)")
     for name, error in summary.failed:
         print(f"failed: {name}: {_one_line(ValueError(error))}")
     for name, detail in summary.conflicts:
         print(f"conflict: {name}: {detail}")
     print(f"results: {study.results_dir}")
     _print_verdicts(study)
-    return 1 if summary.failed or summary.conflicts else 0
 
 
 def _print_verdicts(study: Any) -> None:
