@@ -144,6 +144,30 @@ def test_from_preset_accepts_a_torchrl_env_and_an_alphabet():
         Constraint.from_preset("no-such-preset", alphabet=["n", "f", "r", "l"])
 
 
+
+def test_from_preset_reads_a_torchrl_env_through_its_public_attributes():
+    import gymnasium
+    import minatar.gym
+    from torchrl.envs import GymEnv, GymWrapper, StepCounter, TransformedEnv
+
+    if "MinAtar/Breakout-v1" not in gymnasium.registry:
+        minatar.gym.register_envs()
+    envs = {
+        "GymEnv": GymEnv("MinAtar/Breakout-v1"),
+        "TransformedEnv": TransformedEnv(GymEnv("MinAtar/Breakout-v1"), StepCounter()),
+        "GymWrapper": GymWrapper(gymnasium.make("MinAtar/Breakout-v1")),
+    }
+    for kind, env in envs.items():
+        c = Constraint.from_preset("no-1d-dithering", env=env)
+        assert c.alphabet.action_symbols == ("n", "l", "r"), kind
+    # the env's own action set, not the one its id makes by default
+    full = GymEnv("ALE/Breakout-v5", obs_type="ram", full_action_space=True)
+    c = Constraint.from_preset("no-1d-dithering", env=full)
+    assert c.num_actions == 18 == full.action_spec.space.n
+    assert c.alphabet.action_symbols[:5] == ("n", "f", "u", "r", "l")
+    with pytest.raises(ValueError, match="action meanings"):  # CartPole has none to read
+        Constraint.from_preset("no-1d-dithering", env=GymEnv("CartPole-v1"))
+
 def test_severity_table_is_the_abs_penalty_of_the_state_entered_where_the_step_violates():
     dfa = DFA(symbols=["a", "b"], transitions=[[1, 2], [1, 2], [1, 2]], start=0,
               accepting=[1, 2])  # every step violates: a enters 1, b enters 2

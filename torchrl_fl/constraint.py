@@ -243,8 +243,11 @@ class Constraint:
             preset: A name from :func:`torchrl_fl.automata.presets.names`
                 (e.g. ``"no-1d-dithering"``).
             env: A gymnasium env id (``"ALE/Breakout-v5"``,
-                ``"MinAtar/Breakout-v1"``), a gymnasium env, or a TorchRL
-                ``GymEnv`` wrapping one; its action meanings give the alphabet.
+                ``"MinAtar/Breakout-v1"``), a gymnasium env, or a TorchRL env
+                wrapping one (``GymEnv``, ``GymWrapper``, a ``TransformedEnv`` of
+                them); its action meanings give the alphabet. A TorchRL env is read
+                through its public attributes: ``unwrapped`` (TorchRL's wrappers
+                forward the wrapped env's attributes), else its ``env_name``.
             alphabet: The alphabet to use instead of reading it from ``env``.
             name: The constraint's name; defaults to ``preset``.
             penalty: See :class:`Constraint`.
@@ -254,8 +257,9 @@ class Constraint:
             The constraint.
 
         Raises:
-            ConstraintError: If neither ``env`` nor ``alphabet`` is given.
-            ValueError: If the preset name is unknown.
+            ConstraintError: If neither ``env`` nor ``alphabet`` is given, or a
+                TorchRL env's action meanings cannot be read.
+            ValueError: If the preset name is unknown, or the env id's.
 
         Example:
             >>> c = Constraint.from_preset("no-1d-dithering", alphabet=["n", "f", "r", "l"])
@@ -269,8 +273,7 @@ class Constraint:
                 raise ConstraintError(
                     f"from_preset({preset!r}) needs env= (an env id or env) or alphabet=."
                 )
-            gym_env = getattr(env, "_env", None)  # a TorchRL GymEnv / GymWrapper
-            alphabet = presets.alphabet_for(env if gym_env is None else gym_env)
+            alphabet = _alphabet_of_env(env)
         alphabet = _as_alphabet(alphabet)
         dfa = presets.build(preset, alphabet)
         return cls(preset if name is None else name, dfa, alphabet, penalty=penalty, reset=reset)
@@ -436,3 +439,37 @@ class Constraint:
             f"{type(self).__name__}(name={self._name!r}, states={self.num_states}, "
             f"actions={self.num_actions}, penalty={self._penalty!r}, reset={self._reset!r})"
         )
+
+
+def _alphabet_of_env(env: Any) -> ActionAlphabet:
+    """The alphabet of an env id, a gymnasium env or a TorchRL env, through public attributes."""
+    from torchrl_fl.automata import presets
+
+    if isinstance(env, str) or not _is_torchrl_env(env):
+        return presets.alphabet_for(env)
+    try:
+        # TorchRL's env wrappers forward the attributes of the env they wrap
+        return presets.alphabet_for(env.unwrapped)
+    except (AttributeError, ValueError) as error:  # e.g. a vector env: read its id instead
+        env_name = getattr(env, "env_name", None)
+        if not isinstance(env_name, str):
+            raise ConstraintError(
+                f"Cannot read the action meanings of {env!r} ({error}); pass alphabet=..."
+            ) from error
+    alphabet = presets.alphabet_for(env_name)
+    spec = env.action_spec
+    n = getattr(getattr(spec, "space", None), "n", None)
+    if n is not None and int(n) != alphabet.num_actions:
+        raise ConstraintError(
+            f"{env_name!r} has {alphabet.num_actions} actions when made from its id, but this "
+            f"env has {int(n)}; pass alphabet=... for an env made with other arguments."
+        )
+    return alphabet
+
+
+def _is_torchrl_env(env: Any) -> bool:
+    try:
+        from torchrl.envs import EnvBase
+    except ImportError:  # pragma: no cover - torchrl is a dependency
+        return False
+    return isinstance(env, EnvBase)
