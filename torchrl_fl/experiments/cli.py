@@ -232,8 +232,8 @@ class RunArgs:
     """Show one progress bar over all runs (frames trained by all agents, with a time estimate)
     and then over the evaluation, instead of a log line per metrics row."""
     jobs: int = 2
-    """Runs trained at the same time, each in its own process (the default: the number of CPU
-    cores it is meant for)."""
+    """Runs trained at the same time, each in its own process; the default is the number of CPU
+    cores the main job is meant for."""
 
 
 #: TrainConfig fields that ``run`` sets from its own arguments (field -> RunArgs attribute).
@@ -251,8 +251,8 @@ class SweepArgs:
     study: str = option(metavar="STUDY.json")
     """Study JSON file (e.g. ``studies/minatar.json``)."""
     jobs: int = 2
-    """Runs worked on at the same time, one process (and one torch thread) each (the default:
-    one per CPU core of the machine it is meant for)."""
+    """Runs worked on at the same time, one process (and one torch thread) each; the default is
+    one per CPU core of the machine a study is meant for."""
     only_games: tuple[str, ...] | None = option(None, flags=("--only-game",), metavar="GAME")
     """Only these games of the study (env ids or short names, e.g. Breakout)."""
     dry_run: bool = False
