@@ -22,13 +22,8 @@ import pytest
 import torch
 
 from torchrl_fl.experiments import cli, dqn, sweep
-from torchrl_fl.experiments.checkpoint import (
-    CheckpointError,
-    atomic_save,
-    atomic_write_bytes,
-    load_checkpoint,
-    remove_stale_temp_files,
-)
+from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
+from torchrl_fl.experiments.io import atomic_save, atomic_write_bytes, remove_stale_temp_files
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate, format_table
 from torchrl_fl.experiments.study import Study, StudyError, load_study
 from torchrl_fl.experiments.sweep import RunStatus, run_sweep
@@ -155,7 +150,7 @@ def test_train_refuses_a_damaged_checkpoint(copy, capsys):
 
 
 def _write_forever(path: str, ready: str) -> None:
-    from torchrl_fl.experiments.checkpoint import _atomic_replace
+    from torchrl_fl.experiments.io import atomic_write
 
     def write(f):
         f.write(b"x" * 4096)
@@ -163,7 +158,7 @@ def _write_forever(path: str, ready: str) -> None:
         Path(ready).touch()
         time.sleep(600)
 
-    _atomic_replace(path, write)
+    atomic_write(path, write)
 
 
 def test_temp_file_of_a_killed_writer_goes_a_live_ones_stays(tmp_path):

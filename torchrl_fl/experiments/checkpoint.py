@@ -1,45 +1,25 @@
-"""Atomic file writes, the training checkpoint format, and checks of what was read.
+"""The training checkpoint format, and the errors of files that cannot be used.
 
-Every file the package writes goes through one helper: a temporary file in the
-destination folder (named ``.<name>.<pid>.<random>.tmp`` after the writing
-process), flushed and fsynced, then moved over the destination with
-:func:`os.replace`, so a reader (or a resumed run) sees the old file or the new
-one, never half of one. A killed run therefore always leaves a loadable
-``checkpoint.pt``; the temporary file it was writing is removed by the next
-write of the same file (:func:`remove_stale_temp_files`), never while its
-writer lives.
-
-Reading is checked: :func:`load_checkpoint` refuses a truncated or corrupt
-checkpoint, or one that lacks a field, with a :class:`CheckpointError` that
-names the file and what to do; :func:`read_json` turns a missing, unreadable or
-invalid file into the caller's error class.
+Checkpoints are written atomically (:func:`torchrl_fl.experiments.io.atomic_save`),
+so a killed run always leaves a loadable ``checkpoint.pt``. Reading is checked:
+:func:`load_checkpoint` refuses a missing, truncated or corrupt checkpoint, or
+one that lacks a field, with a :class:`CheckpointError` that names the file and
+what to do.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
-import re
-import tempfile
-import time
 import warnings
-from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 
 __all__ = [
     "CheckpointError",
     "ResultsError",
-    "atomic_save",
-    "atomic_write_bytes",
-    "atomic_write_json",
-    "atomic_write_text",
     "load_checkpoint",
-    "read_json",
-    "remove_stale_temp_files",
     "verify_checkpoint",
 ]
 
@@ -72,245 +52,6 @@ _CHECKPOINT_FIELDS: dict[str, tuple[tuple[str, ...], str]] = {
                  "final.pt anew"),
 }
 
-# ``.<name>.<pid>.<random>.tmp``: the pid of the writer, so a stale one can be told apart.
-_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
-# ``.<name>.<random>.tmp``, as written before the pid was in the name: stale once this old.
-_LEGACY_TEMP = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")
-_LEGACY_STALE_S = 3600.0
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
-
-
-def remove_stale_temp_files(folder: str | os.PathLike, name: str | None = None) -> list[Path]:
-    """Remove the temporary files that killed writers left in ``folder``.
-
-    Every atomic write names its temporary file ``.<name>.<pid>.<random>.tmp``
-    after the process writing it; one whose process no longer exists can never
-    be finished, so it is removed. A file of a live process (this one included)
-    is left alone, and so is every other file, except a temporary file named
-    the older way (``.<name>.<random>.tmp``, no pid) untouched for an hour:
-    no write takes that long.
-
-    Args:
-        folder: The folder (a run folder, ``results_dir/agents``, ...).
-        name: Only the temporary files of this destination name (e.g. ``"checkpoint.pt"``).
-
-    Returns:
-        The files removed.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> d = pathlib.Path(tempfile.mkdtemp())
-        >>> _ = (d / ".c.pt.999999999.abc.tmp").write_bytes(b"half")
-        >>> [p.name for p in remove_stale_temp_files(d)]
-        ['.c.pt.999999999.abc.tmp']
-    """
-    folder = Path(folder)
-    removed = []
-    try:
-        entries = list(folder.iterdir())
-    except (FileNotFoundError, NotADirectoryError):
-        return removed
-    now = time.time()
-    for entry in entries:
-        match = _TEMP.match(entry.name)
-        if match is not None:
-            stale = not _pid_alive(int(match["pid"]))
-        else:
-            match = _LEGACY_TEMP.match(entry.name)
-            if match is None:
-                continue
-            try:
-                stale = now - entry.stat().st_mtime > _LEGACY_STALE_S
-            except FileNotFoundError:
-                continue
-        if (name is None or match["name"] == name) and stale and entry.is_file():
-            with contextlib.suppress(FileNotFoundError):
-                entry.unlink()
-                removed.append(entry)
-    return removed
-
-
-def _fsync_folder(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (where the platform allows opening a folder)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_replace(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> Path:
-    """Call ``write(file)`` on a temporary file next to ``path``, then move it over ``path``.
-
-    The one atomic write of the package: every helper below goes through it.
-    The temporary file is fsynced before :func:`os.replace`, removed on any
-    error, and named after this process (see :func:`remove_stale_temp_files`,
-    which runs first, for the destination's leftovers of killed writers).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temp_files(path.parent, path.name)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
-                               dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_folder(path.parent)
-    return path
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically.
-
-    The bytes go to a temporary file in the same folder, which is fsynced and
-    then moved over ``path`` with :func:`os.replace`; on any error the
-    temporary file is removed and ``path`` is left as it was.
-
-    Args:
-        path: Destination; missing parent folders are created.
-        data: The content.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.bin"
-        >>> atomic_write_bytes(p, b"abc").read_bytes()
-        b'abc'
-    """
-    return _atomic_replace(path, lambda f: f.write(data))
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically, like :func:`atomic_write_bytes`.
-
-    Args:
-        path: Destination.
-        text: The content.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
-        >>> atomic_write_text(p, "hi").read_text()
-        'hi'
-    """
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save(obj, path)``, atomically.
-
-    Args:
-        obj: Anything :func:`torch.save` accepts (state dicts, tensors, plain data).
-        path: Destination; missing parent folders are created.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Example:
-        >>> import tempfile, pathlib, torch
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.pt"
-        >>> _ = atomic_save({"w": torch.ones(2)}, p)
-        >>> torch.load(p)["w"]
-        tensor([1., 1.])
-    """
-    import torch
-
-    return _atomic_replace(path, lambda f: torch.save(obj, f))
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Mapping[str, Any] | list) -> Path:
-    """Write ``obj`` as indented, key-sorted JSON (plus a newline), atomically.
-
-    Args:
-        path: Destination; missing parent folders are created.
-        obj: JSON-serializable data.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Raises:
-        TypeError: If ``obj`` is not JSON-serializable (``path`` is left as it was).
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.json"
-        >>> read_json(atomic_write_json(p, {"b": 1, "a": [1, 2]}))
-        {'a': [1, 2], 'b': 1}
-    """
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
-                             + "\n")
-
-
-def read_json(
-    path: str | os.PathLike, *, error: type[Exception] | None = None, what: str = "JSON file",
-    fix: str = "",
-) -> Any:
-    """Read a JSON file written by :func:`atomic_write_json`.
-
-    Args:
-        path: The file.
-        error: Raise this, with a message that names the file, when the file
-            is missing, is a folder, cannot be read or is not valid JSON
-            (default: the underlying error).
-        what: What the file is, for that message ("Study file", ...).
-        fix: What to do about a file that is there but cannot be used, appended to
-            that message ("delete it to ...").
-
-    Returns:
-        The decoded data.
-
-    Example:
-        >>> import tempfile, pathlib
-        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.json"
-        >>> read_json(atomic_write_json(p, [1]))
-        [1]
-        >>> read_json(p.with_name("y.json"), error=ValueError)  # doctest: +ELLIPSIS
-        Traceback (most recent call last):
-        ...
-        ValueError: JSON file '.../y.json' does not exist.
-    """
-    path = Path(path)
-    if error is None:
-        return json.loads(path.read_text(encoding="utf-8"))
-    then = f": {fix}." if fix else "."
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise error(f"{what} {str(path)!r} does not exist.") from None
-    except IsADirectoryError:
-        raise error(f"{what} {str(path)!r} is a folder, not a JSON file{then}") from None
-    except OSError as err:
-        raise error(f"{what} {str(path)!r} cannot be read ({err.strerror or err}){then}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise error(f"{what} {str(path)!r} is not valid JSON ({err}){then}") from None
-
 
 def _damaged(path: Path, problem: str) -> CheckpointError:
     advice = _CHECKPOINT_FIELDS.get(path.name, ((), "delete it or restore it from a copy"))[1]
@@ -318,7 +59,9 @@ def _damaged(path: Path, problem: str) -> CheckpointError:
 
 
 def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str, Any]:
-    """Load a checkpoint written by :func:`atomic_save` (tensors mapped to ``device``).
+    """Load a checkpoint written by :func:`~torchrl_fl.experiments.io.atomic_save`.
+
+    Tensors are mapped to ``device``.
 
     Checkpoints hold only tensors and plain Python data, so they load with
     ``weights_only=True``. The file is checked before it is trusted: it must
@@ -339,6 +82,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
 
     Example:
         >>> import tempfile, pathlib, torch
+        >>> from torchrl_fl.experiments.io import atomic_save
         >>> p = atomic_save({"frames": 3}, pathlib.Path(tempfile.mkdtemp()) / "c.pt")
         >>> load_checkpoint(p)["frames"]
         3

@@ -64,14 +64,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from torchrl_fl.experiments.checkpoint import (
-    CheckpointError,
-    _atomic_replace,
-    atomic_save,
-    atomic_write_json,
-    load_checkpoint,
-    verify_checkpoint,
-)
+from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
     check_device,
@@ -82,6 +75,7 @@ from torchrl_fl.experiments.envs import (
     make_env,
 )
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
+from torchrl_fl.experiments.io import atomic_save, atomic_write, atomic_write_json
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
@@ -266,7 +260,7 @@ class _Metrics:
         writer = csv.DictWriter(text, self.columns)
         writer.writeheader()
         writer.writerows({k: r.get(k, "") for k in self.columns} for r in rows)
-        _atomic_replace(self.path, lambda f: f.write(text.getvalue().encode("utf-8")))
+        atomic_write(self.path, lambda f: f.write(text.getvalue().encode("utf-8")))
 
     def reset(self, frames: int, now: float) -> None:
         self.start_frames, self.start_time = frames, now

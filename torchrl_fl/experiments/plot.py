@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from torchrl_fl.automata.drawing import draw_dfa
+from torchrl_fl.experiments.io import atomic_write_bytes
 from torchrl_fl.experiments.methods import METHODS
-from torchrl_fl.experiments.results import Results, SummaryRow, atomic_write_bytes, read_results
+from torchrl_fl.experiments.results import Results, SummaryRow, read_results
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure, SubFigure

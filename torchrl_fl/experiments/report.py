@@ -30,7 +30,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from torchrl_fl.experiments.checkpoint import read_json
 from torchrl_fl.experiments.claims import (
     LATE_FRACTION,
     ClaimVerdict,
@@ -38,6 +37,7 @@ from torchrl_fl.experiments.claims import (
     format_mean,
     row_table,
 )
+from torchrl_fl.experiments.io import read_json
 from torchrl_fl.experiments.names import short_game, utc_now
 from torchrl_fl.experiments.results import SummaryRow, mean_ci
 from torchrl_fl.experiments.study import Run, Study, StudyError

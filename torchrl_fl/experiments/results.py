@@ -41,13 +41,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from torchrl_fl.experiments.checkpoint import (
-    CheckpointError,
-    ResultsError,
-    atomic_write_bytes,
-    atomic_write_text,
-    read_json,
-)
+from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError
+from torchrl_fl.experiments.io import atomic_write_text, read_json
 
 __all__ = [
     "SCHEMA",
@@ -58,8 +53,6 @@ __all__ = [
     "ResultsError",
     "SummaryRow",
     "aggregate",
-    "atomic_write_bytes",
-    "atomic_write_text",
     "format_table",
     "mean_ci",
     "package_versions",

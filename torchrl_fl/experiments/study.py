@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
-from torchrl_fl.experiments.checkpoint import read_json
 from torchrl_fl.experiments.claims import CLAIMS
 from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.io import read_json
 from torchrl_fl.experiments.names import short_game, slug
 
 __all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]

@@ -81,16 +81,17 @@ from multiprocessing.connection import wait as wait_connections
 from pathlib import Path
 from typing import Any
 
-from torchrl_fl.experiments.checkpoint import (
-    CheckpointError,
-    ResultsError,
-    atomic_write_json,
-    read_json,
-    remove_stale_temp_files,
-)
+from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError
 from torchrl_fl.experiments.claims import LateTable, evaluate_claims
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
+from torchrl_fl.experiments.io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    read_json,
+    remove_stale_temp_files,
+)
 from torchrl_fl.experiments.names import slug, utc_now
 from torchrl_fl.experiments.report import (
     late_training_table,
@@ -104,8 +105,6 @@ from torchrl_fl.experiments.results import (
     MeanCI,
     Results,
     SummaryRow,
-    atomic_write_bytes,
-    atomic_write_text,
     write_results,
     write_summary_csv,
 )
