@@ -373,7 +373,7 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
     print(f"dead-end states: {sorted(dfa.dead_ends())}")
     print("shortest violating word: " + ("none" if word is None else " ".join(word)))
     if args.dot:
-        from torchrl_fl.experiments.results import atomic_write_text
+        from torchrl_fl.experiments.io import atomic_write_text
 
         print(f"wrote {atomic_write_text(args.dot, dfa.to_dot() + chr(10))}")
     if args.png:
@@ -676,7 +676,7 @@ def _print_verdicts(study: Any) -> None:
     path = Path(study.results_dir) / "claims.json"
     if not path.exists():
         return
-    from torchrl_fl.experiments.checkpoint import read_json
+    from torchrl_fl.experiments.io import read_json
 
     for claim in read_json(path)["claims"]:
         print(f"claim {claim['number']}: {claim['verdict']:<18} {claim['claim']}")
