@@ -205,33 +205,38 @@ def add_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
             add_options(parser, opt.fields_of, prefix=f"{prefix}{f.name}.", skip=opt.skip,
                         presets=opt.presets() if opt.presets else None)
             continue
-        kwargs = _type_kwargs(hints[f.name])
-        if opt.choices is not None:
-            choices = opt.choices() if callable(opt.choices) else opt.choices
-            kwargs.update(choices=tuple(choices), metavar=f.name.upper())
-        if opt.count:
-            kwargs = {"action": "count"}
-        if opt.const is not None:
-            kwargs.update(nargs="?", const=opt.const)
-        if opt.metavar is not None:
-            kwargs["metavar"] = opt.metavar
+        kwargs = _argument_kwargs(f.name, hints[f.name], opt)
         help_text = docs.get(f.name, "").replace("``", "").replace("%", "%%")
-        positional = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if positional:
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             kwargs.setdefault("metavar", f.name.upper())
-            parser.add_argument(prefix + f.name, help=help_text, **kwargs)
+            parser.add_argument(prefix + f.name, help=help_text, **kwargs)  # positional
             continue
         help_text += _default_help(f, presets or {}).replace("%", "%%")
-        if prefix and "action" not in kwargs:
+        if prefix and "action" not in kwargs:  # not INNER.NAME
             kwargs.setdefault("metavar", f.name.upper())
         flags = opt.flags or (f"--{f.name.replace('_', '-')}",)
-        dest = prefix + f.name
-        parser.add_argument(*flags, dest=dest, default=argparse.SUPPRESS, help=help_text,
-                            **kwargs)
+        parser.add_argument(*flags, dest=prefix + f.name, default=argparse.SUPPRESS,
+                            help=help_text, **kwargs)
         if opt.negated is not None:
-            parser.add_argument(f"--no-{flags[-1].lstrip('-')}", dest=dest, action="store_const",
-                                const=opt.negated, default=argparse.SUPPRESS,
+            parser.add_argument(f"--no-{flags[-1].lstrip('-')}", dest=prefix + f.name,
+                                action="store_const", const=opt.negated,
+                                default=argparse.SUPPRESS,
                                 help=f"same as {flags[-1]} {opt.negated}")
+
+
+def _argument_kwargs(name: str, tp: Any, opt: Option) -> dict[str, Any]:
+    """The argparse keyword arguments of a field: from its type, then its :class:`Option`."""
+    if opt.count:
+        return {"action": "count"}
+    kwargs = _type_kwargs(tp)
+    if opt.choices is not None:
+        choices = opt.choices() if callable(opt.choices) else opt.choices
+        kwargs.update(choices=tuple(choices), metavar=name.upper())
+    if opt.const is not None:
+        kwargs.update(nargs="?", const=opt.const)
+    if opt.metavar is not None:
+        kwargs["metavar"] = opt.metavar
+    return kwargs
 
 
 def _converted(tp: Any, value: Any) -> Any:
