@@ -6,6 +6,7 @@ import ast
 import importlib
 import inspect
 import pkgutil
+from pathlib import Path
 
 import pytest
 
@@ -47,3 +48,30 @@ def test_the_base_is_exported_and_torch_free():
     tree = ast.parse(inspect.getsource(errors))
     imports = [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))]
     assert [ast.unparse(n) for n in imports] == ["from __future__ import annotations"]
+
+
+#: Modules that still raise a bare ValueError (to be moved onto a TorchrlFLError subclass).
+BARE_VALUE_ERRORS = {"torchrl_fl/modules/networks.py", "torchrl_fl/transforms/_rows.py"}
+
+
+def _bare_value_errors(source: str) -> list[int]:
+    lines = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Raise) and node.exc is not None:
+            exc = node.exc.func if isinstance(node.exc, ast.Call) else node.exc
+            if isinstance(exc, ast.Name) and exc.id == "ValueError":
+                lines.append(node.lineno)
+    return lines
+
+
+def test_no_module_raises_a_bare_value_error():
+    root = Path(torchrl_fl.__file__).resolve().parent
+    found = {}
+    for path in sorted(root.rglob("*.py")):
+        name = path.relative_to(root.parent).as_posix()
+        lines = _bare_value_errors(path.read_text(encoding="utf-8"))
+        if lines and name not in BARE_VALUE_ERRORS:
+            found[name] = lines
+    assert found == {}
+    assert _bare_value_errors("def f():\n    raise ValueError('x')\n") == [2]
+    assert _bare_value_errors("raise AlphabetError('x')\n") == []

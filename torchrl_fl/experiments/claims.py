@@ -28,6 +28,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.methods import (
     ACTION_HISTORY,
     BASELINE,
@@ -214,10 +215,10 @@ def register_claim(claim: Claim) -> Claim:
     """Add ``claim`` to :data:`CLAIMS` and return it.
 
     Raises:
-        ValueError: If a claim of that name is registered already.
+        TorchrlFLError: If a claim of that name is registered already.
     """
     if claim.name in CLAIMS:
-        raise ValueError(f"Invalid claim name {claim.name!r}: a claim of that name is "
+        raise TorchrlFLError(f"Invalid claim name {claim.name!r}: a claim of that name is "
                          "registered already.")
     CLAIMS[claim.name] = claim
     return claim

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from torchrl_fl.errors import TorchrlFLError
+
 __all__ = [
     "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "METHODS",
     "NO_AUGMENTATION", "Method", "get_method", "method_names",
@@ -40,7 +42,7 @@ class Method:
         colour: Matplotlib colour in figures.
 
     Raises:
-        ValueError: If ``augmentation`` is not ``None`` or one of :data:`AUGMENTATIONS`.
+        TorchrlFLError: If ``augmentation`` is not ``None`` or one of :data:`AUGMENTATIONS`.
     """
 
     name: str
@@ -52,7 +54,7 @@ class Method:
 
     def __post_init__(self) -> None:
         if self.augmentation is not None and self.augmentation not in AUGMENTATIONS:
-            raise ValueError(f"Invalid augmentation {self.augmentation!r} of method "
+            raise TorchrlFLError(f"Invalid augmentation {self.augmentation!r} of method "
                              f"{self.name!r}: expected None or one of {AUGMENTATIONS}.")
 
 

@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from torchrl_fl.automata.drawing import draw_dfa
+from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.io import atomic_write_bytes
 from torchrl_fl.experiments.methods import METHODS
-from torchrl_fl.experiments.results import Results, SummaryRow, read_results
+from torchrl_fl.experiments.results import Results, ResultsError, SummaryRow, read_results
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure, SubFigure
@@ -113,7 +114,8 @@ def make_figure(
         confidence interval that reaches below zero (a count) is cut there.
 
     Raises:
-        ValueError: If ``rows`` is empty.
+        ResultsError: If ``rows`` is empty.
+        TorchrlFLError: If ``figure`` already has axes.
 
     Example:
         >>> from torchrl_fl.experiments.results import EpisodeRecord, aggregate
@@ -127,13 +129,13 @@ def make_figure(
     from matplotlib.lines import Line2D
 
     if not rows:
-        raise ValueError("Expected at least one summary row to plot, got none.")
+        raise ResultsError("Expected at least one summary row to plot, got none.")
     panels = _panels(rows)
     ncols, nrows = _grid(len(panels))
     fig = figure if figure is not None else Figure(
         figsize=figure_size(rows, panel_size), layout="constrained")
     if fig.axes:
-        raise ValueError(f"Expected an empty figure to draw into, got one with "
+        raise TorchrlFLError(f"Expected an empty figure to draw into, got one with "
                          f"{len(fig.axes)} axes.")
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     spare: dict[str, tuple[str, str]] = {}
@@ -203,7 +205,7 @@ def plot_results(
         ``path`` as a :class:`~pathlib.Path`.
 
     Raises:
-        ValueError: If there is nothing to plot or the file is not a results file.
+        ResultsError: If there is nothing to plot or the file is not a results file.
     """
     if isinstance(results, str | os.PathLike):
         results = read_results(results)

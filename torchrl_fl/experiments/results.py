@@ -41,6 +41,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError
 from torchrl_fl.experiments.io import atomic_write_text, read_json
 
@@ -110,7 +111,7 @@ def _betainc(a: float, b: float, x: float) -> float:
 
 def _check_df(df: float) -> None:
     if not (isinstance(df, int | float) and df > 0 and math.isfinite(df)):
-        raise ValueError(f"Degrees of freedom must be a positive finite number, got {df!r}.")
+        raise TorchrlFLError(f"Degrees of freedom must be a positive finite number, got {df!r}.")
 
 
 def t_cdf(t: float, df: float) -> float:
@@ -124,7 +125,7 @@ def t_cdf(t: float, df: float) -> float:
         ``P(T <= t)``.
 
     Raises:
-        ValueError: If ``df`` is not a positive finite number.
+        TorchrlFLError: If ``df`` is not a positive finite number.
 
     Example:
         >>> round(t_cdf(2.776445, 4), 4)
@@ -153,7 +154,7 @@ def t_quantile(p: float, df: float) -> float:
         The ``t`` with ``t_cdf(t, df) == p``.
 
     Raises:
-        ValueError: If ``p`` is not in ``(0, 1)`` or ``df`` is not positive.
+        TorchrlFLError: If ``p`` is not in ``(0, 1)`` or ``df`` is not positive.
 
     Example:
         >>> round(t_quantile(0.975, 4), 3)
@@ -163,7 +164,7 @@ def t_quantile(p: float, df: float) -> float:
     """
     _check_df(df)
     if not (isinstance(p, int | float) and 0.0 < p < 1.0):
-        raise ValueError(f"Probability must be strictly between 0 and 1, got {p!r}.")
+        raise TorchrlFLError(f"Probability must be strictly between 0 and 1, got {p!r}.")
     if p == 0.5:
         return 0.0
     if p < 0.5:
@@ -233,7 +234,7 @@ def mean_ci(values: Iterable[float], confidence: float = 0.95) -> MeanCI:
         values, ``mean`` is ``nan`` for an empty sample.
 
     Raises:
-        ValueError: If ``confidence`` is not in ``(0, 1)``.
+        TorchrlFLError: If ``confidence`` is not in ``(0, 1)``.
 
     Example:
         >>> m = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
@@ -241,7 +242,7 @@ def mean_ci(values: Iterable[float], confidence: float = 0.95) -> MeanCI:
         (3.0, 1.9632)
     """
     if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be strictly between 0 and 1, got {confidence!r}.")
+        raise TorchrlFLError(f"confidence must be strictly between 0 and 1, got {confidence!r}.")
     xs = [float(v) for v in values]
     n = len(xs)
     if n == 0:
