@@ -1,4 +1,13 @@
-"""DQN training (config, envs, the training loop) and the paper's evaluation protocol.
+"""The application that reproduces the paper, built on the library.
+
+Everything that serves the paper's experiments lives here and nowhere else:
+training configs and presets (``config``), env stacks (``envs``), the DQN
+recipe (``dqn``), the evaluation protocol (``evaluation``), statistics and
+results files (``results``), file I/O (``io``, ``checkpoint``), plots
+(``plot``), the study file (``study``), the sweep (``sweep``), the paper's
+claims (``claims``), the report (``report``) and the ``torchrl-fl`` command
+(``cli``). The library (:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
+:mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`) never imports it.
 
 The config is imported eagerly (it is plain Python); the training functions are
 loaded on first use, so ``import torchrl_fl.experiments.results`` stays light.
