@@ -21,7 +21,9 @@ import tensordict
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["CHECKED_VERSIONS", "enabled", "get", "set_entries", "set_entry", "set_str"]
+__all__ = [
+    "CHECKED_VERSIONS", "enabled", "get", "set_entries", "set_entry", "set_str", "writer",
+]
 
 #: ``[low, high)`` of the ``tensordict`` versions the private calls were checked on.
 CHECKED_VERSIONS = ((0, 14), (0, 15))
@@ -87,6 +89,31 @@ def set_str(td: TensorDictBase, key: str, value: torch.Tensor) -> None:
         td._set_str(key, value, inplace=False, validated=True)
     else:
         td.set(key, value)
+
+
+def writer(td: TensorDictBase, device: Any) -> Any:
+    """A ``write(key, value)`` that does ``td.set(key, value)``, for many writes to one ``td``.
+
+    For values that all live on ``device`` (the caller computes them there, e.g.
+    from one input of ``td``): the lock and ``td``'s device are checked once
+    here; each write with a string key checks the value's batch dims and stores
+    it directly.
+    """
+    if not (enabled and type(td) is TensorDict) or td._is_locked or (
+        td._device is not None and td._device != device
+    ):
+        return td.set
+    batch = td._batch_size
+    ndim = len(batch)
+    store = td._set_str
+
+    def write(key: Any, value: torch.Tensor) -> None:
+        if type(key) is str and value.shape[:ndim] == batch:
+            store(key, value, inplace=False, validated=True)
+        else:
+            td.set(key, value)
+
+    return write
 
 
 def set_entries(td: TensorDictBase, prefix: tuple[str, ...], entries: dict[str, Any]) -> None:

@@ -77,7 +77,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, OneHot, TensorSpec
@@ -172,17 +172,8 @@ def _action_spec(q_actor: TensorDictModuleBase, action_key: NestedKey, spec, num
 
 
 def _writer(tensordict: TensorDictBase, device: torch.device) -> Callable:
-    """``tensordict.set``, through the fast path of :mod:`torchrl_fl._fast` for string keys."""
-    if _fast.enabled and type(tensordict) is TensorDict:
-
-        def write(key, value):
-            if type(key) is str:
-                _fast.set_str(tensordict, key, value)
-            else:
-                tensordict.set(key, value)
-
-        return write
-    return tensordict.set
+    """``tensordict.set``, through the fast path of :mod:`torchrl_fl._fast` where it applies."""
+    return _fast.writer(tensordict, device)
 
 
 # Plain tensor attributes (not buffers) that ``_apply`` moves but never converts.
