@@ -19,7 +19,9 @@ jobs on a shared machine disturb the ratios as little as possible
 (``--wall`` for wall-clock time).
 
 Part 2: the monitor's ``_step`` alone on batches of 64 and 4096 envs, in ns per
-env-step (target for state + violation + mask: < 20 ns at 4096).
+env-step (target for state + violation + mask: < 20 ns at 4096). A monitor
+alone writes no tally; the last row shows what writing it costs (every
+monitor after the first in a chain, or ``write_tally=True``).
 
 Run: ``python benchmarks/bench_transforms.py [--quick]``.
 """
@@ -195,6 +197,8 @@ def main() -> None:
         (plain, "+ count (default)", {}),
         (minatar, "+ count + penalty + cost", {"cost_key": "cost"}),
         (seaquest, "state+violation+mask", {"count_key": None}),
+        (seaquest, "+ count (default)", {}),
+        (seaquest, "+ tally (write_tally=True)", {"write_tally": True}),
     ]
     for c, label, kwargs in cases:
         for one_hot in (False, True):
