@@ -1,15 +1,17 @@
-"""``.ci/run`` leaves nothing in temp folders, whether the tests pass or fail."""
+"""``.ci/run`` runs both jobs and leaves nothing in temp folders, whether the tests pass or fail."""
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
-CI = Path(__file__).resolve().parents[1] / ".ci" / "run"
+ROOT = Path(__file__).resolve().parents[1]
+CI = ROOT / ".ci" / "run"
 
 
 def _stub(path: Path, body: str) -> None:
@@ -17,24 +19,52 @@ def _stub(path: Path, body: str) -> None:
     path.chmod(0o755)
 
 
-@pytest.mark.parametrize("tests_rc", [0, 1])
-def test_ci_removes_its_venv_and_temp_files(tmp_path, tests_rc):
+@pytest.mark.parametrize(("main_rc", "newest_rc"), [(0, 0), (1, 0), (0, 1), (1, 1)])
+def test_ci_runs_both_jobs_and_removes_its_venvs_and_temp_files(tmp_path, main_rc, newest_rc):
     repo, bin_, temp = tmp_path / "repo", tmp_path / "bin", tmp_path / "tmp"
     for folder in (repo / ".ci", bin_, temp):
         folder.mkdir(parents=True)
     shutil.copy(CI, repo / ".ci" / "run")
-    # Stand-ins for the real tools: python3 makes a "venv", pytest writes in its TMPDIR.
+    shutil.copy(ROOT / "constraints.txt", repo / "constraints.txt")
+    log = tmp_path / "log"
+    # Stand-ins for the real tools: python3 makes a "venv", pip logs its constraints, pytest
+    # writes in its TMPDIR and fails as the job under test says (the library's tests: the
+    # newest job; the whole suite: the main job).
     _stub(bin_ / "chromium", "exit 0\n")
-    _stub(bin_ / "python3", 'mkdir -p "$3/bin" && head -c 4096 /dev/zero > "$3/bin/big" && '
+    _stub(bin_ / "python3", f'echo "venv $3" >> {log} && mkdir -p "$3/bin" && '
+          f'head -c 4096 /dev/zero > "$3/bin/big" && '
           f'echo \'PATH="{bin_}:$PATH"\' > "$3/bin/activate"\n')
     _stub(bin_ / "python", "exit 0\n")
-    _stub(bin_ / "pip", "exit 0\n")
-    _stub(bin_ / "pytest", f'echo "$TMPDIR" > {tmp_path}/seen && '
-          f'mkdir "$TMPDIR/pytest-of-ci" && exit {tests_rc}\n')
+    _stub(bin_ / "pip", f'printf "pip %s | " "$*" >> {log}\n'
+          'while [ $# -gt 0 ]; do [ "$1" = -c ] && '
+          f'grep -E "^(torch|torchrl|tensordict)==" "$2" | tr "\\n" " " >> {log}; shift; done\n'
+          f'echo >> {log}\n')
+    _stub(bin_ / "pytest", f'echo "pytest $* in $TMPDIR" >> {log} && '
+          'mkdir -p "$TMPDIR/pytest-of-ci" && '
+          f'case "$*" in *tests/automata*) exit {newest_rc};; *) exit {main_rc};; esac\n')
     env = {**os.environ, "PATH": f"{bin_}:{os.environ['PATH']}", "TMPDIR": str(temp)}
     proc = subprocess.run(["bash", str(repo / ".ci" / "run")], env=env, capture_output=True,
                           text=True, timeout=60)
-    assert proc.returncode == tests_rc, proc.stderr
-    seen = Path((tmp_path / "seen").read_text().strip())
-    assert seen.is_relative_to(temp) and seen != temp  # pytest's temp files went in there...
-    assert list(temp.iterdir()) == []  # ...and the venv and all of it are gone
+    assert (proc.returncode == 0) == (main_rc == newest_rc == 0), proc.stderr
+    lines = log.read_text().splitlines()
+    venvs = [Path(line.split(" ", 1)[1]) for line in lines if line.startswith("venv ")]
+    runs = [line for line in lines if line.startswith("pytest ")]
+    assert len(venvs) == 2 and len(runs) == 2, lines  # both jobs ran, each in its own venv
+    assert all(v.is_relative_to(temp) for v in venvs)
+    main, newest = runs
+    assert main.split(" in ")[0].split() == ["pytest"] and "tests/automata" in newest
+    assert "tests/test_docs.py" not in newest and "tests/training" not in newest
+    for run in runs:  # pytest's temp files went in there...
+        seen = Path(run.rsplit(" in ", 1)[1])
+        assert seen.is_relative_to(temp) and seen != temp
+    # Each job installs torch first, then the project, both with its constraints: the pinned
+    # stack (constraints.txt) for the main job, the newest torchrl/tensordict for the other.
+    installs = [line.split(" | ") for line in lines if " -c " in line]
+    assert [args.split()[-1] for args, _ in installs] == [
+        "torch==2.13.0", ".[dev,docs]", "torch==2.13.0", ".[dev]"]
+    pins = [set(constraints.split()) for _, constraints in installs]
+    pinned = {line.strip() for line in (ROOT / "constraints.txt").read_text().splitlines()
+              if re.match(r"(torch|torchrl|tensordict)==", line)}
+    assert pins[0] == pins[1] == pinned
+    assert pins[2] == pins[3] == {"torch==2.13.0", "torchrl==0.15.0", "tensordict==0.15.7"}
+    assert list(temp.iterdir()) == []  # ...and the venvs and all of it are gone

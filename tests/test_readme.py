@@ -32,6 +32,7 @@ def test_readme_usage_runs_and_the_enforcer_removes_violations(tmp_path) -> None
 def test_readme_commands_match_ci() -> None:
     text = README.read_text()
     ci = (README.parent / ".ci" / "run").read_text()
-    assert "pip install -e '.[dev,docs]' && pytest" in text
-    assert "pip install -e '.[dev,docs]' && pytest" in ci
-    assert "pip install -e . && torchrl-fl run" in text
+    pinned = "pip install -c constraints.txt torch==2.13.0 && pip install -c constraints.txt"
+    assert f"{pinned} -e '.[dev,docs]' && pytest" in text
+    assert f"{pinned} -e '.[dev,docs]' && pytest" in ci
+    assert f"{pinned} -e . && torchrl-fl run" in text
