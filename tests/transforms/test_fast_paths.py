@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import tensordict
 import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, SerialEnv, TransformedEnv
@@ -74,7 +75,8 @@ def _assert_same(fast: TensorDict, public: TensorDict, step: int) -> None:
 
 @pytest.mark.parametrize("kind", ["toy", "serial"])
 def test_fast_and_public_paths_write_the_same_tensordicts(kind, monkeypatch):
-    assert _fast.enabled  # the tensordict of this environment is one the fast paths know
+    # on by default exactly on the tensordict versions the fast paths were checked on
+    assert _fast.enabled == _fast._supported(tensordict.__version__)
     steps = 150 if kind == "toy" else 60
     fast = _rollout(kind, steps)
     monkeypatch.setattr(_fast, "enabled", False)
