@@ -76,7 +76,8 @@ def _assert_same(fast: TensorDict, public: TensorDict, step: int) -> None:
 @pytest.mark.parametrize("kind", ["toy", "serial"])
 def test_fast_and_public_paths_write_the_same_tensordicts(kind, monkeypatch):
     # on by default exactly on the tensordict versions the fast paths were checked on
-    assert _fast.enabled == _fast._supported(tensordict.__version__)
+    forced = os.environ.get("TORCHRL_FL_PUBLIC_TENSORDICT", "") not in ("", "0")
+    assert _fast.enabled == (_fast._supported(tensordict.__version__) and not forced)
     steps = 150 if kind == "toy" else 60
     fast = _rollout(kind, steps)
     monkeypatch.setattr(_fast, "enabled", False)
