@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 from . import presets
-from .alphabet import ActionAlphabet
+from .alphabet import ActionAlphabet, check_symbol, check_symbols
 from .dfa import DFA, product_allowed_table
 from .drawing import draw_dfa
 from .errors import (
@@ -35,6 +35,8 @@ __all__ = [
     "RegexSyntaxError",
     "StateLimitError",
     "UnknownSymbolError",
+    "check_symbol",
+    "check_symbols",
     "compile_regex",
     "draw_dfa",
     "node2vec_embedding",
