@@ -11,7 +11,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from torchrl_fl.constraint import ConstraintError
-from torchrl_fl.transforms.monitor import ActionFormat, read_action_format
+from torchrl_fl.transforms.actions import ActionFormat, read_action_format
 
 __all__ = ["ActionHistory"]
 
