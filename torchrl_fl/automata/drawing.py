@@ -36,8 +36,7 @@ def draw_dfa(
             of on a new figure sized to the automaton.
 
     Returns:
-        The figure drawn on (``fig.savefig(path)``, or the application's
-        :func:`~torchrl_fl.experiments.plot.save_figure` for an atomic write).
+        The figure drawn on (save it with ``fig.savefig(path)``).
 
     Example:
         >>> from torchrl_fl.automata import DFA
