@@ -26,3 +26,14 @@ def restore_cli_state():
     root.setLevel(level)
     os.environ.clear()
     os.environ.update(env)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module of tiny-tensor tests (intra-op threads only add contention)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

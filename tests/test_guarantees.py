@@ -12,7 +12,6 @@ import dataclasses
 from collections import Counter
 
 import pytest
-import torch
 
 from tests._guarantees import CATEGORIES, Oracle, Scenario, describe, draw, run
 
@@ -20,12 +19,7 @@ FAST_KINDS = ("gym", "vec", "serial-out", "serial-in", "toy", "toy-serial")
 SEEDS = range(24)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def check(s: Scenario) -> None:

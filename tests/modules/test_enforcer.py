@@ -17,14 +17,7 @@ from torchrl_fl.automata import ActionAlphabet, AlphabetError, presets, product_
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.modules import ConstraintEnforcer, make_enforced_actors
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: intra-op threads only add contention on the shared CPUs
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # --------------------------------------------------------------------------- helpers

@@ -344,38 +344,28 @@ def determinize(
                 add((((s,), 0, offset + shift, hits >> shift),), lows, offsets, highs)
         return high & ~(any_symbol >> base)
 
+    def collect(bits: int, base: int, cache, sources, moves, lows, highs) -> None:
+        """The moves of each set bit of ``bits`` (NFA state ``base + bit``), cached per state."""
+        while bits:
+            lowest = bits & -bits
+            bits ^= lowest
+            b = base + lowest.bit_length() - 1
+            m = cache[b]
+            if m is None:
+                m = cache[b] = move(sources[b])
+            if compact:
+                moves.append(m)
+            else:
+                for s in m[0]:
+                    lows[s] |= m[1]
+                    highs[s] |= m[3]
+
     def add_successors(low: int, offset: int, high: int, lows, offsets, highs) -> None:
         if high.bit_count() > DENSE_BITS:
             high = add_steps(offset, high, lows, offsets, highs)
         moves = []  # with plain masks, each move is ORed in at once instead
-        low &= ~(1 << final_bit)
-        while low:
-            lowest = low & -low
-            low ^= lowest
-            b = lowest.bit_length() - 1
-            m = low_moves[b]
-            if m is None:
-                m = low_moves[b] = move(low_state[b])
-            if compact:
-                moves.append(m)
-            else:
-                for s in m[0]:
-                    lows[s] |= m[1]
-                    highs[s] |= m[3]
-        base = offset - low_width
-        while high:
-            lowest = high & -high
-            high ^= lowest
-            b = base + lowest.bit_length() - 1
-            m = high_moves[b]
-            if m is None:
-                m = high_moves[b] = move(high_state[b])
-            if compact:
-                moves.append(m)
-            else:
-                for s in m[0]:
-                    lows[s] |= m[1]
-                    highs[s] |= m[3]
+        collect(low & ~(1 << final_bit), 0, low_moves, low_state, moves, lows, highs)
+        collect(high, offset - low_width, high_moves, high_state, moves, lows, highs)
         if moves:
             add(moves, lows, offsets, highs)
 
