@@ -386,7 +386,7 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
 
 
 def cmd_train(args: TrainArgs) -> int:
-    """Train one DQN agent (rerun in the same run folder to resume).
+    """Train one agent with the recipe --algo names (rerun in the same run folder to resume).
 
     Every TrainConfig field is a flag, with the field's docstring as its help;
     ``--preset`` picks the values of the fields not given.
@@ -394,7 +394,7 @@ def cmd_train(args: TrainArgs) -> int:
     config = _config_from(args.preset, args.overrides)  # checked before importing torch
     _check_destination(config.output_dir, "--output-dir", folder=True)
     _check_destination(Path(config.output_dir) / config.name, "the run folder", folder=True)
-    from torchrl_fl.experiments.dqn import train
+    from torchrl_fl.experiments.recipes import train
 
     run_dir = train(config, progress=args.progress, resume=args.resume)
     print(f"run: {run_dir}")

@@ -52,11 +52,13 @@ from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
-    "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
+    "ALGOS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
 METHODS: tuple[str, ...] = method_names()
+#: Training recipes (:mod:`torchrl_fl.experiments.recipes`): DQN or PPO.
+ALGOS: tuple[str, ...] = ("dqn", "ppo")
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
 LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
 #: Loggers: TorchRL's ``CSVLogger``, ``TensorboardLogger`` (needs tensorboard), or none.
@@ -106,6 +108,8 @@ class TrainConfig:
     """
 
     # ---------------------------------------------------------------- what
+    algo: str = option("dqn", choices=ALGOS)
+    """Training recipe: dqn (torchrl_fl.experiments.dqn) or ppo (torchrl_fl.experiments.ppo)."""
     game: str = "MinAtar/Breakout-v1"
     """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``) or an Atari game
     (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network)."""
@@ -236,6 +240,7 @@ class TrainConfig:
                 f"device={self.device!r} is not a training device: expected 'cpu', 'cuda', "
                 "'cuda:N' or 'mps'."
             )
+        _check_choice("algo", self.algo, ALGOS)
         _check_choice("method", self.method, METHODS)
         _check_choice("loss", self.loss, LOSSES)
         _check_choice("log", self.log, LOGGERS)
@@ -300,7 +305,8 @@ class TrainConfig:
             return self.run_name
         game = re.sub(r"[^A-Za-z0-9_.-]+", "-", self.game)
         constraints = "+".join(self.constraints) or "none"
-        return f"{game}__{self.method}__{constraints}__s{self.seed}"
+        method = self.method if self.algo == "dqn" else f"{self.algo}-{self.method}"
+        return f"{game}__{method}__{constraints}__s{self.seed}"
 
     # --------------------------------------------------------- conversion
     def to_dict(self) -> dict[str, Any]:
@@ -383,7 +389,7 @@ class TrainConfig:
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        kind = {"method": "a method", "loss": "a loss", "log": "a logger",
+        kind = {"algo": "a training recipe", "method": "a method", "loss": "a loss", "log": "a logger",
                 "reset": "a reset mode"}[name]
         raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")
 

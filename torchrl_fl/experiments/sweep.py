@@ -362,10 +362,10 @@ class _LogProgress:
 
 
 def _train_task(config: TrainConfig) -> Path:
-    from torchrl_fl.experiments import dqn
+    from torchrl_fl.experiments import recipes
 
-    return dqn.train(config, progress=False, resume=True,
-                     callback=_LogProgress(f"{config.method} s{config.seed}"))
+    return recipes.train(config, progress=False, resume=True,
+                         callback=_LogProgress(f"{config.method} s{config.seed}"))
 
 
 def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
@@ -388,15 +388,15 @@ def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
     Raises:
         Exception: The first failure of a run (after the other runs finished).
     """
-    from torchrl_fl.experiments import dqn
+    from torchrl_fl.experiments import recipes
 
     jobs = max(1, min(jobs, len(configs)))
     for i, c in enumerate(configs, 1):
         logger.info("run %d/%d: %s seed %d, %d frames -> %s", i, len(configs), c.method, c.seed,
                     c.total_frames, Path(c.output_dir) / c.name)
     if jobs == 1:
-        return [dqn.train(c, progress=progress, resume=True,
-                          callback=None if progress else _LogProgress(f"{c.method} s{c.seed}"))
+        return [recipes.train(c, progress=progress, resume=True,
+                              callback=None if progress else _LogProgress(f"{c.method} s{c.seed}"))
                 for c in configs]
     out: list[Any] = [None] * len(configs)
     errors: list[BaseException] = []
@@ -463,7 +463,7 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
     """Train (or resume) one run if needed, evaluate it, write its curve and agent file."""
     import torch
 
-    from torchrl_fl.experiments import dqn, evaluation
+    from torchrl_fl.experiments import evaluation, recipes
 
     study, run = task
     with _run_lock(run) as locked:
@@ -482,7 +482,8 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
         if status.state != "trained":
             logger.info("Training %s (%d frames).", run.name, run.config.total_frames)
             wall, cpu = _clocks()
-            dqn.train(run.config, progress=False, resume=True, callback=_LogProgress(run.name))
+            recipes.train(run.config, progress=False, resume=True,
+                          callback=_LogProgress(run.name))
             now_wall, now_cpu = _clocks()
             timing = {"train_wall_s": timing["train_wall_s"] + now_wall - wall,
                       "train_cpu_s": timing["train_cpu_s"] + now_cpu - cpu,
@@ -675,7 +676,7 @@ def run_sweep(
     if tasks:
         # Import the training code once, here: every forked worker of this sitting then runs
         # the same code, even if the files change on disk while the study runs.
-        from torchrl_fl.experiments import dqn, evaluation  # noqa: F401
+        from torchrl_fl.experiments import dqn, evaluation, recipes  # noqa: F401
     if jobs == 1:
         for i, task in enumerate(tasks):
             try:
