@@ -52,7 +52,8 @@ from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
-    "ALGOS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
+    "ALGOS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError",
+    "TrainConfig",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
@@ -389,8 +390,8 @@ class TrainConfig:
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        kind = {"algo": "a training recipe", "method": "a method", "loss": "a loss", "log": "a logger",
-                "reset": "a reset mode"}[name]
+        kind = {"algo": "a training recipe", "method": "a method", "loss": "a loss",
+                "log": "a logger", "reset": "a reset mode"}[name]
         raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")
 
 
