@@ -21,21 +21,25 @@ from .enforcer import (
     EnforcedActors,
     make_enforced_actors,
 )
+from .masking import MASK_DISTRIBUTIONS, ConstraintMask, masked_actor
 from .networks import AugmentedQNetwork, ImageInput, make_q_actor, minatar_dqn, nature_dqn
 
 __all__ = [
     "ENFORCE_WHERE",
     "LOOKAHEAD_MODES",
+    "MASK_DISTRIBUTIONS",
     "ActionHistoryEncoder",
     "AugmentationModule",
     "AugmentedQNetwork",
     "ConstraintEnforcer",
+    "ConstraintMask",
     "EmbeddingStateEncoder",
     "EnforcedActors",
     "ImageInput",
     "OneHotStateEncoder",
     "make_enforced_actors",
     "make_q_actor",
+    "masked_actor",
     "minatar_dqn",
     "nature_dqn",
 ]
