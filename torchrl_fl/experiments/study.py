@@ -31,7 +31,7 @@ from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainCo
 from torchrl_fl.experiments.io import read_json
 from torchrl_fl.experiments.names import short_game, slug
 
-__all__ = ["Cell", "Run", "Study", "StudyError", "load_study"]
+__all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 
 #: TrainConfig fields the sweep sets itself; a study may not override them.
 _SET_BY_SWEEP = ("game", "constraints", "method", "seed", "output_dir", "run_name", "preset")
@@ -94,6 +94,39 @@ class Run:
         return Path(self.config.output_dir) / self.config.name
 
 
+@dataclass(frozen=True)
+class Resources:
+    """What one agent asks of the machine that trains it (the ``"resources"`` study key).
+
+    The Ray backend gives each agent's task these resources (Ray schedules it on a
+    node that has them free); the local backend runs ``jobs`` agents at a time and
+    reads none of them.
+
+    Attributes:
+        cpus: CPU cores per agent (Ray's ``num_cpus``; fractions allowed).
+        gpus: GPUs per agent (Ray's ``num_gpus``; fractions share a GPU).
+        memory_gb: Memory reserved per agent, in GiB (Ray's ``memory``; 0 reserves none).
+
+    Example:
+        >>> Resources(gpus=1).to_dict()
+        {'cpus': 1.0, 'gpus': 1.0, 'memory_gb': 0.0}
+    """
+
+    cpus: float = 1.0
+    gpus: float = 0.0
+    memory_gb: float = 0.0
+
+    def to_dict(self) -> dict[str, float]:
+        """The study file's ``"resources"`` object."""
+        return {"cpus": float(self.cpus), "gpus": float(self.gpus),
+                "memory_gb": float(self.memory_gb)}
+
+
+_RESOURCES = {"cpus": "CPU cores per agent (> 0, default 1)",
+              "gpus": "GPUs per agent (>= 0, default 0)",
+              "memory_gb": "memory reserved per agent in GiB (>= 0, default 0: none)"}
+
+
 _KEYS: dict[str, str] = {
     "name": "study name (a plain folder name)",
     "description": "free text",
@@ -112,6 +145,8 @@ _KEYS: dict[str, str] = {
     "docs_dir": "folder of the docs page that includes report.rst (default docs)",
     "device": "torch device (default cpu)",
     "claims": f"list of claims judged in the report, of {tuple(CLAIMS)} (default: none)",
+    "resources": "what each agent asks of the Ray backend: {\"cpus\": 1, \"gpus\": 0, "
+                 "\"memory_gb\": 0}",
 }
 _REQUIRED = ("name", "games", "methods", "train_seeds")
 
@@ -142,6 +177,7 @@ class Study:
         device: Torch device.
         claims: Names of the claims (:data:`~torchrl_fl.experiments.claims.CLAIMS`) the
             report judges, in order; a study without a ``"claims"`` key judges none.
+        resources: What each agent's task asks of the Ray backend (:class:`Resources`).
         description: Free text.
         source: Where the study was read from (for error messages).
     """
@@ -162,6 +198,7 @@ class Study:
     docs_dir: str = "docs"
     device: str = "cpu"
     claims: tuple[str, ...] = ()
+    resources: Resources = Resources()
     description: str = ""
     source: str = "<study>"
 
@@ -214,6 +251,7 @@ class Study:
         games = _check_games(data["games"], bad)
         methods = _check_names("methods", data["methods"], METHODS, bad)
         claims = _check_claims(data.get("claims", []), bad)
+        resources = _check_resources(data.get("resources", {}), bad)
         seeds = {k: _check_seeds(k, data[k], bad) for k in ("train_seeds", "test_seeds")
                  if k in data}
         ints = {}
@@ -254,7 +292,8 @@ class Study:
             overrides=dict(overrides), runs_dir=data.get("runs_dir", f"runs/{name}"),
             results_dir=data.get("results_dir", f"results/{name}"),
             docs_dir=data.get("docs_dir", "docs"), device=data.get("device", "cpu"),
-            claims=claims, description=data.get("description", ""), source=source)
+            claims=claims, resources=resources, description=data.get("description", ""),
+            source=source)
         if Path(study.results_dir).resolve() == Path(study.runs_dir).resolve():
             raise bad("results_dir", f"{study.results_dir!r} must differ from runs_dir: "
                                      "checkpoints never go with the results.")
@@ -358,6 +397,27 @@ def _check_claims(names: Any, bad: Callable[[str, str], StudyError]) -> tuple[st
     if len(set(names)) != len(names):
         raise bad("claims", f"{list(names)!r} lists a claim twice; expected distinct names.")
     return tuple(names)
+
+
+def _check_resources(value: Any, bad: Callable[[str, str], StudyError]) -> Resources:
+    if not isinstance(value, Mapping):
+        raise bad("resources", f"{value!r} must be a mapping with some of {sorted(_RESOURCES)}.")
+    unknown = sorted(set(value) - set(_RESOURCES))
+    if unknown:
+        raise bad(f"resources.{unknown[0]}", f"unknown resource {unknown[0]!r}; expected some "
+                                             f"of {sorted(_RESOURCES)}.")
+    out = {}
+    for key, what in _RESOURCES.items():
+        if key not in value:
+            continue
+        number = value[key]
+        low_open = key == "cpus"
+        if (isinstance(number, bool) or not isinstance(number, int | float)
+                or not math.isfinite(number) or number < 0 or (low_open and number == 0)):
+            raise bad(f"resources.{key}", f"{number!r} must be a number {'>' if low_open else '>='}"
+                                          f" 0; expected {what}.")
+        out[key] = float(number)
+    return Resources(**out)
 
 
 def _check_override(key: str, value: Any, hint: Any,

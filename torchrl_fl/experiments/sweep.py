@@ -9,8 +9,9 @@ per game, constraint, method and training seed; :func:`run_sweep` does the
 work that is missing:
 
 1. **train** each run on one of ``jobs`` worker processes (each with one torch
-   thread), resuming a killed run from its checkpoint
-   (:func:`~torchrl_fl.experiments.dqn.train`);
+   thread), or as a Ray task on a local Ray or a cluster (``backend="ray"``,
+   :mod:`~torchrl_fl.experiments.ray_backend`), resuming a killed run from its
+   checkpoint (:func:`~torchrl_fl.experiments.dqn.train`);
 2. **evaluate** each trained agent with and without the enforcer (the paper's
    protocol, :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`) and write
    its *agent file* at once, atomically;
@@ -595,6 +596,8 @@ def run_sweep(
     jobs: int = 2,
     games: Iterable[str] | None = None,
     dry_run: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> SweepSummary:
     """Do every run of ``study`` that is not done yet, then aggregate.
 
@@ -602,20 +605,40 @@ def run_sweep(
         study: The study.
         jobs: Runs worked on at the same time, each in its own process (one
             torch thread each, so the number of cores). ``1`` works in this process.
+            On the Ray backend: the size of a local Ray started for the sweep
+            (``jobs * study.resources.cpus`` CPUs); a cluster's resources decide there.
         games: Only these games (env ids or short names); the aggregation still
             covers every agent file of the study.
         dry_run: Only report each run's status (nothing is trained or written).
+        backend: ``"local"`` (worker processes on this machine) or ``"ray"`` (one Ray
+            task per run, with ``study.resources``; :mod:`~torchrl_fl.experiments.ray_backend`).
+            Both give the same guarantees: finished runs skipped, partial ones resumed,
+            a run never trained twice at once, aggregation after each finished run.
+        address: The Ray cluster to join (``"auto"``, ``"HOST:PORT"``); ``None`` starts a
+            local Ray for the sweep. Only with ``backend="ray"``.
 
     Returns:
         The :class:`SweepSummary`.
 
     Raises:
-        StudyError: If a game in ``games`` is not in the study, ``jobs < 1``, or
+        StudyError: If a game in ``games`` is not in the study, ``jobs < 1``, the backend
+            is unknown, ``backend="ray"`` without the ``ray`` package (the message says how
+            to install it), an address without the Ray backend, or
             ``results_dir/sittings.json`` is damaged (nothing is trained then, and the
             file is left as it is).
     """
+    from torchrl_fl.experiments.ray_backend import BACKENDS, require_ray
+
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise StudyError(f"jobs={jobs!r} must be an int >= 1.")
+    if backend not in BACKENDS:
+        raise StudyError(f"backend={backend!r} is not a sweep backend; expected one of "
+                         f"{BACKENDS}.")
+    if address is not None and backend != "ray":
+        raise StudyError(f"address={address!r} names a Ray cluster; expected backend='ray' "
+                         f"with it, got backend={backend!r}.")
+    if backend == "ray":
+        require_ray()  # before any work: say how to install it
     runs = study.runs(games=games)
     summary = SweepSummary(runs=[r.name for r in runs])
     summary.status = {r.name: run_status(study, r) for r in runs}
@@ -639,7 +662,7 @@ def run_sweep(
                 len(summary.skipped), len(todo), jobs)
     started = utc_now()
     sitting = {"id": f"{started}/{os.getpid()}/{secrets.token_hex(4)}", "started": started,
-               "updated": started, "jobs": jobs, "finished": [],
+               "updated": started, "jobs": jobs, "backend": backend, "finished": [],
                "failed": [name for name, _ in damaged]}
 
     def record_and_aggregate() -> None:
@@ -677,7 +700,12 @@ def run_sweep(
         # Import the training code once, here: every forked worker of this sitting then runs
         # the same code, even if the files change on disk while the study runs.
         from torchrl_fl.experiments import dqn, evaluation, recipes  # noqa: F401
-    if jobs == 1:
+    if backend == "ray":
+        from torchrl_fl.experiments.ray_backend import run_on_ray
+
+        run_on_ray(_do_run, tasks, done, resources=study.resources, address=address, jobs=jobs,
+                   names=[f"agent:{r.name}" for r in todo])
+    elif jobs == 1:
         for i, task in enumerate(tasks):
             try:
                 value, ok = _do_run(task), True
