@@ -25,18 +25,25 @@ from .errors import (
     StateLimitError,
     UnknownSymbolError,
 )
-from .regex import compile_regex
+from .labeled import LabeledDFA
+from .propositions import PropositionError, Propositions, UnknownPropositionError
+from .regex import compile_guarded, compile_regex
 
 __all__ = [
     "DFA",
     "ActionAlphabet",
     "AlphabetError",
     "AutomataError",
+    "LabeledDFA",
+    "PropositionError",
+    "Propositions",
     "RegexSyntaxError",
     "StateLimitError",
+    "UnknownPropositionError",
     "UnknownSymbolError",
     "check_symbol",
     "check_symbols",
+    "compile_guarded",
     "compile_regex",
     "draw_dfa",
     "node2vec_embedding",

@@ -92,8 +92,10 @@ from .errors import (
     StateLimitError,
     UnknownSymbolError,
 )
+from .labeled import LabeledDFA, step_symbol
+from .propositions import Propositions, UnknownPropositionError
 
-__all__ = ["DEFAULT_MAX_STATES", "NFA_STATES_PER_STATE", "compile_regex"]
+__all__ = ["DEFAULT_MAX_STATES", "NFA_STATES_PER_STATE", "compile_guarded", "compile_regex"]
 
 #: Default ``max_states`` of :func:`compile_regex`: the most DFA states it builds.
 DEFAULT_MAX_STATES = 100_000
@@ -103,10 +105,11 @@ NFA_STATES_PER_STATE = 20
 _NAME_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
 _OPERATOR_CHARS = frozenset(".|&~()[]^*+?")
 _QUANTIFIERS = frozenset("*+?{")
-_ATOM_START = frozenset({"sym", ".", "(", "["})
+_AFTER_ATOM = _QUANTIFIERS | {"<"}  # what makes a symbol more than a plain symbol
+_ATOM_START = frozenset({"sym", ".", "(", "[", "<"})
 _MAX_REPEAT = 10_000
 _MAX_DEPTH = 100
-_OPERAND = "a symbol, '.', '(', '[' or '~'"
+_OPERAND = "a symbol, '.', '(', '[', '<' or '~'"
 
 
 # --------------------------------------------------------------------- AST
@@ -182,6 +185,8 @@ class _Token:
     symbol: int = -1
     low: int = 0
     high: int | None = None
+    guard: object = None  # "<": the guard expression (see _Guard)
+    names: tuple[str, ...] = ()  # "<": the propositions it names
 
 
 def _count(pattern: str, i: int) -> tuple[int | None, int]:
@@ -220,7 +225,111 @@ def _counted_repeat(pattern: str, i: int) -> _Token:
     return _Token("{", i, pattern[i : j + 1], low=low or 0, high=high)
 
 
-def _tokenize(pattern: str, symbols: tuple[str, ...]) -> list[_Token]:
+class _Guard:
+    """Parse a guard ``<...>`` at ``pattern[i] == '<'``: ``!``, ``&``, ``|``, parentheses.
+
+    The expression is nested tuples: ``("var", name)``, ``("const", bool)``,
+    ``("not", e)``, ``("and", e, ...)``, ``("or", e, ...)``.
+    """
+
+    def __init__(self, pattern: str, i: int, propositions: Propositions) -> None:
+        self.pattern, self.open, self.at = pattern, i, i + 1
+        self.propositions = propositions
+        self.names: list[str] = []
+
+    def parse(self) -> _Token:
+        self.skip()
+        if self.peek() == ">":
+            raise RegexSyntaxError(self.pattern, self.at, "a proposition in the guard (empty '<>')")
+        expr = self.disjunction()
+        if self.peek() != ">":
+            raise RegexSyntaxError(
+                self.pattern, self.at,
+                f"'&', '|' or '>' to close the guard '<' at position {self.open}",
+            )
+        self.at += 1
+        return _Token("<", self.open, self.pattern[self.open : self.at], guard=expr,
+                      names=tuple(self.names))
+
+    def peek(self) -> str:
+        return self.pattern[self.at : self.at + 1]
+
+    def skip(self) -> None:
+        while self.at < len(self.pattern) and self.pattern[self.at].isspace():
+            self.at += 1
+
+    def _binary(self, operator: str, kind: str, operand):
+        items = [operand()]
+        while self.peek() == operator:
+            self.at += 1
+            self.skip()
+            items.append(operand())
+        return items[0] if len(items) == 1 else (kind, *items)
+
+    def disjunction(self):
+        return self._binary("|", "or", self.conjunction)
+
+    def conjunction(self):
+        return self._binary("&", "and", self.negation)
+
+    def negation(self):
+        c = self.peek()
+        if c == "!":
+            self.at += 1
+            self.skip()
+            return ("not", self.negation())
+        if c == "(":
+            opening = self.at
+            self.at += 1
+            self.skip()
+            expr = self.disjunction()
+            if self.peek() != ")":
+                raise RegexSyntaxError(
+                    self.pattern, self.at, f"')' to close the '(' at position {opening}"
+                )
+            self.at += 1
+            self.skip()
+            return expr
+        if c == "~":
+            raise RegexSyntaxError(
+                self.pattern, self.at,
+                "a proposition, '!' or '(' (a guard negates with '!'; '~' is the complement "
+                "of a language)",
+            )
+        start = self.at
+        while self.at < len(self.pattern) and self.pattern[self.at] in _NAME_CHARS:
+            self.at += 1
+        name = self.pattern[start : self.at]
+        if not name:
+            expected = "'>' or a proposition" if c == "" else "a proposition, '!' or '('"
+            if c == "":
+                expected = f"a proposition and '>' to close the guard '<' at position {self.open}"
+            raise RegexSyntaxError(self.pattern, start, expected)
+        self.skip()
+        if name in ("true", "false"):
+            return ("const", name == "true")
+        if name not in self.propositions:
+            raise UnknownPropositionError(name, self.propositions.names, self.pattern, start)
+        self.names.append(name)
+        return ("var", name)
+
+
+def _holds(expr, values: dict[str, bool]) -> bool:
+    kind = expr[0]
+    if kind == "var":
+        return values[expr[1]]
+    if kind == "const":
+        return expr[1]
+    if kind == "not":
+        return not _holds(expr[1], values)
+    if kind == "and":
+        return all(_holds(e, values) for e in expr[1:])
+    return any(_holds(e, values) for e in expr[1:])
+
+
+def _tokenize(
+    pattern: str, symbols: tuple[str, ...], propositions: Propositions | None = None
+) -> list[_Token]:
     index = {s: i for i, s in enumerate(symbols)}
     tokens: list[_Token] = []
     i, n = 0, len(pattern)
@@ -244,6 +353,17 @@ def _tokenize(pattern: str, symbols: tuple[str, ...]) -> list[_Token]:
             token = _counted_repeat(pattern, i)
             tokens.append(token)
             i += len(token.text)
+        elif c == "<":
+            if propositions is None:
+                raise RegexSyntaxError(
+                    pattern, i,
+                    "a symbol, an operator (.|&~()[]^*+?{) or whitespace (a guard '<...>' "
+                    "needs declared propositions: compile_guarded(..., propositions) or "
+                    "Constraint.from_regex(..., propositions=...))",
+                )
+            token = _Guard(pattern, i, propositions).parse()
+            tokens.append(token)
+            i += len(token.text)
         elif c in _OPERATOR_CHARS:
             tokens.append(_Token(c, i, c))
             i += 1
@@ -259,13 +379,23 @@ def _tokenize(pattern: str, symbols: tuple[str, ...]) -> list[_Token]:
 class _Parser:
     """Recursive descent over the token list; one method per grammar rule."""
 
-    def __init__(self, pattern: str, symbols: tuple[str, ...]) -> None:
+    def __init__(
+        self, pattern: str, symbols: tuple[str, ...], propositions: Propositions | None = None
+    ) -> None:
         self.pattern = pattern
-        self.num_symbols = len(symbols)
-        self.tokens = _tokenize(pattern, symbols)
+        self.tokens = _tokenize(pattern, symbols, propositions)
+        self.used: tuple[str, ...] = ()
+        self.minterms: tuple[tuple[bool, ...], ...] = ((),)
+        if propositions is not None:
+            self.used = propositions.check_used(n for t in self.tokens for n in t.names)
+            self.minterms = propositions.minterms(self.used)
+        # step symbol s * M + m: action symbol s under minterm m (M = 1 without guards)
+        m = self.num_labels = len(self.minterms)
+        self.num_symbols = len(symbols) * m
         self.at = 0
         self.depth = 0
-        self.symbol_nodes = [_Symbols(frozenset((i,))) for i in range(len(symbols))]
+        self.symbol_nodes = [_Symbols(frozenset(range(i * m, (i + 1) * m)))
+                             for i in range(len(symbols))]
 
     def peek(self) -> _Token:
         return self.tokens[self.at]
@@ -322,7 +452,7 @@ class _Parser:
         tokens = self.tokens
         while True:
             token = tokens[self.at]
-            if token.kind == "sym" and tokens[self.at + 1].kind not in _QUANTIFIERS:
+            if token.kind == "sym" and tokens[self.at + 1].kind not in _AFTER_ATOM:
                 self.at += 1  # a plain symbol: the common case, without the descent
                 items.append(self.symbol_nodes[token.symbol])
             elif token.kind in _ATOM_START or token.kind == "~":
@@ -360,6 +490,11 @@ class _Parser:
             token.kind, (token.low, token.high)
         )
         node = _repeat(node, low, high, (first, token.position + len(token.text)))
+        if self.attached_guard():
+            raise self.error(
+                self.peek(), "no guard after a repetition (a guard tests one step: put it "
+                "on the symbol, '.' or class, as in 'f<x>*')",
+            )
         if self.peek().kind in _QUANTIFIERS:
             raise self.error(
                 self.peek(),
@@ -367,21 +502,48 @@ class _Parser:
             )
         return node
 
+    def attached_guard(self) -> bool:
+        """Whether the next token is a guard written right after the previous one."""
+        token = self.peek()
+        return (
+            token.kind == "<" and token.position > 0
+            and not self.pattern[token.position - 1].isspace()
+        )
+
+    def guarded(self, node: _Symbols, guard: _Token) -> _Symbols:
+        """The steps of ``node`` under which the guard holds."""
+        holds = {
+            m for m, minterm in enumerate(self.minterms)
+            if _holds(guard.guard, dict(zip(self.used, minterm, strict=True)))
+        }
+        return _Symbols(frozenset(i for i in node.symbols if i % self.num_labels in holds))
+
     def atom(self) -> _Node:
         token = self.take()
+        if token.kind == "<":  # a guard alone: any action under it
+            return self.guarded(_Symbols(frozenset(range(self.num_symbols))), token)
         if token.kind == "sym":
-            return self.symbol_nodes[token.symbol]
-        if token.kind == ".":
-            return _Symbols(frozenset(range(self.num_symbols)))
-        if token.kind == "(":
+            node = self.symbol_nodes[token.symbol]
+        elif token.kind == ".":
+            node = _Symbols(frozenset(range(self.num_symbols)))
+        elif token.kind == "(":
             self.enter(token)
             node = self.union()
             if self.peek().kind != ")":
                 raise self.error(self.peek(), f"')' to close the '(' at position {token.position}")
             self.take()
             self.depth -= 1
+            if self.attached_guard():
+                raise self.error(
+                    self.peek(), "no guard after ')' (a guard tests one step: put it on each "
+                    "symbol, '.' or class, as in 'l<x> r<x>')",
+                )
             return node
-        return self.symbol_class(token)  # token.kind == "["
+        else:
+            node = self.symbol_class(token)  # token.kind == "["
+        if self.attached_guard():
+            node = self.guarded(node, self.take())
+        return node
 
     def symbol_class(self, opening: _Token) -> _Node:
         negated = self.peek().kind == "^"
@@ -400,13 +562,21 @@ class _Parser:
         if token.kind != "]":
             raise self.error(token, "a symbol or ']' (a class holds symbols only)")
         self.take()
+        m = self.num_labels
         if negated:
-            members = set(range(self.num_symbols)) - members
-        return _Symbols(frozenset(members))
+            members = set(range(self.num_symbols // m)) - members
+        return _Symbols(frozenset(i for s in members for i in range(s * m, (s + 1) * m)))
 
 
 def _parse(pattern: str, symbols: tuple[str, ...]) -> _Node:
     return _Parser(pattern, symbols).parse()
+
+
+def _parser(
+    pattern: str, symbols: tuple[str, ...], propositions: Propositions | None
+) -> tuple[_Parser, _Node]:
+    parser = _Parser(pattern, symbols, propositions)
+    return parser, parser.parse()
 
 
 # --------------------------------------------------------------- compiler
@@ -637,11 +807,83 @@ multiplies them. Lower its count, or raise the limit with compile_regex(..., max
           .* l .{20}
                ^
     """
+    dfa, _, _ = _compile(pattern, symbols, None, max_states)
+    return dfa
+
+
+def compile_guarded(
+    pattern: str,
+    symbols: Sequence[str] | ActionAlphabet,
+    propositions: Propositions,
+    *,
+    max_states: int = DEFAULT_MAX_STATES,
+) -> LabeledDFA:
+    """Compile a pattern with guards over propositions to a DFA over step symbols.
+
+    The grammar is :func:`compile_regex`'s, with guards: ``f<alien>``, ``[l r]<!x>``,
+    ``.<a & !b>`` test the labels of one step, and a guard alone (``<x>``) is a
+    guard on ``.``. Inside ``< >``, ``!`` (not), ``&`` (and), ``|`` (or),
+    parentheses, ``true`` and ``false``. A guard written right after a symbol,
+    ``.`` or class (no blank between) tests that step; after a blank it is a
+    step of its own. Only the propositions the pattern names enter the
+    alphabet, and only their minterms that the declarations allow (see the
+    Semantics page of the docs).
+
+    Args:
+        pattern: The pattern, e.g. ``".* f<!alien-above>"``.
+        symbols: The action symbols, in order.
+        propositions: The declared propositions.
+        max_states: As for :func:`compile_regex`.
+
+    Returns:
+        The :class:`~torchrl_fl.automata.labeled.LabeledDFA`: a minimal complete
+        DFA over the step symbols (action major, minterm minor), numbered
+        breadth-first in that order. With no guard it has the very DFA that
+        :func:`compile_regex` gives.
+
+    Raises:
+        UnknownPropositionError: If a guard names an undeclared proposition.
+        PropositionError: If the pattern uses more than
+            :data:`~torchrl_fl.automata.propositions.MAX_USED_PROPOSITIONS`.
+        RegexSyntaxError, UnknownSymbolError, StateLimitError, AutomataError:
+            As for :func:`compile_regex`.
+
+    Example:
+        >>> from torchrl_fl.automata.propositions import Propositions
+        >>> props = Propositions(["alien", "bullet"])
+        >>> ldfa = compile_guarded(".* f<!alien>", ["n", "f", "l", "r"], props)
+        >>> ldfa.used, ldfa.num_states
+        (('alien',), 2)
+        >>> ldfa.accepts([("l", {"bullet"}), ("f", {"bullet"})])
+        True
+        >>> compile_guarded(".* f<alien & !bullet>{2}", ["n", "f"], props).num_labels
+        4
+    """
+    if not isinstance(propositions, Propositions):
+        raise AutomataError(
+            f"Invalid propositions {propositions!r}: expected a "
+            "torchrl_fl.automata.Propositions."
+        )
+    dfa, used, minterms = _compile(pattern, symbols, propositions, max_states)
+    return LabeledDFA(dfa=dfa, actions=check_symbols(symbols), propositions=propositions,
+                      used=used, minterms=minterms)
+
+
+def _compile(
+    pattern: str,
+    symbols: Sequence[str] | ActionAlphabet,
+    propositions: Propositions | None,
+    max_states: int,
+) -> tuple[DFA, tuple[str, ...], tuple[tuple[bool, ...], ...]]:
+    """The DFA over step symbols, the used propositions and their minterms."""
     symbols = check_symbols(symbols)
     if not isinstance(pattern, str):
         raise AutomataError(f"Invalid pattern {pattern!r}: expected a str.")
     max_states = _check_max_states(max_states)
-    node = _parse(pattern, symbols)
+    parser, node = _parser(pattern, symbols, propositions)
+    used, minterms = parser.used, parser.minterms
+    if len(minterms) > 1:
+        symbols = tuple(step_symbol(s, m) for s in symbols for m in minterms)
     size = _nfa_size(node)
     nfa_limit = NFA_STATES_PER_STATE * max_states
     if size > nfa_limit:
@@ -656,10 +898,10 @@ multiplies them. Lower its count, or raise the limit with compile_regex(..., max
     class_of = _symbol_classes(node, len(symbols))
     dfa = _Compiler(pattern, symbols, class_of, max_states).dfa(node)
     if dfa.symbols == symbols:
-        return dfa
+        return dfa, used, minterms
     # Copying a class's column to each of its symbols keeps the DFA minimal and
     # its numbering canonical: a class's successor is first met at its first symbol.
     return DFA(
         symbols=symbols, transitions=dfa.transitions[:, class_of], start=dfa.start,
         accepting=dfa.accepting,
-    )
+    ), used, minterms
