@@ -33,6 +33,6 @@ def test_readme_commands_match_ci() -> None:
     text = README.read_text()
     ci = (README.parent / ".ci" / "run").read_text()
     pinned = "pip install -c constraints.txt torch==2.13.0 && pip install -c constraints.txt"
-    assert f"{pinned} -e '.[dev,docs]' && pytest" in text
-    assert f"{pinned} -e '.[dev,docs]' && pytest" in ci
+    assert f"{pinned} -e '.[dev,docs,ray]' && pytest" in text
+    assert f"{pinned} -e '.[dev,docs,ray]' && pytest" in ci
     assert f"{pinned} -e . && torchrl-fl run" in text
