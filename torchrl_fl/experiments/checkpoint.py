@@ -25,11 +25,11 @@ __all__ = [
 
 
 class ResultsError(TorchrlFLError):
-    """A results, run or study-record file that is missing, unreadable or has another layout."""
+    """A results, run or study-record file that is missing, unreadable or has another layout.
 
-
-# Public as ``torchrl_fl.experiments.results.ResultsError`` (tracebacks name it so).
-ResultsError.__module__ = "torchrl_fl.experiments.results"
+    Defined here, beside the checkpoint reader that raises its subclass, and
+    re-exported by :mod:`torchrl_fl.experiments.results`, which raises it too.
+    """
 
 
 class CheckpointError(ResultsError):
@@ -37,9 +37,6 @@ class CheckpointError(ResultsError):
 
     The message names the file and says what to do about it.
     """
-
-
-CheckpointError.__module__ = "torchrl_fl.experiments.results"
 
 
 #: What each file of a run folder must hold, and what to do when it is damaged.
