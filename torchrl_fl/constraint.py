@@ -23,6 +23,8 @@ import torch
 
 from torchrl_fl.automata.alphabet import ActionAlphabet, check_symbols
 from torchrl_fl.automata.dfa import DFA
+from torchrl_fl.automata.labeled import LabeledDFA
+from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.errors import TorchrlFLError
 
 __all__ = ["RESET_MODES", "Constraint", "ConstraintError"]
@@ -107,8 +109,10 @@ class Constraint:
     ) -> None:
         if not isinstance(name, str) or not name:
             raise ConstraintError(f"name must be a non-empty string, got {name!r}.")
-        if not isinstance(dfa, DFA):
-            raise ConstraintError(f"dfa must be a torchrl_fl.automata.DFA, got {type(dfa)!r}.")
+        if not isinstance(dfa, (DFA, LabeledDFA)):
+            raise ConstraintError(
+                f"dfa must be a torchrl_fl.automata.DFA (or LabeledDFA), got {type(dfa)!r}."
+            )
         if reset not in RESET_MODES:
             raise ConstraintError(f"reset must be one of {RESET_MODES}, got {reset!r}.")
         self._name = name
@@ -129,14 +133,23 @@ class Constraint:
                 penalties[state] = value
         else:
             penalties[accepting] = self._penalty
-        one_step_filled, one_step_level = _with_fallback(one_step, one_step)
-        lookahead_filled, lookahead_level = _with_fallback(lookahead, one_step)
+        shape = one_step.shape  # [Q, A], or [Q, M, A] for a state-conditioned DFA
+        flat_one_step, flat_lookahead = one_step.reshape(-1, shape[-1]), lookahead.reshape(
+            -1, shape[-1]
+        )
+        one_step_filled, one_step_level = _with_fallback(flat_one_step, flat_one_step)
+        lookahead_filled, lookahead_level = _with_fallback(flat_lookahead, flat_one_step)
+        one_step_filled, lookahead_filled = (
+            one_step_filled.reshape(shape), lookahead_filled.reshape(shape)
+        )
+        one_step_level = one_step_level.reshape(shape[:-1])
+        lookahead_level = lookahead_level.reshape(shape[:-1])
         if lookahead_level.any():
             logger.debug(
                 "Constraint %r: the lookahead mask falls back in states %s (1: one-step, "
                 "2: all actions).",
                 name,
-                {int(q): int(lv) for q, lv in enumerate(lookahead_level) if lv},
+                {int(q): int(lv) for q, lv in enumerate(lookahead_level.reshape(-1)) if lv},
             )
         severity = np.where(violations, np.abs(penalties)[transitions], 0.0).astype(np.float32)
         self._tables: dict[str, torch.Tensor] = {
@@ -191,6 +204,7 @@ class Constraint:
         penalty: float | Mapping[int, float] = 0.0,
         reset: str = "partial",
         max_states: int | None = None,
+        propositions: Propositions | None = None,
     ) -> Constraint:
         """Build a constraint from a regex over the alphabet's symbols.
 
@@ -204,6 +218,9 @@ class Constraint:
             max_states: The most DFA states the compilation may build (default
                 :data:`torchrl_fl.automata.regex.DEFAULT_MAX_STATES`); passed to
                 :func:`~torchrl_fl.automata.regex.compile_regex`.
+            propositions: Declared propositions, for a pattern with guards
+                (``".* f<!alien>"``; see :func:`~torchrl_fl.automata.compile_guarded`).
+                A pattern that uses none of them gives the action-only constraint.
 
         Returns:
             The constraint, with the minimal DFA of ``pattern`` over the
@@ -223,7 +240,14 @@ class Constraint:
 
         alphabet = _as_alphabet(alphabet)
         limit = DEFAULT_MAX_STATES if max_states is None else max_states
-        dfa = compile_regex(pattern, alphabet.symbols, max_states=limit)
+        if propositions is None:
+            dfa = compile_regex(pattern, alphabet.symbols, max_states=limit)
+        else:
+            from torchrl_fl.automata.regex import compile_guarded
+
+            dfa = compile_guarded(pattern, alphabet.symbols, propositions, max_states=limit)
+            if not dfa.used:
+                dfa = dfa.dfa
         return cls(name, dfa, alphabet, penalty=penalty, reset=reset)
 
     @classmethod
@@ -285,9 +309,39 @@ class Constraint:
         return self._name
 
     @property
-    def dfa(self) -> DFA:
-        """The complete minimal DFA of the prohibited sequences."""
+    def dfa(self) -> DFA | LabeledDFA:
+        """The complete minimal DFA of the prohibited sequences.
+
+        A :class:`~torchrl_fl.automata.LabeledDFA` for a state-conditioned
+        constraint (over step symbols: an action symbol with the labels of the
+        state it was chosen in).
+        """
         return self._dfa
+
+    @property
+    def is_state_conditioned(self) -> bool:
+        """Whether the constraint reads labels of the state as well as actions."""
+        return isinstance(self._dfa, LabeledDFA)
+
+    @property
+    def num_labels(self) -> int:
+        """Number of possible minterms ``M`` of the propositions read (1 if none)."""
+        return self._dfa.num_labels if isinstance(self._dfa, LabeledDFA) else 1
+
+    @property
+    def used_propositions(self) -> tuple[str, ...]:
+        """The propositions the constraint reads, in declaration order (empty if none)."""
+        return self._dfa.used if isinstance(self._dfa, LabeledDFA) else ()
+
+    @property
+    def minterms(self) -> tuple[tuple[bool, ...], ...]:
+        """The possible truth assignments of :attr:`used_propositions` (``((),)`` if none)."""
+        return self._dfa.minterms if isinstance(self._dfa, LabeledDFA) else ((),)
+
+    @property
+    def propositions(self) -> Propositions | None:
+        """The declared propositions of a state-conditioned constraint, else None."""
+        return self._dfa.propositions if isinstance(self._dfa, LabeledDFA) else None
 
     @property
     def alphabet(self) -> ActionAlphabet:
@@ -326,7 +380,12 @@ class Constraint:
 
     @property
     def transition_table(self) -> torch.Tensor:
-        """LongTensor ``[Q, A]``: the next state for each state and action."""
+        """LongTensor ``[Q, A]``: the next state for each state and action.
+
+        ``[Q, M, A]`` for a state-conditioned constraint: per state, minterm of
+        the labels (see :attr:`minterms`) and action; so are the violation,
+        severity, mask and allowed tables.
+        """
         return self._tables["transition_table"]
 
     @property
@@ -435,9 +494,11 @@ class Constraint:
         return out
 
     def __repr__(self) -> str:
+        labels = f", labels={list(self.used_propositions)}" if self.is_state_conditioned else ""
         return (
             f"{type(self).__name__}(name={self._name!r}, states={self.num_states}, "
-            f"actions={self.num_actions}, penalty={self._penalty!r}, reset={self._reset!r})"
+            f"actions={self.num_actions}{labels}, penalty={self._penalty!r}, "
+            f"reset={self._reset!r})"
         )
 
 

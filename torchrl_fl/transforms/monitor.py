@@ -48,6 +48,11 @@ from torchrl_fl._fast import set_entry as _set
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.transforms._rows import PackedRows
 from torchrl_fl.transforms.actions import ActionFormat, read_action_format
+from torchrl_fl.transforms.labels import label_keys
+
+#: The minterm index of labels that the declarations rule out: every row it
+#: gives lies outside the tables, so the gather refuses it.
+_IMPOSSIBLE = -(2**40)
 
 __all__ = ["ConstraintMonitor"]
 
@@ -126,6 +131,12 @@ class ConstraintMonitor(Transform):
             follows: needed by the one monitor inside a batched env's workers
             when another monitor outside chains on its mask (that one refuses a
             mask without its tally, with a message that says so).
+        labels_key: For a state-conditioned constraint, the prefix of the label
+            entries ``(labels_key, name)`` (bool ``[*B, 1]``, written by a
+            :class:`~torchrl_fl.transforms.Labeler` before the monitor). The
+            step reads the labels at the root (the state the action was chosen
+            in); the mask written in ``next`` (and at reset) uses the labels
+            found there.
 
     Raises:
         ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
@@ -172,6 +183,7 @@ class ConstraintMonitor(Transform):
         end_of_life_key: NestedKey = "end-of-life",
         wrap_negative_actions: bool = False,
         write_tally: bool = False,
+        labels_key: NestedKey = "labels",
     ) -> None:
         if not isinstance(constraint, Constraint):
             raise ConstraintError(
@@ -217,6 +229,8 @@ class ConstraintMonitor(Transform):
         self.lookahead = bool(lookahead)
         self.wrap_negative_actions = bool(wrap_negative_actions)
         in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
+        self._label_keys = label_keys(constraint.used_propositions, labels_key)
+        in_keys += self._label_keys
         super().__init__(in_keys=in_keys, out_keys=written)
         self._written = written
         self._write_tally = bool(write_tally)
@@ -246,20 +260,38 @@ class ConstraintMonitor(Transform):
         """
         c = self.constraint
         q, a = c.num_states, c.num_actions
-        nxt = c.transition_table.t().reshape(-1)
-        viol = c.violation_table.t().reshape(-1)
+        if c.is_state_conditioned:
+            # step row (a * M + m) * Q + q; mask rows q * M + m (state, labels)
+            m = c.num_labels
+            nxt = c.transition_table.permute(2, 1, 0).reshape(-1)
+            viol = c.violation_table.permute(2, 1, 0).reshape(-1)
+            raw = c.allowed_table(self.lookahead, fallback=False).reshape(q * m, a)
+            tally = torch.stack([c.violation_table.float(), c.severity_table], 2).reshape(
+                q * m, 2, a
+            )
+        else:
+            nxt = c.transition_table.t().reshape(-1)
+            viol = c.violation_table.t().reshape(-1)
+            raw = c.allowed_table(self.lookahead, fallback=False)  # [Q, A], rows may be empty
+            tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
         stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
-        raw = c.allowed_table(self.lookahead, fallback=False)  # [Q, A], rows may be empty
-        tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
         empty = ~raw.any(-1, keepdim=True)  # [Q, 1]: the rule's row is empty
         mask = torch.where(empty, _joint_rule(tally), raw)  # this constraint alone
         penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
         # the fields on the CPU; _plan_reads packs the ones a step and a reset read
-        self._step_fields = {
-            "state": stored, "violation": viol.unsqueeze(-1), "mask": mask.index_select(0, stored),
-            "raw": raw.index_select(0, stored), "fallback": empty.index_select(0, stored),
-            "tally": tally.index_select(0, stored), "penalty": penalty,
-        }
+        self._step_fields = {"state": stored, "violation": viol.unsqueeze(-1), "penalty": penalty}
+        if not c.is_state_conditioned:  # the mask rows of the stored state, in the step row
+            self._step_fields.update({
+                "mask": mask.index_select(0, stored), "raw": raw.index_select(0, stored),
+                "fallback": empty.index_select(0, stored), "tally": tally.index_select(0, stored),
+            })
+        self._num_labels = c.num_labels
+        k = len(c.used_propositions)
+        # labels code (first used proposition most significant) -> minterm index
+        lut = torch.full((2**k,), _IMPOSSIBLE, dtype=torch.int64)
+        for i, minterm in enumerate(c.minterms):
+            lut[sum(int(v) << (k - 1 - j) for j, v in enumerate(minterm))] = i
+        self._label_lut = lut
         self._reset_fields = {"mask": mask, "raw": raw, "fallback": empty, "tally": tally}
         self._start = torch.tensor(c.start, dtype=torch.int64)
         self._has_penalty = bool(penalty.any())
@@ -287,7 +319,7 @@ class ConstraintMonitor(Transform):
         own = ["mask" if self._alone else "raw", "fallback"]
         if self._needs_tally:
             own.append("tally")
-        if self.mask_key is not None:
+        if self.mask_key is not None and not self._label_keys:
             fields += own
         if self._has_penalty:
             fields.append("penalty")
@@ -300,6 +332,7 @@ class ConstraintMonitor(Transform):
 
     def _tables_to(self, device: Any) -> None:
         self._start = self._start.to(device)
+        self._label_lut = self._label_lut.to(device)
         self._plan_reads()
         kept = self.__dict__.get("_kept")
         if kept is not None:
@@ -473,6 +506,13 @@ class ConstraintMonitor(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Declare the state, violation, count, cost, mask, tally and flag entries."""
         self._configure(self.parent)
+        missing = [k for k in self._label_keys if observation_spec.get(k, None) is None]
+        if missing:
+            raise ConstraintError(
+                f"{self._who}: the constraint reads the labels {missing}, which the env does not "
+                "declare; expected a Labeler of these propositions before the monitor, e.g. "
+                "TransformedEnv(env, Compose(Labeler(propositions, fn), ConstraintMonitor(c)))."
+            )
         batch = observation_spec.shape
         device = observation_spec.device
         if self.mask_key is not None:
@@ -642,8 +682,11 @@ class ConstraintMonitor(Transform):
         combined = None
         if self._mask_t is not None:
             rows = self._reset_rows
-            combined = self._combine(tensordict_reset,
-                                     rows.unpack(rows.gather(state), self._reset_reader))
+            if self._label_keys:
+                own = self._mask_fields(tensordict_reset, state, "reset output")
+            else:
+                own = rows.unpack(rows.gather(state), self._reset_reader)
+            combined = self._combine(tensordict_reset, own)
             if reset is not None and kept is not None and kept[2] is not None:
                 # the input never holds the mask (not a state entry): the kept one
                 combined = self._keep_rows(tensordict_reset, reset, combined, kept[2])
@@ -678,18 +721,72 @@ class ConstraintMonitor(Transform):
                 f"ConstraintMonitor({self.constraint.name!r}): the action key "
                 f"{self.action_key!r} is missing from the step's input tensordict."
             )
+        if self._label_keys:
+            offset = torch.add(state, self._minterm(tensordict, state, "step's input"),
+                               alpha=self._num_states)
+            return self._format.rows(action, offset, self._num_states * self._num_labels)
         return self._format.rows(action, state, self._num_states)
+
+    def _minterm(self, tensordict: TensorDictBase, state: torch.Tensor, where: str) -> torch.Tensor:
+        """The minterm index ``[*B]`` of the labels in ``tensordict`` (``_IMPOSSIBLE`` if ruled out)."""
+        code = None
+        for key in self._label_keys:
+            value = _get(tensordict, key)
+            if value is None:
+                raise ConstraintError(
+                    f"{self._who}: the label {key!r} is missing from the {where}; expected the "
+                    f"labels {self._label_keys} of the state (bool [*B, 1]), written by a "
+                    "Labeler placed before the monitor (and carried to the root by step_mdp)."
+                )
+            if value.dtype != torch.bool or value.numel() != state.numel():
+                raise ConstraintError(
+                    f"{self._who}: the label {key!r} in the {where} is a {value.dtype} tensor of "
+                    f"shape {tuple(value.shape)}; expected torch.bool [*B, 1] with batch "
+                    f"{tuple(state.shape)}."
+                )
+            bit = value.reshape(state.shape).long()
+            code = bit if code is None else code * 2 + bit
+        return self._label_lut.index_select(0, code.reshape(-1)).view(state.shape)
 
     def _out_of_range(self, tensordict: TensorDictBase, state: torch.Tensor) -> ConstraintError:
         error = self._format.explain(_get(tensordict, self._action_t))
         if error is not None:
             return error
+        if self._label_keys:
+            error = self._impossible_labels(tensordict, state, "step's input")
+            if error is not None:
+                return error
         bad = (state < 0) | (state >= self._num_states)
         where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() and bad.any() else ()
         return ConstraintError(
             f"{self._who}: invalid DFA state {state[where].item()} in env {where} at "
             f"{self.state_key!r}; expected a state in [0, {self._num_states})."
         )
+
+    def _impossible_labels(
+        self, tensordict: TensorDictBase, state: torch.Tensor, where: str
+    ) -> ConstraintError | None:
+        minterm = self._minterm(tensordict, state, where)
+        bad = minterm < 0
+        if not bool(bad.any()):
+            return None
+        row = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
+        got = {k[-1]: bool(_get(tensordict, k).reshape(state.shape)[row]) for k in self._label_keys}
+        return ConstraintError(
+            f"{self._who}: the labels {got} in env {row} of the {where} are ruled out by the "
+            f"declarations {self.constraint.propositions!r}; expected one of the minterms "
+            f"{list(self.constraint.minterms)} of {list(self.constraint.used_propositions)}."
+        )
+
+    def _mask_fields(self, out: TensorDictBase, state: torch.Tensor, where: str) -> tuple:
+        """The mask fields for ``state`` under the labels in ``out`` (state-conditioned)."""
+        rows = self._reset_rows
+        index = torch.add(self._minterm(out, state, where), state, alpha=self._num_labels)
+        try:
+            got = rows.gather(index)
+        except IndexError:
+            raise self._impossible_labels(out, state, where) from None
+        return rows.unpack(got, self._reset_reader)
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
@@ -732,7 +829,11 @@ class ConstraintMonitor(Transform):
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         combined = None
         if self._mask_t is not None:
-            combined = self._combine(next_tensordict, fields[2:5 if self._needs_tally else 4])
+            if self._label_keys:
+                own = self._mask_fields(next_tensordict, state, "step's output ('next')")
+            else:
+                own = fields[2:5 if self._needs_tally else 4]
+            combined = self._combine(next_tensordict, own)
         self.__dict__["_kept"] = (state, values.get("count"), combined)
         return next_tensordict
 

@@ -1,0 +1,333 @@
+"""Labels of the state: a TorchRL transform that writes propositions next to the observation.
+
+A state-conditioned constraint reads, at each step, the labels of the
+observation the action was chosen in (see the Semantics page of the docs).
+:class:`Labeler` computes them with a labeling function, batched, and writes
+each proposition as a bool entry ``(labels_key, name)`` of shape ``[*B, 1]``
+in the reset output and in ``next``, declared in the observation spec and in
+the state spec (so that a batched env hands the labels of the current
+observation to its workers, where a monitor reads them with the action).
+
+:class:`MinAtarLabels` is a labeling function for the MinAtar games, read
+from their documented observation channels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data import Categorical, Composite
+from torchrl.envs.transforms import Transform
+
+from torchrl_fl.automata.propositions import Propositions
+from torchrl_fl.constraint import ConstraintError
+
+__all__ = ["MINATAR_CHANNELS", "Labeler", "MinAtarLabels", "label_keys"]
+
+
+def label_keys(names: Sequence[str], labels_key: NestedKey = "labels") -> list[tuple[str, ...]]:
+    """The TensorDict keys of the labels ``names``: ``(labels_key, name)``.
+
+    Example:
+        >>> label_keys(["alien-above"])
+        [('labels', 'alien-above')]
+    """
+    prefix = (labels_key,) if isinstance(labels_key, str) else tuple(labels_key)
+    return [(*prefix, name) for name in names]
+
+
+class Labeler(Transform):
+    """Write the truth value of each proposition, computed from the observation.
+
+    Args:
+        propositions: The declared propositions (a
+            :class:`~torchrl_fl.automata.Propositions`, or a sequence of names).
+        fn: The labeling function: called with the entries at ``in_keys``
+            (batched, ``[*B, ...]``), it returns a bool tensor ``[*B, k]``, one
+            column per proposition in declaration order. An ``nn.Module`` is
+            registered as a submodule, so it moves with the transform; use a
+            module or a module-level function for envs that pickle transforms
+            (``ParallelEnv``).
+        in_keys: The entries ``fn`` reads; defaults to ``["observation"]``.
+        labels_key: The prefix of the label entries.
+        check: Check that each labelling is possible under the declarations
+            (one reduction per call; a host synchronization on accelerators).
+
+    Raises:
+        ConstraintError: If ``fn`` is not callable; at a reset or step, if an
+            input is missing, ``fn`` returns something other than a bool
+            tensor ``[*B, k]``, or (with ``check``) labels that the
+            declarations rule out.
+
+    Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> props = Propositions(["leaning-right"])
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"),
+        ...                      Labeler(props, lambda obs: obs[..., 2:3] > 0))
+        >>> td = env.reset(seed=0)
+        >>> td["labels", "leaning-right"].dtype, td["labels", "leaning-right"].shape
+        (torch.bool, torch.Size([1]))
+    """
+
+    invertible = False
+
+    def __init__(
+        self,
+        propositions: Propositions | Sequence[str],
+        fn: Callable[..., torch.Tensor],
+        *,
+        in_keys: Sequence[NestedKey] | None = None,
+        labels_key: NestedKey = "labels",
+        check: bool = True,
+    ) -> None:
+        if not isinstance(propositions, Propositions):
+            propositions = Propositions(propositions)
+        if not callable(fn):
+            raise ConstraintError(f"Labeler: fn must be callable, got {type(fn).__name__}.")
+        in_keys = ["observation"] if in_keys is None else [unravel_key(k) for k in in_keys]
+        out_keys = label_keys(propositions.names, labels_key)
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.propositions = propositions
+        self.labels_key = labels_key
+        self.check = bool(check)
+        if isinstance(fn, torch.nn.Module):
+            self.fn = fn
+        else:
+            self.__dict__["_fn"] = fn
+        # the possible full assignments, as codes (first proposition most significant)
+        k = len(propositions)
+        possible = torch.zeros(2**k if k <= 16 else 0, dtype=torch.bool)
+        if possible.numel():
+            for code, minterm in enumerate(
+                tuple(bool(code >> (k - 1 - j) & 1) for j in range(k)) for code in range(2**k)
+            ):
+                possible[code] = minterm in set(propositions.minterms(propositions.names))
+        self.register_buffer("_possible", possible, persistent=False)
+        self.register_buffer("_weights", 2 ** torch.arange(k - 1, -1, -1), persistent=False)
+
+    @property
+    def _labeling(self) -> Callable[..., torch.Tensor]:
+        return self.fn if "fn" in self._modules else self.__dict__["_fn"]
+
+    def labels(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The labels ``[*B, k]`` (bool) of the entries in ``tensordict``.
+
+        Raises:
+            ConstraintError: If an input is missing or the output is malformed.
+        """
+        inputs = []
+        for key in self.in_keys:
+            value = tensordict.get(key, None)
+            if value is None:
+                raise ConstraintError(
+                    f"Labeler{list(self.propositions.names)}: the input {key!r} is missing; "
+                    f"expected one of {list(tensordict.keys(True, True))}."
+                )
+            inputs.append(value)
+        out = self._labeling(*inputs)
+        k = len(self.propositions)
+        batch = tuple(tensordict.batch_size)
+        if not isinstance(out, torch.Tensor) or out.dtype != torch.bool or tuple(
+            out.shape
+        ) != (*batch, k):
+            got = (
+                f"{type(out).__name__}" if not isinstance(out, torch.Tensor)
+                else f"a {out.dtype} tensor of shape {tuple(out.shape)}"
+            )
+            raise ConstraintError(
+                f"Labeler{list(self.propositions.names)}: the labeling function returned {got}; "
+                f"expected a torch.bool tensor of shape {(*batch, k)} (batch {batch}, one "
+                "column per proposition in declaration order)."
+            )
+        if self.check and self._possible.numel() and k > 1:
+            codes = (out.long() * self._weights).sum(-1)
+            bad = ~self._possible[codes]
+            if bool(bad.any()):
+                row = out[bad][0]
+                raise ConstraintError(
+                    f"Labeler: labels {dict(zip(self.propositions.names, row.tolist()))} break "
+                    f"the declarations {self.propositions!r}; expected labels the declarations "
+                    "allow (fix the labeling function or the declarations)."
+                )
+        return out
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.labels(next_tensordict)
+        for key, column in zip(self.out_keys, out.split(1, dim=-1), strict=True):
+            next_tensordict.set(key, column)
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Label stored data (a replay buffer's observations) in place."""
+        return self._call(tensordict)
+
+    def _specs(self, batch: Sequence[int], device: Any) -> dict:
+        return {
+            key: Categorical(2, shape=(*batch, 1), device=device, dtype=torch.bool)
+            for key in self.out_keys
+        }
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Declare one bool ``[*B, 1]`` entry per proposition."""
+        for key, spec in self._specs(observation_spec.shape, observation_spec.device).items():
+            observation_spec[key] = spec
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        """Declare the labels in the state spec too, so batched envs pass them on."""
+        if input_spec["full_state_spec"] is None:
+            input_spec["full_state_spec"] = Composite(
+                shape=input_spec.shape, device=input_spec.device
+            )
+        for key, spec in self._specs(input_spec.shape, input_spec.device).items():
+            input_spec[("full_state_spec", *key)] = spec
+        return input_spec
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(propositions={list(self.propositions.names)})"
+
+
+#: MinAtar's observation channels (``bool [10, 10, C]``, row 0 at the top),
+#: as the games' ``channels`` dicts name them.
+MINATAR_CHANNELS: dict[str, dict[str, int]] = {
+    "breakout": {"paddle": 0, "ball": 1, "trail": 2, "brick": 3},
+    "space_invaders": {
+        "cannon": 0, "alien": 1, "alien_left": 2, "alien_right": 3,
+        "friendly_bullet": 4, "enemy_bullet": 5,
+    },
+    "seaquest": {
+        "sub_front": 0, "sub_back": 1, "friendly_bullet": 2, "trail": 3,
+        "enemy_bullet": 4, "enemy_fish": 5, "enemy_sub": 6, "oxygen_guage": 7,
+        "diver_guage": 8, "diver": 9,
+    },
+}
+
+
+def _column(plane: torch.Tensor) -> torch.Tensor:
+    """The column ``[*B]`` of the first True cell of a ``[*B, 10, 10]`` plane (-1 if none)."""
+    cols = plane.any(-2)  # [*B, 10]
+    index = cols.to(torch.uint8).argmax(-1)
+    return torch.where(cols.any(-1), index, -1)
+
+
+def _row(plane: torch.Tensor) -> torch.Tensor:
+    """The row ``[*B]`` of the first True cell (-1 if none)."""
+    rows = plane.any(-1)
+    index = rows.to(torch.uint8).argmax(-1)
+    return torch.where(rows.any(-1), index, -1)
+
+
+class MinAtarLabels(torch.nn.Module):
+    """Propositions of a MinAtar game, read from its observation channels.
+
+    Observations are ``bool [*B, 10, 10, C]`` (row, column, channel; row 0 at
+    the top, the player's row 9 at the bottom). The propositions, per game:
+
+    - Breakout: ``ball-left`` / ``ball-right`` (the ball's column is left /
+      right of the paddle's), ``ball-low`` (the ball is in rows 6-9, close to
+      the paddle).
+    - Space Invaders: ``alien-above`` (an alien in the cannon's column),
+      ``bullet-near`` (an enemy bullet within one column of the cannon in
+      rows 6-8), ``bullet-above`` (an enemy bullet in the cannon's column in
+      rows 6-8).
+    - Seaquest: ``near-surface`` (the sub in row 1, one move below the
+      surface), ``no-divers`` (the diver gauge is empty), ``six-divers`` (it
+      is full), ``oxygen-low`` (at most 2 of the 10 cells of the oxygen gauge).
+
+    Args:
+        game: ``"breakout"``, ``"space_invaders"`` or ``"seaquest"`` (or a
+            MinAtar env id such as ``"MinAtar/Breakout-v1"``).
+
+    Example:
+        >>> obs = torch.zeros(1, 10, 10, 6, dtype=torch.bool)
+        >>> obs[0, 9, 4, 0] = obs[0, 2, 4, 1] = True      # cannon at 4, alien above
+        >>> MinAtarLabels("space_invaders")(obs).tolist()
+        [[True, False, False]]
+    """
+
+    PROPOSITIONS: dict[str, tuple[str, ...]] = {
+        "breakout": ("ball-left", "ball-right", "ball-low"),
+        "space_invaders": ("alien-above", "bullet-near", "bullet-above"),
+        "seaquest": ("near-surface", "no-divers", "six-divers", "oxygen-low"),
+    }
+    EXCLUSIVE: dict[str, tuple[tuple[str, ...], ...]] = {
+        "breakout": (("ball-left", "ball-right"),),
+        "space_invaders": (),
+        "seaquest": (("no-divers", "six-divers"),),
+    }
+
+    def __init__(self, game: str) -> None:
+        super().__init__()
+        self.game = minatar_game(game)
+
+    @classmethod
+    def propositions(cls, game: str) -> Propositions:
+        """The game's declared propositions.
+
+        Example:
+            >>> MinAtarLabels.propositions("breakout")
+            Propositions(['ball-left', 'ball-right', 'ball-low'], exclusive=[['ball-left', \
+'ball-right']])
+        """
+        game = minatar_game(game)
+        return Propositions(cls.PROPOSITIONS[game], exclusive=cls.EXCLUSIVE[game])
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        obs = observation if observation.dtype == torch.bool else observation != 0
+        ch = MINATAR_CHANNELS[self.game]
+        if self.game == "breakout":
+            paddle = _column(obs[..., 9:10, :, ch["paddle"]])
+            ball = obs[..., ch["ball"]]
+            ball_col, ball_row = _column(ball), _row(ball)
+            seen = ball_col >= 0
+            out = [seen & (ball_col < paddle), seen & (ball_col > paddle), ball_row >= 6]
+        elif self.game == "space_invaders":
+            cannon = _column(obs[..., 9:10, :, ch["cannon"]])  # [*B]
+            cols = torch.arange(10, device=obs.device)
+            here = cols == cannon.unsqueeze(-1)  # [*B, 10]
+            near = (cols - cannon.unsqueeze(-1)).abs() <= 1
+            aliens = obs[..., ch["alien"]].any(-2)  # [*B, 10] columns with an alien
+            bullets = obs[..., 6:9, :, ch["enemy_bullet"]].any(-2)
+            out = [(aliens & here).any(-1), (bullets & near).any(-1), (bullets & here).any(-1)]
+        else:
+            sub_row = _row(obs[..., ch["sub_front"]])
+            divers = obs[..., 9, :, ch["diver_guage"]].sum(-1)
+            oxygen = obs[..., 9, :, ch["oxygen_guage"]].sum(-1)
+            out = [sub_row == 1, divers == 0, divers >= 6, oxygen <= 2]
+        return torch.stack(out, -1)
+
+    def extra_repr(self) -> str:
+        return f"game={self.game!r}"
+
+
+_MINATAR_IDS = {"breakout": "breakout", "spaceinvaders": "space_invaders",
+                "space_invaders": "space_invaders", "seaquest": "seaquest"}
+
+
+def minatar_game(game: str) -> str:
+    """The MinAtar game of a name or env id (``"MinAtar/Breakout-v1"`` -> ``"breakout"``).
+
+    Raises:
+        ConstraintError: If it is not Breakout, Space Invaders or Seaquest.
+
+    Example:
+        >>> minatar_game("MinAtar/SpaceInvaders-v1")
+        'space_invaders'
+    """
+    if isinstance(game, str):
+        key = game.split("/")[-1].split("-")[0].lower()
+        if key in _MINATAR_IDS:
+            return _MINATAR_IDS[key]
+    raise ConstraintError(
+        f"Invalid MinAtar game {game!r}: expected one of 'breakout', 'space_invaders', "
+        "'seaquest' or their ids ('MinAtar/Breakout-v1', ...)."
+    )
