@@ -265,7 +265,10 @@ class Constraint:
 
         Args:
             preset: A name from :func:`torchrl_fl.automata.presets.names`
-                (e.g. ``"no-1d-dithering"``).
+                (e.g. ``"no-1d-dithering"``), or a state-conditioned preset from
+                :func:`~torchrl_fl.automata.presets.state_conditioned_names`
+                (e.g. ``"si-no-blind-fire"``; its labels come from
+                :class:`~torchrl_fl.transforms.MinAtarLabels`).
             env: A gymnasium env id (``"ALE/Breakout-v5"``,
                 ``"MinAtar/Breakout-v1"``), a gymnasium env, or a TorchRL env
                 wrapping one (``GymEnv``, ``GymWrapper``, a ``TransformedEnv`` of
@@ -299,7 +302,10 @@ class Constraint:
                 )
             alphabet = _alphabet_of_env(env)
         alphabet = _as_alphabet(alphabet)
-        dfa = presets.build(preset, alphabet)
+        if preset in presets.state_conditioned_names():  # labels from MinAtarLabels
+            dfa = presets.build_state_conditioned(preset, alphabet.symbols)
+        else:
+            dfa = presets.build(preset, alphabet)
         return cls(preset if name is None else name, dfa, alphabet, penalty=penalty, reset=reset)
 
     # ---------------------------------------------------------------- attributes

@@ -40,7 +40,12 @@ from .errors import AlphabetError, AutomataError
 from .regex import compile_regex
 
 __all__ = [
+    "MINATAR_PROPOSITIONS",
     "applicable",
+    "build_state_conditioned",
+    "minatar_propositions",
+    "state_conditioned",
+    "state_conditioned_names",
     "MOVES",
     "alphabet_for",
     "build",
@@ -357,3 +362,114 @@ def alphabet_for(env: str | object) -> ActionAlphabet:
     if isinstance(env, str):
         return _alphabet_of_id(env)
     return _alphabet_of_env(env)
+
+
+# ------------------------------------------------- state-conditioned presets
+#: The propositions of each MinAtar game (read from its observation channels by
+#: :class:`torchrl_fl.transforms.MinAtarLabels`): names, and exclusive groups.
+MINATAR_PROPOSITIONS: Mapping[str, tuple[tuple[str, ...], tuple[tuple[str, ...], ...]]] = {
+    "breakout": (("ball-left", "ball-right", "ball-low"), (("ball-left", "ball-right"),)),
+    "space_invaders": (("alien-above", "bullet-near", "bullet-above"), ()),
+    "seaquest": (("near-surface", "no-divers", "six-divers", "oxygen-low"),
+                 (("no-divers", "six-divers"),)),
+}
+
+#: State-conditioned presets: name -> (MinAtar game, pattern, why a designer wants it).
+_STATE_PRESETS: dict[str, tuple[str, str, str]] = {
+    "breakout-no-moving-away": (
+        "breakout", ".* (l<ball-right & ball-low> | r<ball-left & ball-low>)",
+        "Moving the paddle away from a ball that is about to reach it loses the ball.",
+    ),
+    "breakout-no-dithering-under-ball": (
+        "breakout", ".* (l r){2} & .* <ball-low>{4}",
+        "Left-right jitter while the ball comes down wastes the steps that decide the catch.",
+    ),
+    "si-no-blind-fire": (
+        "space_invaders", ".* f<!alien-above>",
+        "A shot with no alien in the cannon's column cannot hit, and it starts the reload delay.",
+    ),
+    "si-no-standing-under-fire": (
+        "space_invaders", ".* [n f]<bullet-above>",
+        "Staying in the column of an incoming enemy bullet costs the cannon.",
+    ),
+    "si-no-dithering-unless-dodging": (
+        "space_invaders", ".* (l r){2} & .* <!bullet-near>{4}",
+        "Dithering is wasted movement, unless it dodges an enemy bullet near the cannon.",
+    ),
+    "seaquest-no-empty-surfacing": (
+        "seaquest", ".* u<near-surface & no-divers>",
+        "Surfacing without a rescued diver ends the game in MinAtar Seaquest.",
+    ),
+    "seaquest-no-diving-low-oxygen": (
+        "seaquest", ".* d<oxygen-low>",
+        "Diving deeper with little oxygen left risks running out before reaching the surface.",
+    ),
+    "seaquest-no-lingering-with-six-divers": (
+        "seaquest", ".* [n l r d f]<six-divers>{3}",
+        "With six divers aboard the sub should head up: three steps that do not lose the bonus.",
+    ),
+}
+
+
+def minatar_propositions(game: str):
+    """The declared propositions of a MinAtar game (``"breakout"``, ``"space_invaders"``, ...).
+
+    Raises:
+        AutomataError: If the game has none.
+
+    Example:
+        >>> minatar_propositions("seaquest").names
+        ('near-surface', 'no-divers', 'six-divers', 'oxygen-low')
+    """
+    from .propositions import Propositions
+
+    try:
+        names_, exclusive = MINATAR_PROPOSITIONS[game]
+    except (KeyError, TypeError):
+        raise AutomataError(
+            f"Unknown MinAtar game {game!r}: expected one of {list(MINATAR_PROPOSITIONS)}."
+        ) from None
+    return Propositions(names_, exclusive=exclusive)
+
+
+def state_conditioned_names(game: str | None = None) -> tuple[str, ...]:
+    """The state-conditioned presets (of one MinAtar game, or all).
+
+    Example:
+        >>> state_conditioned_names("space_invaders")
+        ('si-no-blind-fire', 'si-no-standing-under-fire', 'si-no-dithering-unless-dodging')
+    """
+    return tuple(n for n, (g, _, _) in _STATE_PRESETS.items() if game is None or g == game)
+
+
+def state_conditioned(name: str) -> tuple[str, str, str]:
+    """``(game, pattern, why)`` of a state-conditioned preset.
+
+    Raises:
+        AutomataError: If ``name`` is not one (the message lists them).
+
+    Example:
+        >>> state_conditioned("si-no-blind-fire")[1]
+        '.* f<!alien-above>'
+    """
+    try:
+        return _STATE_PRESETS[name]
+    except (KeyError, TypeError):
+        raise AutomataError(
+            f"Unknown state-conditioned preset {name!r}: expected one of "
+            f"{list(_STATE_PRESETS)}."
+        ) from None
+
+
+def build_state_conditioned(name: str, symbols: Sequence[str] | ActionAlphabet):
+    """The :class:`~torchrl_fl.automata.LabeledDFA` of a state-conditioned preset.
+
+    Example:
+        >>> ldfa = build_state_conditioned("si-no-blind-fire", ["n", "l", "r", "f"])
+        >>> ldfa.used, ldfa.num_states
+        (('alien-above',), 2)
+    """
+    from .regex import compile_guarded
+
+    game, text, _ = state_conditioned(name)
+    return compile_guarded(text, check_symbols(symbols), minatar_propositions(game))

@@ -23,6 +23,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
+from torchrl_fl.automata.presets import minatar_propositions
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
 
@@ -254,17 +255,6 @@ class MinAtarLabels(torch.nn.Module):
         [[True, False, False]]
     """
 
-    PROPOSITIONS: dict[str, tuple[str, ...]] = {
-        "breakout": ("ball-left", "ball-right", "ball-low"),
-        "space_invaders": ("alien-above", "bullet-near", "bullet-above"),
-        "seaquest": ("near-surface", "no-divers", "six-divers", "oxygen-low"),
-    }
-    EXCLUSIVE: dict[str, tuple[tuple[str, ...], ...]] = {
-        "breakout": (("ball-left", "ball-right"),),
-        "space_invaders": (),
-        "seaquest": (("no-divers", "six-divers"),),
-    }
-
     def __init__(self, game: str) -> None:
         super().__init__()
         self.game = minatar_game(game)
@@ -278,8 +268,7 @@ class MinAtarLabels(torch.nn.Module):
             Propositions(['ball-left', 'ball-right', 'ball-low'], exclusive=[['ball-left', \
 'ball-right']])
         """
-        game = minatar_game(game)
-        return Propositions(cls.PROPOSITIONS[game], exclusive=cls.EXCLUSIVE[game])
+        return minatar_propositions(minatar_game(game))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:  # noqa: D102
         obs = observation if observation.dtype == torch.bool else observation != 0
