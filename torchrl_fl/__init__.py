@@ -25,6 +25,7 @@ __all__ = [
     "ConstraintEnforcer",
     "ConstraintError",
     "ConstraintMonitor",
+    "Labeler",
     "PartialResetActionMask",
     "TorchrlFLError",
     "__version__",
@@ -40,6 +41,7 @@ _LAZY = {
     "ConstraintEnforcer": ".modules",
     "ConstraintError": ".constraint",
     "ConstraintMonitor": ".transforms",
+    "Labeler": ".transforms",
     "PartialResetActionMask": ".transforms",
     "TorchrlFLError": ".errors",
 }

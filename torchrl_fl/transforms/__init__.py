@@ -11,11 +11,17 @@ from __future__ import annotations
 from .action_mask import PartialResetActionMask
 from .encoding import AugmentationTransform
 from .history import ActionHistory
+from .labels import Labeler, MinAtarLabels
 from .monitor import ConstraintMonitor
+from .potential import POTENTIALS, PotentialShaping
 
 __all__ = [
+    "POTENTIALS",
     "ActionHistory",
     "AugmentationTransform",
     "ConstraintMonitor",
+    "Labeler",
+    "MinAtarLabels",
     "PartialResetActionMask",
+    "PotentialShaping",
 ]
