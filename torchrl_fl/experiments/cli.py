@@ -260,6 +260,15 @@ class SweepArgs:
     aggregate_only: bool = False
     """Only rebuild the tables (results.json/csv), figures, claims and report from the agent
     files."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the runs train: local (--jobs worker processes on this machine) or ray (one Ray task
+    per run, with the study's resources; needs the [ray] extra)."""
+    address: str | None = option(None, metavar="ADDRESS")
+    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT); without
+    it a local Ray of --jobs CPUs is started for the sweep and stopped after it."""
+    progress: bool = True
+    """Show one progress bar over the runs to do (frames trained by all agents, read from their
+    metrics.csv files, with a time estimate) instead of a log line per metrics row."""
 
 
 # --------------------------------------------------------------------------- checks
@@ -625,10 +634,21 @@ def cmd_sweep(args: SweepArgs) -> int:
     def stop(signum: int, frame: Any) -> None:  # kill PID: stop the workers too
         raise KeyboardInterrupt
 
+    if args.address is not None and args.backend != "ray":
+        raise UsageError(f"--address {args.address} names a Ray cluster: give --backend ray "
+                         "with it.")
+    kwargs = dict(jobs=args.jobs, games=args.only_games, backend=args.backend,
+                  address=args.address)
+    bar: Any = contextlib.nullcontext()
+    if args.progress and not args.dry_run:
+        status = run_sweep(study, dry_run=True, **kwargs).status
+        bar = _TrainingProgress([r.config for r in study.runs(games=args.only_games)
+                                 if status[r.name].state in ("pending", "partial")])
     before = signal.signal(signal.SIGTERM, stop)
     start = time.perf_counter()
     try:
-        summary = run_sweep(study, jobs=args.jobs, games=args.only_games, dry_run=args.dry_run)
+        with _quiet_logger("torchrl_fl.experiments", enabled=args.progress), bar:
+            summary = run_sweep(study, dry_run=args.dry_run, **kwargs)
     finally:
         signal.signal(signal.SIGTERM, before)
     if args.dry_run:

@@ -16,7 +16,9 @@ work that is missing:
    protocol, :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`) and write
    its *agent file* at once, atomically;
 3. **aggregate** every agent file into the study's tables, figures, claim
-   verdicts and report (:func:`aggregate_study`), after each finished run.
+   verdicts and report (:func:`aggregate_study`), after each finished run (one
+   aggregation at a time under ``runs_dir/.aggregate.lock``, so of two sweeps
+   side by side the last to aggregate writes tables with every agent file).
 
 A run whose agent file exists (same config, same protocol) is skipped; a run
 whose ``final.pt`` holds the full budget is only evaluated; a run with a
@@ -560,6 +562,20 @@ class SweepSummary:
 
 
 @contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (blocking; created if missing)."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
 def _sittings_lock(study: Study) -> Iterator[Path]:
     """Hold ``runs_dir/.sittings.lock`` (blocking) and yield ``results_dir/sittings.json``.
 
@@ -668,7 +684,10 @@ def run_sweep(
     def record_and_aggregate() -> None:
         try:
             _record_sitting(study, sitting)
-            summary.written = aggregate_study(study)
+            # One aggregation at a time over all sweeps of the study: the last one to run
+            # then sees every agent file written before it, and no older table overwrites it.
+            with _file_lock(Path(study.runs_dir) / ".aggregate.lock"):
+                summary.written = aggregate_study(study)
         except (StudyError, ResultsError) as err:  # a damaged file: said in one line
             logger.error("Aggregating %s failed; the runs go on (rerun with --aggregate-only "
                          "once it is fixed): %s", study.name, err)
