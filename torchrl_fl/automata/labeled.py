@@ -30,7 +30,7 @@ from .dfa import DFA
 from .errors import AlphabetError, AutomataError, UnknownSymbolError
 from .propositions import PropositionError, Propositions
 
-__all__ = ["LabeledDFA", "step_symbol", "winning_mask"]
+__all__ = ["LabeledDFA", "product_game", "step_symbol", "winning_mask"]
 
 
 def step_symbol(symbol: str, minterm: Sequence[bool]) -> str:
@@ -464,3 +464,105 @@ class LabeledDFA:
             graph.add_edge(q, t, label=label)
         return graph
 
+
+
+def product_game(
+    dfas: Sequence[DFA | LabeledDFA],
+    alphabet: ActionAlphabet,
+    *,
+    lookahead: bool = True,
+    max_rows: int | None = None,
+) -> tuple[tuple[str, ...], tuple[tuple[bool, ...], ...], list[np.ndarray], np.ndarray]:
+    """The allowed actions of several constraints, some state-conditioned, on their product.
+
+    The labels are the minterms of the union of the propositions the
+    state-conditioned DFAs use (they must share one declaration). The joint
+    state of ``(q_1, ..., q_n)`` is the row-major index, ``q_1`` most
+    significant, as in :func:`~torchrl_fl.automata.dfa.product_allowed_table`.
+    With lookahead, the safety game is solved on the whole product: a joint
+    state is winning if no constraint is in an accepting state and, for every
+    minterm, some action leads to a winning joint state; an action is allowed
+    iff it leads to one. Without lookahead, iff no constraint enters an
+    accepting state.
+
+    Args:
+        dfas: The constraints' DFAs (:class:`~torchrl_fl.automata.dfa.DFA` or
+            :class:`LabeledDFA`), at least one state-conditioned.
+        alphabet: The shared action alphabet.
+        lookahead: Solve the safety game (else the one-step rule).
+        max_rows: The most ``joint states * minterms`` rows to build (default
+            :data:`~torchrl_fl.automata.dfa.MAX_PRODUCT_STATES`).
+
+    Returns:
+        ``(used, minterms, nexts, allowed)``: the union of the used
+        propositions (declaration order), its possible minterms, per DFA its
+        next-state table ``[Q_i, M, A]`` under the union's minterms, and the
+        allowed table ``[prod Q_i, M, A]`` (rows may be all False).
+
+    Raises:
+        AutomataError: If no DFA is state-conditioned, their declarations
+            differ, or the product is too large.
+
+    Example:
+        >>> from torchrl_fl.automata import compile_guarded, compile_regex
+        >>> props = Propositions(["x"])
+        >>> a = compile_guarded(".* f<x>", ["n", "f"], props)
+        >>> b = compile_regex(".* f f", ["n", "f"])    # never fire twice in a row
+        >>> used, minterms, nexts, allowed = product_game([a, b], ActionAlphabet(["n", "f"]))
+        >>> allowed.shape, allowed[0].tolist()   # both at their start: f only without x
+        ((6, 2, 2), [[True, True], [True, False]])
+        >>> allowed[0 * 3 + 1].tolist()          # b after an f: no f, whatever the labels
+        [[True, False], [True, False]]
+    """
+    from .dfa import MAX_PRODUCT_STATES
+
+    labeled = [d for d in dfas if isinstance(d, LabeledDFA)]
+    if not labeled:
+        raise AutomataError(
+            "product_game needs at least one LabeledDFA; use product_allowed_table."
+        )
+    props = labeled[0].propositions
+    for d in labeled[1:]:
+        if d.propositions != props:
+            raise AutomataError(
+                f"State-conditioned constraints must share one declaration of propositions: "
+                f"{props!r} and {d.propositions!r}."
+            )
+    used = props.check_used(name for d in labeled for name in d.used)
+    minterms = props.minterms(used)
+    num_m = len(minterms)
+    nexts, accepting = [], []
+    for d in dfas:
+        if isinstance(d, LabeledDFA):
+            at = d.action_table(alphabet)
+            position = [used.index(p) for p in d.used]
+            proj = [d._minterm_index[tuple(m[j] for j in position)] for m in minterms]
+            nexts.append(np.ascontiguousarray(at[:, proj, :]))
+            accepting.append(d._accepting_mask)
+        elif isinstance(d, DFA):
+            at = d.action_table(alphabet)
+            nexts.append(np.ascontiguousarray(np.broadcast_to(
+                at[:, None, :], (at.shape[0], num_m, at.shape[1]))))
+            accepting.append(d._accepting_mask)
+        else:
+            raise AutomataError(f"Invalid DFA {d!r}: expected a DFA or LabeledDFA.")
+    sizes = [n.shape[0] for n in nexts]
+    total = int(np.prod(sizes))
+    limit = MAX_PRODUCT_STATES if max_rows is None else max_rows
+    if total * num_m > limit:
+        raise AutomataError(
+            f"The product of DFAs with {sizes} states under {num_m} minterms has "
+            f"{total * num_m} rows: expected at most {limit}. Combine fewer constraints."
+        )
+    components = np.unravel_index(np.arange(total), sizes)
+    joint_next = np.zeros((total, num_m, alphabet.num_actions), dtype=np.int64)
+    bad = np.zeros(total, dtype=bool)
+    violating = np.zeros_like(joint_next, dtype=bool)
+    for table, mask, q in zip(nexts, accepting, components, strict=True):
+        t = table[q]
+        joint_next = joint_next * table.shape[0] + t
+        violating |= mask[t]
+        bad |= mask[q]
+    if not lookahead:
+        return used, minterms, nexts, ~violating
+    return used, minterms, nexts, winning_mask(joint_next, bad)[joint_next]
