@@ -155,6 +155,12 @@ class _ParamsView(TensorDictModuleBase):
     forward pass is the enforcer's own (same masked targets, checked through this
     view in ``tests/modules/test_dqn_target.py``). The tables stay out of the loss's
     state dict and device moves (the enforcer is moved with the policy).
+
+    The loss's online pass, on the sampled transitions (a tensordict with a
+    ``"next"`` entry), reads only the Q-values and gathers them at the stored
+    action, so it runs the Q-actor alone: the masked argmax would be computed and
+    thrown away. Every pass on next states (``step_mdp``'s output, no ``"next"``:
+    the target, and double DQN's online argmax) runs the enforcer.
     """
 
     def __init__(self, enforcer: TensorDictModuleBase) -> None:
@@ -164,6 +170,8 @@ class _ParamsView(TensorDictModuleBase):
         object.__setattr__(self, "_enforcer", enforcer)  # not a submodule
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if "next" in tensordict.keys():  # the online pass on transitions: Q-values only
+            return self.q_actor(tensordict)
         return self._enforcer(tensordict)
 
 
