@@ -85,7 +85,9 @@ from torchrl.data import Categorical, Composite, OneHot, TensorSpec
 from torchrl_fl import _fast
 from torchrl_fl.automata import AlphabetError, product_allowed_table
 from torchrl_fl.automata.dfa import MAX_PRODUCT_STATES
+from torchrl_fl.automata.labeled import product_game
 from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.transforms.labels import label_keys, minterm_table, read_minterm
 
 __all__ = [
     "ENFORCE_WHERE",
@@ -291,6 +293,13 @@ class ConstraintEnforcer(TensorDictModuleBase):
             steps with no allowed action.
         check_states: check on every forward that the DFA states are in range
             (one reduction over the batch, which synchronizes with the device).
+        labels_key: for state-conditioned constraints, the prefix of the label
+            entries ``(labels_key, name)`` of the current state (written by a
+            :class:`~torchrl_fl.transforms.Labeler`). The tables are then per
+            joint state and minterm of the union of the used propositions, and
+            the lookahead is the safety game on the product of all constraints
+            (:func:`~torchrl_fl.automata.labeled.product_game`); ``"per-constraint"``
+            is refused.
 
     Raises:
         ConstraintError: if the constraints, ``lookahead``, ``q_actor`` or the
@@ -331,9 +340,17 @@ class ConstraintEnforcer(TensorDictModuleBase):
         spec: TensorSpec | None = None,
         warn_interval_s: float = 60.0,
         check_states: bool = True,
+        labels_key: NestedKey = "labels",
     ) -> None:
         constraints = _as_constraints(constraints)
         mode = _lookahead_mode(lookahead)
+        conditioned = [c.name for c in constraints if c.is_state_conditioned]
+        if conditioned and mode == "per-constraint":
+            raise ConstraintError(
+                f"lookahead='per-constraint' is not available for the state-conditioned "
+                f"constraints {conditioned}; expected lookahead=True (the safety game on the "
+                "product) or False (one step)."
+            )
         if not isinstance(q_actor, TensorDictModuleBase):
             raise ConstraintError(
                 f"q_actor must be a TensorDict module (e.g. a QValueActor), got "
@@ -363,6 +380,15 @@ class ConstraintEnforcer(TensorDictModuleBase):
         self.check_states = bool(check_states)
         self.state_keys = [c.state_key for c in constraints]
         extra = [] if action_mask_key is None else [action_mask_key]
+        self._label_keys: list[tuple[str, ...]] = []
+        self._num_labels = 1
+        if conditioned:
+            used, minterms, _, _ = product_game([c.dfa for c in constraints], alphabet,
+                                                lookahead=False)
+            self._label_keys = label_keys(used, labels_key)
+            self._num_labels = len(minterms)
+            self._label_lut = minterm_table(minterms)
+            extra += self._label_keys
         self.in_keys = list(dict.fromkeys([*q_actor.in_keys, *self.state_keys, *extra]))
         optional = [mask_key, intervention_key, no_allowed_key]
         self.out_keys = list(
@@ -391,6 +417,8 @@ class ConstraintEnforcer(TensorDictModuleBase):
         per_constraint = torch.ones(n, q_max, num_actions, dtype=torch.bool)
         for i, c in enumerate(constraints):
             q = c.num_states
+            if self._label_keys:  # the labeled tables replace these (_register_labeled_tables)
+                continue
             violation[i, :q] = c.violation_table.cpu()
             penalty = c.penalty_table.cpu().abs()
             severity[i, :q] = torch.where(
@@ -405,7 +433,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         sizes = [c.num_states for c in constraints]
         strides = [math.prod(sizes[i + 1 :]) for i in range(n)]
         self.register_buffer("_strides", torch.tensor(strides, dtype=torch.long))
-        if mode == "product":
+        if mode == "product" and not self._label_keys:
             table = product_allowed_table([c.dfa for c in constraints], alphabet, lookahead=True)
             allowed = torch.from_numpy(np.array(table, dtype=bool))
         elif mode == "per-constraint":
@@ -413,6 +441,9 @@ class ConstraintEnforcer(TensorDictModuleBase):
         else:
             allowed = torch.zeros(0, num_actions, dtype=torch.bool)  # derived from _violation
         self.register_buffer("_allowed", allowed)
+        if self._label_keys:
+            self._register_labeled_tables(constraints, mode, alphabet, sizes, strides)
+            return
         # Derived lookup tables, plain attributes (moved in _apply) so that state_dict and the
         # loss's functional parameters stay as they were: the mask to choose from [J, A] and
         # the no-allowed flag [J] per joint state, when the joint index is used and fits.
@@ -447,6 +478,46 @@ class ConstraintEnforcer(TensorDictModuleBase):
             if self.action_mask_key is not None:
                 self._allowed_table = torch.cat(allowed_rows)
                 self._rank_table = torch.cat(ranks)
+
+    def _register_labeled_tables(self, constraints, mode, alphabet, sizes, strides) -> None:
+        """Per joint state and minterm (row ``joint * M + m``): the mask, flag, allowed, rank."""
+        dfas = [c.dfa for c in constraints]
+        _, _, nexts, allowed = product_game(dfas, alphabet, lookahead=mode == "product")
+        total, num_m, num_actions = allowed.shape
+        components = np.unravel_index(np.arange(total), sizes)
+        count = np.zeros(allowed.shape, dtype=np.int64)
+        severity = np.zeros(allowed.shape, dtype=np.float32)
+        for c, table, q in zip(constraints, nexts, components, strict=True):
+            entered = table[q]
+            violating = c.accepting_mask.cpu().numpy()[entered]
+            count += violating
+            severity += np.where(violating, np.abs(c.penalty_table.cpu().numpy())[entered], 0.0)
+        allowed_raw = torch.from_numpy(np.ascontiguousarray(allowed)).reshape(-1, num_actions)
+        count_t = torch.from_numpy(count).reshape(-1, num_actions)
+        severity_t = torch.from_numpy(severity).reshape(-1, num_actions)
+        mask, no_allowed = _choose(allowed_raw, count_t, severity_t, None)
+        self._sizes = torch.tensor(sizes, dtype=torch.long)
+        self._joint_strides = tuple(strides)
+        self._tabulated = True
+        self._mask_table = mask
+        self._stuck_table = no_allowed
+        self._never_stuck = not bool(no_allowed.any())
+        self._allowed_table = allowed_raw
+        self._rank_table = _rank(count_t, severity_t)
+
+    def _labeled_rows(self, tensordict: TensorDictBase, joint: torch.Tensor) -> torch.Tensor:
+        """``joint * M + m``, with ``m`` the minterm of the labels in ``tensordict``."""
+        lut = self._label_lut
+        if lut.device != joint.device:
+            self._label_lut = lut = lut.to(joint.device)
+        minterm = read_minterm(tensordict, self._label_keys, lut, joint.shape,
+                               "ConstraintEnforcer", "input")
+        if bool((minterm < 0).any()):
+            raise ConstraintError(
+                f"ConstraintEnforcer: labels at {self._label_keys} that the declarations rule "
+                f"out; expected one of the minterms of the constraints' propositions."
+            )
+        return torch.add(minterm, joint, alpha=self._num_labels)
 
     def _apply(self, fn: Callable, recurse: bool = True):
         # Tables are never converted by ``.to(dtype)``/``.half()``: only moved. The severities
@@ -579,6 +650,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         action_values: torch.Tensor,
         states: torch.Tensor,
         action_mask: torch.Tensor | None = None,
+        minterm: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The constrained argmax, on plain tensors.
 
@@ -587,6 +659,8 @@ class ConstraintEnforcer(TensorDictModuleBase):
             states: the DFA states ``[N, n]``, one column per constraint.
             action_mask: the actions the env allows, bool ``[N, A]``, ANDed with the
                 enforcer's mask (``None``: all); an all-False row allows all.
+            minterm: for state-conditioned constraints, the index ``[N]`` of the
+                labels' minterm (of the union of the used propositions).
 
         Returns:
             ``(action, mask, no_allowed)``: the chosen action indices ``[N]``
@@ -614,12 +688,21 @@ class ConstraintEnforcer(TensorDictModuleBase):
         if action_mask is not None:
             action_mask = action_mask.bool()
             action_mask = action_mask | ~action_mask.any(-1, keepdim=True)
+        if self._label_keys and minterm is None:
+            raise ConstraintError(
+                "ConstraintEnforcer.select: the constraints are state-conditioned; expected "
+                "minterm= (the index [N] of the labels' minterm)."
+            )
         if self._tabulated and action_mask is None:
             joint = (states * self._strides).sum(-1)
+            if self._label_keys:
+                joint = torch.add(minterm.long(), joint, alpha=self._num_labels)
             mask = self._mask_table.index_select(0, joint)
             no_allowed = self._stuck_table.index_select(0, joint)
         elif self._tabulated and self._rank_table.numel():
             joint = (states * self._strides).sum(-1)
+            if self._label_keys:
+                joint = torch.add(minterm.long(), joint, alpha=self._num_labels)
             mask, no_allowed = _choose_ranked(
                 self._allowed_table.index_select(0, joint),
                 self._rank_table.index_select(0, joint),
@@ -675,6 +758,8 @@ class ConstraintEnforcer(TensorDictModuleBase):
             joint = states[-1]
             for state, stride in zip(states[-2::-1], self._joint_strides[-2::-1], strict=True):
                 joint = torch.add(joint, state, alpha=stride)
+            if self._label_keys:
+                joint = self._labeled_rows(tensordict, joint)
             if env_mask is None:
                 mask = self._mask_table.index_select(0, joint)
                 no_allowed = self._stuck_table.index_select(0, joint) if stuck else None

@@ -14,6 +14,7 @@ from their documented observation channels.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -27,7 +28,19 @@ from torchrl_fl.automata.presets import minatar_propositions
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
 
-__all__ = ["MINATAR_CHANNELS", "Labeler", "MinAtarLabels", "label_keys"]
+__all__ = [
+    "IMPOSSIBLE_LABELS",
+    "MINATAR_CHANNELS",
+    "Labeler",
+    "MinAtarLabels",
+    "label_keys",
+    "minterm_table",
+    "read_minterm",
+]
+
+#: The minterm index :func:`minterm_table` gives labels that the declarations
+#: rule out: any table row computed from it is negative, so a gather refuses it.
+IMPOSSIBLE_LABELS = -(2**40)
 
 
 def label_keys(names: Sequence[str], labels_key: NestedKey = "labels") -> list[tuple[str, ...]]:
@@ -39,6 +52,57 @@ def label_keys(names: Sequence[str], labels_key: NestedKey = "labels") -> list[t
     """
     prefix = (labels_key,) if isinstance(labels_key, str) else tuple(labels_key)
     return [(*prefix, name) for name in names]
+
+
+def minterm_table(minterms: Sequence[Sequence[bool]]) -> torch.Tensor:
+    """int64 ``[2**k]``: the index in ``minterms`` of each code of ``k`` labels.
+
+    The code of labels ``(b_1, ..., b_k)`` is ``b_1 * 2**(k-1) + ... + b_k``;
+    codes of no minterm map to :data:`IMPOSSIBLE_LABELS`.
+
+    Example:
+        >>> minterm_table([(False, True), (True, False)]).tolist()[1:3]
+        [0, 1]
+    """
+    k = len(minterms[0]) if minterms else 0
+    table = torch.full((2**k,), IMPOSSIBLE_LABELS, dtype=torch.int64)
+    for i, minterm in enumerate(minterms):
+        table[sum(int(v) << (k - 1 - j) for j, v in enumerate(minterm))] = i
+    return table
+
+
+def read_minterm(
+    tensordict: TensorDictBase,
+    keys: Sequence[tuple[str, ...]],
+    table: torch.Tensor,
+    shape: torch.Size,
+    who: str,
+    where: str,
+) -> torch.Tensor:
+    """The minterm index ``shape`` of the labels at ``keys`` (see :func:`minterm_table`).
+
+    Raises:
+        ConstraintError: If a label is missing, or is not a bool tensor with
+            one value per row of ``shape`` (the message names the key, what was
+            got and what was expected).
+    """
+    code = None
+    for key in keys:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise ConstraintError(
+                f"{who}: the label {key!r} is missing from the {where}; expected the labels "
+                f"{list(keys)} of the state (bool [*B, 1]), written by a Labeler placed "
+                "before the monitor (and carried to the root by step_mdp)."
+            )
+        if value.dtype != torch.bool or value.numel() != math.prod(shape):
+            raise ConstraintError(
+                f"{who}: the label {key!r} in the {where} is a {value.dtype} tensor of shape "
+                f"{tuple(value.shape)}; expected torch.bool [*B, 1] with batch {tuple(shape)}."
+            )
+        bit = value.reshape(shape).long()
+        code = bit if code is None else code * 2 + bit
+    return table.index_select(0, code.reshape(-1)).view(shape)
 
 
 class Labeler(Transform):
@@ -148,9 +212,9 @@ class Labeler(Transform):
             codes = (out.long() * self._weights).sum(-1)
             bad = ~self._possible[codes]
             if bool(bad.any()):
-                row = out[bad][0]
+                row = dict(zip(self.propositions.names, out[bad][0].tolist(), strict=True))
                 raise ConstraintError(
-                    f"Labeler: labels {dict(zip(self.propositions.names, row.tolist()))} break "
+                    f"Labeler: labels {row} break "
                     f"the declarations {self.propositions!r}; expected labels the declarations "
                     "allow (fix the labeling function or the declarations)."
                 )
@@ -294,7 +358,7 @@ class MinAtarLabels(torch.nn.Module):
             out = [sub_row == 1, divers == 0, divers >= 6, oxygen <= 2]
         return torch.stack(out, -1)
 
-    def extra_repr(self) -> str:
+    def extra_repr(self) -> str:  # noqa: D102
         return f"game={self.game!r}"
 
 
