@@ -1,0 +1,278 @@
+"""State-conditioned constraints on real envs: Labeler, monitor and enforcer.
+
+Oracles: the labels are recomputed from the stored observations in plain
+numpy (not through MinAtarLabels), and the DFA is replayed in plain Python
+on the LabeledDFA's table, with the labels of the observation in which each
+action was chosen.
+"""
+
+from __future__ import annotations
+
+import functools
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.data import Categorical
+from torchrl.envs import Compose, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from tests.transforms._helpers import make_gym
+from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintError, ConstraintMonitor
+from torchrl_fl.automata import Propositions, UnknownPropositionError, presets
+from torchrl_fl.automata.labeled import product_game
+from torchrl_fl.transforms import Labeler, MinAtarLabels
+
+SI = "MinAtar/SpaceInvaders-v1"
+MODES = ["full", "partial", "none"]
+
+
+@pytest.fixture(autouse=True)
+def _threads(one_thread):
+    yield
+
+
+def si_labels(obs: np.ndarray) -> dict[str, bool]:
+    """Space Invaders' propositions of one observation [10, 10, 6], in plain numpy."""
+    cannon = np.flatnonzero(obs[9, :, 0])
+    if cannon.size == 0:
+        return {"alien-above": False, "bullet-near": False, "bullet-above": False}
+    col = int(cannon[0])
+    bullets = obs[6:9, :, 5]
+    return {
+        "alien-above": bool(obs[:, col, 1].any()),
+        "bullet-near": bool(bullets[:, max(col - 1, 0) : col + 2].any()),
+        "bullet-above": bool(bullets[:, col].any()),
+    }
+
+
+def make_si_monitored(constraints, **monitor_kw):
+    props = MinAtarLabels.propositions("space_invaders")
+    monitors = [ConstraintMonitor(c, **monitor_kw) for c in constraints]
+    return TransformedEnv(make_gym(SI, True),
+                          Compose(Labeler(props, MinAtarLabels("space_invaders")), *monitors))
+
+
+def run(env, steps, gen, reset_prob, policy=None):
+    """Step with random (or policy) actions and random partial resets; keep what the oracle needs."""
+    td = env.reset()
+    batch = env.batch_size
+    n = env.full_action_spec["action"].space.n
+    starts = torch.ones(batch, dtype=torch.bool)
+    records = []
+    for _ in range(steps):
+        if policy is None:
+            td.set("action", torch.randint(0, n, batch, generator=gen))
+        else:
+            td = policy(td)
+        obs = td["observation"].clone()
+        no_allowed = td.get("enforcer_no_allowed", torch.zeros((*batch, 1), dtype=torch.bool))
+        td = env.step(td)
+        records.append({"obs": obs, "action": td["action"].clone(), "starts": starts.clone(),
+                        "next": td["next"].clone(), "no_allowed": no_allowed.clone()})
+        td = step_mdp(td)
+        reset = td["done"].reshape(batch) | (torch.rand(batch, generator=gen) < reset_prob)
+        if reset.any():
+            td.set("_reset", reset.unsqueeze(-1))
+            td = env.reset(td)
+        starts = reset
+    return records
+
+
+def replay(c: Constraint, records, b: int):
+    """Plain-Python replay of env ``b``: states, violations and masks (labels from the obs)."""
+    ldfa = c.dfa
+    table, accepting = ldfa.dfa.transitions, ldfa.accepting
+    alphabet = c.alphabet
+    q = ldfa.start
+    states, flags, masks = [], [], []
+    for r in records:
+        if r["starts"][b]:
+            q = ldfa.start
+        labels = {n for n, v in si_labels(r["obs"][b].numpy()).items() if v}
+        q = int(table[q, ldfa.step_index(alphabet.symbol_of(int(r["action"][b])), labels)])
+        violated = q in accepting
+        if violated and c.reset == "partial":
+            q = ldfa.start
+        states.append(q)
+        flags.append(violated)
+        following = {n for n, v in si_labels(r["next"]["observation"][b].numpy()).items() if v}
+        masks.append(c.mask_table[q, ldfa.label_index(following)].tolist())
+    return states, flags, masks
+
+
+@pytest.mark.parametrize("inside", [False, True], ids=["outside", "inside"])
+@pytest.mark.parametrize("mode", MODES)
+def test_monitor_equals_offline_replay_with_random_partial_resets(mode, inside):
+    c = Constraint.from_preset("si-no-dithering-unless-dodging", env=SI, reset=mode)
+    blind = Constraint.from_preset("si-no-blind-fire", env=SI, reset=mode)
+    if inside:  # labeler and monitors inside the workers
+        env = SerialEnv(3, functools.partial(make_si_monitored, [c]))
+    else:
+        props = MinAtarLabels.propositions("space_invaders")
+        env = TransformedEnv(
+            SerialEnv(3, functools.partial(make_gym, SI, True)),
+            Compose(Labeler(props, MinAtarLabels("space_invaders")), ConstraintMonitor(c),
+                    ConstraintMonitor(blind, mask_key=None)),
+        )
+    env.set_seed(1)
+    gen = torch.Generator().manual_seed(1)
+    records = run(env, 150, gen, reset_prob=0.06)
+    assert any(r["starts"].any() and not r["starts"].all() for r in records)
+    total = 0
+    for b in range(3):
+        states, flags, masks = replay(c, records, b)
+        assert [int(r["next"][c.state_key][b]) for r in records] == states
+        assert [bool(r["next"][c.violation_key][b]) for r in records] == flags
+        assert [r["next"]["action_mask"][b].tolist() for r in records] == masks
+        total += sum(flags)
+        if not inside:
+            blind_flags = replay(blind, records, b)[1]
+            assert [bool(r["next"][blind.violation_key][b]) for r in records] == blind_flags
+            total += sum(blind_flags)
+    assert total > 0  # the check saw violations
+
+
+def test_labels_sit_next_to_the_observation_and_specs_hold():
+    c = Constraint.from_preset("si-no-blind-fire", env=SI)
+    env = make_si_monitored([c])
+    check_env_specs(env, seed=0)
+    td = env.rollout(30)
+    for t in range(30):
+        want = si_labels(td["observation"][t].numpy())
+        got = {k: bool(td["labels", k][t]) for k in want}
+        assert got == want
+        assert td["labels", "alien-above"][t].shape == (1,)
+
+
+def test_labeler_pickles_and_runs_in_workers():
+    labeler = Labeler(MinAtarLabels.propositions("seaquest"), MinAtarLabels("seaquest"))
+    clone = pickle.loads(pickle.dumps(labeler))
+    obs = torch.zeros(2, 10, 10, 10, dtype=torch.bool)
+    obs[1, 1, 4, 0] = True  # the sub one row below the surface
+    obs[1, 9, 3:9, 8] = True  # six divers
+    from tensordict import TensorDict
+
+    out = clone(TensorDict({"observation": obs}, [2]))
+    assert out["labels", "near-surface"].squeeze(-1).tolist() == [False, True]
+    assert out["labels", "six-divers"].squeeze(-1).tolist() == [False, True]
+    assert out["labels", "no-divers"].squeeze(-1).tolist() == [True, False]
+
+
+# ---------------------------------------------------------------- enforcement
+def random_q(num_actions, gen):
+    return TensorDictModule(
+        lambda obs: torch.randn(*obs.shape[:-3], num_actions, generator=gen),
+        ["observation"], ["action_value"],
+    )
+
+
+@pytest.mark.parametrize("game", ["breakout", "space_invaders", "seaquest"])
+def test_enforcer_never_violates_a_state_conditioned_preset(game):
+    env_id = {"breakout": "MinAtar/Breakout-v1", "space_invaders": SI,
+              "seaquest": "MinAtar/Seaquest-v1"}[game]
+    alphabet = presets.alphabet_for(env_id)
+    cs = [Constraint.from_preset(n, alphabet=alphabet, reset="none")
+          for n in presets.state_conditioned_names(game)]
+    props = MinAtarLabels.propositions(game)
+    env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, env_id, True)),
+                         Compose(Labeler(props, MinAtarLabels(game)),
+                                 *[ConstraintMonitor(c) for c in cs]))
+    env.set_seed(2)
+    gen = torch.Generator().manual_seed(2)
+    enforcer = ConstraintEnforcer(random_q(alphabet.num_actions, gen), cs,
+                                  spec=Categorical(alphabet.num_actions))
+    records = run(env, 200, gen, reset_prob=0.05, policy=enforcer)
+    for c in cs:
+        assert sum(int(r["next"][c.violation_key].sum()) for r in records) == 0, c.name
+    assert enforcer.num_no_allowed == 0
+    # the same envs violate without the enforcer (the check can fail)
+    unenforced = run(env, 200, gen, reset_prob=0.05)
+    assert sum(int(r["next"][c.violation_key].sum()) for r in unenforced for c in cs) > 0
+
+
+class CartPoleLabels(torch.nn.Module):
+    """Two propositions of a CartPole observation: leaning right, moving right."""
+
+    def forward(self, obs):
+        return torch.stack([obs[..., 2] > 0, obs[..., 1] > 0], -1)
+
+
+def _random_guarded(rng):
+    step = lambda: rng.choice(["l", "r", "."]) + rng.choice(  # noqa: E731
+        ["", "<lean>", "<!lean>", "<move>", "<lean & !move>", "<lean | move>"])
+    body = " ".join(step() for _ in range(rng.randint(1, 3)))
+    return ".* " + (f"({body}){{2}}" if rng.random() < 0.3 else body)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_mask_never_lets_a_violation_through_on_random_guarded_constraints(seed):
+    rng = random.Random(seed)
+    props = Propositions(["lean", "move"])
+    patterns = [_random_guarded(rng) for _ in range(2)]
+    patterns[0] += " <lean>"  # at least one state-conditioned constraint
+    cs = [Constraint.from_regex(f"c{i}", p, ["l", "r"], propositions=props,
+                                reset=rng.choice(MODES[1:])) for i, p in enumerate(patterns)]
+    env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, "CartPole-v1", False)),
+                         Compose(Labeler(props, CartPoleLabels()),
+                                 *[ConstraintMonitor(c) for c in cs]))
+    env.set_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    enforcer = ConstraintEnforcer(
+        TensorDictModule(lambda obs: torch.randn(*obs.shape[:-1], 2, generator=gen),
+                         ["observation"], ["action_value"]), cs)
+    records = run(env, 150, gen, reset_prob=0.1, policy=enforcer)
+    # a step violates only where the enforcer had no allowed action
+    for r in records:
+        violated = torch.stack([r["next"][c.violation_key] for c in cs]).any(0)
+        assert not (violated & ~r["no_allowed"]).any(), patterns
+    # from a winning joint start (the product game), it never runs out of allowed actions
+    _, _, _, allowed = product_game([c.dfa for c in cs], cs[0].alphabet)
+    start = cs[0].start * cs[1].num_states + cs[1].start
+    if allowed[start].any(-1).all():
+        assert enforcer.num_no_allowed == 0, patterns
+
+
+# ---------------------------------------------------------------- bad input
+def test_labeling_function_with_wrong_dtype_or_shape_is_a_clear_error():
+    props = Propositions(["lean", "move"])
+    for fn, got in [(lambda obs: (obs[..., :2] > 0).float(), "torch.float32"),
+                    (lambda obs: obs[..., :1] > 0, r"shape \(1,\)"),
+                    (lambda obs: [True, False], "list")]:
+        env = TransformedEnv(make_gym(), Labeler(props, fn))
+        with pytest.raises(ConstraintError, match=got) as info:
+            env.reset()
+        assert "expected a torch.bool tensor of shape (2,)" in str(info.value)
+
+
+def test_labels_the_declarations_rule_out_are_refused():
+    props = Propositions(["lean", "move"], exclusive=[["lean", "move"]])
+    env = TransformedEnv(make_gym(), Labeler(props, lambda obs: obs[..., :2] == obs[..., :2]))
+    with pytest.raises(ConstraintError, match="break the declarations"):
+        env.reset()
+
+
+def test_monitor_without_labels_says_to_add_a_labeler():
+    c = Constraint.from_regex("c", ".* l<lean>", ["l", "r"], propositions=Propositions(["lean"]))
+    with pytest.raises(ConstraintError, match=r"\('labels', 'lean'\).*Labeler"):
+        TransformedEnv(make_gym(), ConstraintMonitor(c)).reset()
+
+
+def test_labels_missing_at_step_time_are_a_clear_error():
+    props = Propositions(["lean"])
+    c = Constraint.from_regex("c", ".* l<lean>", ["l", "r"], propositions=props)
+    env = TransformedEnv(make_gym(), Compose(Labeler(props, lambda o: o[..., 2:3] > 0),
+                                            ConstraintMonitor(c)))
+    td = env.reset()
+    del td["labels"]
+    with pytest.raises(ConstraintError, match=r"label \('labels', 'lean'\) is missing from the "
+                                              r"step's input"):
+        env.step(td.set("action", torch.tensor([1, 0])))
+
+
+def test_unknown_proposition_in_a_constraint_pattern():
+    with pytest.raises(UnknownPropositionError, match="'alien'.*\\['lean'\\]"):
+        Constraint.from_regex("c", ".* l<alien>", ["l", "r"], propositions=Propositions(["lean"]))
