@@ -18,6 +18,7 @@ import torchrl_fl
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments import cli, options
 from torchrl_fl.experiments.config import METHODS, TrainConfig
+from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.results import read_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -444,7 +445,7 @@ def metrics_rows(run_dir):
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [m for m in METHODS if "dqn" in get_method(m).algos])
 def test_train_then_evaluate_each_method(capsys, tmp_path, method):
     rc, out, err = run_main(capsys, "-q", "train", "--method", method, "--total-frames", 256,
                             "--output-dir", tmp_path / "runs", *TINY)

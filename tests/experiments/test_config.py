@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from torchrl_fl.experiments.config import MAX_SEED, METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.methods import get_method
 
 # The paper's section 5.1, field by field.
 PAPER_5_1 = {
@@ -51,6 +52,10 @@ def test_minatar_preset_values():
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 @pytest.mark.parametrize("method", METHODS)
 def test_round_trip_through_json(preset, method):
+    if PRESETS[preset].get("algo", "dqn") not in get_method(method).algos:
+        with pytest.raises(ConfigError, match=f"method={method!r} is not trained by algo="):
+            TrainConfig.from_preset(preset, method=method)
+        return
     config = TrainConfig.from_preset(preset, method=method, seed=7, run_name="x")
     data = json.loads(json.dumps(config.to_dict()))
     assert TrainConfig.from_dict(data) == config
@@ -120,7 +125,8 @@ def test_run_name_is_stable_and_derived():
 
 
 def test_shaping_is_off_only_for_the_baseline():
-    assert [TrainConfig(method=m).shaping for m in METHODS] == [False, True, True, True, True]
+    assert [TrainConfig(method=m, algo=get_method(m).algos[0]).shaping for m in METHODS] == [
+        False, True, True, True, True, False, False]
 
 
 def test_limits_are_accepted():

@@ -17,15 +17,19 @@ from torchrl_fl.experiments.methods import (
 
 def test_the_paper_methods_in_order():
     assert method_names() == ("baseline", "no-augmentation", "action-history", "dfa-onehot",
-                              "dfa-embedding")
-    assert [m.name for m in METHODS.values() if not m.shaping] == [BASELINE.name]
-    assert [m.augmentation for m in METHODS.values()] == [None, None, *AUGMENTATIONS]
+                              "dfa-embedding", "masked", "lagrangian")
+    paper = [m for m in METHODS.values() if not (m.mask or m.lagrangian)]
+    assert [m.name for m in paper if not m.shaping] == [BASELINE.name]
+    assert [m.augmentation for m in paper] == [None, None, *AUGMENTATIONS]
+    assert all(set(m.algos) == {"dqn", "ppo"} for m in paper)
+    assert [(m.name, m.shaping, m.algos) for m in METHODS.values() if m.mask or m.lagrangian] == [
+        ("masked", False, ("ppo",)), ("lagrangian", False, ("ppo",))]
 
 
 def test_config_reads_the_registry():
     assert config.METHODS == method_names()
     for m in METHODS.values():
-        assert config.TrainConfig(method=m.name).shaping is m.shaping
+        assert config.TrainConfig(method=m.name, algo=m.algos[0]).shaping is m.shaping
     with pytest.raises(config.ConfigError, match="needs at least one constraint"):
         config.TrainConfig(method="no-augmentation", constraints=())
     assert config.TrainConfig(method=BASELINE.name, constraints=()).shaping is False

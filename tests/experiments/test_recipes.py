@@ -9,7 +9,7 @@ from torchrl_fl.experiments import recipes
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 
 
-@pytest.mark.parametrize("algo", ["dqn"])
+@pytest.mark.parametrize("algo", ["dqn", "ppo"])
 def test_train_dispatches_on_algo(monkeypatch, algo, tmp_path):
     calls = []
     module = recipes.recipe_module(algo)

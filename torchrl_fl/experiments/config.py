@@ -1,8 +1,8 @@
-"""The training configuration: one dataclass, two presets, JSON round trip.
+"""The training configuration: one dataclass, four presets, JSON round trip.
 
 :class:`TrainConfig` holds every setting of a DQN run; each field has a
 docstring, which is its ``--help`` in ``torchrl-fl train`` (the CLI is generated
-from the fields: :mod:`torchrl_fl.experiments.options`). Two presets give the base
+from the fields: :mod:`torchrl_fl.experiments.options`). Presets give the base
 values and every field can be overridden:
 
 - ``"paper-atari"``: the paper's section 5.1 settings, exactly: Atari
@@ -26,6 +26,15 @@ values and every field can be overridden:
   takes so many updates to fit, and dominates the shared features so much,
   that reward learning stalls within a CPU budget; -10 still makes one
   violation cost ten bricks. Set ``penalty=-1000`` for the paper's value.
+- ``"ppo-atari"``: PPO (``algo="ppo"``) with the standard Atari settings of
+  Schulman et al. (2017) as CleanRL's ``ppo_atari`` uses them: 8 envs, 128
+  steps each per batch, 4 epochs of 4 minibatches, clip 0.1, entropy 0.01,
+  value 0.5, Adam 2.5e-4 annealed to 0, gradient norm 0.5, GAE 0.95, 10M
+  frames, rewards clipped to their sign, lost lives end episodes for the
+  targets; the paper's penalty of -1000.
+- ``"ppo-minatar"``: PPO on MinAtar Breakout for a CPU: 16 envs, 64 steps each
+  per batch, 4 epochs of 4 minibatches, clip 0.2, Adam 5e-4 annealed, the rest
+  as ``"ppo-atari"``, and the MinAtar penalty of -10.
 
 Frames are agent steps of the TorchRL env, summed over parallel envs (for
 Atari, each is ``frame_skip`` emulator frames: the paper's "steps").
@@ -52,8 +61,8 @@ from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
-    "ALGOS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "PRESETS", "RESETS", "ConfigError",
-    "TrainConfig",
+    "ALGOS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
+    "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
@@ -66,6 +75,10 @@ LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
 LOGGERS: tuple[str, ...] = ("csv", "tensorboard", "none")
 #: Monitor reset modes (see the Semantics page of the docs).
 RESETS: tuple[str, ...] = ("full", "partial", "none")
+#: Potential-based shaping over DFA states (:class:`~torchrl_fl.transforms.PotentialShaping`).
+POTENTIAL_CHOICES: tuple[str, ...] = ("none", "distance", "learned")
+#: Lagrange multiplier updates (:class:`~torchrl_fl.objectives.LagrangeMultiplier`).
+LAGRANGE_METHODS: tuple[str, ...] = ("gradient", "pid")
 
 
 #: The largest training seed: env ``i`` of worker ``w`` is seeded with ``seed + 1000 * w + i``,
@@ -171,6 +184,21 @@ class TrainConfig:
     """Final exploration epsilon."""
     eps_frames: int = 100_000
     """Agent steps over which epsilon decays linearly from eps_start to eps_end."""
+    # ------------------------------------------------------------- the PPO
+    ppo_epochs: int = 4
+    """PPO only: passes over each collected batch."""
+    num_minibatches: int = 4
+    """PPO only: minibatches per pass (frames_per_batch must be a multiple)."""
+    clip_epsilon: float = 0.2
+    """PPO only: the clipping range of the probability ratio."""
+    gae_lambda: float = 0.95
+    """PPO only: the GAE lambda (of the reward and of the cost)."""
+    entropy_coef: float = 0.01
+    """PPO only: the entropy bonus coefficient."""
+    value_coef: float = 0.5
+    """PPO only: the critics' loss coefficient."""
+    anneal_lr: bool = False
+    """PPO only: decay the learning rate linearly to 0 over total_frames."""
     # ------------------------------------------------------- the constraints
     penalty: float = -10.0
     """Shaping reward on each violation, <= 0 (the paper: -1000); the baseline is trained without
@@ -188,6 +216,19 @@ class TrainConfig:
     lookahead: bool = True
     """Masks in training avoid dead ends (True) or only one-step violations (False, the paper's
     rule)."""
+    potential: str = option("none", choices=POTENTIAL_CHOICES)
+    """Dense potential-based shaping in training, gamma*Phi(q') - Phi(q) over DFA states: none,
+    distance (Phi = penalty * 0.9**distance to violation) or learned (an online estimate)."""
+    cost_budget: float = 1.0
+    """Lagrangian methods: the violations per episode allowed per constraint, >= 0."""
+    lagrange_method: str = option("pid", choices=LAGRANGE_METHODS)
+    """Lagrangian methods: multiplier update, gradient (projected ascent) or pid."""
+    lagrange_lr: float = 0.05
+    """Lagrangian methods: the ascent step (gradient) or the integral gain (pid)."""
+    lagrange_kp: float = 0.1
+    """Lagrangian methods, pid: the proportional gain."""
+    lagrange_kd: float = 0.0
+    """Lagrangian methods, pid: the derivative gain."""
     # ---------------------------------------------------------------- Atari
     frame_stack: int = 4
     """Atari only: frames stacked per state (the paper: 4)."""
@@ -246,10 +287,17 @@ class TrainConfig:
         _check_choice("loss", self.loss, LOSSES)
         _check_choice("log", self.log, LOGGERS)
         _check_choice("reset", self.reset, RESETS)
+        _check_choice("potential", self.potential, POTENTIAL_CHOICES)
+        _check_choice("lagrange_method", self.lagrange_method, LAGRANGE_METHODS)
+        if self.algo not in get_method(self.method).algos:
+            raise ConfigError(
+                f"method={self.method!r} is not trained by algo={self.algo!r}; expected algo in "
+                f"{get_method(self.method).algos}."
+            )
         for name in ("total_frames", "frames_per_batch", "num_envs", "batch_size", "buffer_size",
                      "train_every", "target_update_frames", "eps_frames", "history_k",
                      "embedding_dim", "frame_stack", "frame_skip", "checkpoint_every_frames",
-                     "log_every_frames"):
+                     "log_every_frames", "ppo_epochs", "num_minibatches"):
             _check_int(name, getattr(self, name), low=1)
         for name in ("seed", "num_workers", "num_threads", "init_random_frames", "noop_max"):
             _check_int(name, getattr(self, name), low=0)
@@ -258,7 +306,10 @@ class TrainConfig:
                               "numpy, torch and the envs can all be seeded with).")
         _check_float("lr", self.lr, low=0.0, low_open=True)
         _check_float("penalty", self.penalty, high=0.0)  # a violation is never rewarded
-        for name in ("gamma", "eps_start", "eps_end", "repeat_action_probability"):
+        for name in ("cost_budget", "clip_epsilon", "entropy_coef", "value_coef", "lagrange_lr",
+                     "lagrange_kp", "lagrange_kd"):
+            _check_float(name, getattr(self, name), low=0.0)
+        for name in ("gamma", "eps_start", "eps_end", "repeat_action_probability", "gae_lambda"):
             _check_float(name, getattr(self, name), low=0.0, high=1.0)
         if self.batch_size > self.buffer_size:
             raise ConfigError(
@@ -268,13 +319,22 @@ class TrainConfig:
         if self.max_grad_norm is not None:
             _check_float("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True,
                          none=True)
-        for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs"):
+        for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs",
+                     "anneal_lr"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}={getattr(self, name)!r} must be True or False.")
-        if not self.constraints and (self.shaping or self.enforce_train):
+        method = get_method(self.method)
+        if not self.constraints and (self.shaping or self.enforce_train or method.mask
+                                     or method.lagrangian or self.potential != "none"):
             raise ConfigError(
                 f"method={self.method!r} (enforce_train={self.enforce_train}) needs at least one "
                 "constraint; got constraints=()."
+            )
+        if self.algo == "ppo" and self.frames_per_batch % self.num_minibatches:
+            raise ConfigError(
+                f"frames_per_batch={self.frames_per_batch} must be a multiple of "
+                f"num_minibatches={self.num_minibatches} (PPO splits each batch into "
+                "num_minibatches equal minibatches)."
             )
         workers = max(self.num_workers, 1)
         if self.frames_per_batch % (self.num_envs * workers):
@@ -391,7 +451,8 @@ class TrainConfig:
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         kind = {"algo": "a training recipe", "method": "a method", "loss": "a loss",
-                "log": "a logger", "reset": "a reset mode"}[name]
+                "log": "a logger", "reset": "a reset mode", "potential": "a potential",
+                "lagrange_method": "a multiplier update"}[name]
         raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")
 
 
@@ -441,6 +502,49 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_envs": 1,
         "checkpoint_every_frames": 250_000,
         "log_every_frames": 50_000,
+    },
+    "ppo-atari": {
+        "algo": "ppo",
+        "game": "ALE/Breakout-v5",
+        "total_frames": 10_000_000,
+        "lr": 2.5e-4,
+        "anneal_lr": True,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "num_envs": 8,
+        "frames_per_batch": 1024,
+        "ppo_epochs": 4,
+        "num_minibatches": 4,
+        "clip_epsilon": 0.1,
+        "entropy_coef": 0.01,
+        "value_coef": 0.5,
+        "max_grad_norm": 0.5,
+        "frame_stack": 4,
+        "reward_clip": True,
+        "penalty": -1000.0,
+        "checkpoint_every_frames": 250_000,
+        "log_every_frames": 50_000,
+    },
+    "ppo-minatar": {
+        "algo": "ppo",
+        "game": "MinAtar/Breakout-v1",
+        "total_frames": 1_000_000,
+        "lr": 5e-4,
+        "anneal_lr": True,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "num_envs": 16,
+        "frames_per_batch": 1024,
+        "ppo_epochs": 4,
+        "num_minibatches": 4,
+        "clip_epsilon": 0.2,
+        "entropy_coef": 0.01,
+        "value_coef": 0.5,
+        "max_grad_norm": 0.5,
+        "reward_clip": False,
+        "penalty": -10.0,
+        "checkpoint_every_frames": 100_000,
+        "log_every_frames": 10_240,
     },
     "minatar": {
         "game": "MinAtar/Breakout-v1",

@@ -54,7 +54,7 @@ _INTERVENTION_KEY = "enforcer_intervention"
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
     """(config, q_actor, run name) from a run folder or a ``(config, q_actor)`` pair."""
     if isinstance(agent, str | os.PathLike):
-        from torchrl_fl.experiments.dqn import load_agent
+        from torchrl_fl.experiments.recipes import load_agent
 
         config, q_actor = load_agent(agent, device=device)
         return config, q_actor, Path(agent).name
@@ -283,7 +283,7 @@ def evaluate_runs(
         ConfigError: If there are no runs or no enforcer settings, or two runs
             share a folder name.
     """
-    from torchrl_fl.experiments.dqn import load_agent
+    from torchrl_fl.experiments.recipes import load_agent
 
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:

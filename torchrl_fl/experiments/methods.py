@@ -2,9 +2,12 @@
 
 A :class:`Method` says whether training adds the constraints' penalty to the
 reward (*shaping*), what the network is given besides the observation
-(*augmentation*), and how figures draw it. :data:`METHODS` holds the paper's
-five (section 4 and 5.2) in the order tables and figures list them; the
-config, the envs, the plots and the claims read them from here.
+(*augmentation*), whether actions are masked in training (*mask*), whether the
+cost is constrained by a learned Lagrange multiplier (*lagrangian*), which
+recipes can train it (*algos*), and how figures draw it. :data:`METHODS` holds
+the paper's five (section 4 and 5.2), then masked training and the Lagrangian,
+in the order tables and figures list them; the config, the envs, the recipes,
+the plots and the claims read them from here.
 
 Example:
     >>> [m.name for m in METHODS.values() if m.shaping and m.augmentation is None]
@@ -20,8 +23,8 @@ from dataclasses import dataclass
 from torchrl_fl.errors import TorchrlFLError
 
 __all__ = [
-    "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "METHODS",
-    "NO_AUGMENTATION", "Method", "get_method", "method_names",
+    "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "LAGRANGIAN",
+    "MASKED", "METHODS", "NO_AUGMENTATION", "Method", "get_method", "method_names",
 ]
 
 #: What a method may feed the network besides the observation: the last actions
@@ -40,6 +43,12 @@ class Method:
         augmentation: ``None`` (the observation only) or one of :data:`AUGMENTATIONS`.
         marker: Matplotlib marker in figures.
         colour: Matplotlib colour in figures.
+        mask: Training samples only allowed actions (the constraint mask: masked
+            PPO; for DQN, the enforcer in training).
+        lagrangian: Training constrains each constraint's violations per episode
+            to the config's ``cost_budget`` with a learned Lagrange multiplier
+            (PPO-Lagrangian).
+        algos: The recipes that can train it (``"dqn"``, ``"ppo"``).
 
     Raises:
         TorchrlFLError: If ``augmentation`` is not ``None`` or one of :data:`AUGMENTATIONS`.
@@ -51,6 +60,9 @@ class Method:
     augmentation: str | None
     marker: str
     colour: str
+    mask: bool = False
+    lagrangian: bool = False
+    algos: tuple[str, ...] = ("dqn", "ppo")
 
     def __post_init__(self) -> None:
         if self.augmentation is not None and self.augmentation not in AUGMENTATIONS:
@@ -70,9 +82,17 @@ DFA_EMBEDDING = Method(name="dfa-embedding",
                        summary="shaping, node2vec embeddings of the DFA states as input",
                        shaping=True, augmentation="embedding", marker="v", colour="#d62728")
 
+MASKED = Method(name="masked", summary="no shaping, only allowed actions sampled in training "
+                "(the constraint mask)", shaping=False, augmentation=None, marker="P",
+                colour="#9467bd", mask=True, algos=("ppo",))
+LAGRANGIAN = Method(name="lagrangian", summary="no shaping, violations per episode held to "
+                    "cost_budget by a learned Lagrange multiplier and a cost critic",
+                    shaping=False, augmentation=None, marker="*", colour="#8c564b",
+                    lagrangian=True, algos=("ppo",))
+
 #: Every method by name, in the order tables and figures list them.
 METHODS: dict[str, Method] = {m.name: m for m in (
-    BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING)}
+    BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING, MASKED, LAGRANGIAN)}
 
 
 def method_names() -> tuple[str, ...]:

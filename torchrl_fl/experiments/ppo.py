@@ -1,0 +1,449 @@
+"""PPO training with TorchRL parts, under action-sequence constraints.
+
+The policy-gradient recipe beside :mod:`torchrl_fl.experiments.dqn`, with the
+same config (``algo="ppo"``; presets ``"ppo-minatar"`` and ``"ppo-atari"``),
+envs, methods, evaluation, run folder and CLI (``torchrl-fl train --algo ppo``).
+:func:`train` reads top to bottom: envs from
+:func:`~torchrl_fl.experiments.envs.make_env` (plus
+:class:`~torchrl_fl.transforms.PotentialShaping` when ``potential`` is set), one
+shared network with the method's augmentation at the penultimate layer (the
+DQN's :func:`~torchrl_fl.modules.minatar_dqn` / :func:`~torchrl_fl.modules.nature_dqn`,
+whose last layer gives the logits, the state value and, for the Lagrangian,
+one cost value per constraint), a ``ProbabilisticActor``, a TorchRL
+``Collector``, GAE and ``ClipPPOLoss`` (or
+:class:`~torchrl_fl.objectives.PPOLagrangianLoss`), Adam, the DQN recipe's
+metrics, logger and checkpoints.
+
+**Methods.** The method's ``shaping`` adds the penalty to the reward, its
+``augmentation`` feeds the network, its ``mask`` puts a
+:class:`~torchrl_fl.modules.ConstraintMask` before the actor (masked PPO:
+``MaskedCategorical``, the mask stored in the rollout so the loss recomputes the
+log-probabilities under it), and its ``lagrangian`` trains with a learned
+multiplier per constraint on the violations per episode, held to
+``cost_budget`` (the multiplier is updated after each batch from the episodes
+that ended in it; logged as ``train/lagrange/<constraint>``).
+
+**Schedule.** Each collector iteration yields ``frames_per_batch`` steps
+(``num_envs`` envs, ``frames_per_batch / num_envs`` steps each); GAE is
+computed on the whole batch, then ``ppo_epochs`` passes over it in
+``num_minibatches`` shuffled minibatches, each a gradient step (advantages
+normalized per minibatch, gradient norm clipped to ``max_grad_norm``); with
+``anneal_lr`` the learning rate decays linearly to 0 over ``total_frames``.
+
+**Evaluation** loads the greedy actor (the argmax of the logits, the mode of
+the policy) as a Q-value actor over the logits, so the evaluation protocol and
+the enforcer apply to PPO agents unchanged.
+
+The run folder and resuming follow the DQN recipe (``config.json``,
+``checkpoint.pt``, ``final.pt``, ``metrics.csv``, ``logs/``); a checkpoint also
+holds the multiplier and a learned potential.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import math
+import random
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.modules import ProbabilisticActor
+from torchrl.modules.distributions import MaskedCategorical
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_fl.experiments import dqn as _dqn
+from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
+from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.envs import (
+    _augmentation,
+    check_device,
+    check_game,
+    is_atari,
+    make_constraints,
+    make_env,
+)
+from torchrl_fl.experiments.io import atomic_save, atomic_write_json
+from torchrl_fl.experiments.methods import get_method
+from torchrl_fl.modules import make_q_actor, masked_actor, minatar_dqn, nature_dqn
+from torchrl_fl.objectives import LagrangeMultiplier, PPOLagrangianLoss
+from torchrl_fl.transforms import PotentialShaping
+
+__all__ = ["PPOAgent", "load_agent", "make_ppo_agent", "train"]
+
+logger = logging.getLogger(__name__)
+
+#: Where the constraint mask is written for the actor (and stored in the rollout).
+MASK_KEY = ("constraints", "actor_mask")
+
+
+class _Split(nn.Module):
+    """The shared network's last layer as logits ``[A]``, state value ``[1]``, cost values."""
+
+    def __init__(self, num_actions: int) -> None:
+        super().__init__()
+        self.num_actions = num_actions
+
+    def forward(self, out: torch.Tensor):
+        a = self.num_actions
+        return out[..., :a], out[..., a:a + 1], out[..., a + 1:]
+
+
+class _Logits(nn.Module):
+    """The shared network, logits only (the greedy actor evaluation loads)."""
+
+    def __init__(self, network: nn.Module, num_actions: int) -> None:
+        super().__init__()
+        self.network, self.num_actions = network, num_actions
+
+    def forward(self, obs: torch.Tensor, augmentation: torch.Tensor | None = None):
+        out = self.network(obs) if augmentation is None else self.network(obs, augmentation)
+        return out[..., :self.num_actions]
+
+
+class PPOAgent:
+    """The modules of a PPO run (all share one network).
+
+    Attributes:
+        q_actor: The greedy actor over the logits (a ``QValueActor``; what
+            ``final.pt`` holds and evaluation loads).
+        policy: The collection policy (masked for a ``mask`` method).
+        critic: Writes ``"state_value"``.
+        cost_critic: Writes ``"cost_value"`` ``[*B, n]`` (Lagrangian methods), else ``None``.
+    """
+
+    def __init__(self, q_actor, policy, critic, cost_critic) -> None:
+        self.q_actor, self.policy, self.critic, self.cost_critic = (q_actor, policy, critic,
+                                                                   cost_critic)
+
+
+def _network(config: TrainConfig, env, num_outputs: int, aug_dim: int) -> nn.Module:
+    obs_shape = env.observation_spec["observation"].shape[len(env.batch_size):]
+    if is_atari(config.game):
+        return nature_dqn(num_outputs, aug_dim, in_channels=int(obs_shape[-3]))
+    return minatar_dqn(int(obs_shape[-1]), num_outputs, aug_dim)
+
+
+def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
+    """The actor, critics and greedy actor of a PPO run.
+
+    Args:
+        config: The run's settings (``method``, ``lookahead``, ``device`` are read).
+        env: An env from :func:`~torchrl_fl.experiments.envs.make_env` (its specs
+            size the network).
+        constraints: The env's constraints.
+
+    Returns:
+        A :class:`PPOAgent`.
+    """
+    method = get_method(config.method)
+    spec = env.full_action_spec_unbatched["action"]
+    num_actions = int(spec.space.n)
+    num_costs = len(constraints) if method.lagrangian else 0
+    augmentation = _augmentation(config, constraints, num_actions)
+    aug_dim = 0 if augmentation is None else augmentation.out_features
+    network = _network(config, env, num_actions + 1 + num_costs, aug_dim)
+    in_keys = ["observation"] + ([] if augmentation is None else ["augmentation"])
+    modules = [] if augmentation is None else [augmentation]
+    modules += [TensorDictModule(network, in_keys, ["ppo_out"]),
+                TensorDictModule(_Split(num_actions), ["ppo_out"],
+                                 ["logits", "state_value", "cost_value"])]
+    common = TensorDictSequential(*modules).to(config.device)
+    dist_in = {"logits": "logits", **({"mask": MASK_KEY} if method.mask else {})}
+    dist = MaskedCategorical if method.mask else torch.distributions.Categorical
+    actor = ProbabilisticActor(
+        TensorDictSequential(common, selected_out_keys=["logits"]), in_keys=dist_in, spec=spec,
+        return_log_prob=True, distribution_class=dist)
+    policy = masked_actor(actor, list(constraints), lookahead=config.lookahead,
+                          mask_key=MASK_KEY).to(config.device) if method.mask else actor
+    critic = TensorDictSequential(common, selected_out_keys=["state_value"])
+    cost_critic = (TensorDictSequential(common, selected_out_keys=["cost_value"])
+                   if method.lagrangian else None)
+    q_actor = make_q_actor(_Logits(network, num_actions), spec, augmentation_module=augmentation)
+    return PPOAgent(q_actor.to(config.device), policy, critic, cost_critic)
+
+
+def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
+    env = make_env(config.game, constraints, seed=seed,
+                   **_dqn._env_kwargs(config, training=training))
+    shaping = None
+    if training and config.potential != "none":
+        shaping = PotentialShaping(constraints, config.potential, gamma=config.gamma,
+                                   scale=config.penalty or -1.0)
+        env.append_transform(shaping)
+    return env, shaping
+
+
+class _Learner:
+    """The PPO (or PPO-Lagrangian) loss, the optimizer and the multiplier."""
+
+    def __init__(self, config: TrainConfig, agent: PPOAgent, constraints) -> None:
+        self.config = config
+        common = dict(clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coef,
+                      critic_coeff=config.value_coef, loss_critic_type="l2",
+                      normalize_advantage=True)
+        self.multiplier = None
+        if agent.cost_critic is not None:
+            self.multiplier = LagrangeMultiplier(
+                config.cost_budget, num_constraints=len(constraints),
+                method=config.lagrange_method, lr=config.lagrange_lr, ki=config.lagrange_lr,
+                kp=config.lagrange_kp, kd=config.lagrange_kd).to(config.device)
+            self.loss = PPOLagrangianLoss(
+                agent.policy, agent.critic, agent.cost_critic, self.multiplier,
+                cost_keys=[c.violation_key for c in constraints], gamma=config.gamma,
+                lmbda=config.gae_lambda, **common)
+        else:
+            self.loss = ClipPPOLoss(agent.policy, agent.critic, **common)
+            self.loss.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
+        if is_atari(config.game):
+            self.loss.set_keys(done="end-of-life", terminated="end-of-life")
+        self.params = list(dict.fromkeys(self.loss.parameters()))
+        fused = torch.device(config.device).type in ("cpu", "cuda")
+        self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=fused)
+        self.updates = 0
+        self.loss_sum, self.window_updates = torch.zeros(()), 0
+        self.keys = ["loss_objective", "loss_critic", "loss_entropy"] + (
+            ["loss_cost_critic"] if self.multiplier is not None else [])
+
+    @torch.no_grad()
+    def advantages(self, data: TensorDictBase) -> None:
+        if self.multiplier is not None:
+            self.loss.compute_advantages(data)
+        else:
+            self.loss.value_estimator(data)
+
+    def learn(self, data: TensorDictBase, frames: int) -> None:
+        config = self.config
+        if config.anneal_lr:
+            lr = config.lr * max(0.0, 1.0 - frames / config.total_frames)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+        self.advantages(data)
+        flat = data.reshape(-1)
+        size = flat.numel() // config.num_minibatches
+        for _ in range(config.ppo_epochs):
+            order = torch.randperm(flat.numel(), device=flat.device)
+            for i in range(config.num_minibatches):
+                out = self.loss(flat[order[i * size:(i + 1) * size]])
+                loss = sum(out[k] for k in self.keys)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.params, config.max_grad_norm)
+                self.optimizer.step()
+                self.loss_sum += loss.detach()
+                self.updates += 1
+                self.window_updates += 1
+
+    def update_multiplier(self, data: TensorDictBase, count_keys: list) -> torch.Tensor | None:
+        """One multiplier step from the violations per episode of the episodes that ended."""
+        if self.multiplier is None:
+            return None
+        done = data.get(("next", "done")).reshape(-1)
+        if not bool(done.any()):
+            return None
+        nxt = data.get("next")
+        cost = torch.stack([nxt.get(k).reshape(-1)[done].float().mean() for k in count_keys])
+        return self.multiplier.update(cost)
+
+    def mean_loss(self) -> float:
+        out = float(self.loss_sum) / self.window_updates if self.window_updates else math.nan
+        self.loss_sum.zero_()
+        self.window_updates = 0
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"updates": self.updates, "loss": self.loss.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "multiplier": None if self.multiplier is None else self.multiplier.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.multiplier is not None:
+            self.multiplier.load_state_dict(state["multiplier"])
+        self.updates = int(state["updates"])
+
+
+def _check(config: TrainConfig) -> None:
+    if config.algo != "ppo":
+        raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
+                          "torchrl_fl.experiments.recipes.train to dispatch on it.")
+    if config.num_workers:
+        raise ConfigError(f"num_workers={config.num_workers}: the PPO recipe collects in the "
+                          "training process only (num_workers=0); batch envs with num_envs.")
+    if config.enforce_train:
+        raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
+                          "use a method with the constraint mask.")
+
+
+def train(
+    config: TrainConfig,
+    *,
+    progress: bool = False,
+    resume: bool = True,
+    callback: Callable[[dict[str, float]], Any] | None = None,
+) -> Path:
+    """Train one PPO agent; resume its run folder's checkpoint if there is one.
+
+    Same arguments, return value and run folder as
+    :func:`torchrl_fl.experiments.dqn.train`.
+
+    Raises:
+        ConfigError: If the config is not a PPO config, uses worker processes or
+            ``enforce_train``, the checkpoint's config differs outside
+            :data:`~torchrl_fl.experiments.fields.RESUMABLE_FIELDS`, or the device
+            or logger is not available (all before any file is written).
+
+    Example:
+        >>> import tempfile
+        >>> config = TrainConfig.from_preset(
+        ...     "ppo-minatar", total_frames=64, num_envs=2, frames_per_batch=32,
+        ...     num_minibatches=2, log="none", output_dir=tempfile.mkdtemp())
+        >>> run_dir = train(config)
+        >>> sorted(p.name for p in run_dir.iterdir())
+        ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
+    """
+    _check(config)
+    check_device(config.device)
+    check_game(config.game)
+    make_constraints(config)
+    if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError("log='tensorboard' needs the tensorboard package (pip install "
+                          "tensorboard); use log='csv' otherwise.")
+    run_dir = Path(config.output_dir) / config.name
+    ckpt_path = run_dir / "checkpoint.pt"
+    state = None
+    if resume and ckpt_path.exists():
+        state = load_checkpoint(ckpt_path, device=config.device)
+        _dqn._check_resumable(state["config"], config)
+        if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
+            logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
+            return run_dir
+    elif run_dir.exists():
+        for name in ("checkpoint.pt", "final.pt", "metrics.csv", "config.json"):
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "logs", ignore_errors=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", config.to_dict())
+    with _dqn._cpu_settings(config.num_threads):
+        return _train(config, run_dir, state, progress=progress, callback=callback)
+
+
+def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: bool,
+           callback: Callable[[dict[str, float]], Any] | None) -> Path:
+    frames = 0 if state is None else int(state["frames"])
+    torch.manual_seed(config.seed)
+    random.seed(config.seed)
+    np.random.seed(config.seed)
+    constraints = make_constraints(config)
+    seed = config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31
+    env, shaping = _env(config, constraints, seed, training=True)
+    agent = make_ppo_agent(config, env, constraints)
+    learner = _Learner(config, agent, constraints)
+    if state is not None:
+        learner.load_state_dict(state["learner"])
+        if shaping is not None and state.get("potential") is not None:
+            shaping.load_state_dict(state["potential"])
+        _dqn._set_rng_state(state["rng"])
+        logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
+
+    def save(path: Path, **extra: Any) -> None:
+        atomic_save({"format": _dqn._FORMAT, "config": config.to_dict(), "frames": frames,
+                     "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
+                    path)
+
+    stop = False
+    if frames < config.total_frames:
+        metrics = _dqn._Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
+                                _dqn._make_logger(config, run_dir), frames)
+        if frames == 0 and metrics.logger is not None:
+            metrics.logger.log_hparams(config.to_dict())
+        count_keys = [c.count_key for c in constraints]
+        next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
+        next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
+        collector = Collector(env, agent.policy, frames_per_batch=config.frames_per_batch,
+                              total_frames=-1, env_device="cpu", policy_device=config.device,
+                              storing_device=config.device, auto_register_policy_transforms=False,
+                              track_traj_ids=False)
+        bar = _dqn._progress_bar(config, frames) if progress else None
+        try:
+            for data in collector:
+                frames += data.numel()
+                metrics.add_batch(data.reshape(-1), count_keys)
+                learner.learn(data, frames)
+                lam = learner.update_multiplier(data, count_keys)
+                if lam is not None and metrics.logger is not None:
+                    for c, v in zip(constraints, lam.tolist(), strict=True):
+                        metrics.logger.log_scalar(f"train/lagrange/{c.name}", v, step=frames)
+                done = frames >= config.total_frames
+                if bar is not None:
+                    bar.update(data.numel())
+                if frames >= next_log or done:
+                    next_log += config.log_every_frames
+                    row = metrics.row(frames, learner.updates, learner.mean_loss(), math.nan)
+                    if bar is not None:
+                        bar.set_postfix(fps=f"{row['fps']:.0f}",
+                                        reward=f"{metrics.last_reward:.2f}",
+                                        violations=f"{metrics.last_violations:.2f}",
+                                        refresh=False)
+                    stop = callback is not None and callback(row) is True
+                if frames >= next_ckpt or stop or done:
+                    next_ckpt += config.checkpoint_every_frames
+                    save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
+                         rng=_dqn._rng_state(),
+                         potential=None if shaping is None else shaping.state_dict())
+                if stop or done:
+                    break
+        finally:
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+    else:
+        env.close()
+    if not stop:
+        save(run_dir / "final.pt", versions=_dqn._versions())
+        logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
+    return run_dir
+
+
+def load_agent(
+    run_dir: str | Path, *, device: str = "cpu"
+) -> tuple[TrainConfig, TensorDictModuleBase]:
+    """The config and the greedy actor of a PPO run (a Q-value actor over the logits).
+
+    Args:
+        run_dir: A run folder written by :func:`train`.
+        device: Where the actor is placed.
+
+    Returns:
+        ``(config, q_actor)``, as :func:`torchrl_fl.experiments.dqn.load_agent`.
+
+    Raises:
+        CheckpointError: If the folder has neither ``final.pt`` nor ``checkpoint.pt``.
+    """
+    check_device(device)
+    run_dir = Path(run_dir)
+    final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
+    if not final.exists() and not ckpt.exists():
+        raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
+                              "folder written by torchrl_fl.experiments.ppo.train.")
+    saved = load_checkpoint(final if final.exists() else ckpt, device=device)
+    config = TrainConfig.from_dict(saved["config"])
+    constraints = make_constraints(config)
+    env, _ = _env(config.replace(num_envs=1, frames_per_batch=config.num_minibatches),
+                  constraints, 0, training=False)
+    try:
+        agent = make_ppo_agent(config.replace(device=device), env, constraints)
+    finally:
+        env.close()
+    agent.q_actor.load_state_dict(saved["model"])
+    return config, agent.q_actor.eval()
