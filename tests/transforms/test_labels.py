@@ -202,18 +202,18 @@ class CartPoleLabels(torch.nn.Module):
 
 
 def _random_guarded(rng):
-    step = lambda: rng.choice(["l", "r", "."]) + rng.choice(  # noqa: E731
+    step = lambda: rng.choice(["l", "r", "l", "r", "."]) + rng.choice(  # noqa: E731
         ["", "<lean>", "<!lean>", "<move>", "<lean & !move>", "<lean | move>"])
     body = " ".join(step() for _ in range(rng.randint(1, 3)))
     return ".* " + (f"({body}){{2}}" if rng.random() < 0.3 else body)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(6))
 def test_mask_never_lets_a_violation_through_on_random_guarded_constraints(seed):
     rng = random.Random(seed)
     props = Propositions(["lean", "move"])
     patterns = [_random_guarded(rng) for _ in range(2)]
-    patterns[0] += " <lean>"  # at least one state-conditioned constraint
+    patterns[0] += " r<lean>"  # at least one state-conditioned constraint
     cs = [Constraint.from_regex(f"c{i}", p, ["l", "r"], propositions=props,
                                 reset=rng.choice(MODES[1:])) for i, p in enumerate(patterns)]
     env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, "CartPole-v1", False)),
@@ -234,6 +234,9 @@ def test_mask_never_lets_a_violation_through_on_random_guarded_constraints(seed)
     start = cs[0].start * cs[1].num_states + cs[1].start
     if allowed[start].any(-1).all():
         assert enforcer.num_no_allowed == 0, patterns
+    # random actions do violate these constraints (the check can fail)
+    unenforced = run(env, 100, gen, reset_prob=0.1)
+    assert sum(int(r["next"][c.violation_key].sum()) for r in unenforced for c in cs) > 0
 
 
 # ---------------------------------------------------------------- bad input
