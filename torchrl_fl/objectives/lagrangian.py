@@ -259,8 +259,9 @@ class PPOLagrangianLoss(ClipPPOLoss):
             tensordict.get("next").select(*self.cost_critic.in_keys).clone()).get(
             self.cost_value_key)
         n = costs.shape[-1]
-        done = tensordict.get(("next", "done")).reshape(*tensordict.shape, 1).expand_as(costs)
-        terminated = tensordict.get(("next", "terminated")).reshape(*tensordict.shape, 1)
+        keys = self.tensor_keys  # done and terminated as set_keys chose (e.g. end-of-life)
+        done = tensordict.get(("next", keys.done)).reshape(*tensordict.shape, 1).expand_as(costs)
+        terminated = tensordict.get(("next", keys.terminated)).reshape(*tensordict.shape, 1)
         cost_adv, cost_target = generalized_advantage_estimate(
             self.cost_gamma, self.cost_lmbda, value.reshape(costs.shape),
             next_value.reshape(costs.shape), costs, done=done,
