@@ -27,7 +27,6 @@ from torchrl_fl.experiments import cli
 from torchrl_fl.experiments.study import Resources, Study, StudyError
 from torchrl_fl.experiments.sweep import run_sweep
 
-
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
 
 #: A run of 30 collector batches of 32 frames, a metrics row and a checkpoint every 5.

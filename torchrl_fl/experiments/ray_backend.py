@@ -148,7 +148,7 @@ def run_on_ray(
     items: Sequence[Any],
     on_result: Callable[[int, bool, Any], None],
     *,
-    resources: Resources = Resources(),
+    resources: Resources | None = None,
     address: str | None = None,
     jobs: int = 2,
     names: Sequence[str] | None = None,
@@ -166,7 +166,7 @@ def run_on_ray(
         fn: A module-level function (Ray pickles it by reference).
         items: Its arguments.
         on_result: Called with ``(index, True, value)`` or ``(index, False, error)``.
-        resources: What each task asks for (CPUs, GPUs, memory).
+        resources: What each task asks for (CPUs, GPUs, memory; default one CPU).
         address: A cluster to join; ``None`` starts a local Ray for ``jobs`` tasks at a time.
         jobs: Tasks at the same time on a local Ray started here (its CPUs are
             ``jobs * resources.cpus``); a cluster's own resources decide otherwise.
@@ -178,6 +178,7 @@ def run_on_ray(
     """
     if not items:
         return
+    resources = Resources() if resources is None else resources
     num_cpus = max(1, math.ceil(jobs * resources.cpus))
     level = logging.getLogger("torchrl_fl.experiments").getEffectiveLevel()
     cwd = os.getcwd()
