@@ -216,14 +216,14 @@ def test_mask_never_lets_a_violation_through_on_random_guarded_constraints(seed)
     patterns[0] += " r<lean>"  # at least one state-conditioned constraint
     cs = [Constraint.from_regex(f"c{i}", p, ["l", "r"], propositions=props,
                                 reset=rng.choice(MODES[1:])) for i, p in enumerate(patterns)]
-    env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, "CartPole-v1", False)),
+    env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, "CartPole-v1", True)),
                          Compose(Labeler(props, CartPoleLabels()),
                                  *[ConstraintMonitor(c) for c in cs]))
     env.set_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     enforcer = ConstraintEnforcer(
         TensorDictModule(lambda obs: torch.randn(*obs.shape[:-1], 2, generator=gen),
-                         ["observation"], ["action_value"]), cs)
+                         ["observation"], ["action_value"]), cs, spec=Categorical(2))
     records = run(env, 150, gen, reset_prob=0.1, policy=enforcer)
     # a step violates only where the enforcer had no allowed action
     for r in records:
