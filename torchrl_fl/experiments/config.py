@@ -61,12 +61,15 @@ from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
-    "ALGOS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
+    "ALGOS", "COLLECTORS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
     "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
 METHODS: tuple[str, ...] = method_names()
+#: Where the collector workers run: processes of this machine, or Ray actors
+#: (:mod:`torchrl_fl.experiments.distributed`).
+COLLECTORS: tuple[str, ...] = ("local", "ray")
 #: Training recipes (:mod:`torchrl_fl.experiments.recipes`): DQN or PPO.
 ALGOS: tuple[str, ...] = ("dqn", "ppo")
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
@@ -150,7 +153,11 @@ class TrainConfig:
     """Step the num_envs envs in subprocesses (ParallelEnv) instead of in turn (SerialEnv)."""
     num_workers: int = 0
     """Collector processes: 0 collects in the training process (Collector); n >= 1 uses n worker
-    processes (MultiSyncCollector)."""
+    processes (MultiSyncCollector), or n Ray actors with collector='ray'."""
+    collector: str = option("local", choices=COLLECTORS)
+    """Where the num_workers collector workers run: local (processes of this machine) or ray
+    (TorchRL's RayCollector: Ray actors on the cluster at $RAY_ADDRESS, the sweep's cluster, or a
+    local Ray started for the run; needs the [ray] extra and num_workers >= 1)."""
     device: str = "cpu"
     """Torch device of the networks, the loss and the replay buffer: cpu, cuda, cuda:N or mps."""
     num_threads: int = 1
@@ -283,6 +290,7 @@ class TrainConfig:
                 "'cuda:N' or 'mps'."
             )
         _check_choice("algo", self.algo, ALGOS)
+        _check_choice("collector", self.collector, COLLECTORS)
         _check_choice("method", self.method, METHODS)
         _check_choice("loss", self.loss, LOSSES)
         _check_choice("log", self.log, LOGGERS)
@@ -335,6 +343,11 @@ class TrainConfig:
                 f"frames_per_batch={self.frames_per_batch} must be a multiple of "
                 f"num_minibatches={self.num_minibatches} (PPO splits each batch into "
                 "num_minibatches equal minibatches)."
+            )
+        if self.collector == "ray" and self.num_workers < 1:
+            raise ConfigError(
+                f"collector='ray' needs num_workers >= 1 (the remote collectors), got "
+                f"num_workers={self.num_workers}."
             )
         workers = max(self.num_workers, 1)
         if self.frames_per_batch % (self.num_envs * workers):
@@ -450,7 +463,7 @@ class TrainConfig:
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        kind = {"algo": "a training recipe", "method": "a method", "loss": "a loss",
+        kind = {"algo": "a training recipe", "collector": "a collector", "method": "a method", "loss": "a loss",
                 "log": "a logger", "reset": "a reset mode", "potential": "a potential",
                 "lagrange_method": "a multiplier update"}[name]
         raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")

@@ -27,7 +27,7 @@ __all__ = ["NOT_LEARNED", "RESUMABLE_FIELDS", "config_differences"]
 #: how it is logged and checkpointed, what hardware it ran on.
 NOT_LEARNED: frozenset[str] = frozenset({
     "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames", "device",
-    "num_workers", "parallel_envs", "num_threads", "output_dir",
+    "num_workers", "collector", "parallel_envs", "num_threads", "output_dir",
 })
 
 #: Config fields that may change when a run is resumed: :data:`NOT_LEARNED` and the
