@@ -140,7 +140,7 @@ def test_labels_sit_next_to_the_observation_and_specs_hold():
     c = Constraint.from_preset("si-no-blind-fire", env=SI)
     env = make_si_monitored([c])
     check_env_specs(env, seed=0)
-    td = env.rollout(30)
+    td = env.rollout(30, break_when_any_done=False)
     for t in range(30):
         want = si_labels(td["observation"][t].numpy())
         got = {k: bool(td["labels", k][t]) for k in want}
