@@ -299,3 +299,32 @@ def test_resources_default_and_round_trip(tmp_path):
     assert Study.from_dict(study_dict(tmp_path)).resources == Resources(1.0, 0.0, 0.0)
     study = Study.from_dict(study_dict(tmp_path, resources={"gpus": 0.5, "memory_gb": 8}))
     assert study.resources.to_dict() == {"cpus": 1.0, "gpus": 0.5, "memory_gb": 8.0}
+
+
+def test_cuda_study_without_gpus_is_refused_on_ray(tmp_path):
+    study = Study.from_dict(study_dict(tmp_path, device="cuda"))
+    with pytest.raises(StudyError, match=r"resources.gpus > 0"):
+        run_sweep(study, backend="ray")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_paper_atari_study_is_the_papers_matrix():
+    from torchrl_fl.experiments.study import load_study
+
+    study = load_study(Path(__file__).resolve().parents[2] / "studies" / "paper-atari.json")
+    assert study.preset == "paper-atari" and study.device == "cuda"
+    assert dict(study.games) == {
+        "ALE/Breakout-v5": ("no-1d-dithering", "no-1d-overactuating"),
+        "ALE/SpaceInvaders-v5": ("no-1d-dithering", "no-1d-overactuating"),
+        "ALE/Seaquest-v5": ("no-2d-dithering", "no-2d-overactuating")}
+    assert study.methods == ("baseline", "no-augmentation", "action-history", "dfa-onehot",
+                             "dfa-embedding")
+    assert study.train_seeds == tuple(range(10))
+    assert len(study.cells()) == 30 and len(study.runs()) == 300
+    assert study.resources == Resources(cpus=2, gpus=1, memory_gb=64)
+    config = study.runs()[0].config
+    # section 5.1 of the paper
+    assert (config.total_frames, config.buffer_size, config.loss, config.lr, config.penalty,
+            config.batch_size, config.train_every, config.target_update_frames,
+            config.eps_frames, config.frame_stack) == (
+        10_000_000, 1_000_000, "l1", 2.5e-4, -1000.0, 32, 4, 10_000, 10_000_000, 4)

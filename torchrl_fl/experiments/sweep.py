@@ -655,6 +655,10 @@ def run_sweep(
                          f"with it, got backend={backend!r}.")
     if backend == "ray":
         require_ray()  # before any work: say how to install it
+        if study.device.startswith("cuda") and study.resources.gpus == 0:
+            raise StudyError(f"{study.source}: device={study.device!r} on the Ray backend needs "
+                             "a GPU per agent: expected resources.gpus > 0 (Ray hides the GPUs "
+                             "from tasks that ask for none).")
     runs = study.runs(games=games)
     summary = SweepSummary(runs=[r.name for r in runs])
     summary.status = {r.name: run_status(study, r) for r in runs}
