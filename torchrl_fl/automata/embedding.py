@@ -40,11 +40,14 @@ import math
 import time
 from collections import OrderedDict
 from numbers import Integral, Real
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .dfa import DFA
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .labeled import LabeledDFA
 from .errors import AutomataError
 
 __all__ = ["MAX_STATES", "clear_cache", "node2vec_embedding"]
@@ -71,7 +74,7 @@ def clear_cache() -> None:
 
 
 def node2vec_embedding(
-    dfa: DFA,
+    dfa: DFA | LabeledDFA,
     *,
     dim: int = 3,
     walk_length: int = 80,
@@ -90,7 +93,9 @@ def node2vec_embedding(
     ``p = q = 1``). See the module docstring for the graph, the walks and the training.
 
     Args:
-        dfa: The automaton; its transition table defines the graph.
+        dfa: The automaton; its transition table defines the graph. For a
+            :class:`~torchrl_fl.automata.LabeledDFA` the walks follow its step
+            symbols (each action under each minterm of its labels).
         dim: Embedding dimension, at least 1.
         walk_length: Nodes per walk, start included; at least 2.
         walks_per_node: Walks started at every state; at least 1.
@@ -124,8 +129,12 @@ def node2vec_embedding(
         dim=dim, walk_length=walk_length, walks_per_node=walks_per_node, window=window,
         p=p, q=q, negative=negative, epochs=epochs, lr=lr, seed=seed,
     )
+    from .labeled import LabeledDFA
+
+    if isinstance(dfa, LabeledDFA):  # walks over the step symbols (action x minterm)
+        dfa = dfa.dfa
     if not isinstance(dfa, DFA):
-        raise AutomataError(f"Expected a DFA, got {type(dfa).__name__}.")
+        raise AutomataError(f"Expected a DFA or LabeledDFA, got {type(dfa).__name__}.")
     if dfa.num_states > MAX_STATES:
         raise AutomataError(
             f"The DFA has {dfa.num_states} states: expected at most {MAX_STATES} "
