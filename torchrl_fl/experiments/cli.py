@@ -354,9 +354,13 @@ def _config_from(preset: str, overrides: dict[str, Any]) -> TrainConfig:
 
 def cmd_constraints_list(args: ConstraintsListArgs) -> int:
     """List the preset constraints, each with its description."""
-    width = max(len(n) for n in presets.names())
+    width = max(len(n) for n in presets.names() + presets.state_conditioned_names())
     for name in presets.names():
         print(f"{name:<{width}}  {presets.describe(name)}")
+    print("\nState-conditioned (MinAtar; labels from the observation channels):")
+    for name in presets.state_conditioned_names():
+        game, pattern, why = presets.state_conditioned(name)
+        print(f"{name:<{width}}  [{game}] {pattern!r}: {why}")
     return 0
 
 

@@ -93,10 +93,10 @@ _DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
 
 
 def _constraint_names() -> tuple[str, ...]:
-    """The preset constraint names (the choices of ``constraints``)."""
+    """The preset constraint names (the choices of ``constraints``), state-conditioned ones too."""
     from torchrl_fl.automata import presets
 
-    return tuple(presets.names())
+    return tuple(presets.names()) + presets.state_conditioned_names()
 
 
 class ConfigError(TorchrlFLError):

@@ -67,7 +67,7 @@ from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
-from torchrl_fl.transforms import ActionHistory, ConstraintMonitor
+from torchrl_fl.transforms import ActionHistory, ConstraintMonitor, Labeler, MinAtarLabels
 
 __all__ = [
     "Agent", "check_device", "check_game", "is_atari", "make_agent", "make_constraints",
@@ -391,6 +391,8 @@ def make_env(
     transforms.append(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
     if reward_clip:
         transforms.append(SignTransform(in_keys=["reward"]))
+    if any(c.is_state_conditioned for c in constraints):  # labels before the monitors
+        transforms.append(Labeler(MinAtarLabels.propositions(game), MinAtarLabels(game)))
     for c in constraints:
         transforms.append(
             ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead))
