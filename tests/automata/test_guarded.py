@@ -332,3 +332,12 @@ def test_edge_labels_name_actions_and_guards():
     assert labels[(0, 1)] == "f<x & !y>"
     assert "n" in labels[(0, 0)] and "f<" in labels[(0, 0)]
     assert 'label="f<x & !y>"' in ldfa.to_dot()
+
+
+def test_draw_dfa_puts_guard_labels_on_the_edges():
+    from torchrl_fl.automata import draw_dfa
+
+    ldfa = compile_guarded(".* f<!x>", ["n", "f"], Propositions(["x"]))
+    texts = [t.get_text() for t in draw_dfa(ldfa).axes[0].texts]
+    assert "f<!x>" in texts  # the edge into the violation: fire while x does not hold
+    assert any("n, f<x>" in t for t in texts)  # the self-loop of the start state

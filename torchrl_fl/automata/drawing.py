@@ -19,17 +19,24 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure, SubFigure
 
     from .dfa import DFA
+    from .labeled import LabeledDFA
 
 __all__ = ["draw_dfa"]
 
 
 def draw_dfa(
-    dfa: DFA, *, title: str | None = None, seed: int = 0, ax: Axes | None = None
+    dfa: DFA | LabeledDFA, *, title: str | None = None, seed: int = 0, ax: Axes | None = None
 ) -> Figure | SubFigure:
     """Draw a DFA: start state green, accepting (violation) states red, dead ends grey.
 
+    A state-conditioned :class:`~torchrl_fl.automata.LabeledDFA` is drawn with
+    guard labels on its edges (``f<!alien-above>``, ``n l r``: see
+    :meth:`~torchrl_fl.automata.LabeledDFA.edge_labels`); its grey states are
+    those the safety game loses (not accepting, but some labels force a
+    violation whatever the agent does).
+
     Args:
-        dfa: The automaton.
+        dfa: The automaton (a DFA over action symbols, or a LabeledDFA).
         title: Axes title.
         seed: Seed of the spring layout, so drawings are reproducible.
         ax: Draw on these axes (for instance ``pyplot.subplots()[1]``) instead
@@ -43,6 +50,11 @@ def draw_dfa(
         >>> dfa = DFA(symbols=["a", "b"], transitions=[[1, 0], [1, 1]], start=0, accepting={1})
         >>> len(draw_dfa(dfa).axes)
         1
+        >>> from torchrl_fl.automata import Propositions, compile_guarded
+        >>> ldfa = compile_guarded(".* f<!x>", ["n", "f"], Propositions(["x"]))
+        >>> fig = draw_dfa(ldfa)
+        >>> sorted(t.get_text() for t in fig.axes[0].texts if "<" in t.get_text())[0]
+        'f<!x>'
     """
     import networkx as nx
     from matplotlib.figure import Figure
