@@ -21,8 +21,9 @@ help; a new field of ``TrainConfig`` is a ``train`` flag with no other edit.
   ``dfa-onehot`` on MinAtar Breakout under no-1D-dithering, evaluates both with
   and without the enforcer, prints the table and writes the plot.
 - ``torchrl-fl sweep STUDY.json``: a whole study (games x constraints x methods
-  x seeds, :mod:`torchrl_fl.experiments.sweep`) on several processes; it skips
-  finished runs and resumes killed ones, so it runs across several sittings.
+  x seeds, :mod:`torchrl_fl.experiments.sweep`) on several processes, or on a Ray
+  cluster with ``--backend ray [--address ...]``; it skips finished runs and
+  resumes killed ones, so it runs across several sittings.
 - ``torchrl-fl --version``: the installed version of ``torchrl_fl``.
 
 Bad arguments (an unknown game, constraint, method or preset, a constraint
