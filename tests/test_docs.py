@@ -55,6 +55,10 @@ EXPECTED_OUTPUT = {
     "plot_04_reproducing_the_paper.py": [
         "torchrl-fl train",
     ],
+    "plot_05_state_conditioned_constraints.py": [
+        "under x, allowed [n, f]: one-step [True, True] lookahead [False, True]",
+        "violations with the enforcer: 0\n",
+    ],
 }
 
 CHROMIUM_CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
