@@ -9,7 +9,14 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.envs import GymEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import (
+    ExplorationType,
+    GymEnv,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+    set_exploration_type,
+)
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 from torchrl.objectives import A2CLoss, ClipPPOLoss
@@ -165,7 +172,7 @@ def test_loss_log_probs_equal_collection_time(loss_cls, one_hot):
         actor.module[0].module.bias.copy_(torch.tensor([1.5, -1.5]))
     policy = masked_actor(actor, c)
     critic = TensorDictModule(torch.nn.Linear(4, 1), ["observation"], ["state_value"])
-    with torch.no_grad():
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sampled actions
         data = env.rollout(60, policy, break_when_any_done=False)
     stored = data["action_log_prob"].clone()
     assert (data[MASK].sum(-1) == 1).any()  # some steps had one allowed action

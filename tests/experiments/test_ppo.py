@@ -1,0 +1,142 @@
+"""The PPO recipe on MinAtar: methods, the mask, the multiplier, resume, CLI, bad input."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_fl.experiments import cli, ppo, recipes
+from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.envs import make_constraints
+from torchrl_fl.experiments.evaluation import evaluate_runs
+
+DITHER = ("no-1d-dithering",)  # a random policy violates it several times per episode
+
+
+@pytest.fixture(autouse=True)
+def _one_thread(one_thread):
+    """Tiny networks: one torch thread."""
+
+
+def _config(tmp_path, **kw):
+    base = dict(total_frames=512, num_envs=4, frames_per_batch=128, num_minibatches=2,
+                ppo_epochs=1, log="none", log_every_frames=128, output_dir=str(tmp_path),
+                constraints=DITHER)
+    return TrainConfig.from_preset("ppo-minatar", **{**base, **kw})
+
+
+def _rows(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _violations(run_dir):
+    rows = [r for r in _rows(run_dir) if r["episodes"] not in ("", "0")]
+    return [float(r["violations/no-1d-dithering"]) for r in rows]
+
+
+def test_masked_ppo_never_violates_in_training_where_the_baseline_does(tmp_path):
+    base = recipes.train(_config(tmp_path, method="baseline"))
+    masked = recipes.train(_config(tmp_path, method="masked"))
+    assert sum(_violations(base)) > 0.0
+    assert _violations(masked) and all(v == 0.0 for v in _violations(masked))
+    final = torch.load(masked / "final.pt", weights_only=True)
+    assert final["frames"] == 512 and final["config"]["algo"] == "ppo"
+    assert final["updates"] == 8  # 4 batches x 1 epoch x 2 minibatches
+    assert masked.name == "MinAtar-Breakout-v1__ppo-masked__no-1d-dithering__s0"
+
+
+def test_lagrangian_multiplier_rises_over_a_zero_budget_and_is_checkpointed(tmp_path):
+    run = recipes.train(_config(tmp_path, method="lagrangian", cost_budget=0.0,
+                                lagrange_method="gradient", lagrange_lr=0.1))
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    lam = state["learner"]["multiplier"]["value"]
+    assert lam.shape == (1,) and lam.item() > 0.0  # violations > 0 = budget: lambda went up
+    # a budget no episode exceeds keeps it at 0
+    run = recipes.train(_config(tmp_path, method="lagrangian", cost_budget=1000.0, seed=1,
+                                lagrange_method="gradient"))
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert state["learner"]["multiplier"]["value"].item() == 0.0
+
+
+def test_resume_continues_the_counters(tmp_path):
+    config = _config(tmp_path, method="dfa-onehot", total_frames=256)
+    run = recipes.train(config)
+    first = torch.load(run / "checkpoint.pt", weights_only=False)
+    recipes.train(config.replace(total_frames=512))
+    second = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert (first["frames"], second["frames"]) == (256, 512)
+    assert second["updates"] == 2 * first["updates"]
+    assert [int(r["frames"]) for r in _rows(run)] == [128, 256, 384, 512]
+
+
+def test_learned_potential_is_trained_and_checkpointed(tmp_path):
+    run = recipes.train(_config(tmp_path, method="no-augmentation", potential="learned"))
+    table = torch.load(run / "checkpoint.pt", weights_only=False)["potential"]["_table"]
+    assert table.numel() == make_constraints(_config(tmp_path))[0].num_states
+    assert (table > 0).any()  # h(q) = E[gamma_h ** steps to violation] > 0 where one was seen
+
+
+def test_load_agent_is_the_argmax_of_the_policy_logits(tmp_path):
+    config = _config(tmp_path, method="action-history", total_frames=128)
+    run = recipes.train(config)
+    loaded_config, q_actor = recipes.load_agent(run)
+    assert loaded_config == config
+    cs = make_constraints(config)
+    env, _ = ppo._env(config.replace(num_envs=1, frames_per_batch=2), cs, 0, training=False)
+    agent = ppo.make_ppo_agent(config, env, cs)
+    agent.q_actor.load_state_dict(torch.load(run / "final.pt", weights_only=True)["model"])
+    td = env.rollout(20, break_when_any_done=False)
+    with torch.no_grad():
+        logits = agent.policy.get_dist(td.clone()).logits
+        out = q_actor(td.clone())
+    assert torch.equal(out["action"], logits.argmax(-1))
+    records = evaluate_runs([run], test_seeds=(0,), episodes=1, max_steps=100)
+    assert [(r.method, r.enforcer) for r in records.episodes] == [
+        ("action-history", False), ("action-history", True)]
+    assert records.episodes[1].violations == {"no-1d-dithering": 0}
+
+
+def test_cli_trains_with_algo_ppo(tmp_path, capsys, restore_cli_state):
+    rc = cli.main(["-q", "train", "--preset", "ppo-minatar", "--method", "masked",
+                   "--total-frames", "128", "--num-envs", "2", "--frames-per-batch", "64",
+                   "--num-minibatches", "2", "--log", "none", "--no-progress",
+                   "--output-dir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    run = tmp_path / "MinAtar-Breakout-v1__ppo-masked__no-1d-dithering__s0"
+    assert out.strip() == f"run: {run}"
+    assert torch.load(run / "final.pt", weights_only=True)["config"]["algo"] == "ppo"
+
+
+def test_bad_ppo_settings_are_clear_errors(tmp_path):
+    with pytest.raises(ConfigError, match="num_workers=2: the PPO recipe"):
+        ppo.train(_config(tmp_path, num_workers=2, frames_per_batch=128))
+    with pytest.raises(ConfigError, match="cost_budget=-0.5 must be a finite number >= 0"):
+        _config(tmp_path, method="lagrangian", cost_budget=-0.5)
+    with pytest.raises(ConfigError, match="frames_per_batch=128 must be a multiple of "
+                                          "num_minibatches=3"):
+        _config(tmp_path, num_minibatches=3)
+    with pytest.raises(ConfigError, match="ppo.train needs algo='ppo'"):
+        ppo.train(TrainConfig(output_dir=str(tmp_path)))
+    with pytest.raises(ConfigError, match="method='masked' is not trained by algo='dqn'"):
+        TrainConfig(method="masked")
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_the_mask_is_stored_in_the_rollout_with_the_action(tmp_path):
+    config = _config(tmp_path, method="masked")
+    cs = make_constraints(config)
+    env, _ = ppo._env(config, cs, 0, training=True)
+    agent = ppo.make_ppo_agent(config, env, cs)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(50, agent.policy, break_when_any_done=False)
+    mask = data[ppo.MASK_KEY]
+    assert isinstance(data, TensorDict) and mask.shape == (*data.shape, 3)
+    assert mask.gather(-1, data["action"].unsqueeze(-1)).all()
+    assert (~mask).any()  # some steps forbade an action
+    assert not data["next", "constraints", "no-1d-dithering", "violation"].any()
