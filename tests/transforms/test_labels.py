@@ -279,3 +279,49 @@ def test_labels_missing_at_step_time_are_a_clear_error():
 def test_unknown_proposition_in_a_constraint_pattern():
     with pytest.raises(UnknownPropositionError, match="'alien'.*\\['lean'\\]"):
         Constraint.from_regex("c", ".* l<alien>", ["l", "r"], propositions=Propositions(["lean"]))
+
+
+def _screen_labels(screen: np.ndarray) -> dict[str, bool] | None:
+    """Breakout's propositions from the rendered frame (paddle and ball are (200, 72, 72))."""
+    red = (screen == [200, 72, 72]).all(-1)
+    paddle = np.flatnonzero(red[190, 8:152])
+    ys, xs = np.nonzero(red[93:188, 8:152])
+    if not paddle.size or not xs.size or ys.min() + 93 >= 185:  # none, or touching the paddle
+        return None
+    left, ball = paddle.min() + 8, xs.min() + 8 + 1
+    return {"ball-left": bool(ball < left), "ball-right": bool(ball > left + 15),
+            "ball-low": bool(ys.min() + 93 >= 150)}
+
+
+def test_ale_breakout_ram_labels_agree_with_the_screen():
+    from torchrl_fl.transforms.labels import AtariBreakoutRAMLabels
+
+    c = Constraint.from_preset("ale-breakout-no-moving-away", env="ALE/Breakout-v5")
+    props = presets.minatar_propositions("ale_breakout")
+    env = TransformedEnv(make_gym("ALE/Breakout-v5", True),
+                         Compose(Labeler(props, AtariBreakoutRAMLabels()), ConstraintMonitor(c)))
+    env.set_seed(0)
+    ale = env.base_env._env.unwrapped.ale
+    gen = torch.Generator().manual_seed(0)
+    td = env.reset()
+    seen, compared = {k: set() for k in props.names}, 0
+    for t in range(300):
+        action = 1 if t % 40 == 0 else int(torch.randint(0, 4, (), generator=gen))
+        td = env.step(td.set("action", torch.tensor(action)))
+        want = _screen_labels(ale.getScreenRGB())
+        if want is not None:
+            got = {k: bool(td["next", "labels", k]) for k in props.names}
+            assert got == want, t
+            compared += 1
+            for k, v in got.items():
+                seen[k].add(v)
+        td = step_mdp(td)
+        if td["done"].any():
+            td = env.reset()
+    assert compared > 80 and all(v == {True, False} for v in seen.values())
+    # the enforcer keeps it at zero violations on the same env
+    q_values = TensorDictModule(lambda obs: torch.randn(*obs.shape[:-1], 4, generator=gen),
+                                ["observation"], ["action_value"])
+    enforcer = ConstraintEnforcer(q_values, [c], spec=Categorical(4))
+    enforced = env.rollout(200, enforcer, break_when_any_done=False)
+    assert int(enforced["next", c.violation_key].sum()) == 0

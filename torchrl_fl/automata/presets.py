@@ -408,11 +408,17 @@ _STATE_PRESETS: dict[str, tuple[str, str, str]] = {
         "seaquest", ".* [n l r d f]<six-divers>{3}",
         "With six divers aboard the sub should head up: three steps that do not lose the bonus.",
     ),
+    "ale-breakout-no-moving-away": (
+        "ale_breakout", ".* (l<ball-right & ball-low> | r<ball-left & ball-low>)",
+        "As breakout-no-moving-away, on ALE Breakout with labels read from the RAM.",
+    ),
 }
 
 
 def minatar_propositions(game: str):
     """The declared propositions of a MinAtar game (``"breakout"``, ``"space_invaders"``, ...).
+
+    ``"ale_breakout"`` (labels from ALE Breakout's RAM) has Breakout's.
 
     Raises:
         AutomataError: If the game has none.
@@ -423,6 +429,8 @@ def minatar_propositions(game: str):
     """
     from .propositions import Propositions
 
+    if game == "ale_breakout":  # AtariBreakoutRAMLabels: the same propositions as MinAtar's
+        game = "breakout"
     try:
         names_, exclusive = MINATAR_PROPOSITIONS[game]
     except (KeyError, TypeError):

@@ -11,13 +11,14 @@ from __future__ import annotations
 from .action_mask import PartialResetActionMask
 from .encoding import AugmentationTransform
 from .history import ActionHistory
-from .labels import Labeler, MinAtarLabels
+from .labels import AtariBreakoutRAMLabels, Labeler, MinAtarLabels
 from .monitor import ConstraintMonitor
 from .potential import POTENTIALS, PotentialShaping
 
 __all__ = [
     "POTENTIALS",
     "ActionHistory",
+    "AtariBreakoutRAMLabels",
     "AugmentationTransform",
     "ConstraintMonitor",
     "Labeler",

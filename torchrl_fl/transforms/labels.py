@@ -29,6 +29,7 @@ from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
 
 __all__ = [
+    "AtariBreakoutRAMLabels",
     "IMPOSSIBLE_LABELS",
     "MINATAR_CHANNELS",
     "Labeler",
@@ -360,6 +361,36 @@ class MinAtarLabels(torch.nn.Module):
 
     def extra_repr(self) -> str:  # noqa: D102
         return f"game={self.game!r}"
+
+
+class AtariBreakoutRAMLabels(torch.nn.Module):
+    """Breakout's propositions (``ball-left``, ``ball-right``, ``ball-low``) from ALE's RAM.
+
+    Reads ``uint8 [*B, 128]`` RAM observations (``GymEnv("ALE/Breakout-v5",
+    obs_type="ram")``) at the addresses of the AtariARI annotations (paddle x
+    at 72, ball x at 99, ball y at 101). The screen offsets were measured
+    against rendered frames: the paddle's left pixel column is ``ram[72] - 47``
+    (16 pixels wide), the ball's is ``ram[99] - 49`` (2 wide) and its top row
+    ``ram[101] + 9``; the paddle's top row is 189. ``ball-left``: the ball's
+    centre is left of the paddle; ``ball-right``: right of it; ``ball-low``:
+    the ball's top is at row 150 or below (within about 40 pixels of the
+    paddle).
+
+    Example:
+        >>> ram = torch.zeros(1, 128, dtype=torch.uint8)
+        >>> ram[0, 72], ram[0, 99], ram[0, 101] = 120, 90, 160
+        >>> AtariBreakoutRAMLabels()(ram).tolist()
+        [[True, False, True]]
+    """
+
+    PADDLE_X, BALL_X, BALL_Y = 72, 99, 101
+
+    def forward(self, ram: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        ram = ram.long()
+        paddle = ram[..., self.PADDLE_X] - 47
+        ball = ram[..., self.BALL_X] - 49 + 1
+        top = ram[..., self.BALL_Y] + 9
+        return torch.stack([ball < paddle, ball > paddle + 15, top >= 150], -1)
 
 
 _MINATAR_IDS = {"breakout": "breakout", "spaceinvaders": "space_invaders",
