@@ -57,7 +57,7 @@ def make_si_monitored(constraints, **monitor_kw):
 
 
 def run(env, steps, gen, reset_prob, policy=None):
-    """Step with random (or policy) actions and random partial resets; keep what the oracle needs."""
+    """Step with random (or policy) actions and random partial resets; keep what the oracle uses."""
     td = env.reset()
     batch = env.batch_size
     n = env.full_action_spec["action"].space.n
