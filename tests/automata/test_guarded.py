@@ -341,3 +341,12 @@ def test_draw_dfa_puts_guard_labels_on_the_edges():
     texts = [t.get_text() for t in draw_dfa(ldfa).axes[0].texts]
     assert "f<!x>" in texts  # the edge into the violation: fire while x does not hold
     assert any("n, f<x>" in t for t in texts)  # the self-loop of the start state
+
+
+def test_holds_checks_a_full_assignment_against_every_group():
+    props = Propositions(["a", "b", "c"], exclusive=[["a", "b"]], one_of=[["b", "c"]])
+    expected = {v: v[0] + v[1] <= 1 and v[1] + v[2] == 1
+                for v in itertools.product((False, True), repeat=3)}
+    assert {v: props.holds(list(v)) for v in expected} == expected
+    with pytest.raises(PropositionError, match="expected 3 bools"):
+        props.holds([True])

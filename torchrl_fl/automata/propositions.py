@@ -262,6 +262,25 @@ class Propositions:
 
         return search(0)
 
+    def holds(self, values: Sequence[bool]) -> bool:
+        """Whether a full assignment (one bool per name, in order) meets the declarations.
+
+        Example:
+            >>> props = Propositions(["a", "b"], exclusive=[["a", "b"]])
+            >>> props.holds([True, False]), props.holds([True, True])
+            (True, False)
+        """
+        if len(values) != len(self._names):
+            raise PropositionError(
+                f"Invalid assignment {list(values)!r}: expected {len(self._names)} bools, one "
+                f"per proposition {list(self._names)}."
+            )
+        for kind, members in self._groups:
+            true = sum(1 for p in members if values[p])
+            if true > 1 or (kind == "one_of" and true == 0):
+                return False
+        return True
+
     def check_used(self, used: Iterable[str]) -> tuple[str, ...]:
         """The names in ``used``, deduplicated, in declaration order.
 

@@ -166,12 +166,12 @@ class Labeler(Transform):
             self.__dict__["_fn"] = fn
         # the possible full assignments, as codes (first proposition most significant)
         k = len(propositions)
-        possible = torch.zeros(2**k if k <= 16 else 0, dtype=torch.bool)
-        if possible.numel():
-            for code, minterm in enumerate(
-                tuple(bool(code >> (k - 1 - j) & 1) for j in range(k)) for code in range(2**k)
-            ):
-                possible[code] = minterm in set(propositions.minterms(propositions.names))
+        declared = bool(propositions.exclusive or propositions.one_of)
+        possible = torch.zeros(2**k if declared and k <= 16 else 0, dtype=torch.bool)
+        for code in range(possible.numel()):
+            possible[code] = propositions.holds([bool(code >> (k - 1 - j) & 1) for j in range(k)])
+        # nothing to check when every assignment is possible (no declarations)
+        self._check_declarations = self.check and bool(possible.numel())
         self.register_buffer("_possible", possible, persistent=False)
         self.register_buffer("_weights", 2 ** torch.arange(k - 1, -1, -1), persistent=False)
 
@@ -209,7 +209,7 @@ class Labeler(Transform):
                 f"expected a torch.bool tensor of shape {(*batch, k)} (batch {batch}, one "
                 "column per proposition in declaration order)."
             )
-        if self.check and self._possible.numel() and k > 1:
+        if self._check_declarations:
             codes = (out.long() * self._weights).sum(-1)
             bad = ~self._possible[codes]
             if bool(bad.any()):
