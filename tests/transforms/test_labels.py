@@ -325,3 +325,21 @@ def test_ale_breakout_ram_labels_agree_with_the_screen():
     enforcer = ConstraintEnforcer(q_values, [c], spec=Categorical(4))
     enforced = env.rollout(200, enforcer, break_when_any_done=False)
     assert int(enforced["next", c.violation_key].sum()) == 0
+
+
+def test_labels_and_monitor_inside_parallel_workers_match_the_replay():
+    from torchrl.envs import ParallelEnv
+
+    c = Constraint.from_preset("si-no-blind-fire", env=SI, reset="partial")
+    env = ParallelEnv(2, functools.partial(make_si_monitored, [c]), mp_start_method="fork")
+    try:
+        check_env_specs(env, seed=3)
+        gen = torch.Generator().manual_seed(3)
+        records = run(env, 60, gen, reset_prob=0.1)
+        for b in range(2):
+            states, flags, masks = replay(c, records, b)
+            assert [bool(r["next"][c.violation_key][b]) for r in records] == flags
+            assert [r["next"]["action_mask"][b].tolist() for r in records] == masks
+        assert sum(sum(replay(c, records, b)[1]) for b in range(2)) > 0
+    finally:
+        env.close()
