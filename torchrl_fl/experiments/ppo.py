@@ -116,13 +116,16 @@ class PPOAgent:
         q_actor: The greedy actor over the logits (a ``QValueActor``; what
             ``final.pt`` holds and evaluation loads).
         policy: The collection policy (masked for a ``mask`` method).
+        loss_actor: The actor the loss rebuilds the distribution with: ``policy``'s
+            ``ProbabilisticActor`` without the mask module, reading the mask stored in
+            the rollout (the one each action was sampled under).
         critic: Writes ``"state_value"``.
         cost_critic: Writes ``"cost_value"`` ``[*B, n]`` (Lagrangian methods), else ``None``.
     """
 
-    def __init__(self, q_actor, policy, critic, cost_critic) -> None:
-        self.q_actor, self.policy, self.critic, self.cost_critic = (q_actor, policy, critic,
-                                                                   cost_critic)
+    def __init__(self, q_actor, policy, loss_actor, critic, cost_critic) -> None:
+        self.q_actor, self.policy, self.loss_actor = q_actor, policy, loss_actor
+        self.critic, self.cost_critic = critic, cost_critic
 
 
 def _network(config: TrainConfig, env, num_outputs: int, aug_dim: int) -> nn.Module:
@@ -168,7 +171,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     cost_critic = (TensorDictSequential(common, selected_out_keys=["cost_value"])
                    if method.lagrangian else None)
     q_actor = make_q_actor(_Logits(network, num_actions), spec, augmentation_module=augmentation)
-    return PPOAgent(q_actor.to(config.device), policy, critic, cost_critic)
+    return PPOAgent(q_actor.to(config.device), policy, actor, critic, cost_critic)
 
 
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
@@ -197,11 +200,11 @@ class _Learner:
                 method=config.lagrange_method, lr=config.lagrange_lr, ki=config.lagrange_lr,
                 kp=config.lagrange_kp, kd=config.lagrange_kd).to(config.device)
             self.loss = PPOLagrangianLoss(
-                agent.policy, agent.critic, agent.cost_critic, self.multiplier,
+                agent.loss_actor, agent.critic, agent.cost_critic, self.multiplier,
                 cost_keys=[c.violation_key for c in constraints], gamma=config.gamma,
                 lmbda=config.gae_lambda, **common)
         else:
-            self.loss = ClipPPOLoss(agent.policy, agent.critic, **common)
+            self.loss = ClipPPOLoss(agent.loss_actor, agent.critic, **common)
             self.loss.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
         if is_atari(config.game):
             self.loss.set_keys(done="end-of-life", terminated="end-of-life")
