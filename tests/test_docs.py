@@ -59,6 +59,10 @@ EXPECTED_OUTPUT = {
         "under x, allowed [n, f]: one-step [True, True] lookahead [False, True]",
         "violations with the enforcer: 0\n",
     ],
+    "plot_06_masked_ppo_and_lagrangian.py": [
+        "masked PPO, violations in training: 0\n",
+        "run: MinAtar-Breakout-v1__ppo-lagrangian__no-1d-dithering__s0",
+    ],
 }
 
 CHROMIUM_CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
