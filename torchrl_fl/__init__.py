@@ -24,9 +24,11 @@ __all__ = [
     "Constraint",
     "ConstraintEnforcer",
     "ConstraintError",
+    "ConstraintMask",
     "ConstraintMonitor",
     "Labeler",
     "PartialResetActionMask",
+    "PotentialShaping",
     "TorchrlFLError",
     "__version__",
 ]
@@ -40,9 +42,11 @@ _LAZY = {
     "Constraint": ".constraint",
     "ConstraintEnforcer": ".modules",
     "ConstraintError": ".constraint",
+    "ConstraintMask": ".modules",
     "ConstraintMonitor": ".transforms",
     "Labeler": ".transforms",
     "PartialResetActionMask": ".transforms",
+    "PotentialShaping": ".transforms",
     "TorchrlFLError": ".errors",
 }
 

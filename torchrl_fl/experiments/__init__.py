@@ -2,12 +2,15 @@
 
 Everything that serves the paper's experiments lives here and nowhere else:
 training configs and presets (``config``), env stacks (``envs``), the DQN
-recipe (``dqn``), the evaluation protocol (``evaluation``), statistics and
-results files (``results``), file I/O (``io``, ``checkpoint``), plots
-(``plot``), the study file (``study``), the sweep (``sweep``), the paper's
-claims (``claims``), the report (``report``) and the ``torchrl-fl`` command
-(``cli``). The library (:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
-:mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`) never imports it.
+and PPO recipes (``dqn``, ``ppo``) and their one entry point (``recipes``,
+whose ``train`` and ``load_agent`` this package exports), the evaluation
+protocol (``evaluation``), statistics and results files (``results``), file
+I/O (``io``, ``checkpoint``), plots (``plot``), the study file (``study``),
+the sweep (``sweep``), the paper's claims (``claims``), the report
+(``report``) and the ``torchrl-fl`` command (``cli``). The library
+(:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
+:mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`,
+:mod:`torchrl_fl.objectives`) never imports it.
 
 The config is imported eagerly (it is plain Python); the training functions are
 loaded on first use, so ``import torchrl_fl.experiments.results`` stays light.
@@ -36,8 +39,8 @@ __all__ = [
 ]
 
 _LAZY = {
-    "load_agent": ".dqn",
-    "train": ".dqn",
+    "load_agent": ".recipes",
+    "train": ".recipes",
     "make_agent": ".envs",
     "make_constraints": ".envs",
     "make_env": ".envs",
