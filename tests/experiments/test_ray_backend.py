@@ -232,6 +232,28 @@ def test_tasks_get_the_study_resources(ray_cluster):
         assert ok and value == {"CPU": 0.5, "memory": 0.25 * 1024**3}
 
 
+def _interval(_: object) -> tuple[float, float]:
+    start = time.time()
+    time.sleep(1.0)
+    return start, time.time()
+
+
+def test_tasks_with_actors_leave_cpus_for_them(ray_cluster):
+    """With 1 CPU per task and 1 per task's actors, a 2-CPU Ray runs one task at a time."""
+    from torchrl_fl.experiments.ray_backend import run_on_ray
+
+    spans = {}
+    run_on_ray(_interval, [0, 1, 2], lambda i, ok, value: spans.update({i: value}),
+               extra_cpus=1.0)
+    ordered = sorted(spans.values())
+    assert len(ordered) == 3
+    assert all(a[1] <= b[0] for a, b in zip(ordered, ordered[1:], strict=False)), ordered
+    spans.clear()
+    run_on_ray(_interval, [0, 1], lambda i, ok, value: spans.update({i: value}))
+    (a, b) = sorted(spans.values())
+    assert b[0] < a[1]  # without actors both CPUs run tasks at once
+
+
 def _fails(item: int) -> int:
     if item == 1:
         raise StudyError(f"item {item} is bad")

@@ -151,13 +151,15 @@ def run_on_ray(
     resources: Resources | None = None,
     address: str | None = None,
     jobs: int = 2,
+    extra_cpus: float = 0.0,
     names: Sequence[str] | None = None,
     max_retries: int = 3,
 ) -> None:
     """Call ``fn(item)`` for every item, each as a Ray task, and report each as it ends.
 
-    Every task is submitted at once; Ray runs as many as the cluster has
-    ``resources`` for. ``on_result(index, ok, value_or_exception)`` runs in this
+    Every task is submitted at once, and Ray runs as many as the cluster has
+    ``resources`` for; with ``extra_cpus``, only as many as the cluster's CPUs can
+    run together with their actors are in flight at a time. ``on_result(index, ok, value_or_exception)`` runs in this
     process as each task finishes, in the order they finish. On an exception
     here (Ctrl-C) the tasks still running are cancelled (their workers are
     killed; checkpoints are atomic, so the runs resume later).
@@ -170,6 +172,8 @@ def run_on_ray(
         address: A cluster to join; ``None`` starts a local Ray for ``jobs`` tasks at a time.
         jobs: Tasks at the same time on a local Ray started here (its CPUs are
             ``jobs * resources.cpus``); a cluster's own resources decide otherwise.
+        extra_cpus: CPUs each task's own actors take besides its own (remote collectors):
+            a local Ray started here gets ``jobs * (resources.cpus + extra_cpus)`` CPUs.
         names: A name per task (Ray's task name and process title ``ray::<name>``).
         max_retries: Times Ray retries a task whose worker process died.
 
@@ -179,7 +183,7 @@ def run_on_ray(
     if not items:
         return
     resources = Resources() if resources is None else resources
-    num_cpus = max(1, math.ceil(jobs * resources.cpus))
+    num_cpus = max(1, math.ceil(jobs * (resources.cpus + extra_cpus)))
     level = logging.getLogger("torchrl_fl.experiments").getEffectiveLevel()
     cwd = os.getcwd()
     with ray_session(address, num_cpus=num_cpus) as ray:
@@ -187,13 +191,24 @@ def run_on_ray(
         options = dict(num_cpus=resources.cpus, num_gpus=resources.gpus,
                        memory=int(resources.memory_gb * 1024**3) or None,
                        max_retries=max_retries, retry_exceptions=False)
-        pending = {}
-        for i, item in enumerate(items):
-            name = names[i] if names is not None else f"torchrl-fl-{i}"
-            pending[task.options(name=name, **options).remote(cwd, level, fn, item)] = i
-        logger.info("Submitted %d tasks to Ray (%s): %s CPUs, %s GPUs, %s GiB each.",
-                    len(items), address or "local", resources.cpus, resources.gpus,
-                    resources.memory_gb)
+        # Tasks whose actors need CPUs of their own go in a window: were every CPU taken by
+        # a task, no task could start its actors (a deadlock).
+        limit = len(items)
+        if extra_cpus:
+            total = float(ray.cluster_resources().get("CPU", 1.0))
+            limit = max(1, int(total // (resources.cpus + extra_cpus)))
+        queue, pending = list(enumerate(items)), {}
+
+        def submit() -> None:
+            while queue and len(pending) < limit:
+                i, item = queue.pop(0)
+                name = names[i] if names is not None else f"torchrl-fl-{i}"
+                pending[task.options(name=name, **options).remote(cwd, level, fn, item)] = i
+
+        submit()
+        logger.info("Submitted %d tasks to Ray (%s; %d at a time at most): %s CPUs (+%s for "
+                    "their actors), %s GPUs, %s GiB each.", len(items), address or "local",
+                    limit, resources.cpus, extra_cpus, resources.gpus, resources.memory_gb)
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
@@ -206,6 +221,7 @@ def run_on_ray(
                         logger.error("%s failed: %s: %s", names[i] if names else i,
                                      type(value).__name__, value)
                     on_result(i, ok, value)
+                submit()
         finally:
             for ref in pending:
                 with contextlib.suppress(Exception):

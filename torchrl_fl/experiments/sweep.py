@@ -726,8 +726,11 @@ def run_sweep(
     if backend == "ray":
         from torchrl_fl.experiments.ray_backend import run_on_ray
 
+        # an agent collecting through a RayCollector starts num_workers actors of one CPU
+        extra = max((r.config.num_workers for r in todo if r.config.collector == "ray"),
+                    default=0)
         run_on_ray(_do_run, tasks, done, resources=study.resources, address=address, jobs=jobs,
-                   names=[f"agent:{r.name}" for r in todo])
+                   extra_cpus=extra, names=[f"agent:{r.name}" for r in todo])
     elif jobs == 1:
         for i, task in enumerate(tasks):
             try:
