@@ -193,12 +193,15 @@ def _late_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any
     if not late:
         return []
     eps_end = agents[0][0].config.eps_end
+    random_actions = (
+        f"epsilon is at its floor ({eps_end:g}), so every agent is forced into random actions"
+        if agents[0][0].config.algo == "dqn" else
+        "every agent samples its actions from its stochastic policy")
     lines = ["Violations late in training", "^^^^^^^^^^^^^^^^^^^^^^^^^^^", "",
              f"The greedy test episodes above cannot rank methods that all reach zero. The "
              f"training episodes can: over the last {LATE_FRACTION:.0%} of each run's frames "
-             f"epsilon is at its floor ({eps_end:g}), so every agent is forced into random "
-             "actions, and an agent that has learned the constraint avoids completing a "
-             "violation after one. Means over training seeds ± 95% half-widths of each run's "
+             f"{random_actions}, and an agent that has learned the constraint avoids completing "
+             "a violation after one. Means over training seeds ± 95% half-widths of each run's "
              "mean over those log intervals (the shaped methods' training reward includes no "
              "penalty: it is the raw game reward).", "",
              ".. list-table::", "   :header-rows: 1", "",
@@ -269,10 +272,11 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                f"(min {fps[0]:.0f}, max {fps[-1]:.0f})." if fps else ""),
             "",
         ]
+        # only a replay buffer's refill pauses learning: the DQN recipe's runs
         curves_of = [(Path(study.results_dir) / d["curve"], run.config.train_every)
-                     for run, d in agents if d.get("curve")]
+                     for run, d in agents if d.get("curve") and run.config.algo == "dqn"]
         resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
-        lines += [
+        lines += [] if not curves_of else [
             f"Resumed runs: {resumed} of the {len(agents)} agents were resumed from a "
             "checkpoint without their replay buffer (``checkpoint_buffer`` off), so learning "
             "paused while the buffer refilled "
