@@ -75,12 +75,15 @@ def minterm_table(minterms: Sequence[Sequence[bool]]) -> torch.Tensor:
 def read_minterm(
     tensordict: TensorDictBase,
     keys: Sequence[tuple[str, ...]],
-    table: torch.Tensor,
+    table: torch.Tensor | None,
     shape: torch.Size,
     who: str,
     where: str,
 ) -> torch.Tensor:
     """The minterm index ``shape`` of the labels at ``keys`` (see :func:`minterm_table`).
+
+    With ``table=None`` the code itself is returned: the index when every
+    assignment is a minterm (no declarations rule one out).
 
     Raises:
         ConstraintError: If a label is missing, or is not a bool tensor with
@@ -103,6 +106,8 @@ def read_minterm(
             )
         bit = value.reshape(shape).long()
         code = bit if code is None else code * 2 + bit
+    if table is None:
+        return code
     return table.index_select(0, code.reshape(-1)).view(shape)
 
 

@@ -48,11 +48,11 @@ from torchrl_fl._fast import set_entry as _set
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.transforms._rows import PackedRows
 from torchrl_fl.transforms.actions import ActionFormat, read_action_format
-from torchrl_fl.transforms.labels import label_keys
+from torchrl_fl.transforms.labels import label_keys, minterm_table, read_minterm
 
-#: The minterm index of labels that the declarations rule out: every row it
-#: gives lies outside the tables, so the gather refuses it.
-_IMPOSSIBLE = -(2**40)
+#: A state-conditioned step row holds the mask of the labels in ``next`` too
+#: (one gather a step) while the step table has at most this many rows.
+_MAX_FOLDED_ROWS = 2**15
 
 __all__ = ["ConstraintMonitor"]
 
@@ -260,11 +260,17 @@ class ConstraintMonitor(Transform):
         """
         c = self.constraint
         q, a = c.num_states, c.num_actions
+        m = c.num_labels
+        # folded: step row ((a * M + m) * M + m') * Q + q, with the mask for the labels m'
+        # of next; else step row (a * M + m) * Q + q and the mask rows q * M + m' apart
+        self._folded = c.is_state_conditioned and a * m * m * q <= _MAX_FOLDED_ROWS
         if c.is_state_conditioned:
-            # step row (a * M + m) * Q + q; mask rows q * M + m (state, labels)
-            m = c.num_labels
-            nxt = c.transition_table.permute(2, 1, 0).reshape(-1)
-            viol = c.violation_table.permute(2, 1, 0).reshape(-1)
+            nxt = c.transition_table.permute(2, 1, 0)  # [A, M, Q]
+            viol = c.violation_table.permute(2, 1, 0)
+            if self._folded:
+                nxt = nxt.unsqueeze(2).expand(a, m, m, q)
+                viol = viol.unsqueeze(2).expand(a, m, m, q)
+            nxt, viol = nxt.reshape(-1), viol.reshape(-1)
             raw = c.allowed_table(self.lookahead, fallback=False).reshape(q * m, a)
             tally = torch.stack([c.violation_table.float(), c.severity_table], 2).reshape(
                 q * m, 2, a
@@ -280,18 +286,19 @@ class ConstraintMonitor(Transform):
         penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
         # the fields on the CPU; _plan_reads packs the ones a step and a reset read
         self._step_fields = {"state": stored, "violation": viol.unsqueeze(-1), "penalty": penalty}
-        if not c.is_state_conditioned:  # the mask rows of the stored state, in the step row
+        if not c.is_state_conditioned or self._folded:  # the mask rows, in the step row
+            rows = stored
+            if self._folded:  # mask row stored * M + m' (m' cycles fastest but for q)
+                labels_next = torch.arange(m).reshape(1, 1, m, 1).expand(a, m, m, q)
+                rows = stored * m + labels_next.reshape(-1)
             self._step_fields.update({
-                "mask": mask.index_select(0, stored), "raw": raw.index_select(0, stored),
-                "fallback": empty.index_select(0, stored), "tally": tally.index_select(0, stored),
+                "mask": mask.index_select(0, rows), "raw": raw.index_select(0, rows),
+                "fallback": empty.index_select(0, rows), "tally": tally.index_select(0, rows),
             })
-        self._num_labels = c.num_labels
+        self._num_labels = m
+        # labels code -> minterm index; None where every code is a minterm (the identity)
         k = len(c.used_propositions)
-        # labels code (first used proposition most significant) -> minterm index
-        lut = torch.full((2**k,), _IMPOSSIBLE, dtype=torch.int64)
-        for i, minterm in enumerate(c.minterms):
-            lut[sum(int(v) << (k - 1 - j) for j, v in enumerate(minterm))] = i
-        self._label_lut = lut
+        self._label_lut = None if len(c.minterms) == 2**k else minterm_table(c.minterms)
         self._reset_fields = {"mask": mask, "raw": raw, "fallback": empty, "tally": tally}
         self._start = torch.tensor(c.start, dtype=torch.int64)
         self._has_penalty = bool(penalty.any())
@@ -319,7 +326,7 @@ class ConstraintMonitor(Transform):
         own = ["mask" if self._alone else "raw", "fallback"]
         if self._needs_tally:
             own.append("tally")
-        if self.mask_key is not None and not self._label_keys:
+        if self.mask_key is not None and (not self._label_keys or self._folded):
             fields += own
         if self._has_penalty:
             fields.append("penalty")
@@ -332,7 +339,8 @@ class ConstraintMonitor(Transform):
 
     def _tables_to(self, device: Any) -> None:
         self._start = self._start.to(device)
-        self._label_lut = self._label_lut.to(device)
+        if self._label_lut is not None:
+            self._label_lut = self._label_lut.to(device)
         self._plan_reads()
         kept = self.__dict__.get("_kept")
         if kept is not None:
@@ -709,7 +717,8 @@ class ConstraintMonitor(Transform):
         return mask, tally, flag
 
     # ----------------------------------------------------------------- step
-    def _letter_rows(self, tensordict: TensorDictBase, state: torch.Tensor) -> torch.Tensor:
+    def _letter_rows(self, tensordict: TensorDictBase, state: torch.Tensor,
+                     next_tensordict: TensorDictBase | None = None) -> torch.Tensor:
         """The step table's rows ``[*B]`` for this step's input letter and ``state``.
 
         Today the letter is the action index (the alphabet is folded into the
@@ -722,38 +731,29 @@ class ConstraintMonitor(Transform):
                 f"{self.action_key!r} is missing from the step's input tensordict."
             )
         if self._label_keys:
-            offset = torch.add(state, self._minterm(tensordict, state, "step's input"),
-                               alpha=self._num_states)
-            return self._format.rows(action, offset, self._num_states * self._num_labels)
+            m, q = self._num_labels, self._num_states
+            label = self._minterm(tensordict, state, "step's input")
+            if self._folded:
+                following = self._minterm(next_tensordict, state, "step's output ('next')")
+                label = torch.add(following, label, alpha=m)
+                return self._format.rows(action, torch.add(state, label, alpha=q), m * m * q)
+            return self._format.rows(action, torch.add(state, label, alpha=q), m * q)
         return self._format.rows(action, state, self._num_states)
 
     def _minterm(self, tensordict: TensorDictBase, state: torch.Tensor, where: str) -> torch.Tensor:
-        """The minterm index ``[*B]`` of the labels in ``tensordict`` (``_IMPOSSIBLE`` if ruled out)."""
-        code = None
-        for key in self._label_keys:
-            value = _get(tensordict, key)
-            if value is None:
-                raise ConstraintError(
-                    f"{self._who}: the label {key!r} is missing from the {where}; expected the "
-                    f"labels {self._label_keys} of the state (bool [*B, 1]), written by a "
-                    "Labeler placed before the monitor (and carried to the root by step_mdp)."
-                )
-            if value.dtype != torch.bool or value.numel() != state.numel():
-                raise ConstraintError(
-                    f"{self._who}: the label {key!r} in the {where} is a {value.dtype} tensor of "
-                    f"shape {tuple(value.shape)}; expected torch.bool [*B, 1] with batch "
-                    f"{tuple(state.shape)}."
-                )
-            bit = value.reshape(state.shape).long()
-            code = bit if code is None else code * 2 + bit
-        return self._label_lut.index_select(0, code.reshape(-1)).view(state.shape)
+        """The minterm index ``[*B]`` of the labels in ``tensordict`` (negative if ruled out)."""
+        return read_minterm(tensordict, self._label_keys, self._label_lut, state.shape,
+                            self._who, where)
 
-    def _out_of_range(self, tensordict: TensorDictBase, state: torch.Tensor) -> ConstraintError:
+    def _out_of_range(self, tensordict: TensorDictBase, state: torch.Tensor,
+                      next_tensordict: TensorDictBase | None = None) -> ConstraintError:
         error = self._format.explain(_get(tensordict, self._action_t))
         if error is not None:
             return error
         if self._label_keys:
             error = self._impossible_labels(tensordict, state, "step's input")
+            if error is None and self._folded:
+                error = self._impossible_labels(next_tensordict, state, "step's output ('next')")
             if error is not None:
                 return error
         bad = (state < 0) | (state >= self._num_states)
@@ -801,11 +801,11 @@ class ConstraintMonitor(Transform):
                 "step_mdp on the previous step)."
             )
         rows = self._step_rows
-        idx = self._letter_rows(tensordict, state)
+        idx = self._letter_rows(tensordict, state, next_tensordict)
         try:
             got = rows.gather(idx)
         except IndexError:
-            raise self._out_of_range(tensordict, state) from None
+            raise self._out_of_range(tensordict, state, next_tensordict) from None
         fields = rows.unpack(got, self._step_reader)
         state, violation = fields[0], fields[1]
         values = {"state": state, "violation": violation}
@@ -829,7 +829,7 @@ class ConstraintMonitor(Transform):
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         combined = None
         if self._mask_t is not None:
-            if self._label_keys:
+            if self._label_keys and not self._folded:
                 own = self._mask_fields(next_tensordict, state, "step's output ('next')")
             else:
                 own = fields[2:5 if self._needs_tally else 4]
