@@ -2,8 +2,9 @@
 
 :func:`train` reads top to bottom: envs from :func:`~torchrl_fl.experiments.envs.make_env`,
 networks from :func:`~torchrl_fl.experiments.envs.make_agent`, a TorchRL
-``Collector`` (``MultiSyncCollector`` with worker processes), a replay buffer
-on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates, Adam,
+``Collector`` (``MultiSyncCollector`` with worker processes, or ``RayCollector``
+with Ray actors for ``collector="ray"``: :mod:`~torchrl_fl.experiments.distributed`),
+a replay buffer on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates, Adam,
 epsilon-greedy exploration, TorchRL loggers, checkpoints.
 
 **Schedule.** The first ``init_random_frames`` steps act uniformly at random
@@ -141,6 +142,14 @@ def _collector(config: TrainConfig, factory: _EnvFactory, env, policy):
         return Collector(env, policy, track_traj_ids=False, **common)
     env.close()
     fns = [functools.partial(factory, i) for i in range(config.num_workers)]
+    if config.collector == "ray":  # remote collectors as Ray actors (experiments.distributed)
+        from torchrl_fl.experiments.distributed import ray_collector
+
+        return ray_collector(fns, policy, frames_per_batch=config.frames_per_batch,
+                             total_frames=config.total_frames, collector_kwargs=dict(
+                                 env_device="cpu", policy_device=config.device,
+                                 storing_device=config.device, track_traj_ids=False,
+                                 auto_register_policy_transforms=False))
     return MultiSyncCollector(fns, policy, cat_results=0, num_threads=config.num_threads or None,
                               **common)
 
