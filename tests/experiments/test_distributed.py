@@ -160,3 +160,24 @@ def test_bad_split_is_a_clear_error(setup):
     _, agent, fns = setup
     with pytest.raises(ConfigError, match="frames_per_batch=7"):
         ray_collector(fns, agent.policy, frames_per_batch=7, total_frames=70)
+
+
+def test_dqn_recipe_trains_on_remote_collectors(ray_cluster, tmp_path):
+    import csv
+
+    from torchrl_fl.experiments import dqn
+
+    config = TrainConfig(game=GAME, method="dfa-onehot", enforce_train=True, collector="ray",
+                         num_workers=WORKERS, num_envs=ENVS, frames_per_batch=32,
+                         total_frames=640, init_random_frames=128, batch_size=16,
+                         buffer_size=1000, log="none", log_every_frames=160,
+                         checkpoint_every_frames=320, output_dir=str(tmp_path))
+    run_dir = dqn.train(config)
+    final = torch.load(run_dir / "final.pt", weights_only=True)
+    assert final["frames"] == 640 and final["updates"] > 0
+    with (run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frames"]) for r in rows] == [160, 320, 480, 640]
+    episodes = sum(int(r["episodes"]) for r in rows)
+    assert episodes > 0  # the remote envs' episode ends reached the learner...
+    assert all(float(r["violations/no-1d-dithering"] or 0) == 0 for r in rows)  # ...unviolated
