@@ -32,3 +32,37 @@ def test_run_names_keep_dqn_and_prefix_other_recipes():
     assert TrainConfig(seed=1).name == "MinAtar-Breakout-v1__baseline__no-1d-dithering__s1"
     assert (TrainConfig(algo="ppo", seed=1).name
             == "MinAtar-Breakout-v1__ppo-baseline__no-1d-dithering__s1")
+
+
+def test_masked_dqn_is_the_enforcer_in_training():
+    from torchrl_fl import ConstraintEnforcer
+    from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+
+    config = TrainConfig(method="masked")
+    cs = make_constraints(config)
+    env = make_env(config.game, cs, method=config.method)
+    agent = make_agent(config, env, cs)
+    assert isinstance(agent.value_network, ConstraintEnforcer)
+    assert agent.policy[-1].action_mask_key == agent.value_network.mask_key
+    assert config.shaping is False
+
+
+def test_both_recipes_add_the_potential_in_training_only():
+    from torchrl_fl.experiments import dqn
+    from torchrl_fl.experiments.envs import make_constraints, make_env
+    from torchrl_fl.transforms import PotentialShaping
+
+    for algo in ("dqn", "ppo"):
+        config = TrainConfig(algo=algo, potential="distance", penalty=-4.0, num_envs=2,
+                             frames_per_batch=8)
+        cs = make_constraints(config)
+        for training, expected in ((True, 1), (False, 0)):
+            env = make_env(config.game, cs, **dqn._env_kwargs(config, training=training))
+            found = [t for t in env.transform if isinstance(t, PotentialShaping)]
+            assert len(found) == expected
+            if found:
+                d = cs[0].dfa.distance_to_violation()
+                assert found[0].potential_table(0).tolist() == pytest.approx(
+                    [-4.0 * 0.9 ** int(x) for x in d])
+                assert found[0].gamma == config.gamma
+            env.close()

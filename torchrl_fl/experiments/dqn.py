@@ -119,7 +119,8 @@ def _env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
         reward_clip=config.reward_clip and training, end_of_life=training and is_atari(config.game),
         frame_stack=config.frame_stack, frame_skip=config.frame_skip,
         repeat_action_probability=config.repeat_action_probability, noop_max=config.noop_max,
-        lookahead=config.lookahead,
+        lookahead=config.lookahead, potential=config.potential if training else "none",
+        potential_scale=config.penalty or -1.0, gamma=config.gamma,
     )
 
 

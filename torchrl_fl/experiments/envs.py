@@ -67,11 +67,17 @@ from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
-from torchrl_fl.transforms import ActionHistory, ConstraintMonitor, Labeler, MinAtarLabels
+from torchrl_fl.transforms import (
+    ActionHistory,
+    ConstraintMonitor,
+    Labeler,
+    MinAtarLabels,
+    PotentialShaping,
+)
 
 __all__ = [
-    "Agent", "check_device", "check_game", "is_atari", "make_agent", "make_constraints",
-    "make_env",
+    "Agent", "check_device", "check_game", "is_atari", "make_agent", "make_augmentation",
+    "make_constraints", "make_env",
 ]
 
 logger = logging.getLogger(__name__)
@@ -318,6 +324,9 @@ def make_env(
     repeat_action_probability: float = 0.25,
     noop_max: int = 30,
     lookahead: bool = True,
+    potential: str = "none",
+    potential_scale: float = -1.0,
+    gamma: float = 0.99,
     device: str = "cpu",
 ) -> TransformedEnv:
     """The training or evaluation env of a game, constraints monitored (see the module doc).
@@ -343,6 +352,11 @@ def make_env(
         repeat_action_probability: Atari only: sticky actions.
         noop_max: Atari only: random no-op steps after reset (0 disables).
         lookahead: The monitors' ``"action_mask"`` avoids dead ends too.
+        potential: ``"distance"`` or ``"learned"`` adds
+            :class:`~torchrl_fl.transforms.PotentialShaping` after the monitors
+            (``"none"``: no dense shaping).
+        potential_scale: The potential's scale (negative; the recipes pass the penalty).
+        gamma: The learner's discount, for the potential's ``gamma * Phi(q')``.
         device: Device of the env's tensors.
 
     Returns:
@@ -398,6 +412,9 @@ def make_env(
             ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead))
     if get_method(method).augmentation == "history":
         transforms.append(ActionHistory(history_k, alphabet.num_actions))
+    if potential != "none":
+        transforms.append(PotentialShaping(constraints, potential, gamma=gamma,
+                                           scale=potential_scale))
     transforms.append(StepCounter())
     if isinstance(base, TransformedEnv):  # Atari's per-env transforms: extend that stack
         env = base
@@ -435,7 +452,18 @@ def _network(config: TrainConfig, env: EnvBase, num_actions: int, aug_dim: int):
     return minatar_dqn(int(obs_shape[-1]), num_actions, aug_dim)
 
 
-def _augmentation(config: TrainConfig, constraints: Sequence[Constraint], num_actions: int):
+def make_augmentation(config: TrainConfig, constraints: Sequence[Constraint],
+                      num_actions: int) -> AugmentationModule | None:
+    """The module writing the method's ``"augmentation"`` vector, or ``None`` if it has none.
+
+    Args:
+        config: The run's settings (``method``, ``history_k``, ``embedding_dim``, ``seed``).
+        constraints: The env's constraints.
+        num_actions: The env's number of actions.
+
+    Returns:
+        An :class:`~torchrl_fl.modules.AugmentationModule`, or ``None``.
+    """
     kind = get_method(config.method).augmentation
     if kind is None:
         return None
@@ -444,6 +472,9 @@ def _augmentation(config: TrainConfig, constraints: Sequence[Constraint], num_ac
                                                                           config.history_k)})
     kwargs = {"dim": config.embedding_dim, "seed": config.seed} if kind == "embedding" else {}
     return AugmentationModule.for_constraints(list(constraints), encoding=kind, **kwargs)
+
+
+_augmentation = make_augmentation
 
 
 def make_agent(
@@ -486,7 +517,7 @@ def make_agent(
     q_actor = make_q_actor(network, action_spec, augmentation_module=augmentation).to(
         config.device)
     train_actor, mask_key = q_actor, None
-    if config.enforce_train:
+    if config.enforce_train or get_method(config.method).mask:
         actors = make_enforced_actors(q_actor, list(constraints), where="train",
                                       lookahead=config.lookahead)
         train_actor = actors.train_actor.to(config.device)  # its tables are built on the CPU

@@ -44,7 +44,7 @@ class Method:
         marker: Matplotlib marker in figures.
         colour: Matplotlib colour in figures.
         mask: Training samples only allowed actions (the constraint mask: masked
-            PPO; for DQN, the enforcer in training).
+            PPO; for DQN, the enforcer in training, as ``enforce_train=True``).
         lagrangian: Training constrains each constraint's violations per episode
             to the config's ``cost_budget`` with a learned Lagrange multiplier
             (PPO-Lagrangian).
@@ -84,7 +84,7 @@ DFA_EMBEDDING = Method(name="dfa-embedding",
 
 MASKED = Method(name="masked", summary="no shaping, only allowed actions sampled in training "
                 "(the constraint mask)", shaping=False, augmentation=None, marker="P",
-                colour="#9467bd", mask=True, algos=("ppo",))
+                colour="#9467bd", mask=True)
 LAGRANGIAN = Method(name="lagrangian", summary="no shaping, violations per episode held to "
                     "cost_budget by a learned Lagrange multiplier and a cost critic",
                     shaping=False, augmentation=None, marker="*", colour="#8c564b",

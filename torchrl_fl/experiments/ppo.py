@@ -64,10 +64,10 @@ from torchrl_fl.experiments import dqn as _dqn
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
-    _augmentation,
     check_device,
     check_game,
     is_atari,
+    make_augmentation,
     make_constraints,
     make_env,
 )
@@ -151,7 +151,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     spec = env.full_action_spec_unbatched["action"]
     num_actions = int(spec.space.n)
     num_costs = len(constraints) if method.lagrangian else 0
-    augmentation = _augmentation(config, constraints, num_actions)
+    augmentation = make_augmentation(config, constraints, num_actions)
     aug_dim = 0 if augmentation is None else augmentation.out_features
     network = _network(config, env, num_actions + 1 + num_costs, aug_dim)
     in_keys = ["observation"] + ([] if augmentation is None else ["augmentation"])
@@ -177,12 +177,8 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
     env = make_env(config.game, constraints, seed=seed,
                    **_dqn._env_kwargs(config, training=training))
-    shaping = None
-    if training and config.potential != "none":
-        shaping = PotentialShaping(constraints, config.potential, gamma=config.gamma,
-                                   scale=config.penalty or -1.0)
-        env.append_transform(shaping)
-    return env, shaping
+    shaping = [t for t in env.transform if isinstance(t, PotentialShaping)]
+    return env, (shaping[0] if shaping else None)
 
 
 class _Learner:
