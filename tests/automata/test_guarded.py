@@ -350,3 +350,70 @@ def test_holds_checks_a_full_assignment_against_every_group():
     assert {v: props.holds(list(v)) for v in expected} == expected
     with pytest.raises(PropositionError, match="expected 3 bools"):
         props.holds([True])
+
+
+def _minimax_winning(ldfas, alphabet, horizon):
+    """Whether every label sequence of ``k`` steps can be survived from a joint state (a
+    tuple; ``root``: whatever that state is), by plain recursion over each DFA's table."""
+    from functools import lru_cache
+
+    props = next(d for d in ldfas if isinstance(d, LabeledDFA)).propositions
+    names = props.names
+    full = [dict(zip(names, v, strict=True))
+            for v in itertools.product((False, True), repeat=len(names)) if props.holds(list(v))]
+
+    def step(d, q, action, values):
+        symbol = alphabet.symbol_of(action)
+        if isinstance(d, LabeledDFA):
+            return int(d.dfa.transitions[q, d.step_index(symbol, values)])
+        return d.step(q, symbol)
+
+    @lru_cache(maxsize=None)
+    def survives(joint, k, root=False):
+        if not root and any(q in d.accepting for d, q in zip(ldfas, joint, strict=True)):
+            return False
+        if k == 0:
+            return True
+        return all(any(survives(tuple(step(d, q, a, v) for d, q in zip(ldfas, joint,
+                                                                        strict=True)), k - 1)
+                       for a in range(alphabet.num_actions))
+                   for v in full)
+
+    return survives
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_product_game_matches_a_plain_minimax(seed):
+    _check_product_game(seed)
+
+
+def test_product_games_checked_include_winning_and_losing_states():
+    outcomes = [o for seed in range(8) for o in _check_product_game(seed)]
+    assert 0.1 < sum(outcomes) / len(outcomes) < 0.9
+
+
+def _check_product_game(seed):
+    """product_game's winning joint states against the minimax; returns what each was."""
+    from torchrl_fl.automata.labeled import product_game
+
+    rng = random.Random(seed)
+    props = Propositions(["p0", "p1"], exclusive=[["p0", "p1"]] if seed % 2 else [])
+    dfas = []
+    for _ in range(2):
+        text, _ = _random_pattern(rng, ["p0", "p1"])
+        dfas.append(compile_guarded(f".* ({text})", ACTIONS, props))
+    if seed % 3 == 0:  # one action-only constraint in the product
+        dfas[1] = compile_regex(".* a a", ACTIONS)
+    alphabet = ActionAlphabet(list(ACTIONS))
+    used, minterms, nexts, allowed = product_game(dfas, alphabet)
+    sizes = [d.num_states for d in dfas]
+    survives = _minimax_winning(dfas, alphabet, None)
+    horizon = int(np.prod(sizes)) + 1  # the game's value settles within |J| steps
+    outcomes = []
+    for joint in itertools.product(*(range(s) for s in sizes)):
+        j = joint[0] * sizes[1] + joint[1]
+        # some action under every label keeps the run safe from here on
+        can_continue = bool(allowed[j].any(-1).all())
+        assert can_continue == survives(joint, horizon, root=True), (joint, j)
+        outcomes.append(can_continue)
+    return outcomes
