@@ -8,6 +8,7 @@ checked by enumerating every memoryless strategy.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import pickle
@@ -355,7 +356,6 @@ def test_holds_checks_a_full_assignment_against_every_group():
 def _minimax_winning(ldfas, alphabet, horizon):
     """Whether every label sequence of ``k`` steps can be survived from a joint state (a
     tuple; ``root``: whatever that state is), by plain recursion over each DFA's table."""
-    from functools import lru_cache
 
     props = next(d for d in ldfas if isinstance(d, LabeledDFA)).propositions
     names = props.names
@@ -368,7 +368,7 @@ def _minimax_winning(ldfas, alphabet, horizon):
             return int(d.dfa.transitions[q, d.step_index(symbol, values)])
         return d.step(q, symbol)
 
-    @lru_cache(maxsize=None)
+    @functools.cache
     def survives(joint, k, root=False):
         if not root and any(q in d.accepting for d, q in zip(ldfas, joint, strict=True)):
             return False
