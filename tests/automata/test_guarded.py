@@ -417,3 +417,13 @@ def _check_product_game(seed):
         assert can_continue == survives(joint, horizon, root=True), (joint, j)
         outcomes.append(can_continue)
     return outcomes
+
+
+def test_node2vec_walks_the_step_symbols_of_a_labeled_dfa():
+    from torchrl_fl.automata.embedding import node2vec_embedding
+
+    ldfa = presets.build_state_conditioned("si-no-dithering-unless-dodging", ["n", "l", "r", "f"])
+    kwargs = dict(walk_length=10, walks_per_node=10, epochs=1, seed=3)
+    emb = node2vec_embedding(ldfa, **kwargs)
+    assert emb.shape == (ldfa.num_states, 3)
+    assert np.array_equal(emb, node2vec_embedding(ldfa.dfa, **kwargs))
