@@ -19,6 +19,13 @@ mask from the input tensordict (an env's own legal-action mask, or the
 monitors' combined mask) and ANDs it with its own: the allowed actions are
 those both allow.
 
+**State-conditioned constraints** (see the Semantics page) are read with the
+labels of the current state at ``(labels_key, name)``: the tables are then
+per joint state and minterm of the union of the used propositions, and the
+lookahead is the safety game on the product of all the constraints (the
+environment picks the labels), from
+:func:`~torchrl_fl.automata.labeled.product_game`.
+
 **When no action is allowed** (only possible after an unavoidable violation,
 with conflicting constraints, or where the constraints forbid every action the
 env's mask allows) the enforcer takes, among the actions the env's mask allows
