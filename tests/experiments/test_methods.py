@@ -23,7 +23,7 @@ def test_the_paper_methods_in_order():
     assert [m.augmentation for m in paper] == [None, None, *AUGMENTATIONS]
     assert all(set(m.algos) == {"dqn", "ppo"} for m in paper)
     assert [(m.name, m.shaping, m.algos) for m in METHODS.values() if m.mask or m.lagrangian] == [
-        ("masked", False, ("dqn", "ppo")), ("lagrangian", False, ("ppo",))]
+        ("masked", False, ("dqn", "ppo")), ("lagrangian", False, ("dqn", "ppo"))]
 
 
 def test_config_reads_the_registry():

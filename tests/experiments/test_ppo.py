@@ -123,8 +123,8 @@ def test_bad_ppo_settings_are_clear_errors(tmp_path):
         _config(tmp_path, num_minibatches=3)
     with pytest.raises(ConfigError, match="ppo.train needs algo='ppo'"):
         ppo.train(TrainConfig(output_dir=str(tmp_path)))
-    with pytest.raises(ConfigError, match="method='lagrangian' is not trained by algo='dqn'"):
-        TrainConfig(method="lagrangian")
+    with pytest.raises(ConfigError, match="enforce_train=True is the DQN recipe's"):
+        ppo.train(_config(tmp_path, enforce_train=True))
     assert not any(tmp_path.iterdir())  # nothing written
 
 

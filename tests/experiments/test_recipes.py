@@ -66,3 +66,29 @@ def test_both_recipes_add_the_potential_in_training_only():
                     [-4.0 * 0.9 ** int(x) for x in d])
                 assert found[0].gamma == config.gamma
             env.close()
+
+
+def test_dqn_lagrangian_prices_the_cost_with_the_multiplier(tmp_path):
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_fl.experiments.envs import make_constraints
+    from torchrl_fl.experiments.lagrange import LagrangianPenalty
+
+    config = TrainConfig(method="lagrangian", constraints=("no-1d-dithering",
+                                                           "no-1d-overactuating"))
+    penalty = LagrangianPenalty.from_config(config, make_constraints(config))
+    penalty.multiplier.value.copy_(torch.tensor([0.5, 2.0]))
+    v1, v2 = penalty.cost_keys
+    batch = TensorDict({("next", "reward"): torch.tensor([[1.0], [0.0], [3.0]]),
+                        v1: torch.tensor([[True], [False], [True]]),
+                        v2: torch.tensor([[True], [True], [False]])}, [3])
+    assert penalty.apply(batch)["next", "reward"].squeeze(-1).tolist() == [-1.5, -2.0, 2.5]
+    assert LagrangianPenalty.from_config(config.replace(method="baseline"), []) is None
+    # in training, the multiplier rises over a zero budget (the greedy-random agent violates)
+    run = recipes.train(TrainConfig(
+        method="lagrangian", cost_budget=0.0, lagrange_method="gradient", lagrange_lr=0.5,
+        total_frames=512, init_random_frames=64, batch_size=16, num_envs=4,
+        frames_per_batch=64, log="none", output_dir=str(tmp_path)))
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert state["learner"]["multiplier"]["value"].item() > 0.0

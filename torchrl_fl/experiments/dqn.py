@@ -77,6 +77,7 @@ from torchrl_fl.experiments.envs import (
 )
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import atomic_save, atomic_write, atomic_write_json
+from torchrl_fl.experiments.lagrange import LagrangianPenalty
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
@@ -414,8 +415,9 @@ def train(
 class _Learner:
     """Replay buffer, DQN loss, optimizer, target updates and the update schedule."""
 
-    def __init__(self, config: TrainConfig, value_network: TensorDictModuleBase, action_spec):
-        self.config = config
+    def __init__(self, config: TrainConfig, value_network: TensorDictModuleBase, action_spec,
+                 penalty: LagrangianPenalty | None = None):
+        self.config, self.penalty = config, penalty
         self.loss, self.target_updater = _loss(config, value_network, action_spec)
         self.params = list(self.loss.parameters())
         fused = torch.device(config.device).type in ("cpu", "cuda")
@@ -423,6 +425,8 @@ class _Learner:
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(config.buffer_size, device=config.device))
         self.stored = self.loss.in_keys  # what the loss reads, at the root and in "next"
+        if penalty is not None:  # and the costs, priced by the multiplier when sampled
+            self.stored = [*self.stored, *penalty.cost_keys]
         self.learn_after = max(config.batch_size,
                                min(config.init_random_frames, config.buffer_size))
         self.updates, self.credit, self.learning = 0, 0.0, False
@@ -444,6 +448,8 @@ class _Learner:
         # One draw for all n minibatches: the same distribution as n draws (uniform, with
         # replacement, from the same buffer), for a fraction of the cost.
         batches = self.buffer.sample(n * size)
+        if self.penalty is not None:  # a Lagrangian method: r - lambda . cost
+            batches = self.penalty.apply(batches)
         for i in range(n):
             loss = self.loss(batches[i * size:(i + 1) * size])["loss"]
             self.optimizer.zero_grad(set_to_none=True)
@@ -470,6 +476,8 @@ class _Learner:
                  "target_updater": self.target_updater.state_dict()}
         if self.config.checkpoint_buffer and len(self.buffer):
             state["buffer"] = self.buffer.state_dict()  # storage, write cursor, sampler
+        if self.penalty is not None:
+            state["multiplier"] = self.penalty.state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -477,6 +485,8 @@ class _Learner:
         self.optimizer.load_state_dict(state["optimizer"])
         self.target_updater.load_state_dict(state["target_updater"])
         self.updates, self.credit = int(state["updates"]), float(state["credit"])
+        if self.penalty is not None:
+            self.penalty.load_state_dict(state["multiplier"])
         if "buffer" in state:  # saved with checkpoint_buffer: learn on without refilling
             self.buffer.load_state_dict(state["buffer"])
             self.learning = len(self.buffer) >= self.learn_after
@@ -494,7 +504,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                           config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
     env = factory()
     agent = make_agent(config, env, constraints)
-    learner = _Learner(config, agent.value_network, env.full_action_spec_unbatched["action"])
+    learner = _Learner(config, agent.value_network, env.full_action_spec_unbatched["action"],
+                       LagrangianPenalty.from_config(config, constraints))
     if state is not None:
         learner.load_state_dict(state["learner"])
         _set_rng_state(state["rng"])
@@ -524,6 +535,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 frames += data.numel()
                 metrics.add_batch(data, count_keys)
                 learner.add(data)
+                if learner.penalty is not None and learner.penalty.update(data) is not None:
+                    learner.penalty.log(metrics.logger, frames)
                 learner.learn()
                 egreedy.eps.fill_(epsilon_at(config, frames))
                 if config.num_workers:

@@ -47,7 +47,7 @@ class Method:
             PPO; for DQN, the enforcer in training, as ``enforce_train=True``).
         lagrangian: Training constrains each constraint's violations per episode
             to the config's ``cost_budget`` with a learned Lagrange multiplier
-            (PPO-Lagrangian).
+            (PPO-Lagrangian; for DQN, the reward minus the multiplier times the cost).
         algos: The recipes that can train it (``"dqn"``, ``"ppo"``).
 
     Raises:
@@ -88,7 +88,7 @@ MASKED = Method(name="masked", summary="no shaping, only allowed actions sampled
 LAGRANGIAN = Method(name="lagrangian", summary="no shaping, violations per episode held to "
                     "cost_budget by a learned Lagrange multiplier and a cost critic",
                     shaping=False, augmentation=None, marker="*", colour="#8c564b",
-                    lagrangian=True, algos=("ppo",))
+                    lagrangian=True)
 
 #: Every method by name, in the order tables and figures list them.
 METHODS: dict[str, Method] = {m.name: m for m in (

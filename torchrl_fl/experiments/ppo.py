@@ -72,9 +72,10 @@ from torchrl_fl.experiments.envs import (
     make_env,
 )
 from torchrl_fl.experiments.io import atomic_save, atomic_write_json
+from torchrl_fl.experiments.lagrange import LagrangianPenalty
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.modules import make_q_actor, masked_actor, minatar_dqn, nature_dqn
-from torchrl_fl.objectives import LagrangeMultiplier, PPOLagrangianLoss
+from torchrl_fl.objectives import PPOLagrangianLoss
 from torchrl_fl.transforms import PotentialShaping
 
 __all__ = ["PPOAgent", "load_agent", "make_ppo_agent", "train"]
@@ -189,12 +190,9 @@ class _Learner:
         common = dict(clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coef,
                       critic_coeff=config.value_coef, loss_critic_type="l2",
                       normalize_advantage=True)
-        self.multiplier = None
-        if agent.cost_critic is not None:
-            self.multiplier = LagrangeMultiplier(
-                config.cost_budget, num_constraints=len(constraints),
-                method=config.lagrange_method, lr=config.lagrange_lr, ki=config.lagrange_lr,
-                kp=config.lagrange_kp, kd=config.lagrange_kd).to(config.device)
+        self.penalty = LagrangianPenalty.from_config(config, constraints)
+        self.multiplier = None if self.penalty is None else self.penalty.multiplier
+        if self.multiplier is not None:
             self.loss = PPOLagrangianLoss(
                 agent.loss_actor, agent.critic, agent.cost_critic, self.multiplier,
                 cost_keys=[c.violation_key for c in constraints], gamma=config.gamma,
@@ -242,17 +240,6 @@ class _Learner:
                 self.updates += 1
                 self.window_updates += 1
 
-    def update_multiplier(self, data: TensorDictBase, count_keys: list) -> torch.Tensor | None:
-        """One multiplier step from the violations per episode of the episodes that ended."""
-        if self.multiplier is None:
-            return None
-        done = data.get(("next", "done")).reshape(-1)
-        if not bool(done.any()):
-            return None
-        nxt = data.get("next")
-        cost = torch.stack([nxt.get(k).reshape(-1)[done].float().mean() for k in count_keys])
-        return self.multiplier.update(cost)
-
     def mean_loss(self) -> float:
         out = float(self.loss_sum) / self.window_updates if self.window_updates else math.nan
         self.loss_sum.zero_()
@@ -262,13 +249,13 @@ class _Learner:
     def state_dict(self) -> dict[str, Any]:
         return {"updates": self.updates, "loss": self.loss.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
-                "multiplier": None if self.multiplier is None else self.multiplier.state_dict()}
+                "multiplier": None if self.penalty is None else self.penalty.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
-        if self.multiplier is not None:
-            self.multiplier.load_state_dict(state["multiplier"])
+        if self.penalty is not None:
+            self.penalty.load_state_dict(state["multiplier"])
         self.updates = int(state["updates"])
 
 
@@ -379,10 +366,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 frames += data.numel()
                 metrics.add_batch(data.reshape(-1), count_keys)
                 learner.learn(data, frames)
-                lam = learner.update_multiplier(data, count_keys)
-                if lam is not None and metrics.logger is not None:
-                    for c, v in zip(constraints, lam.tolist(), strict=True):
-                        metrics.logger.log_scalar(f"train/lagrange/{c.name}", v, step=frames)
+                if learner.penalty is not None and learner.penalty.update(data) is not None:
+                    learner.penalty.log(metrics.logger, frames)
                 done = frames >= config.total_frames
                 if bar is not None:
                     bar.update(data.numel())
