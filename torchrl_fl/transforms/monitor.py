@@ -27,6 +27,12 @@ and in ``next``, where reset writes ``False`` / ``0``):
   monitor after the first, the first when a monitor after it in this process
   asks for it, or with ``write_tally=True``);
 - ``cost_key`` (off by default): float ``[*B, 1]``, the violation as a cost.
+
+A state-conditioned constraint also reads the labels ``("labels", name)`` of
+the propositions it uses (bool ``[*B, 1]``, written by a
+:class:`~torchrl_fl.transforms.Labeler` before the monitor): those at the
+root with the action for the step, those in ``next`` (or the reset output)
+for the mask of the next action.
 """
 
 from __future__ import annotations
