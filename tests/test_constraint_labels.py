@@ -90,3 +90,14 @@ def test_every_state_conditioned_preset_builds_for_its_game():
 def test_unknown_state_conditioned_preset_lists_them():
     with pytest.raises(AutomataError, match="si-no-blind-fire"):
         presets.state_conditioned("si-no-fire")
+
+
+def test_many_to_one_action_symbols_share_their_columns():
+    # ALE Space Invaders: RIGHTFIRE and LEFTFIRE are the symbols of RIGHT and LEFT
+    c = Constraint.from_regex("c", ".* r<x> l", ["n", "f", "r", "l", "r", "l"],
+                              propositions=Propositions(["x"]))
+    t = c.transition_table
+    assert torch.equal(t[..., 2], t[..., 4]) and torch.equal(t[..., 3], t[..., 5])
+    after = int(t[c.start, 1, 4])  # RIGHTFIRE under x
+    assert c.violation_table[after, :, 5].tolist() == [True, True]  # then LEFTFIRE
+    assert not c.violation_table[int(t[c.start, 0, 4]), :, 5].any()  # not after r without x
