@@ -83,6 +83,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from ._guards import GuardParser, holds
 from ._nfa import Fragment, NFABuilder, determinize
 from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
@@ -93,7 +94,7 @@ from .errors import (
     UnknownSymbolError,
 )
 from .labeled import LabeledDFA, step_symbol
-from .propositions import Propositions, UnknownPropositionError
+from .propositions import Propositions
 
 __all__ = ["DEFAULT_MAX_STATES", "NFA_STATES_PER_STATE", "compile_guarded", "compile_regex"]
 
@@ -225,108 +226,6 @@ def _counted_repeat(pattern: str, i: int) -> _Token:
     return _Token("{", i, pattern[i : j + 1], low=low or 0, high=high)
 
 
-class _Guard:
-    """Parse a guard ``<...>`` at ``pattern[i] == '<'``: ``!``, ``&``, ``|``, parentheses.
-
-    The expression is nested tuples: ``("var", name)``, ``("const", bool)``,
-    ``("not", e)``, ``("and", e, ...)``, ``("or", e, ...)``.
-    """
-
-    def __init__(self, pattern: str, i: int, propositions: Propositions) -> None:
-        self.pattern, self.open, self.at = pattern, i, i + 1
-        self.propositions = propositions
-        self.names: list[str] = []
-
-    def parse(self) -> _Token:
-        self.skip()
-        if self.peek() == ">":
-            raise RegexSyntaxError(self.pattern, self.at, "a proposition in the guard (empty '<>')")
-        expr = self.disjunction()
-        if self.peek() != ">":
-            raise RegexSyntaxError(
-                self.pattern, self.at,
-                f"'&', '|' or '>' to close the guard '<' at position {self.open}",
-            )
-        self.at += 1
-        return _Token("<", self.open, self.pattern[self.open : self.at], guard=expr,
-                      names=tuple(self.names))
-
-    def peek(self) -> str:
-        return self.pattern[self.at : self.at + 1]
-
-    def skip(self) -> None:
-        while self.at < len(self.pattern) and self.pattern[self.at].isspace():
-            self.at += 1
-
-    def _binary(self, operator: str, kind: str, operand):
-        items = [operand()]
-        while self.peek() == operator:
-            self.at += 1
-            self.skip()
-            items.append(operand())
-        return items[0] if len(items) == 1 else (kind, *items)
-
-    def disjunction(self):
-        return self._binary("|", "or", self.conjunction)
-
-    def conjunction(self):
-        return self._binary("&", "and", self.negation)
-
-    def negation(self):
-        c = self.peek()
-        if c == "!":
-            self.at += 1
-            self.skip()
-            return ("not", self.negation())
-        if c == "(":
-            opening = self.at
-            self.at += 1
-            self.skip()
-            expr = self.disjunction()
-            if self.peek() != ")":
-                raise RegexSyntaxError(
-                    self.pattern, self.at, f"')' to close the '(' at position {opening}"
-                )
-            self.at += 1
-            self.skip()
-            return expr
-        if c == "~":
-            raise RegexSyntaxError(
-                self.pattern, self.at,
-                "a proposition, '!' or '(' (a guard negates with '!'; '~' is the complement "
-                "of a language)",
-            )
-        start = self.at
-        while self.at < len(self.pattern) and self.pattern[self.at] in _NAME_CHARS:
-            self.at += 1
-        name = self.pattern[start : self.at]
-        if not name:
-            expected = "'>' or a proposition" if c == "" else "a proposition, '!' or '('"
-            if c == "":
-                expected = f"a proposition and '>' to close the guard '<' at position {self.open}"
-            raise RegexSyntaxError(self.pattern, start, expected)
-        self.skip()
-        if name in ("true", "false"):
-            return ("const", name == "true")
-        if name not in self.propositions:
-            raise UnknownPropositionError(name, self.propositions.names, self.pattern, start)
-        self.names.append(name)
-        return ("var", name)
-
-
-def _holds(expr, values: dict[str, bool]) -> bool:
-    kind = expr[0]
-    if kind == "var":
-        return values[expr[1]]
-    if kind == "const":
-        return expr[1]
-    if kind == "not":
-        return not _holds(expr[1], values)
-    if kind == "and":
-        return all(_holds(e, values) for e in expr[1:])
-    return any(_holds(e, values) for e in expr[1:])
-
-
 def _tokenize(
     pattern: str, symbols: tuple[str, ...], propositions: Propositions | None = None
 ) -> list[_Token]:
@@ -361,7 +260,7 @@ def _tokenize(
                     "needs declared propositions: compile_guarded(..., propositions) or "
                     "Constraint.from_regex(..., propositions=...))",
                 )
-            token = _Guard(pattern, i, propositions).parse()
+            token = GuardParser(pattern, i, propositions, _Token).parse()
             tokens.append(token)
             i += len(token.text)
         elif c in _OPERATOR_CHARS:
@@ -512,11 +411,11 @@ class _Parser:
 
     def guarded(self, node: _Symbols, guard: _Token) -> _Symbols:
         """The steps of ``node`` under which the guard holds."""
-        holds = {
+        true_under = {
             m for m, minterm in enumerate(self.minterms)
-            if _holds(guard.guard, dict(zip(self.used, minterm, strict=True)))
+            if holds(guard.guard, dict(zip(self.used, minterm, strict=True)))
         }
-        return _Symbols(frozenset(i for i in node.symbols if i % self.num_labels in holds))
+        return _Symbols(frozenset(i for i in node.symbols if i % self.num_labels in true_under))
 
     def atom(self) -> _Node:
         token = self.take()
