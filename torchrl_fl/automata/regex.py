@@ -34,7 +34,11 @@ Grammar (lowest precedence first; ``|`` binds loosest, quantifiers tightest)::
     unary      := "~" unary | repeat               "~x": every word that x does not match
     repeat     := atom [quantifier]
     quantifier := "*" | "+" | "?" | "{" m "}" | "{" m ",}" | "{" m "," n "}" | "{," n "}"
-    atom       := SYMBOL | "." | "(" union ")" | "[" ["^"] SYMBOL+ "]"
+    atom       := step [guard] | guard | "(" union ")"
+    step       := SYMBOL | "." | "[" ["^"] SYMBOL+ "]"
+    guard      := "<" gor ">"                       (compile_guarded only)
+    gor        := gand ("|" gand)*;  gand := gnot ("&" gnot)*
+    gnot       := "!" gnot | "(" gor ")" | PROPOSITION | "true" | "false"
 
 - ``.`` is any one symbol; ``[l r]`` any one of the listed symbols;
   ``[^l r]`` any one symbol not listed (all listed: the empty language).
@@ -51,6 +55,11 @@ Grammar (lowest precedence first; ``|`` binds loosest, quantifiers tightest)::
   matches only the empty word. An empty (or all-whitespace) pattern is an
   error rather than the empty word: a constraint that is only the empty word
   never fires, so an empty string is far more likely a mistake.
+- A guard tests the labels of one step (:func:`compile_guarded`, with declared
+  propositions): ``f<alien>``, ``[l r]<!x & y>``. Written right after a
+  step (no blank) it tests that step; after a blank, or first, it is a step
+  of its own on ``.`` (``<x>``). It binds tighter than a quantifier
+  (``f<x>{2}``), and cannot follow ``)`` or a quantifier.
 - Errors: :class:`~torchrl_fl.automata.errors.RegexSyntaxError` gives the
   0-based position and what was expected there.
 
