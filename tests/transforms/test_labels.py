@@ -343,3 +343,23 @@ def test_labels_and_monitor_inside_parallel_workers_match_the_replay():
         assert sum(sum(replay(c, records, b)[1]) for b in range(2)) > 0
     finally:
         env.close()
+
+
+def test_two_state_conditioned_monitors_combine_their_masks():
+    cs = [Constraint.from_preset(n, env=SI, reset="partial")
+          for n in ("si-no-blind-fire", "si-no-standing-under-fire")]
+    env = TransformedEnv(SerialEnv(2, functools.partial(make_gym, SI, True)),
+                         Compose(Labeler(MinAtarLabels.propositions("space_invaders"),
+                                         MinAtarLabels("space_invaders")),
+                                 *[ConstraintMonitor(c) for c in cs]))
+    env.set_seed(4)
+    records = run(env, 120, torch.Generator().manual_seed(4), reset_prob=0.05)
+    checked = 0
+    for b in range(2):
+        per = [replay(c, records, b)[2] for c in cs]  # each constraint's own mask
+        for t, r in enumerate(records):
+            want = [x and y for x, y in zip(per[0][t], per[1][t], strict=True)]
+            if any(want):  # the AND is not empty: it is the mask (else the joint rule)
+                assert r["next"]["action_mask"][b].tolist() == want
+                checked += 1
+    assert checked > 100
