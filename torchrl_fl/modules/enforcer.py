@@ -519,7 +519,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
             self._label_lut = lut = lut.to(joint.device)
         minterm = read_minterm(tensordict, self._label_keys, lut, joint.shape,
                                "ConstraintEnforcer", "input")
-        if bool((minterm < 0).any()):
+        if self.check_states and not torch.compiler.is_compiling() and bool((minterm < 0).any()):
             raise ConstraintError(
                 f"ConstraintEnforcer: labels at {self._label_keys} that the declarations rule "
                 f"out; expected one of the minterms of the constraints' propositions."
