@@ -363,3 +363,25 @@ def test_two_state_conditioned_monitors_combine_their_masks():
                 assert r["next"]["action_mask"][b].tolist() == want
                 checked += 1
     assert checked > 100
+
+
+def test_enforcer_reads_the_labels_and_refuses_bad_ones():
+    from tensordict import TensorDict
+
+    props = Propositions(["a", "b"], exclusive=[["a", "b"]])
+    c = Constraint.from_regex("c", ".* f<a | b>", ["n", "f"], propositions=props)
+    q = TensorDictModule(lambda x: x, ["q"], ["action_value"])
+    enforcer = ConstraintEnforcer(q, [c], spec=Categorical(2))
+    td = TensorDict({"q": torch.tensor([[0.0, 1.0]] * 3),
+                     ("constraints", "c", "state"): torch.zeros(3, dtype=torch.long),
+                     ("labels", "a"): torch.tensor([[False], [True], [False]]),
+                     ("labels", "b"): torch.tensor([[False], [False], [True]])}, [3])
+    assert enforcer(td.clone())["action"].tolist() == [1, 0, 0]  # f only with neither
+    bad = td.clone()
+    bad["labels", "b"] = torch.tensor([[False], [True], [True]])  # a and b in row 1
+    with pytest.raises(ConstraintError, match="rule out"):
+        enforcer(bad)
+    missing = td.clone()
+    del missing["labels", "b"]
+    with pytest.raises(ConstraintError, match=r"label \('labels', 'b'\) is missing"):
+        enforcer(missing)
