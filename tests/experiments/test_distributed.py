@@ -115,10 +115,10 @@ def test_masked_policy_on_remote_workers_matches_the_offline_replay(ray_cluster,
         batches = []
         for data in collector:
             batches.append(data)
-            if len(batches) == 3:
+            if len(batches) == 5:  # about 2% of random steps can dither: some 10 here
                 break
         counts = _replay(constraint, batches)
-        assert counts["steps"] == 3 * WORKERS * ENVS * STEPS
+        assert counts["steps"] == 5 * WORKERS * ENVS * STEPS
         assert counts["masked"] > 0  # the enforcer had actions to forbid...
         assert counts["forbidden"] == counts["violations"] == 0  # ...and none was taken
 
@@ -146,12 +146,12 @@ def test_unmasked_policy_violates_as_the_offline_replay_says(ray_cluster, setup)
     spec = agent.policy[-1].spec
     random_unmasked = TensorDictSequential(agent.q_actor, EGreedyModule(spec.clone(),
                                                                         eps_init=1.0))
-    collector = _collector(fns, random_unmasked, batches=2)
+    collector = _collector(fns, random_unmasked, batches=6)  # some 12 violations expected
     try:
         batches = [data for data in collector]  # list() would call len(), which RayCollector lacks
     finally:
         collector.shutdown()
-    assert len(batches) == 2
+    assert len(batches) == 6
     counts = _replay(constraint, batches)
     assert counts["violations"] > 0 and counts["violations"] == counts["forbidden"]
 
@@ -169,15 +169,15 @@ def test_dqn_recipe_trains_on_remote_collectors(ray_cluster, tmp_path):
 
     config = TrainConfig(game=GAME, method="dfa-onehot", enforce_train=True, collector="ray",
                          num_workers=WORKERS, num_envs=ENVS, frames_per_batch=32,
-                         total_frames=640, init_random_frames=128, batch_size=16,
-                         buffer_size=1000, log="none", log_every_frames=160,
-                         checkpoint_every_frames=320, output_dir=str(tmp_path))
+                         total_frames=384, init_random_frames=128, batch_size=16,
+                         buffer_size=1000, log="none", log_every_frames=128,
+                         checkpoint_every_frames=256, output_dir=str(tmp_path))
     run_dir = dqn.train(config)
     final = torch.load(run_dir / "final.pt", weights_only=True)
-    assert final["frames"] == 640 and final["updates"] > 0
+    assert final["frames"] == 384 and final["updates"] > 0
     with (run_dir / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["frames"]) for r in rows] == [160, 320, 480, 640]
+    assert [int(r["frames"]) for r in rows] == [128, 256, 384]
     episodes = sum(int(r["episodes"]) for r in rows)
     assert episodes > 0  # the remote envs' episode ends reached the learner...
     assert all(float(r["violations/no-1d-dithering"] or 0) == 0 for r in rows)  # ...unviolated

@@ -3,7 +3,7 @@ retried from their checkpoints, two sweeps at once training each run once, and a
 error without the ``ray`` package.
 
 One local Ray of 2 CPUs serves the whole module (``ray_cluster``); a tiny study of
-2 cells x 2 seeds at 960 frames per run keeps it to about a minute.
+2 cells x 2 seeds at 640 frames per run keeps it to about a minute.
 """
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ from torchrl_fl.experiments.sweep import run_sweep
 
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
 
-#: A run of 30 collector batches of 32 frames, a metrics row and a checkpoint every 5.
-TINY = {"total_frames": 960, "init_random_frames": 192, "batch_size": 16, "num_envs": 4,
+#: A run of 20 collector batches of 32 frames, a metrics row and a checkpoint every 5.
+TINY = {"total_frames": 640, "init_random_frames": 192, "batch_size": 16, "num_envs": 4,
         "frames_per_batch": 32, "log": "none", "log_every_frames": 160,
         "checkpoint_every_frames": 160, "buffer_size": 2000, "lr": 1e-3, "eps_frames": 640}
-LOG_POINTS = list(range(160, 961, 160))
+LOG_POINTS = list(range(160, 641, 160))
 
 
 def study_dict(base: Path, **changes) -> dict:
@@ -141,8 +141,10 @@ def _agent_worker(run_name: str):
 def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(tmp_path, ray_cluster):
     seed = random.randrange(1000)
     rng = random.Random(seed)
-    kill_after = rng.choice(LOG_POINTS[1:4])  # a checkpoint of 320..640 frames, then kill
-    study = Study.from_dict(study_dict(tmp_path, methods=["dfa-onehot"], train_seeds=[0]))
+    kill_after = rng.choice([320, 480, 640])  # a checkpoint of that many frames, then kill
+    total, points = 960, list(range(160, 961, 160))
+    study = Study.from_dict(study_dict(tmp_path, methods=["dfa-onehot"], train_seeds=[0],
+                                       overrides={**TINY, "total_frames": total}))
     (run,) = study.runs()
     ckpt, metrics = run.run_dir / "checkpoint.pt", run.run_dir / "metrics.csv"
     seen: dict = {}
@@ -172,11 +174,11 @@ def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(tmp_path, ray_
     assert "pid" in seen, f"the worker was never killed (seed {seed})"
     assert not psutil.pid_exists(seen["pid"]) or psutil.Process(seen["pid"]).status() == "zombie"
     assert summary.failed == [] and summary.finished == [run.name], (seed, summary)
-    assert kill_after <= seen["frames"] < TINY["total_frames"], seed
-    assert torch.load(run.run_dir / "final.pt", weights_only=True)["frames"] == TINY["total_frames"]
+    assert kill_after <= seen["frames"] < total, seed
+    assert torch.load(run.run_dir / "final.pt", weights_only=True)["frames"] == total
     rows = _frames_rows(metrics)
     frames = [int(r.split(",")[0]) for r in rows]
-    assert frames == LOG_POINTS, (seed, frames)  # every log point once: nothing lost or doubled
+    assert frames == points, (seed, frames)  # every log point once: nothing lost or doubled
     kept = [r for r in seen["rows"] if int(r.split(",")[0]) <= seen["frames"]]
     assert kept and rows[:len(kept)] == kept, seed  # rows up to the checkpoint kept: resumed
     assert _sittings(run.run_dir) == 1  # one training sitting completed: the retry's
@@ -188,7 +190,7 @@ def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(tmp_path, ray_
 
 
 def test_two_sweeps_at_once_train_each_run_once(tmp_path, ray_cluster):
-    data = study_dict(tmp_path, methods=["dfa-onehot"])  # 2 runs, 4 tasks on 2 CPUs
+    data = study_dict(tmp_path, methods=["dfa-onehot"], claims=[])  # 2 runs, 4 tasks, 2 CPUs
     path = tmp_path / "study.json"
     path.write_text(json.dumps(data))
     study = Study.from_dict(data)
