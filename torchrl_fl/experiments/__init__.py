@@ -6,7 +6,9 @@ and PPO recipes (``dqn``, ``ppo``) and their one entry point (``recipes``,
 whose ``train`` and ``load_agent`` this package exports), the evaluation
 protocol (``evaluation``), statistics and results files (``results``), file
 I/O (``io``, ``checkpoint``), plots (``plot``), the study file (``study``),
-the sweep (``sweep``), the paper's claims (``claims``), the report
+the sweep (``sweep``) and its Ray backend (``ray_backend``), distributed
+collection through TorchRL's ``RayCollector`` (``distributed``), the paper's
+claims (``claims``), the report
 (``report``) and the ``torchrl-fl`` command (``cli``). The library
 (:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
 :mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`,
