@@ -253,7 +253,8 @@ class SweepArgs:
     """Study JSON file (e.g. ``studies/minatar.json``)."""
     jobs: int = 2
     """Runs worked on at the same time, one process (and one torch thread) each; the default is
-    one per CPU core of the machine a study is meant for."""
+    one per CPU core of the machine a study is meant for. With --backend ray and no --address:
+    the size of the local Ray started for the sweep (a cluster's resources decide otherwise)."""
     only_games: tuple[str, ...] | None = option(None, flags=("--only-game",), metavar="GAME")
     """Only these games of the study (env ids or short names, e.g. Breakout)."""
     dry_run: bool = False
