@@ -197,19 +197,24 @@ def test_two_sweeps_at_once_train_each_run_once(tmp_path, ray_cluster):
     command = [sys.executable, "-m", "torchrl_fl.experiments.cli", "-q", "sweep", str(path),
                "--backend", "ray", "--address", ray_cluster, "--no-progress"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    procs = [subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    seed = random.randrange(1000)
+    delay = random.Random(seed).uniform(0.0, 2.0)  # the second sweep starts a little later
+    procs = []
+    for i in range(2):
+        time.sleep(delay * i)
+        procs.append(subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True, env=env))
     outs = [p.communicate(timeout=300) for p in procs]
     for proc, (out, err) in zip(procs, outs, strict=True):
-        assert proc.returncode == 0, err
-        assert "0 failed" in out, out
+        assert proc.returncode == 0, (seed, err)
+        assert "0 failed" in out, (seed, out)
     sittings = json.loads((tmp_path / "results" / "sittings.json").read_text())
     assert len(sittings) == 2 and {s["backend"] for s in sittings} == {"ray"}
     finished = [name for s in sittings for name in s["finished"]]
     names = [r.name for r in study.runs()]
-    assert sorted(finished) == sorted(names)  # each run finished by exactly one sweep
+    assert sorted(finished) == sorted(names), seed  # each run finished by exactly one sweep
     for run in study.runs():
-        assert _sittings(run.run_dir) == 1, run.name  # and trained in one sitting
+        assert _sittings(run.run_dir) == 1, (seed, run.name)  # and trained in one sitting
         rows = _frames_rows(run.run_dir / "metrics.csv")
         assert [int(r.split(",")[0]) for r in rows] == LOG_POINTS, run.name
     merged = json.loads((tmp_path / "results" / "results.json").read_text())
