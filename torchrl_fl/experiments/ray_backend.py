@@ -76,7 +76,8 @@ def require_ray() -> Any:
     try:
         import ray
     except ImportError as err:
-        raise StudyError(f"{_INSTALL.capitalize()} ({type(err).__name__}: {err}).") from None
+        raise StudyError(f"{_INSTALL[0].upper()}{_INSTALL[1:]} ({type(err).__name__}: "
+                         f"{err}).") from None
     return ray
 
 
