@@ -1,6 +1,6 @@
 """The training configuration: one dataclass, four presets, JSON round trip.
 
-:class:`TrainConfig` holds every setting of a DQN run; each field has a
+:class:`TrainConfig` holds every setting of a DQN or PPO run (``algo``); each field has a
 docstring, which is its ``--help`` in ``torchrl-fl train`` (the CLI is generated
 from the fields: :mod:`torchrl_fl.experiments.options`). Presets give the base
 values and every field can be overridden:
@@ -105,7 +105,7 @@ class ConfigError(TorchrlFLError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every setting of one DQN training run.
+    """Every setting of one training run (DQN or PPO: ``algo``).
 
     Build it with :meth:`from_preset` (a preset plus overrides) or directly.
     Values are checked on construction; lists given for tuple fields are
@@ -252,8 +252,8 @@ class TrainConfig:
     output_dir: str = "runs"
     """Folder holding the run folders."""
     run_name: str | None = None
-    """Run folder name; default '<game>__<method>__<constraints>__s<seed>' (stable, so a rerun
-    resumes it)."""
+    """Run folder name; default '<game>__<method>__<constraints>__s<seed>' (the method prefixed
+    with 'ppo-' for algo=ppo; stable, so a rerun resumes it)."""
     checkpoint_every_frames: int = 50_000
     """Agent steps between checkpoints (and one at the end)."""
     checkpoint_buffer: bool = False
