@@ -140,3 +140,46 @@ def test_the_mask_is_stored_in_the_rollout_with_the_action(tmp_path):
     assert mask.gather(-1, data["action"].unsqueeze(-1)).all()
     assert (~mask).any()  # some steps forbade an action
     assert not data["next", "constraints", "no-1d-dithering", "violation"].any()
+
+
+@pytest.mark.parametrize("method", ["baseline", "lagrangian"])
+def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
+    """The recipe's critics read the values of the actor's pass: same losses and gradients."""
+    from torchrl.objectives import ClipPPOLoss
+
+    config = _config(tmp_path, method=method)
+    cs = make_constraints(config)
+    env, _ = ppo._env(config, cs, 0, training=True)
+    agent = ppo.make_ppo_agent(config, env, cs)
+    learner = ppo._Learner(config, agent, cs)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(32, agent.policy, break_when_any_done=False)
+    reference = ClipPPOLoss(agent.policy, agent.critic, clip_epsilon=config.clip_epsilon,
+                            entropy_coeff=config.entropy_coef, critic_coeff=config.value_coef,
+                            loss_critic_type="l2", normalize_advantage=True)
+    reference.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
+    expected = data.clone()
+    with torch.no_grad():
+        reference.value_estimator(expected)
+    learner.advantages(data)
+    key = "reward_advantage" if method == "lagrangian" else "advantage"
+    assert torch.allclose(data[key], expected["advantage"], atol=1e-6)
+    assert torch.allclose(data["value_target"], expected["value_target"], atol=1e-6)
+    if method == "lagrangian":
+        learner.multiplier.value.fill_(0.0)  # then the policy sees the reward advantage only
+        learner.advantages(data)
+    batch = data.reshape(-1)
+    out, ref = learner.loss(batch.clone()), reference(expected.reshape(-1).clone())
+    for k in ("loss_objective", "loss_critic", "loss_entropy"):
+        assert torch.allclose(out[k], ref[k], atol=1e-6), k
+    total = sum(out[k] for k in learner.keys)
+    ref_total = ref["loss_objective"] + ref["loss_critic"] + ref["loss_entropy"]
+    if method == "lagrangian":
+        pred = agent.cost_critic(batch.clone())["cost_value"]
+        cost_loss = config.value_coef * (pred - batch["cost_value_target"]).pow(2).mean()
+        assert torch.allclose(out["loss_cost_critic"], cost_loss, atol=1e-6)
+        ref_total = ref_total + cost_loss
+    grads = torch.autograd.grad(total, learner.params)
+    ref_grads = torch.autograd.grad(ref_total, learner.params, allow_unused=True)
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert torch.allclose(g, r, atol=1e-5)

@@ -59,6 +59,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical
 from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
 
 from torchrl_fl.experiments import dqn as _dqn
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
@@ -110,6 +111,25 @@ class _Logits(nn.Module):
         return out[..., :self.num_actions]
 
 
+class _StoredValue(TensorDictModuleBase):
+    """A critic that reads the values the actor's shared network wrote in the same pass.
+
+    In the loss, the actor runs the whole shared network (logits, state value,
+    cost values) on the minibatch; the critics read what it wrote, so one
+    forward and one backward pass serve the policy, value and cost losses.
+    """
+
+    def __init__(self, key: str) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = [key], [key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.get(self.in_keys[0], None) is None:
+            raise ConfigError(f"{self.in_keys[0]!r} is missing: the PPO loss's critics read the "
+                              "values the actor's network wrote; run the actor first.")
+        return tensordict
+
+
 class PPOAgent:
     """The modules of a PPO run (all share one network).
 
@@ -119,8 +139,9 @@ class PPOAgent:
         policy: The collection policy (masked for a ``mask`` method).
         loss_actor: The actor the loss rebuilds the distribution with: ``policy``'s
             ``ProbabilisticActor`` without the mask module, reading the mask stored in
-            the rollout (the one each action was sampled under).
-        critic: Writes ``"state_value"``.
+            the rollout (the one each action was sampled under); it also writes the
+            state value and cost values of the same pass, which the loss's critics read.
+        critic: Writes ``"state_value"`` (what GAE reads).
         cost_critic: Writes ``"cost_value"`` ``[*B, n]`` (Lagrangian methods), else ``None``.
     """
 
@@ -168,11 +189,13 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
         return_log_prob=True, distribution_class=dist)
     policy = masked_actor(actor, list(constraints), lookahead=config.lookahead,
                           mask_key=MASK_KEY).to(config.device) if method.mask else actor
+    loss_actor = ProbabilisticActor(common, in_keys=dist_in, spec=spec, return_log_prob=True,
+                                    distribution_class=dist)
     critic = TensorDictSequential(common, selected_out_keys=["state_value"])
     cost_critic = (TensorDictSequential(common, selected_out_keys=["cost_value"])
                    if method.lagrangian else None)
     q_actor = make_q_actor(_Logits(network, num_actions), spec, augmentation_module=augmentation)
-    return PPOAgent(q_actor.to(config.device), policy, actor, critic, cost_critic)
+    return PPOAgent(q_actor.to(config.device), policy, loss_actor, critic, cost_critic)
 
 
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
@@ -192,16 +215,20 @@ class _Learner:
                       normalize_advantage=True)
         self.penalty = LagrangianPenalty.from_config(config, constraints)
         self.multiplier = None if self.penalty is None else self.penalty.multiplier
+        # One pass of the shared network per minibatch: the loss's critics read the values
+        # the actor wrote; GAE reads the real critics (checked in tests/experiments/test_ppo.py).
         if self.multiplier is not None:
             self.loss = PPOLagrangianLoss(
-                agent.loss_actor, agent.critic, agent.cost_critic, self.multiplier,
-                cost_keys=[c.violation_key for c in constraints], gamma=config.gamma,
-                lmbda=config.gae_lambda, **common)
+                agent.loss_actor, _StoredValue("state_value"), _StoredValue("cost_value"),
+                self.multiplier, cost_keys=[c.violation_key for c in constraints],
+                gamma=config.gamma, lmbda=config.gae_lambda, value_network=agent.critic,
+                cost_value_network=agent.cost_critic, **common)
         else:
-            self.loss = ClipPPOLoss(agent.loss_actor, agent.critic, **common)
-            self.loss.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
+            self.loss = ClipPPOLoss(agent.loss_actor, _StoredValue("state_value"), **common)
+        self.gae = GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=agent.critic)
         if is_atari(config.game):
             self.loss.set_keys(done="end-of-life", terminated="end-of-life")
+            self.gae.set_keys(done="end-of-life", terminated="end-of-life")
         self.params = list(dict.fromkeys(self.loss.parameters()))
         fused = torch.device(config.device).type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=fused)
@@ -215,7 +242,7 @@ class _Learner:
         if self.multiplier is not None:
             self.loss.compute_advantages(data)
         else:
-            self.loss.value_estimator(data)
+            self.gae(data)
 
     def learn(self, data: TensorDictBase, frames: int) -> None:
         config = self.config

@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from torchrl_fl.errors import TorchrlFLError
@@ -176,7 +177,11 @@ class PPOLagrangianLoss(ClipPPOLoss):
       from ``multiplier`` (no gradient).
 
     The output adds ``"loss_cost_critic"`` (the cost critic's squared error,
-    times ``critic_coeff``, 1 if None) and ``"lagrange_multiplier"``.
+    times ``critic_coeff``, 1 if None) and ``"lagrange_multiplier"``. The cost
+    critic runs on the tensordict the reward critic runs on, after the actor,
+    so critics that only read values the actor's shared network wrote (one
+    forward pass for the three heads) work; the advantages are then estimated
+    with ``value_network`` and ``cost_value_network``, which compute them.
 
     Args:
         actor_network: The (masked or not) probabilistic actor.
@@ -189,6 +194,8 @@ class PPOLagrangianLoss(ClipPPOLoss):
         cost_value_key: Where ``cost_critic`` writes its values.
         gamma: Discount of both GAEs.
         lmbda: GAE lambda of both.
+        value_network: The network the reward GAE reads (default: ``critic_network``).
+        cost_value_network: The network the cost GAE reads (default: ``cost_critic``).
         **kwargs: ``ClipPPOLoss`` arguments.
 
     Raises:
@@ -206,6 +213,8 @@ class PPOLagrangianLoss(ClipPPOLoss):
         cost_value_key: NestedKey = "cost_value",
         gamma: float = 0.99,
         lmbda: float = 0.95,
+        value_network: TensorDictModuleBase | None = None,
+        cost_value_network: TensorDictModuleBase | None = None,
         **kwargs,
     ) -> None:
         cost_keys = list(cost_keys)
@@ -222,6 +231,10 @@ class PPOLagrangianLoss(ClipPPOLoss):
         self.cost_value_key = cost_value_key
         self.cost_gamma, self.cost_lmbda = float(gamma), float(lmbda)
         self._cost_coeff = 1.0 if kwargs.get("critic_coeff") is None else kwargs["critic_coeff"]
+        self.reward_gae = (None if value_network is None
+                           else GAE(gamma=gamma, lmbda=lmbda, value_network=value_network))
+        self.cost_value_network = cost_critic if cost_value_network is None else cost_value_network
+        self._cost_loss: torch.Tensor | None = None
 
     def _costs(self, tensordict: TensorDictBase) -> torch.Tensor:
         columns = []
@@ -250,16 +263,21 @@ class PPOLagrangianLoss(ClipPPOLoss):
             LagrangianError: If a cost key is missing.
         """
         costs = self._costs(tensordict)
-        self.value_estimator(tensordict, params=self._cached_critic_network_params_detached,
-                             target_params=self.target_critic_network_params)
-        reward_adv = tensordict.get(self.tensor_keys.advantage)
-        value = self.cost_critic(tensordict.select(*self.cost_critic.in_keys).clone()).get(
-            self.cost_value_key)
-        next_value = self.cost_critic(
-            tensordict.get("next").select(*self.cost_critic.in_keys).clone()).get(
-            self.cost_value_key)
-        n = costs.shape[-1]
         keys = self.tensor_keys  # done and terminated as set_keys chose (e.g. end-of-life)
+        if self.reward_gae is None:
+            self.value_estimator(tensordict, params=self._cached_critic_network_params_detached,
+                                 target_params=self.target_critic_network_params)
+        else:
+            self.reward_gae.set_keys(done=keys.done, terminated=keys.terminated,
+                                     advantage=keys.advantage, value_target=keys.value_target,
+                                     value=keys.value, reward=keys.reward)
+            self.reward_gae(tensordict)
+        reward_adv = tensordict.get(self.tensor_keys.advantage)
+        critic = self.cost_value_network
+        value = critic(tensordict.select(*critic.in_keys).clone()).get(self.cost_value_key)
+        next_value = critic(
+            tensordict.get("next").select(*critic.in_keys).clone()).get(self.cost_value_key)
+        n = costs.shape[-1]
         done = tensordict.get(("next", keys.done)).reshape(*tensordict.shape, 1).expand_as(costs)
         terminated = tensordict.get(("next", keys.terminated)).reshape(*tensordict.shape, 1)
         cost_adv, cost_target = generalized_advantage_estimate(
@@ -278,11 +296,19 @@ class PPOLagrangianLoss(ClipPPOLoss):
         """The clipped PPO losses on the combined advantage, plus the cost critic's loss."""
         if tensordict.get("cost_advantage", None) is None:
             tensordict = self.compute_advantages(tensordict.clone(False))
-        out = super().forward(tensordict)
-        pred = self.cost_critic(tensordict.select(*self.cost_critic.in_keys).clone()).get(
-            self.cost_value_key)
-        target = tensordict.get("cost_value_target")
-        out.set("loss_cost_critic",
-                self._cost_coeff * (pred.reshape(target.shape) - target).pow(2).mean())
+        self._cost_loss = None
+        out = super().forward(tensordict)  # its loss_critic also computes the cost critic's
+        out.set("loss_cost_critic", self._cost_loss)
         out.set("lagrange_multiplier", self.multiplier.value.detach().clone())
+        return out
+
+    def loss_critic(self, tensordict: TensorDictBase):
+        """The reward critic's loss (``ClipPPOLoss``'s), and the cost critic's beside it."""
+        out = super().loss_critic(tensordict)
+        pred = self.cost_critic(tensordict).get(self.cost_value_key, None)
+        if pred is None:
+            raise LagrangianError(f"The cost critic wrote no {self.cost_value_key!r} "
+                                  "(cost_value_key).")
+        target = tensordict.get("cost_value_target")
+        self._cost_loss = self._cost_coeff * (pred.reshape(target.shape) - target).pow(2).mean()
         return out
