@@ -357,3 +357,14 @@ def test_paper_atari_study_is_the_papers_matrix():
             config.batch_size, config.train_every, config.target_update_frames,
             config.eps_frames, config.frame_stack) == (
         10_000_000, 1_000_000, "l1", 2.5e-4, -1000.0, 32, 4, 10_000, 10_000_000, 4)
+
+
+def test_cli_address_needs_the_ray_backend(tmp_path, capsys):
+    path = tmp_path / "study.json"
+    path.write_text(json.dumps(study_dict(tmp_path)))
+    assert cli.main(["-q", "sweep", str(path), "--address", "auto"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--address auto" in err[0] and "--backend ray" in err[0]
+    assert cli.main(["-q", "sweep", str(path), "--backend", "dask"]) == 2
+    assert "dask" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
