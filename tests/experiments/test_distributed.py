@@ -156,10 +156,13 @@ def test_unmasked_policy_violates_as_the_offline_replay_says(ray_cluster, setup)
     assert counts["violations"] > 0 and counts["violations"] == counts["forbidden"]
 
 
-def test_bad_split_is_a_clear_error(setup):
+def test_bad_split_or_device_is_a_clear_error(setup):
     _, agent, fns = setup
     with pytest.raises(ConfigError, match="frames_per_batch=7"):
         ray_collector(fns, agent.policy, frames_per_batch=7, total_frames=70)
+    off_cpu = torch.nn.Linear(2, 2, device="meta")  # a learner's policy on another device
+    with pytest.raises(ConfigError, match=r"\['meta'\]"):
+        ray_collector(fns, off_cpu, frames_per_batch=8, total_frames=80)
 
 
 def test_dqn_recipe_trains_on_remote_collectors(ray_cluster, tmp_path):

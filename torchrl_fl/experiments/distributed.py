@@ -82,8 +82,10 @@ def ray_collector(
 
     Raises:
         StudyError: If ``ray`` is not installed (the message says how to install it).
-        ConfigError: If ``frames_per_batch`` does not split evenly over the workers
-            or ``total_frames`` is not positive.
+        ConfigError: If ``frames_per_batch`` does not split evenly over the workers,
+            ``total_frames`` is not positive, or the policy has parameters off the CPU (the
+            actors ask for no GPU and run their copy of the policy on the CPU; a learner on
+            a GPU is not supported yet).
     """
     from torchrl_fl.experiments.config import ConfigError
 
@@ -97,6 +99,12 @@ def ray_collector(
                           f"number of remote collectors ({workers}), which must be >= 1.")
     if total_frames < 1:
         raise ConfigError(f"total_frames={total_frames} must be >= 1 for a RayCollector.")
+    devices = sorted({str(t.device) for t in getattr(policy, "parameters", list)()
+                      if t.device.type != "cpu"})
+    if devices:
+        raise ConfigError(f"The RayCollector's actors run the policy on the CPU, but its "
+                          f"parameters are on {devices}: expected device='cpu' with "
+                          "collector='ray' (or collector='local' on a GPU).")
     remote = {"num_cpus": 1, "num_gpus": 0, **(remote_config or {})}
     logger.info("RayCollector: %d remote collectors, %d frames per batch.", workers,
                 frames_per_batch)
