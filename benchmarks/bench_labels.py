@@ -133,7 +133,7 @@ def main() -> None:
     print("\nState-conditioned presets: compile (compile_guarded) and tables "
           f"(Constraint.from_preset), ms, best of {repeats}")
     symbols = {"breakout": ["n", "l", "r"], "space_invaders": ACTIONS,
-               "seaquest": ["n", "l", "u", "r", "d", "f"]}
+               "seaquest": ["n", "l", "u", "r", "d", "f"], "ale_breakout": ["n", "f", "r", "l"]}
     for name in presets.state_conditioned_names():
         game = presets.state_conditioned(name)[0]
         compile_s, table_s = [], []
