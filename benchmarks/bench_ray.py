@@ -14,6 +14,9 @@ Two measurements, side by side in one run, on this machine:
    enforcer-masked epsilon-greedy policy, weights sent after every batch as in
    training): TorchRL's ``MultiSyncCollector`` (worker processes) against its
    ``RayCollector`` (Ray actors), and the single-process ``Collector`` for reference.
+3. **Training frames per second** of the DQN recipe (``dfa-onehot``, enforced in
+   training, ``--train-frames`` frames, measured after learning has started) with
+   ``collector="local"`` and ``collector="ray"`` and the same workers.
 
 Run: ``python benchmarks/bench_ray.py [--frames N] [--rounds R] [--workers W]``.
 """
@@ -131,6 +134,29 @@ def collection_fps(workers: int, envs: int, steps: int, batches: int) -> dict[st
     return out
 
 
+def training_fps(workers: int, envs: int, frames: int) -> dict[str, float]:
+    import csv
+
+    from torchrl_fl.experiments import dqn
+    from torchrl_fl.experiments.config import TrainConfig
+
+    out = {}
+    for collector in ("local", "ray"):
+        with tempfile.TemporaryDirectory() as tmp:
+            config = TrainConfig.from_preset(
+                "minatar", method="dfa-onehot", enforce_train=True, collector=collector,
+                num_workers=workers, num_envs=envs, frames_per_batch=workers * envs * 8,
+                total_frames=frames, init_random_frames=frames // 4,
+                log_every_frames=frames // 8, checkpoint_every_frames=frames, log="none",
+                output_dir=tmp)
+            with (dqn.train(config) / "metrics.csv").open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["frames"]) > frames // 2]
+            seconds = sum(float(r["time_s"]) for r in rows)
+            out[f"collector={collector!r} ({workers} workers)"] = (
+                (int(rows[-1]["frames"]) - frames // 2) / seconds)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=6_000, help="training frames per agent")
@@ -139,6 +165,7 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=4, help="envs per collector worker")
     parser.add_argument("--steps", type=int, default=32, help="steps per env per batch")
     parser.add_argument("--batches", type=int, default=20)
+    parser.add_argument("--train-frames", type=int, default=4096)
     parser.add_argument("--skip-sweeps", action="store_true")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -157,6 +184,11 @@ def main() -> None:
           f"batch, masked policy, weights sent every batch):")
     for name, rate in fps.items():
         print(f"  {name:<36} {rate:8.0f} frames/s   ratio to MultiSync {rate / base:.3f}")
+    train = training_fps(args.workers, args.envs, args.train_frames)
+    base = train[f"collector='local' ({args.workers} workers)"]
+    print(f"\nDQN training ({args.train_frames} frames, the second half timed):")
+    for name, rate in train.items():
+        print(f"  {name:<36} {rate:8.0f} frames/s   ratio to local {rate / base:.3f}")
 
 
 if __name__ == "__main__":
