@@ -406,10 +406,16 @@ def test_each_command_is_its_dataclass_and_call():
 def test_constraints_list(capsys):
     rc, out, _ = run_main(capsys, "constraints", "list")
     assert rc == 0
-    lines = out.splitlines()
+    paper, state = out.split("\n\nState-conditioned")
+    lines = paper.splitlines()
     assert [line.split()[0] for line in lines] == list(presets.names())
     for line, name in zip(lines, presets.names(), strict=True):
         assert presets.describe(name) in line
+    lines = state.splitlines()[1:]  # after the heading, one line per state-conditioned preset
+    assert [line.split()[0] for line in lines] == list(presets.state_conditioned_names())
+    for line, name in zip(lines, presets.state_conditioned_names(), strict=True):
+        game, pattern, why = presets.state_conditioned(name)
+        assert pattern in line and why in line
 
 
 @pytest.mark.parametrize("name,game", [("no-1d-dithering", "ALE/Breakout-v5"),
