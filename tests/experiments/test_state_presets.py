@@ -45,3 +45,20 @@ def test_action_only_env_stack_has_no_labeler():
     constraints = make_constraints(SI, ["no-1d-dithering"])
     env = make_env(SI, constraints, num_envs=2, seed=0)
     assert not any(isinstance(t, Labeler) for t in env.transform)
+
+
+def test_the_state_conditioned_study_file_matches_the_minatar_budget():
+    import json
+    from pathlib import Path
+
+    from torchrl_fl.experiments.study import load_study
+
+    root = Path(__file__).resolve().parents[2]
+    study = load_study(root / "studies" / "minatar-state.json")
+    assert dict(study.games) == {SI: ("si-no-blind-fire",)}
+    assert len(study.runs()) == 9 and study.train_seeds == (0, 1, 2)
+    data = json.loads((root / "studies" / "minatar-state.json").read_text())
+    base = json.loads((root / "studies" / "minatar.json").read_text())
+    assert data["overrides"] == base["overrides"]
+    assert (data["test_seeds"], data["episodes"], data["max_steps"]) == (
+        base["test_seeds"], base["episodes"], base["max_steps"])
