@@ -163,7 +163,7 @@ class LagrangeMultiplier(nn.Module):
 
 
 class PPOLagrangianLoss(ClipPPOLoss):
-    """Clipped PPO on the advantage ``A_r - lambda . A_c``, with a separate cost critic.
+    """Clipped PPO on the advantage ``A_r - lambda * A_c``, with a separate cost critic.
 
     :meth:`compute_advantages` (called by :meth:`forward` when the batch has
     no ``"cost_advantage"``; call it once on the whole rollout, ``[*B, T]``,
