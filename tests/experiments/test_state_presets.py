@@ -62,3 +62,18 @@ def test_the_state_conditioned_study_file_matches_the_minatar_budget():
     assert data["overrides"] == base["overrides"]
     assert (data["test_seeds"], data["episodes"], data["max_steps"]) == (
         base["test_seeds"], base["episodes"], base["max_steps"])
+
+
+def test_constraints_describe_draws_a_state_conditioned_preset(capsys, tmp_path,
+                                                              restore_cli_state):
+    from torchrl_fl.experiments import cli
+
+    dot = tmp_path / "dfa.dot"
+    assert cli.main(["constraints", "describe", "si-no-blind-fire", "--game", SI,
+                     "--dot", str(dot)]) == 0
+    out = capsys.readouterr().out
+    assert "pattern: .* f<!alien-above>" in out and "0 -> 1: f<!alien-above>" in out
+    assert 'label="f<!alien-above>"' in dot.read_text()
+    assert cli.main(["constraints", "describe", "si-no-blind-fire", "--game",
+                     "MinAtar/Breakout-v1"]) == 2
+    assert "a preset for the labels of 'space_invaders'" in capsys.readouterr().err

@@ -132,7 +132,8 @@ class ConstraintsListArgs:
 class ConstraintsDescribeArgs:
     """Arguments of ``constraints describe``."""
 
-    name: str = option(choices=presets.names, metavar="NAME")
+    name: str = option(choices=lambda: presets.names() + presets.state_conditioned_names(),
+                       metavar="NAME")
     """Preset constraint name (see ``torchrl-fl constraints list``)."""
     game: str = "MinAtar/Breakout-v1"
     """Env id whose action meanings give the alphabet."""
@@ -366,8 +367,47 @@ def cmd_constraints_list(args: ConstraintsListArgs) -> int:
     return 0
 
 
+def _describe_state_conditioned(args: ConstraintsDescribeArgs) -> int:
+    """``constraints describe`` for a state-conditioned preset: its DFA with guard labels."""
+    from torchrl_fl import Constraint
+
+    for path, flag in ((args.dot, "--dot"), (args.png, "--png")):
+        if path is not None:
+            _check_destination(path, flag)
+    game, pattern, why = presets.state_conditioned(args.name)
+    try:
+        ldfa = Constraint.from_preset(args.name, env=args.game).dfa
+    except ValueError as error:
+        raise UsageError(f"On {args.game!r} ({args.name!r} is a preset for the labels of "
+                         f"{game!r}): {error}") from None
+    print(f"constraint: {args.name} on {args.game} (labels: {game})")
+    print(f"pattern: {pattern}")
+    print(f"why: {why}")
+    print(f"propositions used: {' '.join(ldfa.used)} ({ldfa.num_labels} possible labellings)")
+    print(f"states: {ldfa.num_states}")
+    print(f"start: {ldfa.start}")
+    print(f"accepting (violation) states: {sorted(ldfa.accepting)}")
+    losing = sorted(set(range(ldfa.num_states)) - ldfa.winning_states() - ldfa.accepting)
+    print(f"losing states (some labels force a violation): {losing}")
+    for (q, t), label in ldfa.edge_labels().items():
+        print(f"  {q} -> {t}: {label}")
+    if args.dot:
+        from torchrl_fl.experiments.io import atomic_write_text
+
+        print(f"wrote {atomic_write_text(args.dot, ldfa.to_dot() + chr(10))}")
+    if args.png:
+        from torchrl_fl.automata import draw_dfa
+        from torchrl_fl.experiments.plot import save_figure
+
+        fig = draw_dfa(ldfa, title=f"{args.name} on {args.game}: {ldfa.num_states} states")
+        print(f"wrote {save_figure(fig, args.png)}")
+    return 0
+
+
 def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
     """Describe the DFA of a preset on a game; optionally write it as DOT or PNG."""
+    if args.name in presets.state_conditioned_names():
+        return _describe_state_conditioned(args)
     _check_game_constraints(args.game, [args.name])
     for path, flag in ((args.dot, "--dot"), (args.png, "--png")):
         if path is not None:
