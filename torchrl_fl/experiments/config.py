@@ -61,8 +61,8 @@ from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.experiments.options import option
 
 __all__ = [
-    "ALGOS", "COLLECTORS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
-    "PRESETS", "RESETS", "ConfigError", "TrainConfig",
+    "ALGOS", "COLLECTORS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS",
+    "POTENTIAL_CHOICES", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
