@@ -463,9 +463,9 @@ class TrainConfig:
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        kind = {"algo": "a training recipe", "collector": "a collector", "method": "a method", "loss": "a loss",
-                "log": "a logger", "reset": "a reset mode", "potential": "a potential",
-                "lagrange_method": "a multiplier update"}[name]
+        kind = {"algo": "a training recipe", "collector": "a collector", "method": "a method",
+                "loss": "a loss", "log": "a logger", "reset": "a reset mode",
+                "potential": "a potential", "lagrange_method": "a multiplier update"}[name]
         raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")
 
 

@@ -160,8 +160,9 @@ def run_on_ray(
 
     Every task is submitted at once, and Ray runs as many as the cluster has
     ``resources`` for; with ``extra_cpus``, only as many as the cluster's CPUs can
-    run together with their actors are in flight at a time. ``on_result(index, ok, value_or_exception)`` runs in this
-    process as each task finishes, in the order they finish. On an exception
+    run together with their actors are in flight at a time.
+    ``on_result(index, ok, value_or_exception)`` runs in this process as each task
+    finishes, in the order they finish. On an exception
     here (Ctrl-C) the tasks still running are cancelled (their workers are
     killed; checkpoints are atomic, so the runs resume later).
 
