@@ -134,7 +134,9 @@ def node2vec_embedding(
     if isinstance(dfa, LabeledDFA):  # walks over the step symbols (action x minterm)
         dfa = dfa.dfa
     if not isinstance(dfa, DFA):
-        raise AutomataError(f"Expected a DFA or LabeledDFA, got {type(dfa).__name__}.")
+        raise AutomataError(
+            f"Expected a DFA, got {type(dfa).__name__} (a LabeledDFA is embedded through its DFA)."
+        )
     if dfa.num_states > MAX_STATES:
         raise AutomataError(
             f"The DFA has {dfa.num_states} states: expected at most {MAX_STATES} "
