@@ -48,7 +48,7 @@ def test_masked_dqn_is_the_enforcer_in_training():
 
 
 def test_both_recipes_add_the_potential_in_training_only():
-    from torchrl_fl.experiments import dqn
+    from torchrl_fl.experiments import runs
     from torchrl_fl.experiments.envs import make_constraints, make_env
     from torchrl_fl.transforms import PotentialShaping
 
@@ -57,7 +57,7 @@ def test_both_recipes_add_the_potential_in_training_only():
                              frames_per_batch=8)
         cs = make_constraints(config)
         for training, expected in ((True, 1), (False, 0)):
-            env = make_env(config.game, cs, **dqn._env_kwargs(config, training=training))
+            env = make_env(config.game, cs, **runs.env_kwargs(config, training=training))
             found = [t for t in env.transform if isinstance(t, PotentialShaping)]
             assert len(found) == expected
             if found:

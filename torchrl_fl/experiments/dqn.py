@@ -43,17 +43,13 @@ frame count). Only the fields in
 
 from __future__ import annotations
 
-import contextlib
-import csv
 import functools
 import importlib.util
-import io
 import logging
 import math
 import random
 import shutil
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +61,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
+from torchrl_fl.experiments import runs
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
@@ -75,16 +72,13 @@ from torchrl_fl.experiments.envs import (
     make_constraints,
     make_env,
 )
-from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
-from torchrl_fl.experiments.io import atomic_save, atomic_write, atomic_write_json
+from torchrl_fl.experiments.fields import RESUMABLE_FIELDS
+from torchrl_fl.experiments.io import atomic_save, atomic_write_json
 from torchrl_fl.experiments.lagrange import LagrangianPenalty
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
 logger = logging.getLogger(__name__)
-
-_FORMAT = 1
-
 
 def epsilon_at(config: TrainConfig, frames: int) -> float:
     """Exploration epsilon after ``frames`` agent steps.
@@ -113,18 +107,6 @@ def epsilon_at(config: TrainConfig, frames: int) -> float:
 # --------------------------------------------------------------------------- pieces
 
 
-def _env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
-    return dict(
-        method=config.method, num_envs=config.num_envs, parallel=config.parallel_envs,
-        shaping=config.shaping if training else False, history_k=config.history_k,
-        reward_clip=config.reward_clip and training, end_of_life=training and is_atari(config.game),
-        frame_stack=config.frame_stack, frame_skip=config.frame_skip,
-        repeat_action_probability=config.repeat_action_probability, noop_max=config.noop_max,
-        lookahead=config.lookahead, potential=config.potential if training else "none",
-        potential_scale=config.penalty or -1.0, gamma=config.gamma,
-    )
-
-
 class _EnvFactory:
     """A picklable ``() -> env`` for collectors (worker processes rebuild the env)."""
 
@@ -133,7 +115,7 @@ class _EnvFactory:
 
     def __call__(self, worker: int = 0):
         return make_env(self.config.game, self.constraints, seed=self.seed + 1000 * worker,
-                        **_env_kwargs(self.config, training=True))
+                        **runs.env_kwargs(self.config, training=True))
 
 
 def _collector(config: TrainConfig, factory: _EnvFactory, env, policy):
@@ -199,145 +181,6 @@ def _loss(config: TrainConfig, value_network: TensorDictModuleBase, action_spec)
     return loss, HardUpdate(loss, value_network_update_interval=period - 1)
 
 
-def _rng_state() -> dict[str, Any]:
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "python": random.getstate(),
-            "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached)}
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    random.setstate(_as_tuples(state["python"]))
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-
-
-def _as_tuples(x: Any) -> Any:
-    return tuple(_as_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
-
-
-@contextlib.contextmanager
-def _cpu_settings(num_threads: int) -> Iterator[None]:
-    """Torch threads, and denormal floats flushed to zero, for the duration of training.
-
-    Adam's moment estimates of weights that get no gradient decay into denormal
-    floats within a few hundred updates, and CPU arithmetic on denormals is
-    slow: flushing them makes the optimizer step about 5x faster on MinAtar's
-    network (it changes values below 1e-38 only). Afterwards flushing is turned
-    off again (torch's default; it has no getter to restore another state).
-    """
-    before = torch.get_num_threads()
-    if num_threads:
-        torch.set_num_threads(num_threads)
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
-        torch.set_num_threads(before)
-
-
-def _make_logger(config: TrainConfig, run_dir: Path):
-    if config.log == "none":
-        return None
-    if config.log == "tensorboard":
-        try:
-            from torchrl.record.loggers.tensorboard import TensorboardLogger
-
-            return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
-        except ImportError as err:
-            raise ConfigError(
-                "log='tensorboard' needs the tensorboard package (pip install tensorboard); "
-                "use log='csv' otherwise."
-            ) from err
-    from torchrl.record.loggers.csv import CSVLogger
-
-    return CSVLogger(exp_name="logs", log_dir=str(run_dir))
-
-
-class _Metrics:
-    """Sums over one logging window, written as a row of ``metrics.csv`` and to the logger."""
-
-    def __init__(self, path: Path, constraint_names: list[str], logger_, frames: int) -> None:
-        self.path, self.logger = path, logger_
-        self.names = constraint_names
-        self.columns = ["frames", "updates", "time_s", "fps", "episodes", "episode_reward",
-                        "episode_length", *[f"violations/{n}" for n in constraint_names],
-                        "loss", "q_value", "epsilon"]
-        self._truncate(frames)
-        self.last_reward = math.nan
-        self.last_violations = math.nan
-        self.reset(frames, time.perf_counter())
-
-    def _truncate(self, frames: int) -> None:
-        """Keep the header and the rows up to ``frames`` (a resumed run rewrites the rest)."""
-        rows = []
-        if self.path.exists() and frames > 0:
-            with self.path.open(newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["frames"]) <= frames]
-        text = io.StringIO()
-        writer = csv.DictWriter(text, self.columns)
-        writer.writeheader()
-        writer.writerows({k: r.get(k, "") for k in self.columns} for r in rows)
-        atomic_write(self.path, lambda f: f.write(text.getvalue().encode("utf-8")))
-
-    def reset(self, frames: int, now: float) -> None:
-        self.start_frames, self.start_time = frames, now
-        self.episodes, self.reward, self.length = 0, 0.0, 0.0
-        self.violations = [0.0] * len(self.names)
-        self.q_sum, self.q_count = 0.0, 0
-
-    def add_batch(self, data: TensorDictBase, count_keys: list) -> None:
-        done = data.get(("next", "done")).reshape(-1)
-        q = data.get("chosen_action_value", None)
-        if q is not None:
-            self.q_sum += float(q.sum())
-            self.q_count += q.numel()
-        if not bool(done.any()):
-            return
-        nxt = data.get("next")
-        self.episodes += int(done.sum())
-        self.reward += float(nxt.get("episode_reward").reshape(-1)[done].sum())
-        self.length += float(nxt.get("step_count").reshape(-1)[done].sum())
-        for i, key in enumerate(count_keys):
-            self.violations[i] += float(nxt.get(key).reshape(-1)[done].sum())
-
-    def row(self, frames: int, updates: int, loss: float, eps: float) -> dict[str, float]:
-        now = time.perf_counter()
-        n = self.episodes
-        row = {"frames": frames, "updates": updates, "time_s": now - self.start_time,
-               "fps": (frames - self.start_frames) / max(now - self.start_time, 1e-9),
-               "episodes": n, "episode_reward": self.reward / n if n else math.nan,
-               "episode_length": self.length / n if n else math.nan}
-        for name, v in zip(self.names, self.violations, strict=True):
-            row[f"violations/{name}"] = v / n if n else math.nan
-        row["loss"] = loss
-        row["q_value"] = self.q_sum / self.q_count if self.q_count else math.nan
-        row["epsilon"] = eps
-        if n:
-            self.last_reward = row["episode_reward"]
-            self.last_violations = sum(self.violations) / n
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, self.columns).writerow(
-                {k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
-        if self.logger is not None:
-            for k, v in row.items():
-                if k != "frames" and not (isinstance(v, float) and math.isnan(v)):
-                    self.logger.log_scalar(f"train/{k}", v, step=frames)
-        self.reset(frames, now)
-        return row
-
-
-def _check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
-    diff = config_differences(saved, config, ignore=RESUMABLE_FIELDS)
-    if diff:
-        details = ", ".join(f"{k}: checkpoint {old!r} vs {new!r}" for k, old, new in diff)
-        raise ConfigError(
-            f"Cannot resume the run with a different config ({details}); pass resume=False to "
-            f"start over, or change only {sorted(RESUMABLE_FIELDS)}."
-        )
-
-
 # --------------------------------------------------------------------------- train
 
 
@@ -397,7 +240,7 @@ def train(
     state = None
     if resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, device=config.device)
-        _check_resumable(state["config"], config)
+        runs.check_resumable(state["config"], config)
         # a damaged final.pt is reported (CheckpointError), never taken as "already trained"
         if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
             logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
@@ -408,7 +251,7 @@ def train(
         shutil.rmtree(run_dir / "logs", ignore_errors=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", config.to_dict())
-    with _cpu_settings(config.num_threads):
+    with runs.cpu_settings(config.num_threads):
         return _train(config, run_dir, state, progress=progress, callback=callback)
 
 
@@ -508,27 +351,27 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                        LagrangianPenalty.from_config(config, constraints))
     if state is not None:
         learner.load_state_dict(state["learner"])
-        _set_rng_state(state["rng"])
+        runs.set_rng_state(state["rng"])
         logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
     egreedy = agent.policy[-1]
     egreedy.eps.fill_(epsilon_at(config, frames))
 
     def save(path: Path, **extra: Any) -> None:
-        atomic_save({"format": _FORMAT, "config": config.to_dict(), "frames": frames,
+        atomic_save({"format": runs.CHECKPOINT_FORMAT, "config": config.to_dict(), "frames": frames,
                      "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
                     path)
 
     stop = False
     if frames < config.total_frames:
-        metrics = _Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                           _make_logger(config, run_dir), frames)
+        metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
+                           runs.make_logger(config, run_dir), frames)
         if frames == 0 and metrics.logger is not None:
             metrics.logger.log_hparams(config.to_dict())
         count_keys = [c.count_key for c in constraints]
         next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
         next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
         collector = _collector(config, factory, env, agent.policy)
-        bar = _progress_bar(config, frames) if progress else None
+        bar = runs.progress_bar(config, frames) if progress else None
         try:
             for data in collector:
                 data = data.reshape(-1)
@@ -557,7 +400,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 if frames >= next_ckpt or stop or done:
                     next_ckpt += config.checkpoint_every_frames
                     save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
-                         rng=_rng_state())
+                         rng=runs.rng_state())
                 if stop or done:
                     break
         finally:
@@ -567,22 +410,9 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     else:
         env.close()
     if not stop:
-        save(run_dir / "final.pt", versions=_versions())
+        save(run_dir / "final.pt", versions=runs.package_versions())
         logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
     return run_dir
-
-
-def _progress_bar(config: TrainConfig, frames: int):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=config.total_frames, initial=frames, unit="frame", dynamic_ncols=True,
-                desc=f"{config.method} s{config.seed}")
-
-
-def _versions() -> dict[str, str]:
-    from torchrl_fl.experiments.results import package_versions
-
-    return package_versions()
 
 
 # --------------------------------------------------------------------------- load
@@ -625,7 +455,7 @@ def load_agent(
     saved = load_checkpoint(final if final.exists() else ckpt, device=device)
     config = TrainConfig.from_dict(saved["config"])
     constraints = make_constraints(config)
-    env = make_env(config.game, constraints, **{**_env_kwargs(config, training=False),
+    env = make_env(config.game, constraints, **{**runs.env_kwargs(config, training=False),
                                                 "num_envs": 1})
     try:
         agent = make_agent(config.replace(device=device, enforce_train=False), env, constraints)

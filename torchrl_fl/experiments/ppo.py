@@ -61,7 +61,7 @@ from torchrl.modules.distributions import MaskedCategorical
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_fl.experiments import dqn as _dqn
+from torchrl_fl.experiments import runs
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
@@ -200,7 +200,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
 
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
     env = make_env(config.game, constraints, seed=seed,
-                   **_dqn._env_kwargs(config, training=training))
+                   **runs.env_kwargs(config, training=training))
     shaping = [t for t in env.transform if isinstance(t, PotentialShaping)]
     return env, (shaping[0] if shaping else None)
 
@@ -337,7 +337,7 @@ def train(
     state = None
     if resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, device=config.device)
-        _dqn._check_resumable(state["config"], config)
+        runs.check_resumable(state["config"], config)
         if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
             logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
             return run_dir
@@ -347,7 +347,7 @@ def train(
         shutil.rmtree(run_dir / "logs", ignore_errors=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", config.to_dict())
-    with _dqn._cpu_settings(config.num_threads):
+    with runs.cpu_settings(config.num_threads):
         return _train(config, run_dir, state, progress=progress, callback=callback)
 
 
@@ -366,18 +366,18 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
         learner.load_state_dict(state["learner"])
         if shaping is not None and state.get("potential") is not None:
             shaping.load_state_dict(state["potential"])
-        _dqn._set_rng_state(state["rng"])
+        runs.set_rng_state(state["rng"])
         logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
 
     def save(path: Path, **extra: Any) -> None:
-        atomic_save({"format": _dqn._FORMAT, "config": config.to_dict(), "frames": frames,
+        atomic_save({"format": runs.CHECKPOINT_FORMAT, "config": config.to_dict(), "frames": frames,
                      "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
                     path)
 
     stop = False
     if frames < config.total_frames:
-        metrics = _dqn._Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                                _dqn._make_logger(config, run_dir), frames)
+        metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
+                                runs.make_logger(config, run_dir), frames)
         if frames == 0 and metrics.logger is not None:
             metrics.logger.log_hparams(config.to_dict())
         count_keys = [c.count_key for c in constraints]
@@ -387,7 +387,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                               total_frames=-1, env_device="cpu", policy_device=config.device,
                               storing_device=config.device, auto_register_policy_transforms=False,
                               track_traj_ids=False)
-        bar = _dqn._progress_bar(config, frames) if progress else None
+        bar = runs.progress_bar(config, frames) if progress else None
         try:
             for data in collector:
                 frames += data.numel()
@@ -410,7 +410,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 if frames >= next_ckpt or stop or done:
                     next_ckpt += config.checkpoint_every_frames
                     save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
-                         rng=_dqn._rng_state(),
+                         rng=runs.rng_state(),
                          potential=None if shaping is None else shaping.state_dict())
                 if stop or done:
                     break
@@ -421,7 +421,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     else:
         env.close()
     if not stop:
-        save(run_dir / "final.pt", versions=_dqn._versions())
+        save(run_dir / "final.pt", versions=runs.package_versions())
         logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
     return run_dir
 
