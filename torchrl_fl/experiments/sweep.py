@@ -722,7 +722,7 @@ def run_sweep(
     if tasks:
         # Import the training code once, here: every forked worker of this sitting then runs
         # the same code, even if the files change on disk while the study runs.
-        from torchrl_fl.experiments import dqn, evaluation, recipes  # noqa: F401
+        from torchrl_fl.experiments import dqn, evaluation, ppo, recipes  # noqa: F401
     if backend == "ray":
         from torchrl_fl.experiments.ray_backend import run_on_ray
 
