@@ -77,3 +77,12 @@ def test_constraints_describe_draws_a_state_conditioned_preset(capsys, tmp_path,
     assert cli.main(["constraints", "describe", "si-no-blind-fire", "--game",
                      "MinAtar/Breakout-v1"]) == 2
     assert "a preset for the labels of 'space_invaders'" in capsys.readouterr().err
+
+
+def test_cli_run_checks_state_conditioned_presets_against_the_game():
+    from torchrl_fl.experiments import cli
+
+    cli._check_game_constraints(SI, ["si-no-blind-fire", "no-1d-dithering"])
+    with pytest.raises(cli.UsageError, match="Unknown constraint 'si-no-blind-fire'.*"
+                                             "breakout-no-moving-away"):
+        cli._check_game_constraints("MinAtar/Breakout-v1", ["si-no-blind-fire"])

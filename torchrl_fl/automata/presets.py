@@ -45,6 +45,7 @@ __all__ = [
     "build_state_conditioned",
     "minatar_propositions",
     "state_conditioned",
+    "state_conditioned_for",
     "state_conditioned_names",
     "MOVES",
     "alphabet_for",
@@ -448,6 +449,23 @@ def state_conditioned_names(game: str | None = None) -> tuple[str, ...]:
         ('si-no-blind-fire', 'si-no-standing-under-fire', 'si-no-dithering-unless-dodging')
     """
     return tuple(n for n, (g, _, _) in _STATE_PRESETS.items() if game is None or g == game)
+
+
+_STATE_GAMES = {"MinAtar/Breakout": "breakout", "MinAtar/SpaceInvaders": "space_invaders",
+                "MinAtar/Seaquest": "seaquest", "ALE/Breakout": "ale_breakout"}
+
+
+def state_conditioned_for(env_id: str) -> tuple[str, ...]:
+    """The state-conditioned presets whose labels an env id provides (none if unknown).
+
+    Example:
+        >>> state_conditioned_for("MinAtar/Seaquest-v1")[0]
+        'seaquest-no-empty-surfacing'
+        >>> state_conditioned_for("ALE/Breakout-v5"), state_conditioned_for("CartPole-v1")
+        (('ale-breakout-no-moving-away',), ())
+    """
+    game = _STATE_GAMES.get(env_id.rsplit("-", 1)[0]) if isinstance(env_id, str) else None
+    return () if game is None else state_conditioned_names(game)
 
 
 def state_conditioned(name: str) -> tuple[str, str, str]:

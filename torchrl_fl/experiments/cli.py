@@ -200,9 +200,10 @@ class RunArgs:
 
     game: str = "MinAtar/Breakout-v1"
     """Env id."""
-    constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=presets.names,
-                                          metavar="NAME")
-    """Preset constraint names."""
+    constraints: tuple[str, ...] = option(
+        ("no-1d-dithering",), choices=lambda: presets.names() + presets.state_conditioned_names(),
+        metavar="NAME")
+    """Preset constraint names (state-conditioned ones on their MinAtar game)."""
     methods: tuple[str, ...] = option((BASELINE.name, DFA_ONEHOT.name), choices=METHODS,
                                       metavar="METHOD")
     """Training methods to compare."""
@@ -279,14 +280,17 @@ class SweepArgs:
 
 def _check_game_constraints(game: str, constraints: Sequence[str]) -> None:
     """Reject an unknown game or constraint, or a constraint that does not fit the game."""
-    unknown = [c for c in constraints if c not in presets.names()]
+    labeled = presets.state_conditioned_for(game) if game.startswith("MinAtar/") else ()
+    unknown = [c for c in constraints if c not in presets.names() and c not in labeled]
     if unknown:
         raise UsageError(f"Unknown constraint {unknown[0]!r}: expected one of "
-                         f"{list(presets.names())}.")
+                         f"{list(presets.names() + labeled)}.")
     if not constraints:
         raise UsageError("Expected at least one constraint, got none.")
     alphabet = presets.alphabet_for(game)  # ValueError naming the game and listing games()
     for name in constraints:
+        if name in labeled:
+            continue  # built for this game's labels and actions
         try:
             presets.build(name, alphabet)  # raises when the preset does not fit the alphabet
         except ValueError as error:

@@ -380,24 +380,15 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
             raise bad(key, f"unknown game {game!r}; expected one of {presets.games()}.")
         names = _check_names(key, constraints,
                              presets.names() + presets.state_conditioned_names(), bad)
-        fits = presets.applicable(presets.alphabet_for(game)) + _state_presets_of(game)
+        # the env stacks label MinAtar observations only (ALE stacks see pixels, not RAM)
+        labeled = presets.state_conditioned_for(game) if game.startswith("MinAtar/") else ()
+        fits = presets.applicable(presets.alphabet_for(game)) + labeled
         for name in names:
             if name not in fits:
                 raise bad(key, f"constraint {name!r} does not apply to {game!r}; expected one "
                                f"of {fits}.")
         out[game] = names
     return out
-
-
-def _state_presets_of(game: str) -> tuple[str, ...]:
-    """The state-conditioned presets of a MinAtar game (none for other games)."""
-    from torchrl_fl.automata import presets
-
-    if not game.startswith("MinAtar/"):
-        return ()
-    key = {"breakout": "breakout", "spaceinvaders": "space_invaders", "seaquest": "seaquest"}
-    name = key.get(game.split("/")[1].split("-")[0].lower())
-    return () if name is None else presets.state_conditioned_names(name)
 
 
 def _check_claims(names: Any, bad: Callable[[str, str], StudyError]) -> tuple[str, ...]:
