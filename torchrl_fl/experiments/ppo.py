@@ -143,11 +143,18 @@ class PPOAgent:
             state value and cost values of the same pass, which the loss's critics read.
         critic: Writes ``"state_value"`` (what GAE reads).
         cost_critic: Writes ``"cost_value"`` ``[*B, n]`` (Lagrangian methods), else ``None``.
+        collection_policy: What :func:`train`'s collector runs: ``policy`` that also
+            writes the state value (and cost values) of its pass, so GAE reads the
+            rollout's values instead of running the network on the batch again
+            (``policy`` by default). ``policy`` itself writes no value: TorchRL's GAE
+            with a value network cannot take a rollout with values at the root only.
     """
 
-    def __init__(self, q_actor, policy, loss_actor, critic, cost_critic) -> None:
+    def __init__(self, q_actor, policy, loss_actor, critic, cost_critic,
+                 collection_policy=None) -> None:
         self.q_actor, self.policy, self.loss_actor = q_actor, policy, loss_actor
         self.critic, self.cost_critic = critic, cost_critic
+        self.collection_policy = policy if collection_policy is None else collection_policy
 
 
 def _network(config: TrainConfig, env, num_outputs: int, aug_dim: int) -> nn.Module:
@@ -187,15 +194,20 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     actor = ProbabilisticActor(
         TensorDictSequential(common, selected_out_keys=["logits"]), in_keys=dist_in, spec=spec,
         return_log_prob=True, distribution_class=dist)
-    policy = masked_actor(actor, list(constraints), lookahead=config.lookahead,
-                          mask_key=MASK_KEY).to(config.device) if method.mask else actor
     loss_actor = ProbabilisticActor(common, in_keys=dist_in, spec=spec, return_log_prob=True,
                                     distribution_class=dist)
+
+    def masked(a):
+        return masked_actor(a, list(constraints), lookahead=config.lookahead,
+                            mask_key=MASK_KEY).to(config.device) if method.mask else a
+
+    policy, collection_policy = masked(actor), masked(loss_actor)
     critic = TensorDictSequential(common, selected_out_keys=["state_value"])
     cost_critic = (TensorDictSequential(common, selected_out_keys=["cost_value"])
                    if method.lagrangian else None)
     q_actor = make_q_actor(_Logits(network, num_actions), spec, augmentation_module=augmentation)
-    return PPOAgent(q_actor.to(config.device), policy, loss_actor, critic, cost_critic)
+    return PPOAgent(q_actor.to(config.device), policy, loss_actor, critic, cost_critic,
+                    collection_policy)
 
 
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
@@ -225,10 +237,21 @@ class _Learner:
                 cost_value_network=agent.cost_critic, **common)
         else:
             self.loss = ClipPPOLoss(agent.loss_actor, _StoredValue("state_value"), **common)
-        self.gae = GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=agent.critic)
+        # GAE on the values stored in the rollout (the collection actor's pass, the same weights:
+        # no update runs between collection and GAE) and the next observations' values.
+        self.critic = agent.critic
+        self.gae = GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=None)
         if is_atari(config.game):
             self.loss.set_keys(done="end-of-life", terminated="end-of-life")
             self.gae.set_keys(done="end-of-life", terminated="end-of-life")
+        # What a minibatch carries into the loss: its inputs, less the next step's (GAE has
+        # used them), plus the advantage and the value target; indexing the whole rollout
+        # (constraint states, counters, masks, next step) per minibatch costs more than the loss.
+        keys = self.loss.tensor_keys
+        self.minibatch_keys = [k for k in self.loss.in_keys if not _is_next(k)] + [
+            keys.advantage, keys.value_target]
+        if self.multiplier is not None:
+            self.minibatch_keys += ["reward_advantage", "cost_advantage", "cost_value_target"]
         self.params = list(dict.fromkeys(self.loss.parameters()))
         fused = torch.device(config.device).type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=fused)
@@ -239,10 +262,19 @@ class _Learner:
 
     @torch.no_grad()
     def advantages(self, data: TensorDictBase) -> None:
-        if self.multiplier is not None:
-            self.loss.compute_advantages(data)
-        else:
-            self.gae(data)
+        value_key = self.gae.tensor_keys.value
+        if self.multiplier is not None:  # its GAE runs the critics on both steps itself
+            self.loss.compute_advantages(
+                data.exclude(value_key, ("next", value_key), inplace=True))
+            return
+        if data.get(value_key, None) is None:  # a rollout of a policy that writes no value
+            self._value(data)
+        self._value(data.get("next"))
+        self.gae(data)
+
+    def _value(self, td: TensorDictBase) -> None:
+        key = self.gae.tensor_keys.value
+        td.set(key, self.critic(td.select(*self.critic.in_keys)).get(key))
 
     def learn(self, data: TensorDictBase, frames: int) -> None:
         config = self.config
@@ -251,7 +283,7 @@ class _Learner:
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
         self.advantages(data)
-        flat = data.reshape(-1)
+        flat = data.reshape(-1).select(*self.minibatch_keys, strict=False)
         size = flat.numel() // config.num_minibatches
         for _ in range(config.ppo_epochs):
             order = torch.randperm(flat.numel(), device=flat.device)
@@ -284,6 +316,10 @@ class _Learner:
         if self.penalty is not None:
             self.penalty.load_state_dict(state["multiplier"])
         self.updates = int(state["updates"])
+
+
+def _is_next(key) -> bool:
+    return isinstance(key, tuple) and key[0] == "next"
 
 
 def _check(config: TrainConfig) -> None:
@@ -383,8 +419,9 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
         count_keys = [c.count_key for c in constraints]
         next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
         next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
-        collector = Collector(env, agent.policy, frames_per_batch=config.frames_per_batch,
-                              total_frames=-1, env_device="cpu", policy_device=config.device,
+        collector = Collector(env, agent.collection_policy,
+                              frames_per_batch=config.frames_per_batch, total_frames=-1,
+                              env_device="cpu", policy_device=config.device,
                               storing_device=config.device, auto_register_policy_transforms=False,
                               track_traj_ids=False)
         bar = runs.progress_bar(config, frames) if progress else None
