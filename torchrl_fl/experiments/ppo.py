@@ -269,12 +269,34 @@ class _Learner:
             return
         if data.get(value_key, None) is None:  # a rollout of a policy that writes no value
             self._value(data)
-        self._value(data.get("next"))
+        self._next_value(data)
         self.gae(data)
 
     def _value(self, td: TensorDictBase) -> None:
         key = self.gae.tensor_keys.value
         td.set(key, self.critic(td.select(*self.critic.in_keys)).get(key))
+
+    def _next_value(self, data: TensorDictBase) -> None:
+        """The next step's values: the following step's stored ones, where it is the same input.
+
+        Within a trajectory the next observation is the following step's (the critic's
+        inputs are compared, so this is exact); the critic runs only where a trajectory
+        ends or the batch does.
+        """
+        key, nxt, in_keys = self.gae.tensor_keys.value, data.get("next"), self.critic.in_keys
+        t, steps = data.ndim - 1, data.shape[-1]
+        fresh = nxt.get(self.gae.tensor_keys.done).reshape(data.shape).clone()
+        fresh[..., -1] = True
+        carried = ~fresh[..., :-1]
+        if not all((nxt.get(k).narrow(t, 0, steps - 1) == data.get(k).narrow(t, 1, steps - 1))
+                   [carried].all() for k in in_keys):
+            self._value(nxt)
+            return
+        value = data.get(key)
+        next_value = torch.empty_like(value)
+        next_value.narrow(t, 0, steps - 1).copy_(value.narrow(t, 1, steps - 1))
+        next_value[fresh] = self.critic(nxt[fresh].select(*in_keys)).get(key)
+        nxt.set(key, next_value)
 
     def learn(self, data: TensorDictBase, frames: int) -> None:
         config = self.config
