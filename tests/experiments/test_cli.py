@@ -17,7 +17,7 @@ import torch
 import torchrl_fl
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments import cli, options
-from torchrl_fl.experiments.config import METHODS, TrainConfig
+from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.results import read_results
 
@@ -368,7 +368,8 @@ def test_train_help_lists_the_field_docs(capsys):
             assert _squashed(doc) in _squashed(out)
     assert _squashed(options.field_docs(cli.TrainArgs)["preset"]) in _squashed(out)
     # values that differ between presets are shown per preset
-    assert _squashed("(default: 10000000 (paper-atari), 100000 (minatar))") in _squashed(out)
+    shown = ", ".join(f"{TrainConfig.from_preset(p).total_frames} ({p})" for p in PRESETS)
+    assert len(PRESETS) > 1 and _squashed(f"(default: {shown})") in _squashed(out)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,7 @@ from torchrl_fl.experiments.envs import (
     make_constraints,
     make_env,
 )
+from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.modules import ConstraintEnforcer
 
 MINATAR = "MinAtar/Breakout-v1"  # actions n l r
@@ -160,13 +161,18 @@ def test_make_agent_per_method(method):
     env = make_env(config.game, cs, method=method, num_envs=2, history_k=4)
     agent = make_agent(config, env, cs)
     expected_aug = {"baseline": 0, "no-augmentation": 0, "action-history": 4 * 3,
-                    "dfa-onehot": sum(c.num_states for c in cs), "dfa-embedding": 2 * 3}[method]
+                    "dfa-onehot": sum(c.num_states for c in cs), "dfa-embedding": 2 * 3,
+                    "masked": 0, "lagrangian": 0}[method]
     network = next(m for m in agent.q_actor.modules() if hasattr(m, "aug_dim"))
     assert network.aug_dim == expected_aug
     td = agent.policy(env.reset())
     assert td["action_value"].shape == (2, 3)
     assert td["action"].shape == (2,)
-    assert agent.value_network is agent.q_actor
+    if get_method(method).mask:  # masked DQN: the enforcer in training, on the same Q-actor
+        assert isinstance(agent.value_network, ConstraintEnforcer)
+        assert agent.value_network.q_actor is agent.q_actor
+    else:
+        assert agent.value_network is agent.q_actor
     env.close()
 
 

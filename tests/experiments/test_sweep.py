@@ -15,7 +15,8 @@ import torch
 
 from torchrl_fl.experiments import cli, dqn, evaluation, fields, sweep
 from torchrl_fl.experiments.claims import evaluate_claims
-from torchrl_fl.experiments.config import METHODS, TrainConfig
+from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl.experiments.methods import PAPER_METHODS
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate, read_results
 from torchrl_fl.experiments.study import Study, StudyError, load_study
 from torchrl_fl.experiments.sweep import run_sweep
@@ -67,7 +68,7 @@ def test_minatar_study_matrix():
         "MinAtar/SpaceInvaders-v1": ("no-1d-dithering", "no-1d-overactuating"),
         "MinAtar/Seaquest-v1": ("no-2d-dithering", "no-2d-overactuating"),
     }
-    assert study.methods == METHODS
+    assert study.methods == PAPER_METHODS
     assert study.train_seeds == (0, 1, 2) and study.test_seeds == (0, 1, 2)
     assert study.episodes == 10
     cells, runs = study.cells(), study.runs()
@@ -400,7 +401,7 @@ PAPER_LIKE = {
     "games": {"MinAtar/Breakout-v1": ["no-1d-dithering"],
               "MinAtar/SpaceInvaders-v1": ["no-1d-overactuating"],
               "MinAtar/Seaquest-v1": ["no-2d-dithering"]},
-    "methods": list(METHODS),
+    "methods": list(PAPER_METHODS),
 }
 VIOLATIONS = {"baseline": 10, "no-augmentation": 6, "action-history": 4, "dfa-embedding": 3,
               "dfa-onehot": 2}
@@ -411,7 +412,7 @@ def _paper_like_cells(**changes):
     for game, constraint in (("MinAtar/Breakout-v1", "no-1d-dithering"),
                              ("MinAtar/SpaceInvaders-v1", "no-1d-overactuating"),
                              ("MinAtar/Seaquest-v1", "no-2d-dithering")):
-        for method in METHODS:
+        for method in PAPER_METHODS:
             reward = {"MinAtar/Breakout-v1": 5.0 if method == "baseline" else 3.0,
                       "MinAtar/SpaceInvaders-v1": 10.0,
                       "MinAtar/Seaquest-v1": 1.0 if method == "baseline" else 2.0}[game]
@@ -446,7 +447,7 @@ def test_claims_fail_where_the_numbers_say_so(tmp_path):
     cells[(*si, "dfa-embedding", False)] = (10.0, 5)  # 2: embedding above action-history
     cells[(*sq, "dfa-onehot", True)] = (2.0, 1)  # 3: a violation with the enforcer
     cells[(*bo, "dfa-onehot", False)] = (9.0, 2)  # 4: beats baseline + enforcer
-    for m in METHODS:
+    for m in PAPER_METHODS:
         cells[(*sq, m, False)] = (0.5 if m != "baseline" else 1.0, VIOLATIONS[m])  # 5
         cells[(*si, m, True)] = (9.0, 0)  # 6: the enforcer lowers reward
     verdicts = {v.number: v.verdict for v in evaluate_claims(study, _rows(cells))}
@@ -506,11 +507,11 @@ def test_claim_6_cannot_be_told_where_the_enforcer_never_intervened(tmp_path):
     study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
     cells = _paper_like_cells()
     si = ("MinAtar/SpaceInvaders-v1", "no-1d-overactuating")
-    for m in METHODS:  # the same episodes with and without the enforcer
+    for m in PAPER_METHODS:  # the same episodes with and without the enforcer
         cells[(*si, m, True)] = cells[(*si, m, False)][0], 0
     claim = evaluate_claims(study, _rows(cells, interventions=0))[5]
     assert (claim.verdict, claim.measured, claim.tied) == ("cannot tell (tied)", 1, 1)
-    assert claim.evidence[0].count("never intervened: unchanged") == len(METHODS)
+    assert claim.evidence[0].count("never intervened: unchanged") == len(PAPER_METHODS)
     # with interventions, the same equal rewards are an effect of zero: not raised
     claim = evaluate_claims(study, _rows(cells, interventions=1))[5]
     assert (claim.verdict, claim.tied) == ("does not hold", 0)

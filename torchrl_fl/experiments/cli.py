@@ -562,7 +562,9 @@ class _TrainingProgress:
     """One tqdm bar over the frames of all runs, read from their ``metrics.csv`` files.
 
     The runs train in other processes; each appends a row (with its frame count)
-    every ``log_every_frames``, which this bar polls from a thread.
+    every ``log_every_frames``, which this bar polls from a thread. It shows after
+    half a second, so a sweep that stops at once (a damaged file refused before any
+    work) prints its one error line and no bar.
     """
 
     def __init__(self, configs: Sequence[Any], interval: float = 1.0) -> None:
@@ -572,7 +574,7 @@ class _TrainingProgress:
         self.totals = [c.total_frames for c in configs]
         self.interval, self.stop = interval, threading.Event()
         self.bar = tqdm(total=sum(self.totals), unit="frame", unit_scale=True,
-                        dynamic_ncols=True, smoothing=0.1,
+                        dynamic_ncols=True, smoothing=0.1, delay=0.5,
                         desc=f"training {len(configs)} agents")
         self.thread = threading.Thread(target=self._poll, daemon=True)
 
@@ -692,8 +694,10 @@ def cmd_sweep(args: SweepArgs) -> int:
     bar: Any = contextlib.nullcontext()
     if args.progress and not args.dry_run:
         status = run_sweep(study, dry_run=True, **kwargs).status
-        bar = _TrainingProgress([r.config for r in study.runs(games=args.only_games)
-                                 if status[r.name].state in ("pending", "partial")])
+        todo = [r.config for r in study.runs(games=args.only_games)
+                if status[r.name].state in ("pending", "partial")]
+        if todo:
+            bar = _TrainingProgress(todo)
     before = signal.signal(signal.SIGTERM, stop)
     start = time.perf_counter()
     try:

@@ -24,7 +24,8 @@ from torchrl_fl.errors import TorchrlFLError
 
 __all__ = [
     "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "LAGRANGIAN",
-    "MASKED", "METHODS", "NO_AUGMENTATION", "Method", "get_method", "method_names",
+    "MASKED", "METHODS", "NO_AUGMENTATION", "PAPER_METHODS", "Method", "get_method",
+    "method_names",
 ]
 
 #: What a method may feed the network besides the observation: the last actions
@@ -93,6 +94,10 @@ LAGRANGIAN = Method(name="lagrangian", summary="no shaping, violations per episo
 #: Every method by name, in the order tables and figures list them.
 METHODS: dict[str, Method] = {m.name: m for m in (
     BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING, MASKED, LAGRANGIAN)}
+
+#: The paper's five methods (sections 4 and 5.2), the matrix of its study.
+PAPER_METHODS: tuple[str, ...] = tuple(
+    m.name for m in (BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING))
 
 
 def method_names() -> tuple[str, ...]:
