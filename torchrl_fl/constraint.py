@@ -27,7 +27,7 @@ from torchrl_fl.automata.labeled import LabeledDFA
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.errors import TorchrlFLError
 
-__all__ = ["RESET_MODES", "Constraint", "ConstraintError"]
+__all__ = ["RESET_MODES", "Constraint", "ConstraintError", "MissingKeyError"]
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +37,16 @@ RESET_MODES: tuple[str, ...] = ("full", "partial", "none")
 
 class ConstraintError(TorchrlFLError):
     """A constraint, or a transform built on one, got a value it cannot use."""
+
+
+class MissingKeyError(ConstraintError, KeyError):
+    """An entry that a module built on a constraint reads is not in the tensordict.
+
+    Also a :class:`KeyError`, as TensorDict's own lookups raise, so code that
+    catches those keeps working. The message names the key and what writes it.
+    """
+
+    __str__ = BaseException.__str__  # the message as written (KeyError would quote it)
 
 
 def _as_alphabet(alphabet: ActionAlphabet | Sequence[str]) -> ActionAlphabet:

@@ -10,6 +10,7 @@ from torchrl_fl.experiments.methods import (
     BASELINE,
     METHODS,
     Method,
+    UnknownMethodError,
     get_method,
     method_names,
 )
@@ -45,6 +46,6 @@ def test_a_method_is_checked_and_looked_up():
     with pytest.raises(ValueError, match="Invalid augmentation 'two-hot'"):
         Method(name="x", summary="", shaping=True, augmentation="two-hot", marker="o",
                colour="k")
-    with pytest.raises(KeyError, match="'dfa-twohot'.*'baseline'"):
+    with pytest.raises(UnknownMethodError, match="'dfa-twohot'.*'baseline'"):
         get_method("dfa-twohot")
     assert get_method("action-history").augmentation == "history"

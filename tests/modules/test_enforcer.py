@@ -14,7 +14,8 @@ from torchrl.data import Categorical, OneHot
 from torchrl.modules import EGreedyModule, QValueActor
 
 from torchrl_fl.automata import ActionAlphabet, AlphabetError, presets, product_allowed_table
-from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
+from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.modules import ConstraintEnforcer, make_enforced_actors
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -422,8 +423,11 @@ def test_select_compiles_fullgraph():
 def test_missing_state_key_is_a_clear_error():
     c = regex("no-ll", ".* l l", ["l", "r"])
     enforcer = ConstraintEnforcer(given_q_actor(Categorical(2)), c)
-    with pytest.raises(KeyError, match="ConstraintMonitor"):
+    with pytest.raises(MissingKeyError, match="ConstraintMonitor") as caught:
         enforcer(TensorDict({"q": torch.zeros(2, 2)}, [2]))
+    # a TorchrlFLError, and still the KeyError TensorDict lookups raise, message unquoted
+    assert isinstance(caught.value, KeyError) and isinstance(caught.value, TorchrlFLError)
+    assert str(caught.value).startswith("DFA state")
 
 
 def test_bad_arguments():

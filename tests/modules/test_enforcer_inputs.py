@@ -14,7 +14,7 @@ from torchrl.data import Categorical, OneHot
 from torchrl.modules import QValueActor
 
 from torchrl_fl.automata import ActionAlphabet, product_allowed_table
-from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
 from torchrl_fl.modules import ConstraintEnforcer
 
 SYMBOLS = ["a", "b", "c", "d"]
@@ -336,7 +336,7 @@ def test_env_mask_errors():
     c = regex("no-aa", ".* a a")
     enforcer = ConstraintEnforcer(given_q_actor(Categorical(4)), c, action_mask_key="env_mask")
     assert "env_mask" in enforcer.in_keys
-    with pytest.raises(KeyError, match="'env_mask' .*action_mask_key.*missing"):
+    with pytest.raises(MissingKeyError, match="'env_mask' .*action_mask_key.*missing"):
         enforcer(td_for([c], torch.zeros(2, 4), [c.start]))
     with pytest.raises(ConstraintError, match=r"shape \(2, 3\); expected 2 rows of 4"):
         enforcer(td_for([c], torch.zeros(2, 4), [c.start], torch.ones(2, 3, dtype=torch.bool)))

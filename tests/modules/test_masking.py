@@ -21,7 +21,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 from torchrl.objectives import A2CLoss, ClipPPOLoss
 
-from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor
+from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor, MissingKeyError
 from torchrl_fl.modules import ConstraintMask, masked_actor
 
 MASK = ("constraints", "actor_mask")
@@ -110,7 +110,7 @@ def test_bad_actors_and_inputs_raise_clear_errors():
             distribution_class=MaskedCategorical), c)
     with pytest.raises(ConstraintError, match="needs a ProbabilisticActor"):
         masked_actor(TensorDictModule(torch.nn.Linear(4, 2), ["observation"], ["logits"]), c)
-    with pytest.raises(KeyError, match="ConstraintMonitor for constraint 'no-triples'"):
+    with pytest.raises(MissingKeyError, match="ConstraintMonitor for constraint 'no-triples'"):
         ConstraintMask(c)(TensorDict({}, [2]))
     with pytest.raises(ConstraintError, match="out of range"):
         ConstraintMask(c)(TensorDict({c.state_key: torch.tensor([0, 99])}, [2]))

@@ -24,13 +24,19 @@ from torchrl_fl.errors import TorchrlFLError
 
 __all__ = [
     "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "LAGRANGIAN",
-    "MASKED", "METHODS", "NO_AUGMENTATION", "PAPER_METHODS", "Method", "get_method",
-    "method_names",
+    "MASKED", "METHODS", "NO_AUGMENTATION", "PAPER_METHODS", "Method", "UnknownMethodError",
+    "get_method", "method_names",
 ]
 
 #: What a method may feed the network besides the observation: the last actions
 #: (``ActionHistory``), the DFA states one-hot, or their node2vec embeddings.
 AUGMENTATIONS: tuple[str, ...] = ("history", "one-hot", "embedding")
+
+
+class UnknownMethodError(TorchrlFLError, KeyError):
+    """A method name that is not in :data:`METHODS` (also a :class:`KeyError`)."""
+
+    __str__ = BaseException.__str__  # the message as written (KeyError would quote it)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,7 +120,7 @@ def get_method(name: str) -> Method:
     """The method called ``name``.
 
     Raises:
-        KeyError: If there is none (the message lists the methods).
+        UnknownMethodError: If there is none (the message lists the methods).
 
     Example:
         >>> get_method("baseline").shaping
@@ -123,4 +129,5 @@ def get_method(name: str) -> Method:
     try:
         return METHODS[name]
     except KeyError:
-        raise KeyError(f"Unknown method {name!r}; expected one of {method_names()}.") from None
+        raise UnknownMethodError(
+            f"Unknown method {name!r}; expected one of {method_names()}.") from None

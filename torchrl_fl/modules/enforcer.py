@@ -93,7 +93,7 @@ from torchrl_fl import _fast
 from torchrl_fl.automata import AlphabetError, product_allowed_table
 from torchrl_fl.automata.dfa import MAX_PRODUCT_STATES
 from torchrl_fl.automata.labeled import product_game
-from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
 from torchrl_fl.transforms.labels import label_keys, minterm_table, read_minterm
 
 __all__ = [
@@ -625,7 +625,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         """The mask at ``action_mask_key`` as bool ``[N, A]``; an all-False row allows all."""
         env_mask = tensordict.get(self.action_mask_key, None)
         if env_mask is None:
-            raise KeyError(
+            raise MissingKeyError(
                 f"ConstraintEnforcer: the action mask {self.action_mask_key!r} (action_mask_key) "
                 f"is missing from the input; expected a bool mask [*B, {num_actions}] written by "
                 "the env or a ConstraintMonitor, or pass action_mask_key=None."
@@ -730,7 +730,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
             ``tensordict``, updated with the keys listed in the class docstring.
 
         Raises:
-            KeyError: if a constraint state, the action values or the action mask
+            MissingKeyError: if a constraint state, the action values or the action mask
                 are missing.
             ConstraintError: if a DFA state is out of range (with ``check_states``),
                 the action mask has the wrong shape, or the Q-values are complex.
@@ -738,7 +738,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         tensordict = self.q_actor(tensordict)
         action_values = tensordict.get(self.action_value_key, None)
         if action_values is None:
-            raise KeyError(f"q_actor did not write {self.action_value_key!r}.")
+            raise MissingKeyError(f"q_actor did not write {self.action_value_key!r}.")
         batch = action_values.shape[:-1]
         num_actions = action_values.shape[-1]
         flat = len(batch) == 1  # then no reshape is needed, in or out
@@ -748,7 +748,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
         for key in self.state_keys:
             state = tensordict.get(key, None)
             if state is None:
-                raise KeyError(
+                raise MissingKeyError(
                     f"DFA state {key!r} not found; wrap the env in a ConstraintMonitor for "
                     f"constraint {key[1]!r}."
                 )

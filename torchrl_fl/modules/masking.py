@@ -35,7 +35,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 
-from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
 from torchrl_fl.modules.enforcer import ConstraintEnforcer, _as_constraints
 
 __all__ = ["MASK_DISTRIBUTIONS", "ConstraintMask", "masked_actor"]
@@ -147,7 +147,7 @@ class ConstraintMask(TensorDictModuleBase):
         """Writes the mask (and flag) for the DFA states in ``tensordict``.
 
         Raises:
-            KeyError: If a DFA state or the env's mask is missing.
+            MissingKeyError: If a DFA state or the env's mask is missing.
             ConstraintError: If a DFA state is out of range or the env's mask
                 has the wrong shape.
         """
@@ -155,7 +155,7 @@ class ConstraintMask(TensorDictModuleBase):
         for key in self.state_keys:
             state = tensordict.get(key, None)
             if state is None:
-                raise KeyError(
+                raise MissingKeyError(
                     f"ConstraintMask: DFA state {key!r} not found; wrap the env in a "
                     f"ConstraintMonitor for constraint {key[1]!r}."
                 )
