@@ -14,7 +14,14 @@ median per side), on the same settings (the ``ppo-minatar`` preset: 16 envs,
    (:func:`torchrl_fl.modules.minatar_dqn` with ``A + 1`` outputs: logits and
    value), GAE, the clipped objective, the same epochs, minibatches, Adam
    (fused, denormals flushed, as ``train()`` sets them) and gradient clipping
-   (target >= 1.0).
+   (target >= 1.0). The pure loop does less than the recipe must: no episode
+   reward, length or violation counts (the recipe's ``ConstraintMonitor``,
+   ``RewardSum`` and ``StepCounter`` and its metrics rows), gymnasium's
+   same-step autoreset instead of TorchRL's partial resets, and GAE that
+   treats a truncation as a termination (the recipe bootstraps from the final
+   observation). The monitor itself is a small part of the recipe's cost
+   (about 5% of collection in a profile); TorchRL's env, transform and
+   collector layers are most of the rest.
 
 Throughput is measured between two metrics rows after a warm-up, so start-up
 costs are left out of both sides. It is frames per second of this process's
