@@ -25,7 +25,7 @@ from .errors import (
     StateLimitError,
     UnknownSymbolError,
 )
-from .labeled import LabeledDFA
+from .labeled import LabeledDFA, product_game, winning_mask
 from .propositions import PropositionError, Propositions, UnknownPropositionError
 from .regex import compile_guarded, compile_regex
 
@@ -49,6 +49,8 @@ __all__ = [
     "node2vec_embedding",
     "presets",
     "product_allowed_table",
+    "product_game",
+    "winning_mask",
 ]
 
 

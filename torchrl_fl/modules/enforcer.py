@@ -24,7 +24,7 @@ labels of the current state at ``(labels_key, name)``: the tables are then
 per joint state and minterm of the union of the used propositions, and the
 lookahead is the safety game on the product of all the constraints (the
 environment picks the labels), from
-:func:`~torchrl_fl.automata.labeled.product_game`.
+:func:`~torchrl_fl.automata.product_game`.
 
 **When no action is allowed** (only possible after an unavoidable violation,
 with conflicting constraints, or where the constraints forbid every action the
@@ -305,7 +305,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
             :class:`~torchrl_fl.transforms.Labeler`). The tables are then per
             joint state and minterm of the union of the used propositions, and
             the lookahead is the safety game on the product of all constraints
-            (:func:`~torchrl_fl.automata.labeled.product_game`); ``"per-constraint"``
+            (:func:`~torchrl_fl.automata.product_game`); ``"per-constraint"``
             is refused.
 
     Raises:
