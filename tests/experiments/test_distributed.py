@@ -184,3 +184,22 @@ def test_dqn_recipe_trains_on_remote_collectors(ray_cluster, tmp_path):
     episodes = sum(int(r["episodes"]) for r in rows)
     assert episodes > 0  # the remote envs' episode ends reached the learner...
     assert all(float(r["violations/no-1d-dithering"] or 0) == 0 for r in rows)  # ...unviolated
+
+
+def test_ppo_recipe_trains_on_remote_collectors(ray_cluster, tmp_path):
+    from torchrl_fl.experiments import ppo
+
+    config = TrainConfig.from_preset(
+        "ppo-minatar", method="masked", constraints=("no-1d-dithering",), collector="ray",
+        num_workers=WORKERS, num_envs=ENVS, frames_per_batch=128, total_frames=384,
+        num_minibatches=2, ppo_epochs=1, log="none", log_every_frames=128,
+        output_dir=str(tmp_path))
+    run_dir = ppo.train(config)
+    final = torch.load(run_dir / "final.pt", weights_only=True)
+    assert final["frames"] == 384 and final["updates"] == 6  # 3 batches x 2 minibatches
+    import csv
+
+    with (run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sum(int(r["episodes"] or 0) for r in rows) > 0
+    assert all(float(r["violations/no-1d-dithering"] or 0) == 0 for r in rows)

@@ -208,14 +208,14 @@ def test_atomic_save_keeps_the_old_file_on_error(tmp_path):
 
 def test_worker_processes_follow_the_trained_policy(tmp_path):
     """With collector processes, weights *and* epsilon reach the workers."""
-    from torchrl_fl.experiments.dqn import _collector, _EnvFactory
+    from torchrl_fl.experiments.runs import EnvFactory, make_collector
 
     config = tiny(tmp_path, num_workers=1, frames_per_batch=32)
     cs = make_constraints(config)
-    factory = _EnvFactory(config, cs, seed=0)
+    factory = EnvFactory(config, cs, seed=0)
     env = factory()
     agent = make_agent(config, env, cs)
-    collector = _collector(config, factory, env, agent.policy)
+    collector = make_collector(config, factory, env, agent.policy)
     try:
         batches = iter(collector)
         first = next(batches)  # epsilon 1

@@ -114,8 +114,9 @@ def test_cli_trains_with_algo_ppo(tmp_path, capsys, restore_cli_state):
 
 
 def test_bad_ppo_settings_are_clear_errors(tmp_path):
-    with pytest.raises(ConfigError, match="num_workers=2: the PPO recipe"):
-        ppo.train(_config(tmp_path, num_workers=2, frames_per_batch=128))
+    with pytest.raises(ConfigError, match="potential='learned' with num_workers=2"):
+        ppo.train(_config(tmp_path, method="no-augmentation", potential="learned",
+                          num_workers=2, num_envs=2))
     with pytest.raises(ConfigError, match="cost_budget=-0.5 must be a finite number >= 0"):
         _config(tmp_path, method="lagrangian", cost_budget=-0.5)
     with pytest.raises(ConfigError, match="frames_per_batch=128 must be a multiple of "
@@ -183,3 +184,57 @@ def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
     ref_grads = torch.autograd.grad(ref_total, learner.params, allow_unused=True)
     for g, r in zip(grads, ref_grads, strict=True):
         assert torch.allclose(g, r, atol=1e-5)
+
+
+def test_ppo_on_worker_processes_never_violates_with_the_mask(tmp_path):
+    run = recipes.train(_config(tmp_path, method="masked", num_workers=2, num_envs=2))
+    final = torch.load(run / "final.pt", weights_only=True)
+    assert final["frames"] == 512 and final["updates"] == 8
+    assert _violations(run) and all(v == 0.0 for v in _violations(run))
+
+
+def test_worker_batches_are_on_policy(tmp_path, monkeypatch):
+    """Each batch 2 workers collect carries the log-probs and values of the learner's weights.
+
+    Before every update: the stored log-probs equal the ones the learner's loss actor
+    recomputes (the ratio of the first PPO step is 1), and the advantages from the stored
+    values equal GAE with the critic run on the whole batch. The log-probs under the first
+    batch's weights differ from later batches' (a stale worker would be seen).
+    """
+    from torchrl.objectives.value import GAE
+
+    config = _config(tmp_path, method="masked", num_workers=2, num_envs=2, total_frames=384,
+                     ppo_epochs=2, lr=1e-3)
+    agents, seen = [], []
+    make_agent, learn = ppo.make_ppo_agent, ppo._Learner.learn
+    monkeypatch.setattr(ppo, "make_ppo_agent", lambda *a: agents.append(make_agent(*a))
+                        or agents[-1])
+
+    def checked_learn(learner, data, frames):
+        actor = agents[0].loss_actor
+        key = learner.loss.tensor_keys.sample_log_prob
+        with torch.no_grad():
+            def log_prob():
+                return actor.get_dist(data.select(*actor.in_keys).clone()).log_prob(
+                    data["action"])
+            if not seen:
+                seen.append(TensorDict.from_module(actor).clone())
+            with seen[0].to_module(actor):
+                first = log_prob()
+            expected = data.exclude("state_value", ("next", "state_value"))
+            GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=agents[0].critic)(
+                expected)
+            got = data.clone()
+            learner.advantages(got)
+            seen.append(((log_prob() - data[key]).abs().max().item(),
+                         (first - data[key]).abs().max().item(),
+                         (got["advantage"] - expected["advantage"]).abs().max().item()))
+        learn(learner, data, frames)
+
+    monkeypatch.setattr(ppo._Learner, "learn", checked_learn)
+    recipes.train(config)
+    batches = seen[1:]
+    assert len(batches) == 3  # 384 frames, 128 a batch (64 from each worker)
+    assert all(now < 1e-6 for now, _, _ in batches)
+    assert all(first > 1e-4 for _, first, _ in batches[1:])  # the weights did move
+    assert all(adv < 1e-5 for _, _, adv in batches)

@@ -152,8 +152,8 @@ class TrainConfig:
     parallel_envs: bool = False
     """Step the num_envs envs in subprocesses (ParallelEnv) instead of in turn (SerialEnv)."""
     num_workers: int = 0
-    """Collector processes: 0 collects in the training process (Collector); n >= 1 uses n worker
-    processes (MultiSyncCollector), or n Ray actors with collector='ray'."""
+    """Collector processes (DQN and PPO): 0 collects in the training process (Collector); n >= 1
+    uses n worker processes (MultiSyncCollector), or n Ray actors with collector='ray'."""
     collector: str = option("local", choices=COLLECTORS)
     """Where the num_workers collector workers run: local (processes of this machine) or ray
     (TorchRL's RayCollector: Ray actors on the cluster at $RAY_ADDRESS, the sweep's cluster, or a

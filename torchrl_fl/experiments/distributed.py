@@ -1,13 +1,14 @@
 """Distributed collection: an agent's env workers as Ray actors, through TorchRL's ``RayCollector``.
 
 With ``collector="ray"`` (a :class:`~torchrl_fl.experiments.config.TrainConfig`
-field), the DQN recipe collects its data with
+field), the DQN and PPO recipes collect their data with
 :class:`torchrl.collectors.distributed.RayCollector` instead of worker
 processes of its own: ``num_workers`` remote collectors, each a Ray actor that
 builds its envs from the recipe's env factory (the whole stack, constraint
 monitors included, so the DFA states, masks and violation flags are computed
 next to the env and travel with the data) and steps them with a copy of the
-collection policy (the enforcer and epsilon-greedy exploration). Collection is
+collection policy (DQN's enforcer and epsilon-greedy exploration, or PPO's
+masked actor). Collection is
 synchronous: each iteration gathers one batch from every actor and stacks them
 (``[workers, envs, steps]``); after each iteration the learner sends the
 policy's weights (and buffers: epsilon, the enforcer's tables) to every actor

@@ -43,7 +43,6 @@ frame count). Only the fields in
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import logging
 import math
@@ -57,7 +56,6 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
@@ -105,37 +103,6 @@ def epsilon_at(config: TrainConfig, frames: int) -> float:
 
 
 # --------------------------------------------------------------------------- pieces
-
-
-class _EnvFactory:
-    """A picklable ``() -> env`` for collectors (worker processes rebuild the env)."""
-
-    def __init__(self, config: TrainConfig, constraints: list, seed: int) -> None:
-        self.config, self.constraints, self.seed = config, constraints, seed
-
-    def __call__(self, worker: int = 0):
-        return make_env(self.config.game, self.constraints, seed=self.seed + 1000 * worker,
-                        **runs.env_kwargs(self.config, training=True))
-
-
-def _collector(config: TrainConfig, factory: _EnvFactory, env, policy):
-    common = dict(frames_per_batch=config.frames_per_batch, total_frames=-1,
-                  env_device="cpu", policy_device=config.device,
-                  storing_device=config.device, auto_register_policy_transforms=False)
-    if config.num_workers == 0:
-        return Collector(env, policy, track_traj_ids=False, **common)
-    env.close()
-    fns = [functools.partial(factory, i) for i in range(config.num_workers)]
-    if config.collector == "ray":  # remote collectors as Ray actors (experiments.distributed)
-        from torchrl_fl.experiments.distributed import ray_collector
-
-        return ray_collector(fns, policy, frames_per_batch=config.frames_per_batch,
-                             total_frames=config.total_frames, collector_kwargs=dict(
-                                 env_device="cpu", policy_device=config.device,
-                                 storing_device=config.device, track_traj_ids=False,
-                                 auto_register_policy_transforms=False))
-    return MultiSyncCollector(fns, policy, cat_results=0, num_threads=config.num_threads or None,
-                              **common)
 
 
 class _ParamsView(TensorDictModuleBase):
@@ -343,8 +310,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     np.random.seed(config.seed)
     constraints = make_constraints(config)
     # a resumed run plays new episodes: its envs get a seed derived from the frame count
-    factory = _EnvFactory(config, constraints,
-                          config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
+    factory = runs.EnvFactory(
+        config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
     env = factory()
     agent = make_agent(config, env, constraints)
     learner = _Learner(config, agent.value_network, env.full_action_spec_unbatched["action"],
@@ -370,7 +337,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
         count_keys = [c.count_key for c in constraints]
         next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
         next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
-        collector = _collector(config, factory, env, agent.policy)
+        collector = runs.make_collector(config, factory, env, agent.policy)
         bar = runs.progress_bar(config, frames) if progress else None
         try:
             for data in collector:

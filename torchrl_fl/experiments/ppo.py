@@ -9,9 +9,10 @@ envs, methods, evaluation, run folder and CLI (``torchrl-fl train --algo ppo``).
 shared network with the method's augmentation at the penultimate layer (the
 DQN's :func:`~torchrl_fl.modules.minatar_dqn` / :func:`~torchrl_fl.modules.nature_dqn`,
 whose last layer gives the logits, the state value and, for the Lagrangian,
-one cost value per constraint), a ``ProbabilisticActor``, a TorchRL
-``Collector``, GAE and ``ClipPPOLoss`` (or
-:class:`~torchrl_fl.objectives.PPOLagrangianLoss`), Adam, the DQN recipe's
+one cost value per constraint), a ``ProbabilisticActor``, the DQN recipe's
+collectors (:func:`~torchrl_fl.experiments.runs.make_collector`: in process, or
+``num_workers`` worker processes, or Ray actors with ``collector="ray"``), GAE and
+``ClipPPOLoss`` (or :class:`~torchrl_fl.objectives.PPOLagrangianLoss`), Adam, the DQN recipe's
 metrics, logger and checkpoints.
 
 **Methods.** The method's ``shaping`` adds the penalty to the reward, its
@@ -24,7 +25,12 @@ multiplier per constraint on the violations per episode, held to
 that ended in it; logged as ``train/lagrange/<constraint>``).
 
 **Schedule.** Each collector iteration yields ``frames_per_batch`` steps
-(``num_envs`` envs, ``frames_per_batch / num_envs`` steps each); GAE is
+(``num_envs`` envs per worker, ``frames_per_batch / (num_envs * max(num_workers, 1))``
+steps each); with workers, the learner's weights (and the mask's tables) are sent to
+them after each batch's updates and before the next batch is collected, so every
+batch is on-policy: its stored log-probabilities and values are those of the
+learner's current weights (a learned potential trains inside the envs, so it needs
+``num_workers=0``). GAE is
 computed on the whole batch, then ``ppo_epochs`` passes over it in
 ``num_minibatches`` shuffled minibatches, each a gradient step (advantages
 normalized per minibatch, gradient norm clipped to ``max_grad_norm``); with
@@ -55,7 +61,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical
 from torchrl.objectives import ClipPPOLoss
@@ -213,8 +218,12 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
     env = make_env(config.game, constraints, seed=seed,
                    **runs.env_kwargs(config, training=training))
+    return env, _shaping(env)
+
+
+def _shaping(env) -> PotentialShaping | None:
     shaping = [t for t in env.transform if isinstance(t, PotentialShaping)]
-    return env, (shaping[0] if shaping else None)
+    return shaping[0] if shaping else None
 
 
 class _Learner:
@@ -348,9 +357,10 @@ def _check(config: TrainConfig) -> None:
     if config.algo != "ppo":
         raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
                           "torchrl_fl.experiments.recipes.train to dispatch on it.")
-    if config.num_workers:
-        raise ConfigError(f"num_workers={config.num_workers}: the PPO recipe collects in the "
-                          "training process only (num_workers=0); batch envs with num_envs.")
+    if config.num_workers and config.potential == "learned":
+        raise ConfigError(f"potential='learned' with num_workers={config.num_workers}: the learned "
+                          "potential trains inside each worker's env, out of the checkpoint's "
+                          "reach; use num_workers=0 or another potential.")
     if config.enforce_train:
         raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
                           "use a method with the constraint mask.")
@@ -369,8 +379,8 @@ def train(
     :func:`torchrl_fl.experiments.dqn.train`.
 
     Raises:
-        ConfigError: If the config is not a PPO config, uses worker processes or
-            ``enforce_train``, the checkpoint's config differs outside
+        ConfigError: If the config is not a PPO config, uses ``enforce_train`` or a
+            learned potential with worker processes, the checkpoint's config differs outside
             :data:`~torchrl_fl.experiments.fields.RESUMABLE_FIELDS`, or the device
             or logger is not available (all before any file is written).
 
@@ -416,8 +426,11 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     random.seed(config.seed)
     np.random.seed(config.seed)
     constraints = make_constraints(config)
-    seed = config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31
-    env, shaping = _env(config, constraints, seed, training=True)
+    # a resumed run plays new episodes: its envs get a seed derived from the frame count
+    factory = runs.EnvFactory(
+        config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
+    env = factory()
+    shaping = _shaping(env)
     agent = make_ppo_agent(config, env, constraints)
     learner = _Learner(config, agent, constraints)
     if state is not None:
@@ -441,11 +454,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
         count_keys = [c.count_key for c in constraints]
         next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
         next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
-        collector = Collector(env, agent.collection_policy,
-                              frames_per_batch=config.frames_per_batch, total_frames=-1,
-                              env_device="cpu", policy_device=config.device,
-                              storing_device=config.device, auto_register_policy_transforms=False,
-                              track_traj_ids=False)
+        collector = runs.make_collector(config, factory, env, agent.collection_policy)
         bar = runs.progress_bar(config, frames) if progress else None
         try:
             for data in collector:
@@ -454,6 +463,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 learner.learn(data, frames)
                 if learner.penalty is not None and learner.penalty.update(data) is not None:
                     learner.penalty.log(metrics.logger, frames)
+                if config.num_workers:  # on-policy: the next batch is collected with these weights
+                    collector.update_policy_weights_()
                 done = frames >= config.total_frames
                 if bar is not None:
                     bar.update(data.numel())

@@ -1,18 +1,20 @@
-"""What the training recipes share: env arguments, process settings, metrics, resume checks.
+"""What the training recipes share: envs and collectors, process settings, metrics, resume checks.
 
 The DQN recipe (:mod:`~torchrl_fl.experiments.dqn`) and the PPO recipe
 (:mod:`~torchrl_fl.experiments.ppo`) write the same run folder: ``config.json``,
 atomic checkpoints in :data:`CHECKPOINT_FORMAT`, ``metrics.csv`` (one
 :class:`Metrics` row per logging window) and the TorchRL logger's files. Both
-run under :func:`cpu_settings`, save and restore RNG states with
-:func:`rng_state` / :func:`set_rng_state`, and refuse to resume a changed
-config with :func:`check_resumable`.
+collect through :func:`make_collector` (in process, in worker processes or on Ray
+actors, the envs built by an :class:`EnvFactory`), run under :func:`cpu_settings`,
+save and restore RNG states with :func:`rng_state` / :func:`set_rng_state`, and
+refuse to resume a changed config with :func:`check_resumable`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import functools
 import io
 import math
 import random
@@ -24,16 +26,18 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
 
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import is_atari
+from torchrl_fl.experiments.envs import is_atari, make_env
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import atomic_write
 from torchrl_fl.experiments.results import package_versions
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "Metrics", "check_resumable", "cpu_settings", "env_kwargs",
-    "make_logger", "package_versions", "progress_bar", "rng_state", "set_rng_state",
+    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "check_resumable", "cpu_settings",
+    "env_kwargs", "make_collector", "make_logger", "package_versions", "progress_bar",
+    "rng_state", "set_rng_state",
 ]
 
 #: The layout version written into every checkpoint.
@@ -55,6 +59,65 @@ def env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
         lookahead=config.lookahead, potential=config.potential if training else "none",
         potential_scale=config.penalty or -1.0, gamma=config.gamma,
     )
+
+
+class EnvFactory:
+    """A picklable ``(worker) -> env`` for collectors (worker processes rebuild the env).
+
+    Args:
+        config: The run's settings (the game and :func:`env_kwargs` for training).
+        constraints: The env's constraints.
+        seed: The seed of worker 0's envs; worker ``i`` gets ``seed + 1000 * i``.
+    """
+
+    def __init__(self, config: TrainConfig, constraints: list, seed: int) -> None:
+        self.config, self.constraints, self.seed = config, constraints, seed
+
+    def __call__(self, worker: int = 0):
+        """Worker ``worker``'s envs (a fresh stack, constraint monitors included)."""
+        return make_env(self.config.game, self.constraints, seed=self.seed + 1000 * worker,
+                        **env_kwargs(self.config, training=True))
+
+
+def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
+    """The recipe's TorchRL collector, by ``num_workers`` and ``collector``.
+
+    ``num_workers=0``: a ``Collector`` stepping ``env`` in this process. Otherwise
+    ``env`` is closed and ``num_workers`` collectors rebuild it from ``factory``:
+    worker processes (``MultiSyncCollector``, batches concatenated along the env
+    dim: ``[workers * envs, steps]``) or, with ``collector="ray"``, Ray actors
+    (:func:`~torchrl_fl.experiments.distributed.ray_collector`:
+    ``[workers, envs, steps]``). Either way each iteration is collected after the
+    previous one was handed back, so a caller that runs ``update_policy_weights_()``
+    before asking for the next batch gets one collected with its latest weights.
+
+    Args:
+        config: The run's settings (``frames_per_batch``, ``total_frames``,
+            ``num_workers``, ``collector``, ``device``, ``num_threads``).
+        factory: Builds each worker's envs.
+        env: The env built in this process (``factory()``).
+        policy: The collection policy.
+
+    Returns:
+        The collector (shut it down with ``shutdown()``).
+    """
+    common = dict(frames_per_batch=config.frames_per_batch, total_frames=-1,
+                  env_device="cpu", policy_device=config.device,
+                  storing_device=config.device, auto_register_policy_transforms=False)
+    if config.num_workers == 0:
+        return Collector(env, policy, track_traj_ids=False, **common)
+    env.close()
+    fns = [functools.partial(factory, i) for i in range(config.num_workers)]
+    if config.collector == "ray":  # remote collectors as Ray actors (experiments.distributed)
+        from torchrl_fl.experiments.distributed import ray_collector
+
+        return ray_collector(fns, policy, frames_per_batch=config.frames_per_batch,
+                             total_frames=config.total_frames, collector_kwargs=dict(
+                                 env_device="cpu", policy_device=config.device,
+                                 storing_device=config.device, track_traj_ids=False,
+                                 auto_register_policy_transforms=False))
+    return MultiSyncCollector(fns, policy, cat_results=0, num_threads=config.num_threads or None,
+                              **common)
 
 
 def rng_state() -> dict[str, Any]:
