@@ -37,6 +37,7 @@ def ray_cluster():
 
 @pytest.fixture(scope="module")
 def setup():
+    torch.manual_seed(1)  # the agent's initial weights, whatever ran before this module
     config = TrainConfig(game=GAME, method="dfa-onehot", enforce_train=True, num_envs=ENVS)
     constraints = make_constraints(config)
     env = make_env(GAME, constraints, method=config.method, num_envs=ENVS)
@@ -134,9 +135,14 @@ def test_masked_policy_on_remote_workers_matches_the_offline_replay(ray_cluster,
         collector.update_policy_weights_()
         data = next(iter(collector))
         inputs = data.select(*enforcer.in_keys)
-        assert torch.equal(enforcer(inputs.clone())["action"], data["action"])
-        with before.to_module(enforcer):  # the old weights would have acted otherwise
-            assert not torch.equal(enforcer(inputs.clone())["action"], data["action"])
+        ours = enforcer(inputs.clone())
+        assert torch.equal(ours["action"], data["action"])
+        # (float sums in another batch shape: equal up to rounding)
+        torch.testing.assert_close(ours["action_value"], data["action_value"], rtol=1e-4,
+                                   atol=1e-4)
+        with before.to_module(enforcer):  # the old weights value these inputs otherwise
+            old = enforcer(inputs.clone())["action_value"]
+        assert (old - data["action_value"]).abs().max() > 1e-3
     finally:
         collector.shutdown()
 
