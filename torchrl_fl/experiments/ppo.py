@@ -448,7 +448,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     stop = False
     if frames < config.total_frames:
         metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                                runs.make_logger(config, run_dir), frames)
+                               runs.make_logger(config, run_dir), frames)
         if frames == 0 and metrics.logger is not None:
             metrics.logger.log_hparams(config.to_dict())
         count_keys = [c.count_key for c in constraints]
