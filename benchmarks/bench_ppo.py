@@ -23,6 +23,13 @@ median per side), on the same settings (the ``ppo-minatar`` preset: 16 envs,
    (about 5% of collection in a profile); TorchRL's env, transform and
    collector layers are most of the rest.
 
+3. collection alone, in CPU milliseconds per batch: the pure loop's, a TorchRL
+   ``Collector`` on the bare env (``GymWrapper`` around the same
+   ``SyncVectorEnv``, no transform) with the recipe's actor, and the recipe's
+   own collector. The first ratio is the ceiling TorchRL's env and collector
+   layers put on ratio 2's collection half, whatever torchrl_fl's transforms
+   cost; the second is the share those transforms take.
+
 Throughput is measured between two metrics rows after a warm-up, so start-up
 costs are left out of both sides. It is frames per second of this process's
 CPU time (``time.process_time``; both sides run in one process with one torch
@@ -35,17 +42,24 @@ Run: ``python benchmarks/bench_ppo.py [--frames N] [--reps R]``.
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
+from torchrl.collectors import Collector
+from torchrl.envs import GymWrapper
 
 from torchrl_fl.automata import presets
+from torchrl_fl.experiments import runs
 from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.ppo import train
+from torchrl_fl.experiments.envs import make_constraints
+from torchrl_fl.experiments.ppo import make_ppo_agent, train
 from torchrl_fl.modules import minatar_dqn
 
 
@@ -71,75 +85,143 @@ def pipeline_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
     return _fps(f1 - f0, c0, c1)
 
 
-def pure_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
-    """Steady-state frames per second of a minimal pure-PyTorch PPO loop on the same settings."""
-    torch.manual_seed(config.seed)
-    presets.alphabet_for(config.game)  # registers the MinAtar ids
-    n, steps = config.num_envs, config.frames_per_batch // config.num_envs
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(config.game)] * n,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    obs, _ = envs.reset(seed=config.seed)
-    num_actions = int(envs.single_action_space.n)
-    net = minatar_dqn(obs.shape[-1], num_actions + 1)
-    params = list(net.parameters())
-    opt = torch.optim.Adam(params, lr=config.lr, eps=1e-5, fused=True)
-    torch.set_flush_denormal(True)
-    b_obs = torch.zeros((steps, n, *obs.shape[1:]), dtype=torch.bool)
-    b_act = torch.zeros(steps, n, dtype=torch.long)
-    b_logp, b_val, b_rew, b_done = (torch.zeros(steps, n) for _ in range(4))
-    obs_t = torch.from_numpy(obs)
-    frames, t0 = 0, None
-    while frames < config.total_frames:
-        if frames >= warmup and t0 is None:
-            t0 = _clocks()
-        for t in range(steps):  # collect
-            with torch.no_grad():
-                out = net(obs_t)
-                dist = torch.distributions.Categorical(logits=out[:, :num_actions])
-                action = dist.sample()
-            b_obs[t], b_act[t] = obs_t, action
-            b_logp[t], b_val[t] = dist.log_prob(action), out[:, -1]
-            nxt, reward, terminated, truncated, _ = envs.step(action.numpy())
-            b_rew[t] = torch.from_numpy(reward.astype(np.float32))
-            b_done[t] = torch.from_numpy((terminated | truncated).astype(np.float32))
-            obs_t = torch.from_numpy(nxt)
-        frames += steps * n
-        with torch.no_grad():  # GAE
-            next_value = net(obs_t)[:, -1]
+class PurePPO:
+    """A minimal pure-PyTorch PPO loop on the settings of a config (no TorchRL)."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        torch.manual_seed(config.seed)
+        presets.alphabet_for(config.game)  # registers the MinAtar ids
+        self.config = config
+        self.n, self.steps = config.num_envs, config.frames_per_batch // config.num_envs
+        self.envs = gym.vector.SyncVectorEnv(
+            [lambda: gym.make(config.game)] * self.n,
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        obs, _ = self.envs.reset(seed=config.seed)
+        self.shape = obs.shape[1:]
+        self.num_actions = int(self.envs.single_action_space.n)
+        self.net = minatar_dqn(obs.shape[-1], self.num_actions + 1)
+        self.params = list(self.net.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=True)
+        steps, n = self.steps, self.n
+        self.b_obs = torch.zeros((steps, n, *self.shape), dtype=torch.bool)
+        self.b_act = torch.zeros(steps, n, dtype=torch.long)
+        self.b_logp, self.b_val, self.b_rew, self.b_done = (torch.zeros(steps, n) for _ in range(4))
+        self.obs = torch.from_numpy(obs)
+
+    @torch.no_grad()
+    def collect(self) -> None:
+        """``steps`` steps of the ``n`` envs into the batch buffers."""
+        a = self.num_actions
+        for t in range(self.steps):
+            out = self.net(self.obs)
+            dist = torch.distributions.Categorical(logits=out[:, :a])
+            action = dist.sample()
+            self.b_obs[t], self.b_act[t] = self.obs, action
+            self.b_logp[t], self.b_val[t] = dist.log_prob(action), out[:, -1]
+            nxt, reward, terminated, truncated, _ = self.envs.step(action.numpy())
+            self.b_rew[t] = torch.from_numpy(reward.astype(np.float32))
+            self.b_done[t] = torch.from_numpy((terminated | truncated).astype(np.float32))
+            self.obs = torch.from_numpy(nxt)
+
+    def update(self) -> None:
+        """GAE on the batch, then the clipped-PPO epochs over shuffled minibatches."""
+        config, steps, n, a = self.config, self.steps, self.n, self.num_actions
+        with torch.no_grad():
+            next_value = self.net(self.obs)[:, -1]
             adv = torch.zeros(steps, n)
             last = torch.zeros(n)
             for t in reversed(range(steps)):
-                value_next = next_value if t == steps - 1 else b_val[t + 1]
-                live = 1.0 - b_done[t]
-                delta = b_rew[t] + config.gamma * value_next * live - b_val[t]
+                value_next = next_value if t == steps - 1 else self.b_val[t + 1]
+                live = 1.0 - self.b_done[t]
+                delta = self.b_rew[t] + config.gamma * value_next * live - self.b_val[t]
                 last = delta + config.gamma * config.gae_lambda * live * last
                 adv[t] = last
-            ret = adv + b_val
-        flat = (b_obs.reshape(-1, *obs.shape[1:]), b_act.reshape(-1), b_logp.reshape(-1),
-                adv.reshape(-1), ret.reshape(-1))
+            ret = adv + self.b_val
+        flat = (self.b_obs.reshape(-1, *self.shape), self.b_act.reshape(-1),
+                self.b_logp.reshape(-1), adv.reshape(-1), ret.reshape(-1))
         size = steps * n // config.num_minibatches
-        for _ in range(config.ppo_epochs):  # clipped PPO
+        for _ in range(config.ppo_epochs):
             order = torch.randperm(steps * n)
             for i in range(config.num_minibatches):
                 idx = order[i * size:(i + 1) * size]
-                o, a, old, ad, rt = (x[idx] for x in flat)
-                out = net(o)
-                dist = torch.distributions.Categorical(logits=out[:, :num_actions])
+                o, act, old, ad, rt = (x[idx] for x in flat)
+                out = self.net(o)
+                dist = torch.distributions.Categorical(logits=out[:, :a])
                 ad = (ad - ad.mean()) / (ad.std() + 1e-8)
-                ratio = (dist.log_prob(a) - old).exp()
+                ratio = (dist.log_prob(act) - old).exp()
                 clipped = ratio.clamp(1 - config.clip_epsilon, 1 + config.clip_epsilon)
                 pg = -torch.min(ratio * ad, clipped * ad).mean()
                 value_loss = (out[:, -1] - rt).pow(2).mean()
                 loss = (pg + config.value_coef * value_loss
                         - config.entropy_coef * dist.entropy().mean())
-                opt.zero_grad()
+                self.opt.zero_grad()
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-                opt.step()
+                torch.nn.utils.clip_grad_norm_(self.params, config.max_grad_norm)
+                self.opt.step()
+
+    def close(self) -> None:  # noqa: D102
+        self.envs.close()
+
+
+def pure_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
+    """Steady-state frames per second of a minimal pure-PyTorch PPO loop on the same settings."""
+    loop = PurePPO(config)
+    torch.set_flush_denormal(True)
+    frames, t0 = 0, None
+    while frames < config.total_frames:
+        if frames >= warmup and t0 is None:
+            t0 = _clocks()
+        loop.collect()
+        frames += config.frames_per_batch
+        loop.update()
     end = _clocks()
     torch.set_flush_denormal(False)
-    envs.close()
+    loop.close()
     return _fps(frames - warmup, t0, end)
+
+
+def _ms_per_batch(collect: Callable[[], Any], batches: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        collect()
+    start = time.process_time()
+    for _ in range(batches):
+        collect()
+    return (time.process_time() - start) / batches * 1e3
+
+
+def collection_ms(config: TrainConfig, batches: int) -> dict[str, float]:
+    """CPU ms per collected batch: the pure loop, TorchRL's bare collector, the recipe's.
+
+    ``"torchrl"`` is a TorchRL ``Collector`` on the bare env (``GymWrapper`` around
+    the same ``SyncVectorEnv``, no transform) with the recipe's actor; ``"recipe"``
+    is the recipe's own collector (its env stack and collection policy). Their
+    ratio to ``"pure"`` separates what TorchRL's env and collector layers cost from
+    what torchrl_fl's transforms add.
+    """
+    torch.set_flush_denormal(True)
+    pure = PurePPO(config)
+    constraints = make_constraints(config)
+    factory = runs.EnvFactory(config, constraints, config.seed)
+    env = factory()
+    agent = make_ppo_agent(config, env, constraints)
+    bare = GymWrapper(gym.vector.SyncVectorEnv(
+        [functools.partial(gym.make, config.game)] * config.num_envs,
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED), categorical_action_encoding=True)
+    bare.set_seed(config.seed)
+    collectors = {
+        "torchrl": Collector(bare, agent.policy, frames_per_batch=config.frames_per_batch,
+                             total_frames=-1, track_traj_ids=False,
+                             auto_register_policy_transforms=False),
+        "recipe": runs.make_collector(config, factory, env, agent.collection_policy),
+    }
+    out = {"pure": _ms_per_batch(pure.collect, batches)}
+    for name, collector in collectors.items():
+        batch = iter(collector)
+        out[name] = _ms_per_batch(lambda b=batch: next(b), batches)
+        collector.shutdown()
+    pure.close()
+    torch.set_flush_denormal(False)
+    return out
 
 
 def side_by_side(name_a, run_a, name_b, run_b, reps: int) -> tuple[float, float]:
@@ -177,6 +259,13 @@ def main() -> None:
     print("2) ppo.train() (baseline) vs a minimal pure-PyTorch PPO loop")
     p_fps, q_fps = side_by_side("recipe", lambda: pipeline_fps(base, warmup),
                                 "pure", lambda: pure_fps(base, warmup), args.reps)
+    print("3) collection alone: the pure loop, TorchRL's collector on the bare env, the recipe")
+    parts = []
+    for r in range(args.reps):
+        parts.append(collection_ms(base, batches=8))
+        print(f"  rep {r}: " + "   ".join(f"{k} {v:6.1f} ms" for k, v in parts[-1].items()),
+              flush=True)
+    ms = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
     print()
     print("CPU-time frames per second, medians:")
     print(f"{'comparison':<44}{'A fps':>9}{'B fps':>9}{'ratio':>8}{'target':>8}")
@@ -184,6 +273,14 @@ def main() -> None:
           f"{m_fps / u_fps:8.2f}{'>=0.95':>8}")
     print(f"{'ppo.train() / pure PyTorch PPO':<44}{p_fps:9.0f}{q_fps:9.0f}"
           f"{p_fps / q_fps:8.2f}{'>=1.00':>8}")
+    print()
+    print(f"CPU ms per batch of {base.frames_per_batch} frames, collection alone, medians:")
+    print(f"  pure loop {ms['pure']:.1f}, TorchRL collector on the bare env {ms['torchrl']:.1f}, "
+          f"recipe {ms['recipe']:.1f}")
+    print(f"  pure / TorchRL bare collector: {ms['pure'] / ms['torchrl']:.2f} (the most the "
+          "recipe's collection could reach with zero-cost transforms)")
+    print(f"  TorchRL bare collector / recipe: {ms['torchrl'] / ms['recipe']:.2f} (what "
+          "RewardSum, StepCounter, the monitors and the value-writing policy leave)")
 
 
 if __name__ == "__main__":
