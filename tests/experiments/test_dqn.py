@@ -286,3 +286,53 @@ def test_a_run_too_short_to_learn_says_so(tmp_path, caplog):
 def test_load_agent_refuses_a_device_that_is_not_here(tmp_path):
     with pytest.raises(ConfigError, match="device='meta' cannot run agents"):
         load_agent(tmp_path, device="meta")
+
+
+def _recorded_potentials(monkeypatch) -> list:
+    """The PotentialShaping transform of each training env the recipe builds, in order."""
+    from torchrl_fl.experiments import runs
+    from torchrl_fl.transforms import PotentialShaping
+
+    built, make = [], runs.EnvFactory.__call__
+
+    def recording(self, worker=0):
+        env = make(self, worker)
+        built.extend(t for t in env.transform if isinstance(t, PotentialShaping))
+        return env
+
+    monkeypatch.setattr(runs.EnvFactory, "__call__", recording)
+    return built
+
+
+def test_a_learned_potential_is_checkpointed_and_resumed(tmp_path, monkeypatch):
+    potentials = _recorded_potentials(monkeypatch)
+    config = tiny(tmp_path, potential="learned", log="none")
+    run_dir = train(config, callback=lambda row: row["frames"] >= 128)
+    saved = load_checkpoint(run_dir / "checkpoint.pt")
+    assert saved["frames"] == 128 and not (run_dir / "final.pt").exists()
+    trained = potentials[0]._table.clone()
+    assert (trained > 0).any()  # it learned: h(q) > 0 where a violation was seen
+    torch.testing.assert_close(saved["potential"]["_table"], trained)
+
+    # resuming at the checkpoint's own frame count: the env's potential is the saved one
+    train(config.replace(total_frames=128))
+    assert len(potentials) == 2
+    torch.testing.assert_close(potentials[1]._table, trained)
+
+    # an older checkpoint, written before potentials were saved, still resumes (from zeros)
+    del saved["potential"]
+    atomic_save(saved, run_dir / "checkpoint.pt")
+    (run_dir / "final.pt").unlink()
+    train(config.replace(total_frames=128))
+    assert not potentials[2]._table.any()
+
+    # a run without a potential stores None
+    plain = tiny(tmp_path / "plain", total_frames=64, log="none")
+    assert load_checkpoint(train(plain) / "checkpoint.pt")["potential"] is None
+
+
+def test_a_learned_potential_refuses_worker_processes(tmp_path):
+    config = tiny(tmp_path / "runs", potential="learned", num_workers=2, num_envs=2)
+    with pytest.raises(ConfigError, match="potential='learned' with num_workers=2"):
+        train(config)
+    assert not (tmp_path / "runs").exists()

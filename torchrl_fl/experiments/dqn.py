@@ -24,15 +24,17 @@ started with TorchRL's default ``spawn`` method, so scripts calling
 :func:`train` need the usual ``if __name__ == "__main__":`` guard.
 
 **Run folder** (``output_dir/name``): ``config.json``; ``checkpoint.pt``
-(atomic; networks, target network, optimizer, counters, RNG states);
+(atomic; networks, target network, optimizer, counters, RNG states, the learned
+potential of ``potential="learned"``);
 ``final.pt`` (the Q-network's state dict, the config and package versions);
 ``metrics.csv`` (one row per ``log_every_frames``: frames, fps, raw episode
 reward, episode length, violations per episode of each constraint, loss,
 epsilon, ...); ``logs/`` (the TorchRL logger's files, appended to on resume).
 
 **Resuming.** ``train(config)`` on a folder with a checkpoint continues from
-it: same weights, optimizer state, target network, frame and update counters
-and RNG states; ``metrics.csv`` rows past the checkpoint are dropped. The
+it: same weights, optimizer state, target network, frame and update counters,
+RNG states and learned potential (a learned potential trains inside the envs, so
+it needs ``num_workers=0``); ``metrics.csv`` rows past the checkpoint are dropped. The
 replay buffer is saved only with ``checkpoint_buffer=True`` (it can be hundreds
 of MB); otherwise, after resuming, learning waits until the buffer holds
 ``init_random_frames`` transitions again, collected with the restored epsilon.
@@ -175,7 +177,8 @@ def train(
         The run folder (see the module docstring for its files).
 
     Raises:
-        ConfigError: If the checkpoint's config differs in a field outside
+        ConfigError: If the config has a learned potential with worker processes,
+            the checkpoint's config differs in a field outside
             :data:`RESUMABLE_FIELDS`, the device is not available, the game's
             observations do not fit its network, or the logger is unavailable
             (all before any file is written).
@@ -191,6 +194,7 @@ def train(
         ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
     """
     # Everything that can be checked is checked before a file is read, written or deleted.
+    runs.check_potential(config)
     check_device(config.device)
     check_game(config.game)
     make_constraints(config)  # each preset fits the game's actions
@@ -313,11 +317,14 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     factory = runs.EnvFactory(
         config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
     env = factory()
+    shaping = runs.potential_shaping(env)
     agent = make_agent(config, env, constraints)
     learner = _Learner(config, agent.value_network, env.full_action_spec_unbatched["action"],
                        LagrangianPenalty.from_config(config, constraints))
     if state is not None:
         learner.load_state_dict(state["learner"])
+        if shaping is not None and state.get("potential") is not None:
+            shaping.load_state_dict(state["potential"])
         runs.set_rng_state(state["rng"])
         logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
     egreedy = agent.policy[-1]
@@ -367,7 +374,8 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                 if frames >= next_ckpt or stop or done:
                     next_ckpt += config.checkpoint_every_frames
                     save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
-                         rng=runs.rng_state())
+                         rng=runs.rng_state(),
+                         potential=None if shaping is None else shaping.state_dict())
                 if stop or done:
                     break
         finally:

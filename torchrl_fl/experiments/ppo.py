@@ -82,7 +82,6 @@ from torchrl_fl.experiments.lagrange import LagrangianPenalty
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.modules import make_q_actor, masked_actor, minatar_dqn, nature_dqn
 from torchrl_fl.objectives import PPOLagrangianLoss
-from torchrl_fl.transforms import PotentialShaping
 
 __all__ = ["PPOAgent", "load_agent", "make_ppo_agent", "train"]
 
@@ -218,12 +217,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
 def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
     env = make_env(config.game, constraints, seed=seed,
                    **runs.env_kwargs(config, training=training))
-    return env, _shaping(env)
-
-
-def _shaping(env) -> PotentialShaping | None:
-    shaping = [t for t in env.transform if isinstance(t, PotentialShaping)]
-    return shaping[0] if shaping else None
+    return env, runs.potential_shaping(env)
 
 
 class _Learner:
@@ -357,10 +351,7 @@ def _check(config: TrainConfig) -> None:
     if config.algo != "ppo":
         raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
                           "torchrl_fl.experiments.recipes.train to dispatch on it.")
-    if config.num_workers and config.potential == "learned":
-        raise ConfigError(f"potential='learned' with num_workers={config.num_workers}: the learned "
-                          "potential trains inside each worker's env, out of the checkpoint's "
-                          "reach; use num_workers=0 or another potential.")
+    runs.check_potential(config)
     if config.enforce_train:
         raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
                           "use a method with the constraint mask.")
@@ -430,7 +421,7 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
     factory = runs.EnvFactory(
         config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
     env = factory()
-    shaping = _shaping(env)
+    shaping = runs.potential_shaping(env)
     agent = make_ppo_agent(config, env, constraints)
     learner = _Learner(config, agent, constraints)
     if state is not None:

@@ -6,8 +6,9 @@ atomic checkpoints in :data:`CHECKPOINT_FORMAT`, ``metrics.csv`` (one
 :class:`Metrics` row per logging window) and the TorchRL logger's files. Both
 collect through :func:`make_collector` (in process, in worker processes or on Ray
 actors, the envs built by an :class:`EnvFactory`), run under :func:`cpu_settings`,
-save and restore RNG states with :func:`rng_state` / :func:`set_rng_state`, and
-refuse to resume a changed config with :func:`check_resumable`.
+save and restore RNG states with :func:`rng_state` / :func:`set_rng_state` and a
+learned potential with :func:`potential_shaping`'s state dict, and refuse to
+resume a changed config with :func:`check_resumable`.
 """
 
 from __future__ import annotations
@@ -33,11 +34,12 @@ from torchrl_fl.experiments.envs import is_atari, make_env
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import atomic_write
 from torchrl_fl.experiments.results import package_versions
+from torchrl_fl.transforms import PotentialShaping
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "check_resumable", "cpu_settings",
-    "env_kwargs", "make_collector", "make_logger", "package_versions", "progress_bar",
-    "rng_state", "set_rng_state",
+    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "check_potential", "check_resumable",
+    "cpu_settings", "env_kwargs", "make_collector", "make_logger", "package_versions",
+    "potential_shaping", "progress_bar", "rng_state", "set_rng_state",
 ]
 
 #: The layout version written into every checkpoint.
@@ -59,6 +61,55 @@ def env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
         lookahead=config.lookahead, potential=config.potential if training else "none",
         potential_scale=config.penalty or -1.0, gamma=config.gamma,
     )
+
+
+def check_potential(config: TrainConfig) -> None:
+    """Refuse a learned potential with worker processes.
+
+    A learned :class:`~torchrl_fl.transforms.PotentialShaping` trains inside the
+    env it belongs to; in a worker's env it would train there, out of the
+    checkpoint's reach.
+
+    Args:
+        config: The run's settings (``potential``, ``num_workers``).
+
+    Raises:
+        ConfigError: For ``potential="learned"`` with ``num_workers >= 1``.
+
+    Example:
+        >>> check_potential(TrainConfig(potential="learned", num_workers=1))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.experiments.config.ConfigError: potential='learned' with num_workers=1: ...
+    """
+    if config.num_workers and config.potential == "learned":
+        raise ConfigError(f"potential='learned' with num_workers={config.num_workers}: the learned "
+                          "potential trains inside each worker's env, out of the checkpoint's "
+                          "reach; use num_workers=0 or another potential.")
+
+
+def potential_shaping(env) -> PotentialShaping | None:
+    """The env's :class:`~torchrl_fl.transforms.PotentialShaping` transform, if it has one.
+
+    A learned potential is state of the training env: the recipes checkpoint its
+    ``state_dict()`` and load it back on resume.
+
+    Args:
+        env: An env from :func:`~torchrl_fl.experiments.envs.make_env`.
+
+    Returns:
+        The transform, or ``None`` for an env without a potential.
+
+    Example:
+        >>> from torchrl_fl.experiments.envs import make_constraints
+        >>> cs = make_constraints("MinAtar/Breakout-v1", ["no-1d-dithering"], penalty=-1.0)
+        >>> potential_shaping(make_env("MinAtar/Breakout-v1", cs, potential="learned")).learned
+        True
+        >>> potential_shaping(make_env("MinAtar/Breakout-v1", cs)) is None
+        True
+    """
+    shaping = [t for t in env.transform if isinstance(t, PotentialShaping)]
+    return shaping[0] if shaping else None
 
 
 class EnvFactory:
