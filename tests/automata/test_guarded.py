@@ -325,6 +325,12 @@ def test_lookahead_mask_assumes_the_worst_labels():
     # the state after n under x is losing: the labels may be x next, whatever we do
     after = ldfa.trace([("n", {"x"})])[-1]
     assert after not in ldfa.winning_states() and after not in ldfa.accepting
+    # the DOT source draws it dashed, and the accepting states (also losing) as accepting only
+    dot = ldfa.to_dot().splitlines()
+    assert f"  {after} [style=dashed];" in dot and f"  {start} [style=dashed];" not in dot
+    for violation in ldfa.accepting:
+        assert f"  {violation} [shape=doublecircle];" in dot
+        assert f"  {violation} [style=dashed];" not in dot
 
 
 def test_edge_labels_name_actions_and_guards():

@@ -29,6 +29,7 @@ from ._graph import (
     _reversed_edges,
 )
 from .alphabet import ActionAlphabet, check_symbols
+from .drawing import dot_source
 from .errors import AlphabetError, AutomataError, UnknownSymbolError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -736,18 +737,10 @@ class DFA:
               1 -> 1 [label="a, b"];
             }
         """
-        lines = ["digraph DFA {", "  rankdir=LR;", "  node [shape=circle];"]
-        lines += ["  __start [shape=point];", f"  __start -> {self.start};"]
-        dead = self.dead_ends()
-        for q in range(self.num_states):
-            if q in self.accepting:
-                lines.append(f"  {q} [shape=doublecircle];")
-            elif q in dead:
-                lines.append(f"  {q} [style=dashed];")
-        for (q, t), symbols in self._edges().items():
-            lines.append(f'  {q} -> {t} [label="{", ".join(symbols)}"];')
-        lines.append("}")
-        return "\n".join(lines)
+        labels = {edge: ", ".join(symbols) for edge, symbols in self._edges().items()}
+        return dot_source(num_states=self.num_states, start=self.start,
+                          accepting=self.accepting, dead_ends=self.dead_ends(),
+                          edge_labels=labels)
 
 
 def product_allowed_table(

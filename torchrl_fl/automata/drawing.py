@@ -1,4 +1,4 @@
-"""Drawings of DFAs with networkx and matplotlib (no graphviz needed).
+"""Drawings of DFAs: with networkx and matplotlib (no graphviz needed), or in DOT.
 
 :func:`draw_dfa` builds a :class:`matplotlib.figure.Figure` directly (no
 ``pyplot``, so no global state and no GUI backend), or draws on the caller's
@@ -6,12 +6,15 @@ axes (``draw_dfa(dfa, ax=ax)``), which is how a notebook or a sphinx-gallery
 script shows it through ``pyplot``. matplotlib and networkx are imported when
 it is called, so this package stays light. For graphviz, write
 :meth:`DFA.to_dot() <torchrl_fl.automata.DFA.to_dot>` to a file and render it
-with ``dot``.
+with ``dot``; both ``to_dot`` methods (of a DFA and of a
+:class:`~torchrl_fl.automata.LabeledDFA`) write their source with
+:func:`dot_source`, each passing its own edge labels and dead ends.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Collection, Mapping
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -21,7 +24,7 @@ if TYPE_CHECKING:
     from .dfa import DFA
     from .labeled import LabeledDFA
 
-__all__ = ["draw_dfa"]
+__all__ = ["dot_source", "draw_dfa"]
 
 
 def draw_dfa(
@@ -86,3 +89,55 @@ def draw_dfa(
     ax.set_title(title or f"DFA: {n} states, accepting (red) = violation, grey = dead end")
     ax.set_axis_off()
     return ax.figure
+
+
+def dot_source(
+    *,
+    num_states: int,
+    start: int,
+    accepting: Collection[int],
+    dead_ends: Collection[int],
+    edge_labels: Mapping[tuple[int, int], str],
+) -> str:
+    """An automaton in Graphviz DOT, from its states and its labelled edges.
+
+    Accepting states are double circles, dead ends that are not accepting
+    are dashed, an arrow from an invisible point marks the start, and each
+    edge ``(q, t)`` is written once, in the order of ``edge_labels``, with
+    its label.
+
+    Args:
+        num_states: The states are ``0..num_states-1``.
+        start: The start state.
+        accepting: The accepting (violation) states.
+        dead_ends: The states drawn dashed (an accepting one is drawn as accepting).
+        edge_labels: Per pair of states joined by some step, the label of the edge.
+
+    Returns:
+        The DOT source.
+
+    Example:
+        >>> dot = dot_source(num_states=3, start=0, accepting={1, 2}, dead_ends={0, 2},
+        ...                  edge_labels={(0, 2): "a", (2, 1): "a, b"})
+        >>> for line in dot.splitlines()[4:]:  # after the header of DFA.to_dot's example
+        ...     print(line)
+          __start -> 0;
+          0 [style=dashed];
+          1 [shape=doublecircle];
+          2 [shape=doublecircle];
+          0 -> 2 [label="a"];
+          2 -> 1 [label="a, b"];
+        }
+    """
+    lines = ["digraph DFA {", "  rankdir=LR;", "  node [shape=circle];"]
+    lines += ["  __start [shape=point];", f"  __start -> {start};"]
+    for q in range(num_states):
+        if q in accepting:
+            lines.append(f"  {q} [shape=doublecircle];")
+        elif q in dead_ends:
+            lines.append(f"  {q} [style=dashed];")
+    for (q, t), label in edge_labels.items():
+        lines.append(f'  {q} -> {t} [label="{label}"];')
+    lines.append("}")
+    return "\n".join(lines)
+

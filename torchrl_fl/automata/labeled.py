@@ -27,6 +27,7 @@ import numpy as np
 
 from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
+from .drawing import dot_source
 from .errors import AlphabetError, AutomataError, UnknownSymbolError
 from .propositions import PropositionError, Propositions
 
@@ -434,18 +435,10 @@ class LabeledDFA:
               1 -> 1 [label="f<x>"];
             }
         """
-        lines = ["digraph DFA {", "  rankdir=LR;", "  node [shape=circle];"]
-        lines += ["  __start [shape=point];", f"  __start -> {self.start};"]
-        winning = self.winning_states()
-        for q in range(self.num_states):
-            if q in self.accepting:
-                lines.append(f"  {q} [shape=doublecircle];")
-            elif q not in winning:
-                lines.append(f"  {q} [style=dashed];")
-        for (q, t), label in self.edge_labels().items():
-            lines.append(f'  {q} -> {t} [label="{label}"];')
-        lines.append("}")
-        return "\n".join(lines)
+        losing = frozenset(range(self.num_states)) - self.winning_states()
+        return dot_source(num_states=self.num_states, start=self.start,
+                          accepting=self.accepting, dead_ends=losing,
+                          edge_labels=self.edge_labels())
 
     def to_networkx(self):
         """The DFA as a :class:`networkx.DiGraph`, edges labelled as in :meth:`edge_labels`.
