@@ -345,3 +345,24 @@ def test_env_mask_errors():
         td_for([c], torch.tensor([[1.0, 2.0, 3.0, 4.0]]), [c.start], torch.tensor([[1, 1, 0, 0]]))
     )
     assert out["action"].tolist() == [1]
+
+
+def test_read_action_mask_and_count_no_allowed_for_callers_of_select():
+    c = regex("no-a", ".* a")  # "a" always violates
+    enforcer = ConstraintEnforcer(given_q_actor(Categorical(4)), c, action_mask_key="env_mask")
+    td = td_for([c], torch.zeros(2, 2, 4), [c.start],
+                torch.tensor([[[1, 0, 0, 0], [0, 0, 0, 0]], [[0, 1, 1, 0], [1, 0, 0, 1]]]))
+    env_mask = enforcer.read_action_mask(td, 4)  # [2, 2, A] read as [4, A], all-False allows all
+    assert env_mask.dtype == torch.bool
+    assert env_mask.tolist() == [[True, False, False, False], [True] * 4,
+                                 [False, True, True, False], [True, False, False, True]]
+    with pytest.raises(ConstraintError, match="expected 3 rows of 4 actions"):
+        enforcer.read_action_mask(td, 3)
+    _, _, no_allowed = enforcer.select(torch.zeros(4, 4), torch.zeros(4, 1), env_mask)
+    assert no_allowed.tolist() == [True, False, False, False]
+    enforcer.count_no_allowed(no_allowed)
+    enforcer.count_no_allowed(no_allowed)
+    assert enforcer.num_no_allowed == 2
+    without = ConstraintEnforcer(given_q_actor(Categorical(4)), c)
+    with pytest.raises(ConstraintError, match="reads no env mask"):
+        without.read_action_mask(td, 4)

@@ -96,6 +96,36 @@ def test_env_mask_is_anded_and_an_empty_and_uses_the_rule():
     assert td[FLAG].squeeze(-1).tolist() == [False, False, True]
 
 
+def test_env_mask_is_checked_and_its_no_allowed_rows_are_counted():
+    # Over l r n, "no-ll": after an l, only l is forbidden. An env mask that allows only l
+    # there leaves no allowed action: the row is flagged and counted, in forward and masks().
+    c = Constraint.from_regex("no-ll", ".* l l", ["l", "r", "n"])
+    mask = ConstraintMask(c, action_mask_key="action_mask")
+    after_l = c.dfa.run(["l"])
+    states = {c.state_key: torch.tensor([after_l, after_l, 0])}
+    with pytest.raises(MissingKeyError, match="'action_mask' .*action_mask_key.*missing"):
+        mask(TensorDict(states, [3]))
+    with pytest.raises(ConstraintError, match=r"shape \(3, 2\); expected 3 rows of 3 actions"):
+        mask(TensorDict({**states, "action_mask": torch.ones(3, 2, dtype=torch.bool)}, [3]))
+    with pytest.raises(ConstraintError, match=r"shape \(2, 3\); expected 3 rows of 3 actions"):
+        mask(TensorDict({**states, "action_mask": torch.ones(2, 3, dtype=torch.bool)}, []))
+    assert mask.num_no_allowed == 0
+    # an integer 0/1 mask is read as bool; an all-zero row allows every action
+    env = torch.tensor([[1, 0, 0], [0, 0, 0], [1, 0, 0]])
+    td = mask(TensorDict({**states, "action_mask": env}, [3]))
+    assert td[MASK].tolist() == [[True, False, False], [False, True, True], [True, False, False]]
+    assert td[FLAG].squeeze(-1).tolist() == [True, False, False]
+    assert mask.num_no_allowed == 1
+    mask(TensorDict({**states, "action_mask": env}, [3]))
+    assert mask.num_no_allowed == 2
+    _, no_allowed = mask.masks(torch.tensor([[after_l], [after_l], [after_l], [0]]),
+                               env[[0, 0, 1, 2]].bool())
+    assert no_allowed.tolist() == [True, True, False, False]
+    assert mask.num_no_allowed == 4
+    mask.enforcer.reset_counters()
+    assert mask.num_no_allowed == 0
+
+
 def test_bad_actors_and_inputs_raise_clear_errors():
     c = _no_triples()
     plain = ProbabilisticActor(

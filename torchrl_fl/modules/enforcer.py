@@ -558,6 +558,29 @@ class ConstraintEnforcer(TensorDictModuleBase):
         """
         return int(self._no_allowed_count)
 
+    def count_no_allowed(self, no_allowed: torch.Tensor) -> None:
+        """Adds the rows flagged in ``no_allowed`` to :attr:`num_no_allowed`.
+
+        For callers of :meth:`select` that want its no-allowed rows counted as
+        a forward counts them. It never reads the counter (no host
+        synchronization) and logs nothing.
+
+        Args:
+            no_allowed: bool, one flag per row (the last output of :meth:`select`).
+
+        Example:
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl_fl.constraint import Constraint
+            >>> c = Constraint.from_regex("no-l", ".* l", ["l"])  # every step violates
+            >>> enforcer = ConstraintEnforcer(
+            ...     TensorDictModule(lambda x: x, ["q"], ["action_value"]), c)
+            >>> _, _, none = enforcer.select(torch.zeros(3, 1), torch.zeros(3, 1))
+            >>> enforcer.count_no_allowed(none)
+            >>> enforcer.num_no_allowed
+            3
+        """
+        self._no_allowed_count.add_(no_allowed.sum())
+
     def reset_counters(self) -> None:
         """Sets :attr:`num_no_allowed` back to zero."""
         self._no_allowed_count.zero_()
@@ -621,8 +644,45 @@ class ConstraintEnforcer(TensorDictModuleBase):
                     f"this constraint ({int(wrong.shape[0])} bad row(s))."
                 )
 
-    def _env_mask(self, tensordict: TensorDictBase, num: int, num_actions: int) -> torch.Tensor:
-        """The mask at ``action_mask_key`` as bool ``[N, A]``; an all-False row allows all."""
+    def read_action_mask(
+        self, tensordict: TensorDictBase, num_rows: int, num_actions: int | None = None
+    ) -> torch.Tensor:
+        """The env's mask at ``action_mask_key``, checked, as :meth:`select` takes it.
+
+        The mask is reshaped to ``[N, A]``; a non-bool mask is read as
+        ``!= 0``, and an all-False row allows every action (as in a forward).
+
+        Args:
+            tensordict: Holds the mask, bool (or 0/1) ``[*B, A]``.
+            num_rows: ``N``, the number of rows the mask must hold (``B.numel()``).
+            num_actions: ``A`` (``None``: the constraints' number of actions).
+
+        Returns:
+            bool ``[N, A]``, never all False in a row.
+
+        Raises:
+            MissingKeyError: If the mask is missing from ``tensordict``.
+            ConstraintError: If it does not hold ``num_rows`` rows of
+                ``num_actions`` actions, or the enforcer has no ``action_mask_key``.
+
+        Example:
+            >>> from tensordict import TensorDict
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl_fl.constraint import Constraint
+            >>> c = Constraint.from_regex("no-ll", ".* l l", ["l", "r"])
+            >>> enforcer = ConstraintEnforcer(TensorDictModule(lambda x: x, ["q"],
+            ...     ["action_value"]), c, action_mask_key="env_mask")
+            >>> td = TensorDict({"env_mask": torch.tensor([[1, 0], [0, 0]])}, [2])
+            >>> enforcer.read_action_mask(td, 2).tolist()
+            [[True, False], [True, True]]
+        """
+        if self.action_mask_key is None:
+            raise ConstraintError(
+                "ConstraintEnforcer.read_action_mask: the enforcer reads no env mask "
+                "(action_mask_key=None); expected an enforcer built with action_mask_key."
+            )
+        if num_actions is None:
+            num_actions = self._violation.shape[-1]
         env_mask = tensordict.get(self.action_mask_key, None)
         if env_mask is None:
             raise MissingKeyError(
@@ -630,12 +690,12 @@ class ConstraintEnforcer(TensorDictModuleBase):
                 f"is missing from the input; expected a bool mask [*B, {num_actions}] written by "
                 "the env or a ConstraintMonitor, or pass action_mask_key=None."
             )
-        if env_mask.shape[-1] != num_actions or env_mask.numel() != num * num_actions:
+        if env_mask.shape[-1] != num_actions or env_mask.numel() != num_rows * num_actions:
             raise ConstraintError(
                 f"ConstraintEnforcer: the action mask at {self.action_mask_key!r} has shape "
-                f"{tuple(env_mask.shape)}; expected {num} rows of {num_actions} actions."
+                f"{tuple(env_mask.shape)}; expected {num_rows} rows of {num_actions} actions."
             )
-        env_mask = env_mask.reshape(num, num_actions)
+        env_mask = env_mask.reshape(num_rows, num_actions)
         if env_mask.dtype != torch.bool:
             env_mask = env_mask != 0
         return env_mask | ~env_mask.any(-1, keepdim=True)
@@ -759,7 +819,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
             self._check_states(states, batch)
         env_mask = None
         if self.action_mask_key is not None:
-            env_mask = self._env_mask(tensordict, num, num_actions)
+            env_mask = self.read_action_mask(tensordict, num, num_actions)
         stuck = not self._never_stuck or env_mask is not None
         if self._tabulated and (env_mask is None or self._rank_table.numel()):  # one row lookup
             joint = states[-1]
@@ -806,7 +866,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
                 flag = torch.zeros((*batch, 1), dtype=torch.bool, device=action.device)
             write(self.no_allowed_key, flag)
         if stuck:
-            self._no_allowed_count.add_(no_allowed.sum())
+            self.count_no_allowed(no_allowed)
             if not torch.compiler.is_compiling():
                 self._maybe_warn()
         return tensordict

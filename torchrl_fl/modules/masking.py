@@ -140,7 +140,7 @@ class ConstraintMask(TensorDictModuleBase):
         """
         zeros = torch.zeros(states.shape[0], self.num_actions, device=states.device)
         _, mask, no_allowed = self.enforcer.select(zeros, states, action_mask)
-        self.enforcer._no_allowed_count.add_(no_allowed.sum())
+        self.enforcer.count_no_allowed(no_allowed)
         return mask, no_allowed
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -165,7 +165,7 @@ class ConstraintMask(TensorDictModuleBase):
         stacked = torch.stack([s.reshape(num) for s in states], -1)
         env_mask = None
         if self.action_mask_key is not None:
-            env_mask = self.enforcer._env_mask(tensordict, num, self.num_actions)
+            env_mask = self.enforcer.read_action_mask(tensordict, num, self.num_actions)
         mask, no_allowed = self.masks(stacked, env_mask)
         tensordict.set(self.mask_key, mask.reshape(*batch, self.num_actions))
         if self.no_allowed_key is not None:
