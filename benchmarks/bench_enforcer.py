@@ -19,16 +19,12 @@ Run: ``python benchmarks/bench_enforcer.py [--quick]``.
 
 from __future__ import annotations
 
-import argparse
-import time
-
 import torch
+from _timing import clock, micro_args
 
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
 from torchrl_fl.modules import ConstraintEnforcer
-
-CLOCK = time.process_time
 
 
 def _batch(reset_td, constraints, size: int, seed: int = 0):
@@ -40,17 +36,14 @@ def _batch(reset_td, constraints, size: int, seed: int = 0):
 
 
 def _per_call_us(module, td, calls: int) -> float:
-    start = CLOCK()
+    start = clock()
     for _ in range(calls):
         module(td)
-    return (CLOCK() - start) / calls * 1e6
+    return (clock() - start) / calls * 1e6
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
+    args = micro_args(__doc__, "fewer repeats")
     torch.set_grad_enabled(False)
     config = TrainConfig.from_preset("minatar", method="dfa-onehot")
     constraints = make_constraints(config)

@@ -22,11 +22,11 @@ Run: ``python benchmarks/bench_labels.py [--quick]``.
 
 from __future__ import annotations
 
-import argparse
 import gc
 import time
 
 import torch
+from _timing import clock, micro_args
 from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
@@ -35,7 +35,6 @@ from torchrl_fl import Constraint, ConstraintMonitor
 from torchrl_fl.automata import presets
 from torchrl_fl.transforms import Labeler, MinAtarLabels
 
-CLOCK = time.process_time
 ACTIONS = ["n", "l", "r", "f"]
 PROPS = MinAtarLabels.propositions("space_invaders")
 
@@ -82,10 +81,10 @@ def bench_monitor(n: int, c: Constraint, iters: int) -> float:
         monitor._step(td, nxt)
     nexts = [base.clone(False) for _ in range(iters)]
     gc.collect()
-    start = CLOCK()
+    start = clock()
     for nxt in nexts:
         monitor._step(td, nxt)
-    return (CLOCK() - start) / iters / n * 1e9
+    return (clock() - start) / iters / n * 1e9
 
 
 def bench_labeler(n: int, fn, iters: int) -> float:
@@ -96,21 +95,14 @@ def bench_labeler(n: int, fn, iters: int) -> float:
     for td in tds[:10]:
         labeler._call(td.clone(False))
     gc.collect()
-    start = CLOCK()
+    start = clock()
     for td in tds:
         labeler._call(td)
-    return (CLOCK() - start) / iters / n * 1e9
+    return (clock() - start) / iters / n * 1e9
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats")
-    parser.add_argument("--wall", action="store_true", help="time in wall-clock seconds")
-    args = parser.parse_args()
-    global CLOCK
-    if args.wall:
-        CLOCK = time.perf_counter
-    torch.set_num_threads(1)
+    args = micro_args(__doc__, "fewer repeats")
     repeats = 3 if args.quick else 9
     plain = Constraint.from_regex("plain", ".* (l r){2}", ACTIONS)
     labeled = Constraint.from_regex("labeled", ".* (l r){2} & .* <!bullet-near>{4}", ACTIONS,

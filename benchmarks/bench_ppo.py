@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import functools
 import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -52,6 +51,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from _timing import clocks, fps, recipe_fps, side_by_side
 from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper
 
@@ -63,26 +63,9 @@ from torchrl_fl.experiments.ppo import make_ppo_agent, train
 from torchrl_fl.modules import minatar_dqn
 
 
-def _clocks() -> tuple[float, float]:
-    return time.process_time(), time.perf_counter()
-
-
-def _fps(frames: int, start: tuple[float, float], end: tuple[float, float]) -> tuple[float, float]:
-    return frames / (end[0] - start[0]), frames / (end[1] - start[1])
-
-
 def pipeline_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
     """Steady-state (CPU-time, wall-clock) fps of ``train(config)`` after ``warmup`` frames."""
-    marks: list[tuple[int, tuple[float, float]]] = []
-
-    def callback(row):
-        marks.append((int(row["frames"]), _clocks()))
-
-    with tempfile.TemporaryDirectory() as out:
-        train(config.replace(output_dir=out, log="none"), callback=callback)
-    marks = [m for m in marks if m[0] >= warmup]
-    (f0, c0), (f1, c1) = marks[0], marks[-1]
-    return _fps(f1 - f0, c0, c1)
+    return recipe_fps(train, config, warmup)
 
 
 class PurePPO:
@@ -170,14 +153,14 @@ def pure_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
     frames, t0 = 0, None
     while frames < config.total_frames:
         if frames >= warmup and t0 is None:
-            t0 = _clocks()
+            t0 = clocks()
         loop.collect()
         frames += config.frames_per_batch
         loop.update()
-    end = _clocks()
+    end = clocks()
     torch.set_flush_denormal(False)
     loop.close()
-    return _fps(frames - warmup, t0, end)
+    return fps(frames - warmup, t0, end)
 
 
 def _ms_per_batch(collect: Callable[[], Any], batches: int, warmup: int = 3) -> float:
@@ -222,17 +205,6 @@ def collection_ms(config: TrainConfig, batches: int) -> dict[str, float]:
     pure.close()
     torch.set_flush_denormal(False)
     return out
-
-
-def side_by_side(name_a, run_a, name_b, run_b, reps: int) -> tuple[float, float]:
-    """Median CPU-time fps of each side over ``reps`` interleaved runs."""
-    a, b = [], []
-    for r in range(reps):
-        a.append(run_a())
-        b.append(run_b())
-        print(f"  rep {r}: {name_a} {a[-1][0]:6.0f} fps (wall {a[-1][1]:5.0f})   "
-              f"{name_b} {b[-1][0]:6.0f} fps (wall {b[-1][1]:5.0f})", flush=True)
-    return statistics.median(x[0] for x in a), statistics.median(x[0] for x in b)
 
 
 def main() -> None:

@@ -26,14 +26,12 @@ from __future__ import annotations
 
 import argparse
 import copy
-import statistics
-import tempfile
-import time
 
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _timing import clocks, fps, recipe_fps, side_by_side
 
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments.config import TrainConfig
@@ -41,26 +39,9 @@ from torchrl_fl.experiments.dqn import epsilon_at, train
 from torchrl_fl.modules import minatar_dqn
 
 
-def _clocks() -> tuple[float, float]:
-    return time.process_time(), time.perf_counter()
-
-
-def _fps(frames: int, start: tuple[float, float], end: tuple[float, float]) -> tuple[float, float]:
-    return frames / (end[0] - start[0]), frames / (end[1] - start[1])
-
-
 def pipeline_fps(config: TrainConfig, warmup: int) -> tuple[float, float]:
     """Steady-state (CPU-time, wall-clock) fps of ``train(config)`` after ``warmup`` frames."""
-    marks: list[tuple[int, tuple[float, float]]] = []
-
-    def callback(row):
-        marks.append((int(row["frames"]), _clocks()))
-
-    with tempfile.TemporaryDirectory() as out:
-        train(config.replace(output_dir=out, log="none"), callback=callback)
-    marks = [m for m in marks if m[0] >= warmup]
-    (f0, c0), (f1, c1) = marks[0], marks[-1]
-    return _fps(f1 - f0, c0, c1)
+    return recipe_fps(train, config, warmup)
 
 
 def pure_fps(config: TrainConfig, warmup: int, tuned: bool = False) -> tuple[float, float]:
@@ -93,7 +74,7 @@ def pure_fps(config: TrainConfig, warmup: int, tuned: bool = False) -> tuple[flo
     obs_t = torch.from_numpy(obs)
     for frame in range(config.total_frames):
         if frame == warmup:
-            t0 = _clocks()
+            t0 = clocks()
         if rng.random() < epsilon_at(config, frame):
             action = int(rng.integers(num_actions))
         else:
@@ -120,20 +101,9 @@ def pure_fps(config: TrainConfig, warmup: int, tuned: bool = False) -> tuple[flo
             updates += 1
             if updates % period == 0:
                 q_target.load_state_dict(q.state_dict())
-    end = _clocks()
+    end = clocks()
     torch.set_flush_denormal(False)
-    return _fps(config.total_frames - warmup, t0, end)
-
-
-def side_by_side(name_a, run_a, name_b, run_b, reps: int) -> tuple[float, float]:
-    """Median CPU-time fps of each side over ``reps`` interleaved runs."""
-    a, b = [], []
-    for r in range(reps):
-        a.append(run_a())
-        b.append(run_b())
-        print(f"  rep {r}: {name_a} {a[-1][0]:6.0f} fps (wall {a[-1][1]:5.0f})   "
-              f"{name_b} {b[-1][0]:6.0f} fps (wall {b[-1][1]:5.0f})", flush=True)
-    return statistics.median(x[0] for x in a), statistics.median(x[0] for x in b)
+    return fps(config.total_frames - warmup, t0, end)
 
 
 def main() -> None:

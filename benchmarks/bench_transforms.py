@@ -28,19 +28,16 @@ Run: ``python benchmarks/bench_transforms.py [--quick]``.
 
 from __future__ import annotations
 
-import argparse
 import gc
-import time
 
 import torch
+from _timing import clock, clock_name, micro_args
 from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import Compose, EnvBase, GymEnv, StepCounter, Transform, TransformedEnv
 from torchrl.envs.transforms import ActionMask
 
 from torchrl_fl import ActionHistory, Constraint, ConstraintMonitor
-
-CLOCK = time.process_time
 
 
 class KeysOnly(Transform):
@@ -122,13 +119,13 @@ def bench_batch1(env_id: str, c: Constraint, steps: int, repeats: int) -> None:
     for _ in range(repeats):
         for name, env in envs.items():
             gc.collect()
-            start = CLOCK()
+            start = clock()
             loop(env, steps)
-            best[name] = min(best[name], (CLOCK() - start) / steps)
+            best[name] = min(best[name], (clock() - start) / steps)
     ref = best["env + StepCounter"]
-    clock = "wall" if CLOCK is time.perf_counter else "CPU"
+    kind = clock_name()
     print(f"\n{env_id}, batch 1, {c.name} ({c.num_states} states), best of {repeats} x "
-          f"{steps} steps, {clock} time")
+          f"{steps} steps, {kind} time")
     print(f"  {'configuration':34s} {'steps/s':>9s} {'us/step':>8s} {'vs StepCounter':>15s}")
     for name, t in best.items():
         print(f"  {name:34s} {1 / t:9.0f} {t * 1e6:8.1f} {ref / t:15.3f}")
@@ -166,21 +163,14 @@ def bench_step(n: int, c: Constraint, one_hot: bool, iters: int, **kwargs) -> fl
         monitor._step(td, nxt)
     nexts = [base_next.clone(False) for _ in range(iters)]
     gc.collect()
-    start = CLOCK()
+    start = clock()
     for nxt in nexts:
         monitor._step(td, nxt)
-    return (CLOCK() - start) / iters / n * 1e9
+    return (clock() - start) / iters / n * 1e9
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps and repeats")
-    parser.add_argument("--wall", action="store_true", help="time in wall-clock seconds")
-    args = parser.parse_args()
-    global CLOCK
-    if args.wall:
-        CLOCK = time.perf_counter
-    torch.set_num_threads(1)
+    args = micro_args(__doc__, "fewer steps and repeats")
     steps, repeats = (200, 5) if args.quick else (300, 25)
     step_repeats = 5 if args.quick else 15
     cartpole = Constraint.from_regex("no-lll", ".* l{3}", ["l", "r"], penalty=-1.0)
