@@ -47,11 +47,9 @@ holds the multiplier and a learned potential.
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import math
 import random
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -67,17 +65,16 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_fl.experiments import runs
-from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
+from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
     check_device,
-    check_game,
     is_atari,
     make_augmentation,
     make_constraints,
     make_env,
 )
-from torchrl_fl.experiments.io import atomic_save, atomic_write_json
+from torchrl_fl.experiments.io import atomic_save
 from torchrl_fl.experiments.lagrange import LagrangianPenalty
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.modules import make_q_actor, masked_actor, minatar_dqn, nature_dqn
@@ -351,7 +348,6 @@ def _check(config: TrainConfig) -> None:
     if config.algo != "ppo":
         raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
                           "torchrl_fl.experiments.recipes.train to dispatch on it.")
-    runs.check_potential(config)
     if config.enforce_train:
         raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
                           "use a method with the constraint mask.")
@@ -385,29 +381,11 @@ def train(
         ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
     """
     _check(config)
-    check_device(config.device)
-    check_game(config.game)
-    make_constraints(config)
-    if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
-        raise ConfigError("log='tensorboard' needs the tensorboard package (pip install "
-                          "tensorboard); use log='csv' otherwise.")
-    run_dir = Path(config.output_dir) / config.name
-    ckpt_path = run_dir / "checkpoint.pt"
-    state = None
-    if resume and ckpt_path.exists():
-        state = load_checkpoint(ckpt_path, device=config.device)
-        runs.check_resumable(state["config"], config)
-        if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
-            logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
-            return run_dir
-    elif run_dir.exists():
-        for name in ("checkpoint.pt", "final.pt", "metrics.csv", "config.json"):
-            (run_dir / name).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "logs", ignore_errors=True)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", config.to_dict())
+    run = runs.open_run(config, resume=resume)  # checks everything before touching a file
+    if run.finished:
+        return run.path
     with runs.cpu_settings(config.num_threads):
-        return _train(config, run_dir, state, progress=progress, callback=callback)
+        return _train(config, run.path, run.checkpoint, progress=progress, callback=callback)
 
 
 def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: bool,
@@ -436,17 +414,15 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                      "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
                     path)
 
-    stop = False
+    stopped = False
     if frames < config.total_frames:
         metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
                                runs.make_logger(config, run_dir), frames)
         if frames == 0 and metrics.logger is not None:
             metrics.logger.log_hparams(config.to_dict())
         count_keys = [c.count_key for c in constraints]
-        next_log = (frames // config.log_every_frames + 1) * config.log_every_frames
-        next_ckpt = (frames // config.checkpoint_every_frames + 1) * config.checkpoint_every_frames
         collector = runs.make_collector(config, factory, env, agent.collection_policy)
-        bar = runs.progress_bar(config, frames) if progress else None
+        schedule = runs.RunSchedule(config, metrics, frames, progress=progress, callback=callback)
         try:
             for data in collector:
                 frames += data.numel()
@@ -456,32 +432,22 @@ def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: 
                     learner.penalty.log(metrics.logger, frames)
                 if config.num_workers:  # on-policy: the next batch is collected with these weights
                     collector.update_policy_weights_()
-                done = frames >= config.total_frames
-                if bar is not None:
-                    bar.update(data.numel())
-                if frames >= next_log or done:
-                    next_log += config.log_every_frames
-                    row = metrics.row(frames, learner.updates, learner.mean_loss(), math.nan)
-                    if bar is not None:
-                        bar.set_postfix(fps=f"{row['fps']:.0f}",
-                                        reward=f"{metrics.last_reward:.2f}",
-                                        violations=f"{metrics.last_violations:.2f}",
-                                        refresh=False)
-                    stop = callback is not None and callback(row) is True
-                if frames >= next_ckpt or stop or done:
-                    next_ckpt += config.checkpoint_every_frames
+                schedule.advance(frames)
+                if schedule.row_due():
+                    schedule.write_row(learner.updates, learner.mean_loss(), math.nan)
+                if schedule.checkpoint_due():
                     save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
                          rng=runs.rng_state(),
                          potential=None if shaping is None else shaping.state_dict())
-                if stop or done:
+                if schedule.stopped or schedule.done:
                     break
         finally:
             collector.shutdown()
-            if bar is not None:
-                bar.close()
+            schedule.close()
+        stopped = schedule.stopped
     else:
         env.close()
-    if not stop:
+    if not stopped:
         save(run_dir / "final.pt", versions=runs.package_versions())
         logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
     return run_dir

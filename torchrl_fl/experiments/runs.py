@@ -4,11 +4,13 @@ The DQN recipe (:mod:`~torchrl_fl.experiments.dqn`) and the PPO recipe
 (:mod:`~torchrl_fl.experiments.ppo`) write the same run folder: ``config.json``,
 atomic checkpoints in :data:`CHECKPOINT_FORMAT`, ``metrics.csv`` (one
 :class:`Metrics` row per logging window) and the TorchRL logger's files. Both
-collect through :func:`make_collector` (in process, in worker processes or on Ray
-actors, the envs built by an :class:`EnvFactory`), run under :func:`cpu_settings`,
-save and restore RNG states with :func:`rng_state` / :func:`set_rng_state` and a
-learned potential with :func:`potential_shaping`'s state dict, and refuse to
-resume a changed config with :func:`check_resumable`.
+check the config and open that folder with :func:`open_run` (refusing to resume
+a changed config with :func:`check_resumable`), collect through
+:func:`make_collector` (in process, in worker processes or on Ray actors, the
+envs built by an :class:`EnvFactory`), run under :func:`cpu_settings`, time
+their rows, checkpoints and stop with a :class:`RunSchedule`, and save and
+restore RNG states with :func:`rng_state` / :func:`set_rng_state` and a learned
+potential with :func:`potential_shaping`'s state dict.
 """
 
 from __future__ import annotations
@@ -16,31 +18,43 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import importlib.util
 import io
+import logging
 import math
 import random
+import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 
+from torchrl_fl.experiments.checkpoint import load_checkpoint, verify_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import is_atari, make_env
+from torchrl_fl.experiments.envs import (
+    check_device,
+    check_game,
+    is_atari,
+    make_constraints,
+    make_env,
+)
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
-from torchrl_fl.experiments.io import atomic_write
+from torchrl_fl.experiments.io import atomic_write, atomic_write_json
 from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.transforms import PotentialShaping
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "check_potential", "check_resumable",
-    "cpu_settings", "env_kwargs", "make_collector", "make_logger", "package_versions",
-    "potential_shaping", "progress_bar", "rng_state", "set_rng_state",
+    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "RunFolder", "RunSchedule", "check_potential",
+    "check_resumable", "cpu_settings", "env_kwargs", "make_collector", "make_logger", "open_run",
+    "package_versions", "potential_shaping", "progress_bar", "rng_state", "set_rng_state",
 ]
+
+logger = logging.getLogger(__name__)
 
 #: The layout version written into every checkpoint.
 CHECKPOINT_FORMAT = 1
@@ -308,6 +322,188 @@ class Metrics:
                     self.logger.log_scalar(f"train/{k}", v, step=frames)
         self.reset(frames, now)
         return row
+
+
+class RunFolder(NamedTuple):
+    """A run folder as :func:`open_run` leaves it.
+
+    Attributes:
+        path: The folder (``output_dir/name``).
+        checkpoint: The checkpoint to resume from, or ``None`` for a fresh start.
+        finished: The run is already trained: nothing was written, there is nothing to do.
+    """
+
+    path: Path
+    checkpoint: dict[str, Any] | None
+    finished: bool
+
+
+def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
+    """Check a run's config, then open its folder to train in (a fresh start or a resume).
+
+    Everything that can be checked is checked before a file is read, written or
+    deleted: the device, the game, the constraints, the logger, a learned
+    potential's workers. Then, with ``resume`` and a ``checkpoint.pt``, the
+    checkpoint is loaded and its config compared with ``config``; a run already
+    trained to ``total_frames`` with a sound ``final.pt`` is left as it is.
+    Otherwise the folder's previous outputs are deleted (a fresh start). Either
+    way ``config.json`` is then written.
+
+    Args:
+        config: The run's settings.
+        resume: Continue from ``checkpoint.pt`` when the folder has one; ``False``
+            starts over.
+
+    Returns:
+        The folder, the checkpoint to resume from, and whether the run is finished.
+
+    Raises:
+        ConfigError: If the device, game, constraints or logger do not fit, a
+            learned potential has worker processes (:func:`check_potential`), or
+            the checkpoint's config differs outside the resumable fields
+            (:func:`check_resumable`).
+        CheckpointError: If ``checkpoint.pt``, or the ``final.pt`` of a run
+            trained to the end, is damaged.
+
+    Example:
+        >>> import tempfile
+        >>> config = TrainConfig(log="none", output_dir=tempfile.mkdtemp())
+        >>> run = open_run(config, resume=True)
+        >>> run.checkpoint is None, run.finished, [p.name for p in run.path.iterdir()]
+        (True, False, ['config.json'])
+    """
+    check_potential(config)
+    check_device(config.device)
+    check_game(config.game)
+    make_constraints(config)  # each preset fits the game's actions
+    if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError("log='tensorboard' needs the tensorboard package (pip install "
+                          "tensorboard); use log='csv' otherwise.")
+    run_dir = Path(config.output_dir) / config.name
+    ckpt_path = run_dir / "checkpoint.pt"
+    state = None
+    if resume and ckpt_path.exists():
+        state = load_checkpoint(ckpt_path, device=config.device)
+        check_resumable(state["config"], config)
+        # a damaged final.pt is reported (CheckpointError), never taken as "already trained"
+        if state["frames"] >= config.total_frames and verify_checkpoint(run_dir / "final.pt"):
+            logger.info("%s is already trained (%d frames).", run_dir, state["frames"])
+            return RunFolder(run_dir, state, finished=True)
+    elif run_dir.exists():
+        for name in ("checkpoint.pt", "final.pt", "metrics.csv", "config.json"):
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "logs", ignore_errors=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", config.to_dict())
+    return RunFolder(run_dir, state, finished=False)
+
+
+class RunSchedule:
+    """When a training loop writes a metrics row, saves a checkpoint and stops; its progress bar.
+
+    After each collected batch the loop calls :meth:`advance`, then writes a row
+    if :meth:`row_due` and saves a checkpoint if :meth:`checkpoint_due`, and stops
+    when :attr:`stopped` or :attr:`done`. A row is due at the first batch that
+    reaches the next multiple of ``log_every_frames``, a checkpoint at the next
+    multiple of ``checkpoint_every_frames``, and both at the last batch. Each due
+    answer moves its schedule one period on (so with batches longer than a period
+    every batch is due). The callback sees each row; if it returns ``True`` the
+    run stops, after a checkpoint.
+
+    Args:
+        config: The run's settings (``log_every_frames``, ``checkpoint_every_frames``,
+            ``total_frames``).
+        metrics: The run's :class:`Metrics`, which writes the rows.
+        frames: The frames collected before the loop (a resumed run's checkpoint).
+        progress: Show a tqdm progress bar (frames per second, raw episode reward,
+            violations per episode).
+        callback: Called with each row (a dict); ``True`` asks to stop.
+
+    Attributes:
+        frames: The frames collected so far.
+        stopped: Whether the callback asked to stop.
+
+    Example:
+        >>> import tempfile
+        >>> config = TrainConfig(total_frames=96, log_every_frames=32,
+        ...                      checkpoint_every_frames=64)
+        >>> metrics = Metrics(Path(tempfile.mkdtemp()) / "metrics.csv", [], None, 0)
+        >>> schedule = RunSchedule(config, metrics, 0, progress=False, callback=None)
+        >>> for frames in (16, 32, 48, 64, 80, 96):
+        ...     schedule.advance(frames)
+        ...     print(frames, schedule.row_due(), schedule.checkpoint_due(), schedule.done)
+        16 False False False
+        32 True False False
+        48 False False False
+        64 True True False
+        80 False False False
+        96 True True True
+    """
+
+    def __init__(self, config: TrainConfig, metrics: Metrics, frames: int, *, progress: bool,
+                 callback: Callable[[dict[str, float]], Any] | None) -> None:
+        self.config, self.metrics, self.callback = config, metrics, callback
+        self.frames, self.stopped = frames, False
+        self.next_row = (frames // config.log_every_frames + 1) * config.log_every_frames
+        self.next_checkpoint = ((frames // config.checkpoint_every_frames + 1)
+                                * config.checkpoint_every_frames)
+        self.bar = progress_bar(config, frames) if progress else None
+
+    @property
+    def done(self) -> bool:
+        """Whether the run has collected its ``total_frames``."""
+        return self.frames >= self.config.total_frames
+
+    def advance(self, frames: int) -> None:
+        """Move to ``frames`` collected (and the progress bar with it)."""
+        if self.bar is not None:
+            self.bar.update(frames - self.frames)
+        self.frames = frames
+
+    def row_due(self) -> bool:
+        """Whether a metrics row is due (write it with :meth:`write_row`).
+
+        A yes moves the row schedule one period on.
+        """
+        if self.frames >= self.next_row or self.done:
+            self.next_row += self.config.log_every_frames
+            return True
+        return False
+
+    def write_row(self, updates: int, loss: float, epsilon: float) -> dict[str, float]:
+        """Close the metrics window as a row, show it on the bar, and ask the callback.
+
+        Args:
+            updates: Gradient updates so far.
+            loss: The mean loss over the window.
+            epsilon: The exploration epsilon (NaN where there is none).
+
+        Returns:
+            The row (:meth:`Metrics.row`).
+        """
+        row = self.metrics.row(self.frames, updates, loss, epsilon)
+        if self.bar is not None:
+            self.bar.set_postfix(fps=f"{row['fps']:.0f}",
+                                 reward=f"{self.metrics.last_reward:.2f}",
+                                 violations=f"{self.metrics.last_violations:.2f}",
+                                 refresh=False)
+        self.stopped = self.callback is not None and self.callback(row) is True
+        return row
+
+    def checkpoint_due(self) -> bool:
+        """Whether a checkpoint is due: on schedule, at a stop or at the end.
+
+        A yes moves the checkpoint schedule one period on.
+        """
+        if self.frames >= self.next_checkpoint or self.stopped or self.done:
+            self.next_checkpoint += self.config.checkpoint_every_frames
+            return True
+        return False
+
+    def close(self) -> None:
+        """Close the progress bar."""
+        if self.bar is not None:
+            self.bar.close()
 
 
 def check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
