@@ -1,8 +1,8 @@
 """The masking guarantee on many random stacks: the harness of tests/test_guarantees.py, longer.
 
 Draws scenarios (random monitors, reset modes, env kinds and batch sizes,
-ActionMask or not, rand_action or the enforcer, dtype casts, partial resets;
-see ``tests/_guarantees.py``) one seed after the other until ``--steps``
+ActionMask or not, rand_action, the enforcer or a masked actor, dtype casts,
+partial resets; see ``tests/_guarantees.py``) one seed after the other until ``--steps``
 env-steps are covered or ``--time-limit`` seconds have passed, checks every
 step against the offline replay, and prints the env-steps covered, the misses
 per category (a miss is a step that breaks a guarantee), the failing seeds

@@ -6,8 +6,10 @@ single env, a ``SerialEnv``/``ParallelEnv`` (monitors outside or inside the
 workers), a natively vectorized env (``GymEnv(num_envs=N)`` or a batched toy
 env), with or without an env's own mask, with or without ``ActionMask()``
 outermost, after random ``.to(dtype)`` calls, driven by ``env.rand_action`` or
-by a :class:`~torchrl_fl.ConstraintEnforcer` over random Q-values, with random
-partial resets.
+by a :class:`~torchrl_fl.ConstraintEnforcer` over random Q-values, or by a
+masked policy (:func:`~torchrl_fl.modules.masked_actor`: a ``ProbabilisticActor``
+with ``MaskedCategorical``/``MaskedOneHotCategorical`` over random logits, as
+masked PPO samples), with random partial resets.
 
 Every step is checked against an offline replay in plain Python
 (``dfa.step`` over symbols, and a lookahead computed here from ``dfa.step``,
@@ -15,8 +17,8 @@ never from the library's tables):
 
 - ``violation``: a violation although the policy took an action of the
   combined mask and the mask-fallback flag was False (guarantee a);
-- ``unflagged``: an enforced violation without the enforcer's no-allowed
-  flag (guarantee b; the violation flags themselves are ``replay``);
+- ``unflagged``: an enforced or masked policy's violation without its
+  no-allowed flag (guarantee b; the violation flags themselves are ``replay``);
 - ``empty-mask``: a combined mask with no allowed action (guarantee c);
 - ``replay``: a DFA state or violation flag that differs from the replay, or
   a full-mode violation that did not end the episode (guarantee d);
@@ -25,7 +27,8 @@ never from the library's tables):
   that is empty, among the env's legal actions, fewest violating constraints
   then least severe, and the flag True);
 - ``outside-mask``: a policy that should respect the mask (``rand_action``
-  under ``ActionMask()``, or the enforcer) took an action outside it;
+  under ``ActionMask()``, the enforcer or the masked policy) took an action
+  outside it;
 - ``env-mask``: the env's own mask entry no longer holds what the env wrote;
 - ``error``: the stack raised.
 """
@@ -41,6 +44,7 @@ from collections.abc import Iterator
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Binary, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import (
@@ -52,15 +56,18 @@ from torchrl.envs import (
     SerialEnv,
     TransformedEnv,
 )
-from torchrl.modules import QValueActor
+from torchrl.modules import ProbabilisticActor, QValueActor
+from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 
 from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor
+from torchrl_fl.modules import masked_actor
 from torchrl_fl.transforms import PartialResetActionMask
 
 MASK_KEY = "action_mask"
 FLAG_KEY = ("constraints", "mask_fallback")
 ENV_MASK_KEY = "env_mask"
 ENFORCER_MASK_KEY = ("enforcer", "mask")
+ACTOR_MASK_KEY = ("constraints", "actor_mask")
 NO_ALLOWED_KEY = "enforcer_no_allowed"
 CATEGORIES = (
     "violation",
@@ -175,8 +182,8 @@ class Scenario:
     categorical: bool
     patterns: list[tuple[str, str, float]]  # (regex, reset mode, penalty)
     action_mask: bool  # ActionMask() outermost
-    policy: str  # rand | enforced
-    lookahead: bool | str  # the enforcer's
+    policy: str  # rand | enforced | masked
+    lookahead: bool | str  # the enforcer's or the masked policy's
     casts: list[str]  # dtypes the transforms are moved to, in order
     batch: int
     steps: int
@@ -254,7 +261,7 @@ def draw(
         categorical=rng.random() < 0.5,
         patterns=patterns,
         action_mask=rng.random() < 0.6,
-        policy=rng.choice(["rand", "enforced"]),
+        policy=rng.choice(["rand", "enforced", "masked"]),
         lookahead=rng.choice([True, False, "per-constraint"]),
         casts=rng.choice([[], [], ["float64"], ["float16", "float32"], ["float64", "bfloat16"]]),
         # a batch of single envs costs per env: large batches only where the env is native
@@ -336,11 +343,32 @@ class _RandomValues(nn.Module):
 
 
 def make_policy(s: Scenario, env: EnvBase, constraints):
-    """``None`` for ``env.rand_action``, else the enforcer over random Q-values."""
+    """``None`` for ``env.rand_action``, else the enforcer over random Q-values or the masked
+    policy over random logits (moved through the scenario's dtypes, as the monitors are)."""
     if s.policy == "rand":
         return None
     n = len(s.symbols)
     spec = Categorical(n) if s.categorical else OneHot(n)
+    if s.policy == "masked":
+        logits = TensorDictModule(_RandomValues(n, s.seed), ["observation"], ["logits"])
+        actor = ProbabilisticActor(
+            logits,
+            in_keys={"logits": "logits", "mask": ACTOR_MASK_KEY},
+            spec=spec,
+            distribution_class=MaskedCategorical if s.categorical else MaskedOneHotCategorical,
+            return_log_prob=True,
+        )
+        policy = masked_actor(
+            actor,
+            constraints,
+            lookahead=s.lookahead,
+            mask_key=ACTOR_MASK_KEY,
+            no_allowed_key=NO_ALLOWED_KEY,
+            action_mask_key=MASK_KEY,  # the monitors' combined mask, as the enforcer reads it
+        )
+        for dtype in s.casts:
+            policy.to(getattr(torch, dtype))
+        return policy
     q_actor = QValueActor(_RandomValues(n, s.seed), in_keys=["observation"], spec=spec)
     return ConstraintEnforcer(
         q_actor,
@@ -489,7 +517,7 @@ class Checker:
         self.start = torch.tensor([c.dfa.start for c in constraints])
         self.states = self.start.expand(batch, -1).clone()  # [B, n], the replay
         self.bits = 1 << torch.arange(self.num_actions)
-        self.respects = scenario.policy == "enforced" or scenario.action_mask
+        self.respects = scenario.policy in ("enforced", "masked") or scenario.action_mask
         self.full = torch.tensor([c.reset == "full" for c in constraints])
         self.flag_missing_reported = False
 
@@ -677,8 +705,8 @@ class Checker:
                 "unflagged",
                 violated & ~no_allowed,
                 lambda b: (
-                    f"env {b}: enforced action {int(actions[b])} violates {violations[b].tolist()} "
-                    "without the no-allowed flag"
+                    f"env {b}: {self.s.policy} action {int(actions[b])} violates "
+                    f"{violations[b].tolist()} without the no-allowed flag"
                 ),
             )
         for i, c in enumerate(self.constraints):

@@ -13,6 +13,7 @@ from collections import Counter
 
 import pytest
 
+import tests._guarantees as G
 from tests._guarantees import CATEGORIES, Oracle, Scenario, describe, draw, run
 
 FAST_KINDS = ("gym", "vec", "serial-out", "serial-in", "toy", "toy-serial")
@@ -49,6 +50,12 @@ def _scenario(**kw) -> Scenario:
     }
     return Scenario(**{**base, **kw})
 
+
+# Every action from the start leads to a violation on the product of the three (l r, then
+# r anything, then l l l), though each alone allows l: the product lookahead and the AND of
+# the monitors' rows disagree there.
+PRODUCT_DEAD_END = [(".* l r", "partial", -2.5), (".* r (r|l)", "partial", -2.5),
+                    (".* l{3}", "none", -2.5)]
 
 # The cases main got wrong, named so that a failure says which one.
 CASES = {
@@ -91,6 +98,18 @@ CASES = {
     "dead end after one symbol": _scenario(
         env="toy", batch=2, patterns=[(".* c .", "partial", -1.0)]
     ),
+    "masked actor, product lookahead, SerialEnv, partial resets": _scenario(
+        patterns=PRODUCT_DEAD_END, policy="masked", action_mask=False
+    ),
+    "masked actor, env mask, batched toy env, one-hot, to(float64)": _scenario(
+        env="toy",
+        batch=6,
+        categorical=False,
+        patterns=[(".* c c", "partial", -1.0), (".* a b", "full", -1.0)],
+        policy="masked",
+        lookahead=False,
+        casts=["float64"],
+    ),
 }
 
 
@@ -124,6 +143,24 @@ def test_checks_can_fail():
     assert result.misses["outside-mask"] > 0
     broken = dataclasses.replace(s, patterns=[("(", "partial", 0.0)])
     assert run(broken).misses["error"] == 1
+
+
+def test_a_masked_actor_outside_the_monitors_mask_is_caught(monkeypatch):
+    # ConstraintMask's product lookahead alone (not ANDed with the monitors' combined mask)
+    # finds no jointly safe action at the start and samples among all of them, where the
+    # monitors allow only l: the harness reports the actions outside the monitors' mask
+    s = _scenario(patterns=PRODUCT_DEAD_END, policy="masked", action_mask=False,
+                  reset_prob=0.0, steps=30)
+    assert not run(s).misses
+    make_policy = G.make_policy
+
+    def product_only(scenario, env, constraints):
+        policy = make_policy(scenario, env, constraints)
+        policy.module[0].action_mask_key = None
+        return policy
+
+    monkeypatch.setattr(G, "make_policy", product_only)
+    assert run(s).misses["outside-mask"] > 0
 
 
 def test_oracle_lookahead_and_joint_rule():
@@ -167,6 +204,7 @@ def test_draw_covers_the_stack_space():
         *FAST_KINDS,
         "rand",
         "enforced",
+        "masked",
         "mask=True",
         "mask=False",
         "cat=True",
