@@ -84,8 +84,15 @@ INSTALL_CHROMIUM = (
 
 
 def _env(run_dir: Path) -> dict[str, str]:
-    """Environment for a tutorial run: tiny budget, runs in ``run_dir``, no display."""
+    """Environment for a tutorial run: tiny budget, runs in ``run_dir``, no display.
+
+    Temporary files go under ``run_dir`` too (``TMPDIR``), so the examples' ``mkdtemp``
+    folders are removed with pytest's own temporary folders.
+    """
     env = dict(os.environ)
+    tmp = run_dir / "tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    env["TMPDIR"] = str(tmp)
     env["MPLBACKEND"] = "Agg"
     env["TORCHRL_FL_TUTORIAL_FRAMES"] = TINY_FRAMES
     env["TORCHRL_FL_TUTORIAL_DIR"] = str(run_dir)

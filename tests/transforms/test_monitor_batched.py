@@ -82,7 +82,8 @@ def always_left():
 def test_collector_random_frames_respect_the_mask():
     c = lr_constraint(".* l{3}", "partial")
     collector = Collector(functools.partial(make_masked_env, c), always_left(),
-                          frames_per_batch=100, total_frames=200, init_random_frames=100)
+                          frames_per_batch=100, total_frames=200, init_random_frames=100,
+                          auto_register_policy_transforms=False)
     collector.set_seed(0)
     batches = [b.clone() for b in collector]
     collector.shutdown()
