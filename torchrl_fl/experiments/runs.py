@@ -406,9 +406,9 @@ class RunSchedule:
     when :attr:`stopped` or :attr:`done`. A row is due at the first batch that
     reaches the next multiple of ``log_every_frames``, a checkpoint at the next
     multiple of ``checkpoint_every_frames``, and both at the last batch. Each due
-    answer moves its schedule one period on (so with batches longer than a period
-    every batch is due). The callback sees each row; if it returns ``True`` the
-    run stops, after a checkpoint.
+    answer moves its schedule to the next multiple past the frames collected (a
+    batch longer than a period gives one row, not a backlog). The callback sees
+    each row; if it returns ``True`` the run stops, after a checkpoint.
 
     Args:
         config: The run's settings (``log_every_frames``, ``checkpoint_every_frames``,
@@ -444,9 +444,8 @@ class RunSchedule:
                  callback: Callable[[dict[str, float]], Any] | None) -> None:
         self.config, self.metrics, self.callback = config, metrics, callback
         self.frames, self.stopped = frames, False
-        self.next_row = (frames // config.log_every_frames + 1) * config.log_every_frames
-        self.next_checkpoint = ((frames // config.checkpoint_every_frames + 1)
-                                * config.checkpoint_every_frames)
+        self.next_row = _next_multiple(frames, config.log_every_frames)
+        self.next_checkpoint = _next_multiple(frames, config.checkpoint_every_frames)
         self.bar = progress_bar(config, frames) if progress else None
 
     @property
@@ -463,10 +462,10 @@ class RunSchedule:
     def row_due(self) -> bool:
         """Whether a metrics row is due (write it with :meth:`write_row`).
 
-        A yes moves the row schedule one period on.
+        A yes moves the row schedule past the frames collected.
         """
         if self.frames >= self.next_row or self.done:
-            self.next_row += self.config.log_every_frames
+            self.next_row = _next_multiple(self.frames, self.config.log_every_frames)
             return True
         return False
 
@@ -493,10 +492,11 @@ class RunSchedule:
     def checkpoint_due(self) -> bool:
         """Whether a checkpoint is due: on schedule, at a stop or at the end.
 
-        A yes moves the checkpoint schedule one period on.
+        A yes moves the checkpoint schedule past the frames collected.
         """
         if self.frames >= self.next_checkpoint or self.stopped or self.done:
-            self.next_checkpoint += self.config.checkpoint_every_frames
+            self.next_checkpoint = _next_multiple(self.frames,
+                                                  self.config.checkpoint_every_frames)
             return True
         return False
 
@@ -504,6 +504,11 @@ class RunSchedule:
         """Close the progress bar."""
         if self.bar is not None:
             self.bar.close()
+
+
+def _next_multiple(frames: int, period: int) -> int:
+    """The first multiple of ``period`` above ``frames``."""
+    return (frames // period + 1) * period
 
 
 def check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
