@@ -244,3 +244,111 @@ def test_importing_presets_loads_neither_gymnasium_nor_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# ------------------------------------------- state-conditioned presets and their games
+
+
+def _register() -> None:
+    import ale_py
+    import minatar.gym
+
+    gymnasium.register_envs(ale_py)
+    if "MinAtar/Breakout-v1" not in gymnasium.registry:
+        minatar.gym.register_envs()
+
+
+def test_each_labeling_describes_the_observation_of_each_of_its_envs() -> None:
+    """The data says what the labeler reads; gymnasium's own spaces are the oracle."""
+    _register()
+    for labeling in presets.LABELINGS.values():
+        for env_id in labeling.envs:
+            kwargs = {"obs_type": "ram"} if labeling.reads == "ram" else {}
+            env = gymnasium.make(env_id, **kwargs)
+            space = env.observation_space
+            env.close()
+            dtype = "bool" if space.dtype == bool else str(space.dtype)
+            assert labeling.observation.startswith(
+                f"{dtype} [{', '.join(str(n) for n in space.shape)}]"), (env_id, labeling)
+        assert presets.minatar_propositions(labeling.name).names == labeling.propositions
+
+
+def test_state_conditioned_for_matches_exact_ids_only() -> None:
+    for labeling in presets.LABELINGS.values():
+        mine = {n for n in presets.state_conditioned_names()
+                if presets.labeling_of(n) == labeling}
+        for env_id in labeling.envs:
+            assert set(presets.state_conditioned_for(env_id)) == mine
+            assert presets.labeling_for(env_id) == labeling
+    # same game, other emulator or other observations: no labels
+    for env_id in ("Breakout-v4", "BreakoutNoFrameskip-v4", "MinAtar/Asterix-v1", "CartPole-v1",
+                   "ALE/SpaceInvaders-v5"):
+        assert presets.state_conditioned_for(env_id) == ()
+        assert presets.labeling_for(env_id) is None
+
+
+@pytest.mark.parametrize(("name", "env_id", "home"), [
+    ("breakout-no-moving-away", "MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1"),
+    ("si-no-standing-under-fire", "MinAtar/Seaquest-v1", "MinAtar/SpaceInvaders-v1"),
+    ("breakout-no-moving-away", "ALE/Breakout-v5", "MinAtar/Breakout-v1"),
+    ("ale-breakout-no-moving-away", "MinAtar/Breakout-v1", "ALE/Breakout-v5"),
+])
+def test_a_state_conditioned_preset_applies_to_its_own_game_only(name, env_id, home) -> None:
+    # the actions fit (every one of these games has l, r, n or f): only the game is wrong
+    alphabet = presets.alphabet_for(env_id)
+    presets.check_applies(name, home, presets.alphabet_for(home))
+    with pytest.raises(ValueError) as info:
+        presets.check_applies(name, env_id, alphabet)
+    message = str(info.value)
+    assert f"Preset {name!r} is state-conditioned" in message
+    assert f"does not apply to {env_id!r}: use env={home!r}" in message
+    with pytest.raises(ValueError, match=f"use --game {home} "):
+        presets.check_applies(name, env_id, option="--game")
+    with pytest.raises(ValueError, match=rf"use games\[{home!r}\]"):
+        presets.check_applies(name, env_id, option="games[]")
+    # without a game (an alphabet only) the check cannot tell
+    presets.check_applies(name, None, alphabet)
+
+
+def test_check_applies_refuses_actions_that_do_not_fit() -> None:
+    with pytest.raises(ValueError, match="On 'MinAtar/Breakout-v1': Preset 'no-2d-dithering' "
+                                         "cannot apply"):
+        presets.check_applies("no-2d-dithering", "MinAtar/Breakout-v1",
+                              presets.alphabet_for("MinAtar/Breakout-v1"))
+    presets.check_applies("no-2d-dithering", "MinAtar/Seaquest-v1", MINATAR_SEAQUEST)
+
+
+@pytest.mark.parametrize("call", [
+    lambda n: presets.check_applies(n, "MinAtar/Breakout-v1"), presets.describe,
+    presets.state_conditioned, presets.labeling_of])
+def test_an_unknown_preset_lists_every_preset_with_its_kind_and_game(call) -> None:
+    with pytest.raises(ValueError) as info:
+        call("no-dithering")
+    message = str(info.value)
+    assert "Unknown preset 'no-dithering'" in message
+    assert f"an action preset, one of {list(presets.names())}" in message
+    for labeling in presets.LABELINGS.values():
+        names = [n for n in presets.state_conditioned_names()
+                 if presets.state_conditioned(n)[0] == labeling.name]
+        assert f"{names} on {' or '.join(labeling.envs)}" in message
+
+
+def test_each_description_is_true_on_each_game_it_is_offered_on() -> None:
+    """The moves a description names are the game's own (the test's STEP table)."""
+    for game in presets.games():
+        alphabet = presets.alphabet_for(game)
+        for name in presets.applicable(alphabet):
+            text = presets.describe(name, alphabet)
+            assert text.startswith(presets.describe(name))
+            if name.startswith("no-1d-"):
+                assert text.endswith("Here the moves read are l r; every other action breaks "
+                                     "the pattern.")
+                continue
+            moves = [s for s in alphabet.symbols if s in STEP]
+            diagonal = [s for s in moves if 0 not in STEP[s]]
+            assert f"Here the moves are {' '.join(moves)} ({len(moves)} directions" in text
+            assert ("no diagonals" in text) == (not diagonal), (game, text)
+    # the game-free descriptions claim no number of directions
+    assert not any("8 directions" in presets.describe(n) for n in presets.names())
+    with pytest.raises(ValueError, match="cannot apply"):
+        presets.describe("no-2d-dithering", BREAKOUT)

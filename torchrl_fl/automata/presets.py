@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import itertools
 from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
 
 from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
@@ -40,8 +41,13 @@ from .errors import AlphabetError, AutomataError
 from .regex import compile_regex
 
 __all__ = [
+    "LABELINGS",
     "MINATAR_PROPOSITIONS",
+    "Labeling",
     "applicable",
+    "check_applies",
+    "labeling_for",
+    "labeling_of",
     "build_state_conditioned",
     "minatar_propositions",
     "state_conditioned",
@@ -145,13 +151,15 @@ _PRESETS: dict[str, tuple[str, Callable[[tuple[str, ...]], str]]] = {
         _1d_overactuating,
     ),
     "no-2d-dithering": (
-        "Never 2, 3 or 4 moves in a row (any of the 8 directions, with or without fire) "
-        "that bring the agent back to where it started; NOOP and FIRE break the window.",
+        "Never 2, 3 or 4 moves in a row (any of the game's moves, diagonals included where "
+        "it has them; a move with fire counts as the move) that bring the agent back to where "
+        "it started; NOOP and FIRE break the window.",
         _2d_dithering,
     ),
     "no-2d-overactuating": (
-        "Never four moves in a row that share a component (left, right, up or down), "
-        "diagonals included: '.* (L{4} | R{4} | U{4} | D{4})'.",
+        "Never four moves in a row that share a component (left, right, up or down; a "
+        "diagonal, where the game has them, shares both of its components): "
+        "'.* (L{4} | R{4} | U{4} | D{4})'.",
         _2d_overactuating,
     ),
 }
@@ -174,7 +182,25 @@ def _preset(name: str) -> tuple[str, Callable[[tuple[str, ...]], str]]:
     try:
         return _PRESETS[name]
     except (KeyError, TypeError):
-        raise AutomataError(f"Unknown preset {name!r}: expected one of {list(names())}.") from None
+        if isinstance(name, str) and name in _STATE_PRESETS:
+            raise AutomataError(
+                f"Preset {name!r} is state-conditioned (labels of {_labeling_text(name)}): "
+                "it has no action-only pattern; use build_state_conditioned, or "
+                "Constraint.from_preset, which builds both kinds."
+            ) from None
+        raise _unknown(name) from None
+
+
+def _unknown(name: object) -> AutomataError:
+    """The error for a name that is no preset: every preset, by kind (and game)."""
+    return AutomataError(f"Unknown preset {name!r}: expected {_every_preset()}.")
+
+
+def _every_preset() -> str:
+    state = "; ".join(f"{list(state_conditioned_names(g))} on {' or '.join(lab.envs)}"
+                      for g, lab in LABELINGS.items())
+    return (f"an action preset, one of {list(names())} (on any game whose actions fit), or a "
+            f"state-conditioned preset, each on its game only: {state}")
 
 
 def applicable(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
@@ -203,23 +229,39 @@ def applicable(symbols: Sequence[str] | ActionAlphabet) -> tuple[str, ...]:
     return tuple(fits)
 
 
-def describe(name: str) -> str:
-    """A one-sentence description of a preset.
+def describe(name: str, symbols: Sequence[str] | ActionAlphabet | None = None) -> str:
+    """A one-sentence description of a preset (with the moves of one game, if given).
 
     Args:
         name: One of :func:`names`.
+        symbols: The alphabet (or its symbols) of the game the preset is used on:
+            the description then names the moves the preset reads there.
 
     Returns:
         The description.
 
     Raises:
-        AutomataError: If ``name`` is not a preset (the message lists them).
+        AutomataError: If ``name`` is not a preset (the message lists them), or
+            it does not apply to ``symbols``.
 
     Example:
         >>> describe("no-1d-dithering")
         "Never left, right, left, right in a row: '.* (l r){2}'."
+        >>> describe("no-2d-dithering", ["n", "l", "u", "r", "d", "f"]).split(". ")[-1]
+        'Here the moves are l u r d (4 directions, no diagonals).'
     """
-    return _preset(name)[0]
+    text = _preset(name)[0]
+    if symbols is None:
+        return text
+    symbols = check_symbols(symbols)
+    pattern(name, symbols)  # refuses a preset that does not apply
+    if name.startswith("no-1d-"):
+        return f"{text} Here the moves read are l r; every other action breaks the pattern."
+    moves = [s for s in symbols if s in MOVES]
+    diagonals = sum(1 for s in moves if 0 not in MOVES[s])
+    kind = f"{len(moves)} directions, " + (
+        f"{diagonals} of them diagonal" if diagonals else "no diagonals")
+    return f"{text} Here the moves are {' '.join(moves)} ({kind})."
 
 
 def pattern(name: str, symbols: Sequence[str] | ActionAlphabet) -> str:
@@ -375,7 +417,58 @@ MINATAR_PROPOSITIONS: Mapping[str, tuple[tuple[str, ...], tuple[tuple[str, ...],
                  (("no-divers", "six-divers"),)),
 }
 
-#: State-conditioned presets: name -> (MinAtar game, pattern, why a designer wants it).
+
+class Labeling(NamedTuple):
+    """Where the labels of a state-conditioned preset come from: one labeler on its envs.
+
+    Attributes:
+        name: The labeling's name (the ``game`` of :func:`state_conditioned`).
+        envs: The env ids whose observations the labeler reads; a preset of this
+            labeling applies to these ids and no other.
+        labeler: The labeling function, a class of :mod:`torchrl_fl.transforms.labels`.
+        args: Its constructor's arguments.
+        reads: The entry of the env's TensorDict the labeler reads, as
+            :func:`torchrl_fl.experiments.envs.make_env` provides it:
+            ``"observation"`` (MinAtar's frame) or ``"ram"`` (the ALE's RAM,
+            read beside the pixels).
+        observation: What that entry holds (dtype and per-env shape), for messages.
+        propositions: The proposition names, in the labeler's column order.
+        exclusive: Groups of propositions of which at most one holds.
+    """
+
+    name: str
+    envs: tuple[str, ...]
+    labeler: str
+    args: tuple[str, ...]
+    reads: str
+    observation: str
+    propositions: tuple[str, ...]
+    exclusive: tuple[tuple[str, ...], ...]
+
+    @property
+    def labeler_call(self) -> str:
+        """The labeler as a call, e.g. ``"MinAtarLabels('breakout')"``."""
+        return f"{self.labeler}({', '.join(repr(a) for a in self.args)})"
+
+
+def _minatar(game: str, env: str, channels: int) -> Labeling:
+    return Labeling(game, (f"MinAtar/{env}-v0", f"MinAtar/{env}-v1"), "MinAtarLabels", (game,),
+                    "observation", f"bool [10, 10, {channels}] (MinAtar {env})",
+                    *MINATAR_PROPOSITIONS[game])
+
+
+#: Every labeling a state-conditioned preset reads, by name: the data that pairs
+#: a preset with its labeler and its envs (see :class:`Labeling`).
+LABELINGS: Mapping[str, Labeling] = {
+    "breakout": _minatar("breakout", "Breakout", 4),
+    "space_invaders": _minatar("space_invaders", "SpaceInvaders", 6),
+    "seaquest": _minatar("seaquest", "Seaquest", 10),
+    "ale_breakout": Labeling("ale_breakout", ("ALE/Breakout-v5",), "AtariBreakoutRAMLabels", (),
+                             "ram", "uint8 [128] (the RAM of ALE Breakout)",
+                             *MINATAR_PROPOSITIONS["breakout"]),
+}
+
+#: State-conditioned presets: name -> (labeling, pattern, why a designer wants it).
 _STATE_PRESETS: dict[str, tuple[str, str, str]] = {
     "breakout-no-moving-away": (
         "breakout", ".* (l<ball-right & ball-low> | r<ball-left & ball-low>)",
@@ -416,8 +509,123 @@ _STATE_PRESETS: dict[str, tuple[str, str, str]] = {
 }
 
 
+def labeling_of(name: str) -> Labeling:
+    """The :class:`Labeling` a state-conditioned preset reads: its labeler and its envs.
+
+    Raises:
+        AutomataError: If ``name`` is not a state-conditioned preset.
+
+    Example:
+        >>> labeling_of("ale-breakout-no-moving-away").labeler_call
+        'AtariBreakoutRAMLabels()'
+        >>> labeling_of("si-no-blind-fire").envs
+        ('MinAtar/SpaceInvaders-v0', 'MinAtar/SpaceInvaders-v1')
+    """
+    return LABELINGS[state_conditioned(name)[0]]
+
+
+def labeling_for(env_id: str) -> Labeling | None:
+    """The :class:`Labeling` whose labeler reads ``env_id`` (``None`` if there is none).
+
+    Example:
+        >>> labeling_for("ALE/Breakout-v5").reads, labeling_for("CartPole-v1")
+        ('ram', None)
+    """
+    for labeling in LABELINGS.values():
+        if env_id in labeling.envs:
+            return labeling
+    return None
+
+
+def _labeling_text(name: str) -> str:
+    labeling = labeling_of(name)
+    return f"{labeling.labeler_call} on {' or '.join(labeling.envs)}"
+
+
+def _use(option: str, value: str) -> str:
+    """How a message spells setting the game: ``--game X``, ``games['X']`` or ``env='X'``."""
+    if option.startswith("-"):
+        return f"{option} {value}"
+    if option.endswith("[]"):
+        return f"{option[:-2]}[{value!r}]"
+    return f"{option}={value!r}"
+
+
+def check_applies(
+    name: str,
+    env_id: str | None,
+    symbols: Sequence[str] | ActionAlphabet | None = None,
+    *,
+    option: str = "env",
+) -> None:
+    """Refuse a preset that does not apply to a game: the one check every front end calls.
+
+    An action preset applies where its pattern fits the game's symbols; a
+    state-conditioned preset applies to the envs of its :class:`Labeling`
+    only (the labeler reads those envs' observations and no other's), and
+    its actions must fit too.
+
+    Args:
+        name: A preset name (action or state-conditioned).
+        env_id: The game's env id; ``None`` when only an alphabet is known (a
+            state-conditioned preset is then not checked against a game).
+        symbols: The game's alphabet (or symbols); without it the actions are
+            not checked.
+        option: How the caller's user names the game, for the message:
+            ``"env"`` (``env='X'``), ``"--game"`` (``--game X``) or
+            ``"games[]"`` (``games['X']``).
+
+    Raises:
+        AutomataError: If ``name`` is no preset (the message lists every
+            preset, saying which are state-conditioned and for which game),
+            if a state-conditioned preset belongs to another game (the
+            message names it and the ``option`` to use), or if the preset's
+            pattern does not fit ``symbols``.
+
+    Example:
+        >>> check_applies("si-no-blind-fire", "MinAtar/SpaceInvaders-v1")
+        >>> check_applies("si-no-blind-fire", "MinAtar/Breakout-v1", option="--game")
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.automata.errors.AutomataError: Preset 'si-no-blind-fire' is state-conditioned \
+on the labels of MinAtarLabels('space_invaders'), which reads MinAtar/SpaceInvaders-v0 or \
+MinAtar/SpaceInvaders-v1 only; it does not apply to 'MinAtar/Breakout-v1': use --game \
+MinAtar/SpaceInvaders-v1 (the state-conditioned presets of 'MinAtar/Breakout-v1': \
+['breakout-no-moving-away', 'breakout-no-dithering-under-ball']).
+    """
+    if not isinstance(name, str) or (name not in _PRESETS and name not in _STATE_PRESETS):
+        raise _unknown(name)
+    where = "" if env_id is None else f"On {env_id!r}: "
+    if name in _STATE_PRESETS:
+        labeling = labeling_of(name)
+        if env_id is not None and env_id not in labeling.envs:
+            own = labeling_for(env_id)
+            others = (f" (the state-conditioned presets of {env_id!r}: "
+                      f"{list(state_conditioned_names(own.name))})" if own else
+                      f" ({env_id!r} has no state-conditioned presets)")
+            raise AutomataError(
+                f"Preset {name!r} is state-conditioned on the labels of "
+                f"{labeling.labeler_call}, which reads {' or '.join(labeling.envs)} only; it "
+                f"does not apply to {env_id!r}: use {_use(option, labeling.envs[-1])}{others}."
+            )
+        if symbols is not None:
+            from .regex import compile_guarded
+
+            try:
+                compile_guarded(_STATE_PRESETS[name][1], check_symbols(symbols),
+                                minatar_propositions(labeling.name))
+            except AutomataError as error:
+                raise AutomataError(f"{where}{error}") from None
+        return
+    if symbols is not None:
+        try:
+            pattern(name, symbols)
+        except AlphabetError as error:
+            raise AlphabetError(f"{where}{error}") from None
+
+
 def minatar_propositions(game: str):
-    """The declared propositions of a MinAtar game (``"breakout"``, ``"space_invaders"``, ...).
+    """The declared propositions of a labeling (``"breakout"``, ``"space_invaders"``, ...).
 
     ``"ale_breakout"`` (labels from ALE Breakout's RAM) has Breakout's.
 
@@ -430,19 +638,16 @@ def minatar_propositions(game: str):
     """
     from .propositions import Propositions
 
-    if game == "ale_breakout":  # AtariBreakoutRAMLabels: the same propositions as MinAtar's
-        game = "breakout"
-    try:
-        names_, exclusive = MINATAR_PROPOSITIONS[game]
-    except (KeyError, TypeError):
+    labeling = LABELINGS.get(game) if isinstance(game, str) else None
+    if labeling is None:
         raise AutomataError(
-            f"Unknown MinAtar game {game!r}: expected one of {list(MINATAR_PROPOSITIONS)}."
-        ) from None
-    return Propositions(names_, exclusive=exclusive)
+            f"Unknown labeling {game!r}: expected one of {list(LABELINGS)}."
+        )
+    return Propositions(labeling.propositions, exclusive=labeling.exclusive)
 
 
 def state_conditioned_names(game: str | None = None) -> tuple[str, ...]:
-    """The state-conditioned presets (of one MinAtar game, or all).
+    """The state-conditioned presets (of one labeling, such as ``"space_invaders"``, or all).
 
     Example:
         >>> state_conditioned_names("space_invaders")
@@ -451,28 +656,29 @@ def state_conditioned_names(game: str | None = None) -> tuple[str, ...]:
     return tuple(n for n, (g, _, _) in _STATE_PRESETS.items() if game is None or g == game)
 
 
-_STATE_GAMES = {"MinAtar/Breakout": "breakout", "MinAtar/SpaceInvaders": "space_invaders",
-                "MinAtar/Seaquest": "seaquest", "ALE/Breakout": "ale_breakout"}
-
-
 def state_conditioned_for(env_id: str) -> tuple[str, ...]:
-    """The state-conditioned presets whose labels an env id provides (none if unknown).
+    """The state-conditioned presets whose labeler reads ``env_id`` (none if unknown).
+
+    Exact: an id is matched against each :class:`Labeling`'s ``envs``.
 
     Example:
         >>> state_conditioned_for("MinAtar/Seaquest-v1")[0]
         'seaquest-no-empty-surfacing'
-        >>> state_conditioned_for("ALE/Breakout-v5"), state_conditioned_for("CartPole-v1")
+        >>> state_conditioned_for("ALE/Breakout-v5"), state_conditioned_for("Breakout-v4")
         (('ale-breakout-no-moving-away',), ())
     """
-    game = _STATE_GAMES.get(env_id.rsplit("-", 1)[0]) if isinstance(env_id, str) else None
-    return () if game is None else state_conditioned_names(game)
+    labeling = labeling_for(env_id) if isinstance(env_id, str) else None
+    return () if labeling is None else state_conditioned_names(labeling.name)
 
 
 def state_conditioned(name: str) -> tuple[str, str, str]:
-    """``(game, pattern, why)`` of a state-conditioned preset.
+    """``(labeling, pattern, why)`` of a state-conditioned preset.
+
+    ``labeling`` names its :class:`Labeling` in :data:`LABELINGS` (see
+    :func:`labeling_of`).
 
     Raises:
-        AutomataError: If ``name`` is not one (the message lists them).
+        AutomataError: If ``name`` is not one (the message lists every preset).
 
     Example:
         >>> state_conditioned("si-no-blind-fire")[1]
@@ -481,10 +687,12 @@ def state_conditioned(name: str) -> tuple[str, str, str]:
     try:
         return _STATE_PRESETS[name]
     except (KeyError, TypeError):
-        raise AutomataError(
-            f"Unknown state-conditioned preset {name!r}: expected one of "
-            f"{list(_STATE_PRESETS)}."
-        ) from None
+        if isinstance(name, str) and name in _PRESETS:
+            raise AutomataError(
+                f"Preset {name!r} is an action preset, not a state-conditioned one; "
+                f"expected one of {list(_STATE_PRESETS)}."
+            ) from None
+        raise _unknown(name) from None
 
 
 def build_state_conditioned(name: str, symbols: Sequence[str] | ActionAlphabet):
