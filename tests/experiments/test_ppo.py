@@ -238,3 +238,32 @@ def test_worker_batches_are_on_policy(tmp_path, monkeypatch):
     assert all(now < 1e-6 for now, _, _ in batches)
     assert all(first > 1e-4 for _, first, _ in batches[1:])  # the weights did move
     assert all(adv < 1e-5 for _, _, adv in batches)
+
+
+def test_masked_ppo_with_a_state_conditioned_constraint_samples_and_updates_under_one_mask(
+        tmp_path):
+    # si-no-blind-fire (".* f<!alien-above>"): f is allowed exactly where an alien is above.
+    config = _config(tmp_path, method="masked", game="MinAtar/SpaceInvaders-v1",
+                     constraints=("si-no-blind-fire",))
+    cs = make_constraints(config)
+    env, _ = ppo._env(config, cs, 0, training=True)
+    agent = ppo.make_ppo_agent(config, env, cs)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(60, agent.collection_policy, break_when_any_done=False)
+    fire = [a for a in range(cs[0].num_actions) if cs[0].alphabet.symbol_of(a) == "f"]
+    above = data["labels", "alien-above"]
+    mask = data[ppo.MASK_KEY]
+    assert torch.equal(mask[..., fire], above.expand(*above.shape[:-1], len(fire)))
+    assert mask[..., [a for a in range(mask.shape[-1]) if a not in fire]].all()
+    assert (~above).any() and above.any()
+    assert not data["next", "constraints", "si-no-blind-fire", "violation"].any()
+    learner = ppo._Learner(config, agent, cs)
+    learner.advantages(data)
+    flat = data.reshape(-1).select(*learner.minibatch_keys, strict=False)
+    # the loss's actor reads the stored mask; the masked policy recomputes it (states, labels)
+    for actor, batch in ((learner.loss.actor_network, flat), (agent.policy, data.reshape(-1))):
+        dist = actor.get_dist(batch.clone())
+        assert torch.allclose(dist.log_prob(batch["action"]), batch["action_log_prob"],
+                              atol=1e-6)
+    out = learner.loss(flat.clone())
+    assert out["kl_approx"].abs().item() < 1e-6

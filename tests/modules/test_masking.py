@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -9,7 +10,9 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
+from torchrl.data import Categorical
 from torchrl.envs import (
+    Compose,
     ExplorationType,
     GymEnv,
     SerialEnv,
@@ -21,8 +24,17 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 from torchrl.objectives import A2CLoss, ClipPPOLoss
 
-from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor, MissingKeyError
+from tests.modules._oracle import BruteForceGame
+from torchrl_fl import (
+    Constraint,
+    ConstraintEnforcer,
+    ConstraintError,
+    ConstraintMonitor,
+    MissingKeyError,
+)
+from torchrl_fl.automata import Propositions
 from torchrl_fl.modules import ConstraintMask, masked_actor
+from torchrl_fl.transforms import Labeler
 
 MASK = ("constraints", "actor_mask")
 FLAG = ("constraints", "actor_no_allowed")
@@ -219,3 +231,137 @@ def test_loss_log_probs_equal_collection_time(loss_cls, one_hot):
     unmasked = torch.distributions.Categorical(logits=data["logits"])
     action = data["action"].argmax(-1) if one_hot else data["action"]
     assert not torch.allclose(unmasked.log_prob(action), stored, atol=1e-3)
+
+
+# ------------------------------------------------------------- state-conditioned constraints
+def _labelled_set():
+    """A wasted shot (f while no x), NOOP twice under y, and an action-only no-ll, over n f l."""
+    props = Propositions(["x", "y"])
+    return props, [
+        Constraint.from_regex("blind-fire", ".* f<!x>", ["n", "f", "l"], propositions=props,
+                              penalty=-3.0),
+        Constraint.from_regex("idle", ".* n<y> n", ["n", "f", "l"], propositions=props,
+                              penalty=-1.0),
+        Constraint.from_regex("no-ll", ".* l l", ["n", "f", "l"], penalty=-2.0),
+    ]
+
+
+def _every_row(cs, labelings, env_masks):
+    """One row per joint state, labelling and env mask: the TensorDict and the oracle's inputs."""
+    rows = [(joint, labels, env) for joint in itertools.product(*[range(c.num_states)
+                                                                    for c in cs])
+            for labels in labelings for env in env_masks]
+    td = TensorDict({c.state_key: torch.tensor([r[0][i] for r in rows])
+                     for i, c in enumerate(cs)}, [len(rows)])
+    for name in labelings[0]:
+        td["labels", name] = torch.tensor([[r[1][name]] for r in rows])
+    td["env_mask"] = torch.tensor([r[2] for r in rows])
+    return td, rows
+
+
+@pytest.mark.parametrize("lookahead", [True, False])
+@pytest.mark.parametrize("subset", [(0,), (0, 2), (0, 1, 2), (2, 1)])
+@pytest.mark.parametrize("with_env_mask", [False, True])
+def test_labelled_mask_is_the_product_game_of_the_current_labels(lookahead, subset,
+                                                                   with_env_mask):
+    # Every joint state x every labelling (x env masks): the mask and flag equal the brute-force
+    # game's, and the enforcer's own mask for the same inputs.
+    _, all_cs = _labelled_set()
+    cs = [all_cs[i] for i in subset]
+    labelings = [{"x": x, "y": y} for x in (False, True) for y in (False, True)]
+    env_masks = ([[True, True, True], [False, True, True], [True, False, False],
+                  [False, False, False]] if with_env_mask else [[True, True, True]])
+    td, rows = _every_row(cs, labelings, env_masks)
+    kwargs = {"action_mask_key": "env_mask"} if with_env_mask else {}
+    mask = ConstraintMask(cs, lookahead=lookahead, **kwargs)
+    assert set(mask.in_keys) >= {("labels", "x"), ("labels", "y")} & {
+        k for c in cs for k in [("labels", p) for p in c.used_propositions]}
+    out = mask(td.clone())
+    oracle = BruteForceGame(cs, labelings)
+    expected = [oracle.mask(j, labels, env if with_env_mask else None, lookahead=lookahead)
+                for j, labels, env in rows]
+    assert out[MASK].tolist() == [m for m, _ in expected]
+    assert out[FLAG].squeeze(-1).tolist() == [f for _, f in expected]
+    if 0 in subset:  # the current labels matter: f is a wasted shot without x
+        stride = len(labelings) * len(env_masks)
+        per_labels = {tuple(map(tuple, out[MASK][i * len(env_masks)::stride].tolist()))
+                      for i in range(len(labelings))}
+        assert len(per_labels) > 1
+    enforcer = ConstraintEnforcer(TensorDictModule(lambda o: o, ["q"], ["action_value"]), cs,
+                                  lookahead=lookahead, spec=Categorical(3), **kwargs)
+    assert enforcer(td.set("q", torch.zeros(len(rows), 3)))["action_mask"].tolist() == \
+        out[MASK].tolist()
+
+
+def test_labelled_mask_reads_the_labels_of_every_batch_shape_and_checks_them():
+    props, cs = _labelled_set()
+    mask = ConstraintMask(cs[0])
+    td = TensorDict({cs[0].state_key: torch.zeros(2, 3, dtype=torch.long),
+                     ("labels", "x"): torch.tensor([[True, False, True]] * 2).unsqueeze(-1)},
+                    [2, 3])
+    out = mask(td)
+    assert out[MASK].shape == (2, 3, 3)
+    # f (1) is a wasted shot exactly where x is False
+    assert out[MASK][..., 1].tolist() == [[True, False, True]] * 2
+    with pytest.raises(ConstraintError, match=r"label \('labels', 'x'\) is missing"):
+        mask(TensorDict({cs[0].state_key: torch.zeros(2, dtype=torch.long)}, [2]))
+    with pytest.raises(ConstraintError, match="expected torch.bool"):
+        mask(TensorDict({cs[0].state_key: torch.zeros(2, dtype=torch.long),
+                         ("labels", "x"): torch.ones(2, 1)}, [2]))
+    other = ConstraintMask(cs[0], labels_key="props")
+    assert other.in_keys == [cs[0].state_key, ("props", "x")]
+    td = TensorDict({cs[0].state_key: torch.zeros(1, dtype=torch.long),
+                     ("props", "x"): torch.tensor([[False]])}, [1])
+    assert other(td)[MASK].tolist() == [[True, False, True]]
+
+
+class _CartPoleLabels(torch.nn.Module):
+    """x: the pole leans right; y: the cart moves right."""
+
+    def forward(self, obs):
+        return torch.stack([obs[..., 2] > 0, obs[..., 1] > 0], -1)
+
+
+@pytest.mark.parametrize("loss_cls", [ClipPPOLoss, A2CLoss])
+def test_loss_log_probs_equal_collection_time_under_the_labelled_mask(loss_cls):
+    # CartPole's actions 0, 1 read as l, r; "no push left while leaning left" (labels) and
+    # "no three l in a row" (action only). The rollout's masks depend on the labels; the
+    # loss rebuilds each action's distribution under the same mask, recomputed or stored.
+    torch.manual_seed(3)
+    props = Propositions(["x", "y"])
+    cs = [Constraint.from_regex("no-l-lean-left", ".* l<!x>", ["l", "r"], propositions=props),
+          Constraint.from_regex("no-lll", ".* l l l", ["l", "r"])]
+
+    def make():
+        return TransformedEnv(GymEnv("CartPole-v1", categorical_action_encoding=True),
+                              Compose(Labeler(props, _CartPoleLabels()),
+                                      *[ConstraintMonitor(c) for c in cs]))
+    env = SerialEnv(2, make)
+    env.set_seed(0)
+    actor = _actor(4, 2)
+    with torch.no_grad():
+        actor.module[0].module.bias.copy_(torch.tensor([1.5, -1.5]))  # prefers l
+    policy = masked_actor(actor, cs)
+    critic = TensorDictModule(torch.nn.Linear(4, 1), ["observation"], ["state_value"])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(60, policy, break_when_any_done=False)
+    stored = data["action_log_prob"].clone()
+    # the stored mask is the brute-force game's for the stored states and labels
+    oracle = BruteForceGame(cs, [{"x": x, "y": y} for x in (False, True) for y in (False, True)])
+    flat, label_dependent = data.reshape(-1), 0
+    for i in range(flat.shape[0]):
+        joint = tuple(int(flat[c.state_key][i]) for c in cs)
+        labels = {p: bool(flat["labels", p][i]) for p in ("x", "y")}
+        assert flat[MASK][i].tolist() == oracle.mask(joint, labels)[0]
+        label_dependent += oracle.mask(joint, {**labels, "x": not labels["x"]}) != \
+            oracle.mask(joint, labels)
+    assert label_dependent > 5  # rows whose mask the labels decided
+    assert not any(data["next"][c.violation_key].any() for c in cs)
+    for loss_actor in (policy, actor):  # recomputed mask (states and labels), or the stored one
+        loss = loss_cls(loss_actor, critic)
+        dist = loss.actor_network.get_dist(data.clone())
+        assert torch.allclose(dist.log_prob(data["action"]), stored, atol=1e-6)
+        out = loss(data.clone())
+        assert out["loss_objective"].isfinite()
+        if loss_cls is ClipPPOLoss:
+            assert out["kl_approx"].abs().item() < 1e-6

@@ -514,17 +514,69 @@ class ConstraintEnforcer(TensorDictModuleBase):
 
     def _labeled_rows(self, tensordict: TensorDictBase, joint: torch.Tensor) -> torch.Tensor:
         """``joint * M + m``, with ``m`` the minterm of the labels in ``tensordict``."""
+        minterm = self.read_minterm(tensordict, joint.shape, joint.device)
+        return torch.add(minterm, joint, alpha=self._num_labels)
+
+    @property
+    def label_keys(self) -> list[tuple[str, ...]]:
+        """The label entries the enforcer reads (empty for action-only constraints)."""
+        return list(self._label_keys)
+
+    def read_minterm(
+        self, tensordict: TensorDictBase, shape: torch.Size, device: torch.device | None = None
+    ) -> torch.Tensor:
+        """The minterm index of the current labels, as :meth:`select` takes it.
+
+        Reads the labels at :attr:`label_keys` (the labels of the state the
+        action is chosen in, written by a
+        :class:`~torchrl_fl.transforms.Labeler`) and returns, per row, the
+        index of their minterm in the union of the constraints' used
+        propositions. A forward reads them with this method; so does
+        :class:`~torchrl_fl.modules.ConstraintMask`.
+
+        Args:
+            tensordict: Holds the labels, bool ``[*B, 1]`` each.
+            shape: The shape of the result (``[N]`` with ``N = B.numel()``, or ``B``).
+            device: Where the result is needed (default: the labels' device).
+
+        Returns:
+            int64 ``shape``.
+
+        Raises:
+            ConstraintError: If the constraints are action-only, a label is
+                missing or malformed, or (with ``check_states``) the labels are
+                ones the declarations rule out.
+
+        Example:
+            >>> from tensordict import TensorDict
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl_fl.automata import Propositions
+            >>> from torchrl_fl.constraint import Constraint
+            >>> c = Constraint.from_regex("no-blind-fire", ".* f<!alien>", ["n", "f"],
+            ...                           propositions=Propositions(["alien"]))
+            >>> enforcer = ConstraintEnforcer(
+            ...     TensorDictModule(lambda x: x, ["q"], ["action_value"]), c)
+            >>> td = TensorDict({("labels", "alien"): torch.tensor([[False], [True]])}, [2])
+            >>> enforcer.read_minterm(td, torch.Size([2])).tolist()
+            [0, 1]
+        """
+        if not self._label_keys:
+            raise ConstraintError(
+                "ConstraintEnforcer.read_minterm: the constraints "
+                f"{[c.name for c in self._constraints]} read no labels (action-only); expected "
+                "at least one state-conditioned constraint."
+            )
         lut = self._label_lut
-        if lut.device != joint.device:
-            self._label_lut = lut = lut.to(joint.device)
-        minterm = read_minterm(tensordict, self._label_keys, lut, joint.shape,
+        if device is not None and lut.device != torch.device(device):
+            self._label_lut = lut = lut.to(device)
+        minterm = read_minterm(tensordict, self._label_keys, lut, shape,
                                "ConstraintEnforcer", "input")
         if self.check_states and not torch.compiler.is_compiling() and bool((minterm < 0).any()):
             raise ConstraintError(
                 f"ConstraintEnforcer: labels at {self._label_keys} that the declarations rule "
                 f"out; expected one of the minterms of the constraints' propositions."
             )
-        return torch.add(minterm, joint, alpha=self._num_labels)
+        return minterm
 
     def _apply(self, fn: Callable, recurse: bool = True):
         # Tables are never converted by ``.to(dtype)``/``.half()``: only moved. The severities

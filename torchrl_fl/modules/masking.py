@@ -1,13 +1,15 @@
 """The constraint mask for any actor: the enforcer's allowed actions, as a TensorDict module.
 
-:class:`ConstraintMask` writes, for the current DFA states, the mask the
+:class:`ConstraintMask` writes, for the current DFA states (and, for
+state-conditioned constraints, the labels of the current observation), the mask the
 :class:`~torchrl_fl.ConstraintEnforcer` chooses from: the product-lookahead
 allowed actions by default, ANDed with an env's own mask if one is given, and,
 where no action is allowed, the enforcer's no-allowed rule (the actions that
 violate the fewest constraints, then the least severe ones), with a flag. The
 mask is never all False, so a masked distribution never has a NaN
 log-probability. The tables and the rule are the enforcer's own: the module
-holds a :class:`~torchrl_fl.ConstraintEnforcer` and calls its
+holds a :class:`~torchrl_fl.ConstraintEnforcer`, reads the labels with its
+:meth:`~torchrl_fl.ConstraintEnforcer.read_minterm` and calls its
 :meth:`~torchrl_fl.ConstraintEnforcer.select`.
 
 :func:`masked_actor` puts the mask in front of a ``ProbabilisticActor`` whose
@@ -16,8 +18,8 @@ distribution takes a mask (``MaskedCategorical`` or
 the mask in the rollout with the action, so the PPO and A2C losses, which call
 the actor's ``get_dist`` on the stored batch, rebuild the distribution under the
 mask the action was sampled with: given the masked actor, they recompute it from
-the stored DFA states (the same function of the same inputs); given the inner
-actor, they read the stored mask.
+the stored DFA states and labels (the same function of the same inputs); given
+the inner actor, they read the stored mask.
 """
 
 from __future__ import annotations
@@ -59,7 +61,9 @@ class ConstraintMask(TensorDictModuleBase):
     """Writes the allowed actions for the current DFA states (the enforcer's mask and rule).
 
     Reads each constraint's ``("constraints", name, "state")`` (written by
-    :class:`~torchrl_fl.ConstraintMonitor`), and the env's own mask at
+    :class:`~torchrl_fl.ConstraintMonitor`), for state-conditioned constraints
+    the labels of the current observation at ``(labels_key, name)`` (written
+    by a :class:`~torchrl_fl.transforms.Labeler`), and the env's own mask at
     ``action_mask_key`` if given, and writes:
 
     - ``mask_key``: bool ``[*B, A]``, the allowed actions; where none is
@@ -79,6 +83,10 @@ class ConstraintMask(TensorDictModuleBase):
             all-False row of it allows every action, as for the enforcer.
         check_states: Check that every DFA state is in range (one host
             synchronization per call).
+        labels_key: As for :class:`~torchrl_fl.ConstraintEnforcer`: the
+            prefix of the label entries ``(labels_key, name)`` of the current
+            observation, read when some constraint is state-conditioned (the
+            mask is then the product safety game's, for those labels).
 
     Raises:
         ConstraintError: If the constraints or ``lookahead`` are invalid.
@@ -101,6 +109,7 @@ class ConstraintMask(TensorDictModuleBase):
         no_allowed_key: NestedKey | None = ("constraints", "actor_no_allowed"),
         action_mask_key: NestedKey | None = None,
         check_states: bool = True,
+        labels_key: NestedKey = "labels",
     ) -> None:
         constraints = _as_constraints(constraints)
         super().__init__()
@@ -108,12 +117,14 @@ class ConstraintMask(TensorDictModuleBase):
         self.enforcer = ConstraintEnforcer(
             _NoValues(), constraints, lookahead=lookahead, spec=Categorical(num_actions),
             action_mask_key=action_mask_key, check_states=check_states,
-            mask_key=None, intervention_key=None, no_allowed_key=None)
+            mask_key=None, intervention_key=None, no_allowed_key=None, labels_key=labels_key)
         self.num_actions = num_actions
         self.mask_key, self.no_allowed_key = mask_key, no_allowed_key
         self.action_mask_key = action_mask_key
         self.state_keys = list(self.enforcer.state_keys)
-        self.in_keys = self.state_keys + ([] if action_mask_key is None else [action_mask_key])
+        self.label_keys = self.enforcer.label_keys
+        self.in_keys = (self.state_keys + ([] if action_mask_key is None else [action_mask_key])
+                        + self.label_keys)
         self.out_keys = [mask_key] + ([] if no_allowed_key is None else [no_allowed_key])
 
     @property
@@ -127,19 +138,26 @@ class ConstraintMask(TensorDictModuleBase):
         return self.enforcer.num_no_allowed
 
     def masks(
-        self, states: torch.Tensor, action_mask: torch.Tensor | None = None
+        self,
+        states: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+        minterm: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The mask and the no-allowed flag on plain tensors.
 
         Args:
             states: The DFA states ``[N, n]``, one column per constraint.
             action_mask: The env's allowed actions, bool ``[N, A]`` (``None``: all).
+            minterm: For state-conditioned constraints, the minterm index ``[N]``
+                of the current labels (see
+                :meth:`ConstraintEnforcer.read_minterm
+                <torchrl_fl.ConstraintEnforcer.read_minterm>`).
 
         Returns:
             ``(mask [N, A], no_allowed [N])``.
         """
         zeros = torch.zeros(states.shape[0], self.num_actions, device=states.device)
-        _, mask, no_allowed = self.enforcer.select(zeros, states, action_mask)
+        _, mask, no_allowed = self.enforcer.select(zeros, states, action_mask, minterm)
         self.enforcer.count_no_allowed(no_allowed)
         return mask, no_allowed
 
@@ -148,8 +166,9 @@ class ConstraintMask(TensorDictModuleBase):
 
         Raises:
             MissingKeyError: If a DFA state or the env's mask is missing.
-            ConstraintError: If a DFA state is out of range or the env's mask
-                has the wrong shape.
+            ConstraintError: If a DFA state is out of range, the env's mask
+                has the wrong shape, or a label is missing, malformed or ruled
+                out by the declarations.
         """
         states = []
         for key in self.state_keys:
@@ -166,7 +185,10 @@ class ConstraintMask(TensorDictModuleBase):
         env_mask = None
         if self.action_mask_key is not None:
             env_mask = self.enforcer.read_action_mask(tensordict, num, self.num_actions)
-        mask, no_allowed = self.masks(stacked, env_mask)
+        minterm = None
+        if self.label_keys:
+            minterm = self.enforcer.read_minterm(tensordict, stacked.shape[:1], stacked.device)
+        mask, no_allowed = self.masks(stacked, env_mask, minterm)
         tensordict.set(self.mask_key, mask.reshape(*batch, self.num_actions))
         if self.no_allowed_key is not None:
             tensordict.set(self.no_allowed_key, no_allowed.reshape(*batch, 1))
