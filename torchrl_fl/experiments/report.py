@@ -286,6 +286,8 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
             "",
         ]
     lines += ["Claims", "^^^^^^", ""]
+    if not claims:
+        lines += ["This study judges no claims: its study file lists none.", ""]
     for c in claims:
         lines += [f"**Claim {c.number}.** {_rst_escape(c.claim)}", "",
                   f"   Verdict: **{c.verdict}** ({_measured(c, planned)}).", "",
