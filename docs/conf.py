@@ -18,7 +18,9 @@ Environment variables:
 
 from __future__ import annotations
 
+import html
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -45,7 +47,6 @@ extensions = [
     "sphinx.ext.autosummary",
     "sphinx.ext.napoleon",
     "sphinx.ext.viewcode",
-    "sphinx.ext.mathjax",
     "sphinx_copybutton",
     "sphinx_gallery.gen_gallery",
 ]
@@ -112,7 +113,9 @@ sphinx_gallery_conf = {
     "line_numbers": False,
     "abort_on_example_error": False,
     "only_warn_on_example_error": False,
-    "write_computation_times": True,
+    # Off: sphinx-gallery's timing page loads jQuery and DataTables from CDNs, so offline
+    # it shows a script error; each tutorial page states its own running time.
+    "write_computation_times": False,
     "first_notebook_cell": None,
     "doc_module": ("torchrl_fl",),
     "backreferences_dir": None,
@@ -124,6 +127,62 @@ sphinx_gallery_conf = {
 copybutton_prompt_text = r">>> |\.\.\. |\$ "
 copybutton_prompt_is_regexp = True
 copybutton_only_copy_prompt_lines = False
+
+# -- math: MathML written at build time -----------------------------------------
+# ``:math:`` and ``.. math::`` become MathML in the HTML itself (latex2mathml, pure
+# Python), which browsers draw natively: no MathJax script to fetch, so formulas
+# render offline, at build time and at view time. A formula latex2mathml cannot
+# convert is a build warning (an error under -W), not raw TeX on the page.
+html_math_renderer = "mathml"
+
+#: A TeX command left as text in latex2mathml's output: one it does not know.
+_UNCONVERTED = re.compile(r">[^<]*(\\[A-Za-z]+)")
+
+
+def _mathml(node, latex: str, display: str) -> str:
+    from latex2mathml.converter import convert
+    from sphinx.util import logging
+
+    try:
+        mathml = convert(latex, display=display)
+    except Exception as exc:  # noqa: BLE001 - any failure is reported with the formula
+        logging.getLogger(__name__).warning(
+            "cannot render math %r as MathML: %s", latex, exc, location=node
+        )
+        return f'<span class="math-error">{html.escape(latex)}</span>'
+    unknown = _UNCONVERTED.search(mathml)
+    if unknown:
+        logging.getLogger(__name__).warning(
+            "math %r: latex2mathml does not know %s", latex, unknown.group(1), location=node
+        )
+    return mathml
+
+
+def _visit_math(self, node) -> None:
+    from docutils import nodes
+
+    self.body.append(self.starttag(node, "span", "", CLASS="math notranslate nohighlight"))
+    self.body.append(_mathml(node, node.astext(), "inline"))
+    self.body.append("</span>")
+    raise nodes.SkipNode
+
+
+def _visit_math_block(self, node) -> None:
+    from docutils import nodes
+    from sphinx.locale import _
+    from sphinx.util.math import get_node_equation_number
+
+    self.body.append(self.starttag(node, "div", CLASS="math notranslate nohighlight"))
+    if node["number"]:
+        self.body.append(f'<span class="eqno">({get_node_equation_number(self, node)})')
+        self.add_permalink_ref(node, _("Link to this equation"))
+        self.body.append("</span>")
+    for part in node.astext().split("\n\n"):  # blank-line separated equations
+        if part.strip():
+            self.body.append(_mathml(node, part, "block"))
+    self.body.append("</div>\n")
+    raise nodes.SkipNode
+
 
 # -- HTML --------------------------------------------------------------------
 html_theme = "furo"
@@ -267,10 +326,14 @@ def _forget_documented(app, env, *args):
 
 
 def _clean_generated(app) -> None:
-    """Remove last build's autosummary pages: a stale page would fail ``-W``."""
+    """Remove what the last build generated: a stale page would fail ``-W`` or be shown."""
     import shutil
 
     shutil.rmtree(DOCS_DIR / "generated", ignore_errors=True)
+    # Timing pages an earlier build wrote with write_computation_times on.
+    for stale in (DOCS_DIR / "sg_execution_times.rst",
+                  DOCS_DIR / sphinx_gallery_conf["gallery_dirs"] / "sg_execution_times.rst"):
+        stale.unlink(missing_ok=True)
 
 
 def _drop_object_base(app, name, obj, options, bases) -> None:
@@ -296,3 +359,4 @@ def setup(app):
     app.connect("builder-inited", _write_cli_help)
     app.connect("env-updated", _forget_documented)
     app.connect("missing-reference", _resolve_alias)
+    app.add_html_math_renderer("mathml", (_visit_math, None), (_visit_math_block, None))
