@@ -11,10 +11,12 @@ from __future__ import annotations
 import functools
 import pickle
 import random
+import re
 
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import Categorical
 from torchrl.envs import Compose, SerialEnv, TransformedEnv
@@ -385,3 +387,56 @@ def test_enforcer_reads_the_labels_and_refuses_bad_ones():
     del missing["labels", "b"]
     with pytest.raises(ConstraintError, match=r"label \('labels', 'b'\) is missing"):
         enforcer(missing)
+
+
+# ------------------------------------------------ a labeler meets another game's observations
+
+
+def _minatar_space(env_id: str):
+    import gymnasium
+
+    make_gym(env_id)  # registers the MinAtar ids
+    env = gymnasium.make(env_id)
+    try:
+        return env.observation_space
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(("labeling", "env_id", "expected"), [
+    ("seaquest", "MinAtar/Breakout-v1", "MinAtarLabels('seaquest') reads MinAtar Seaquest"),
+    ("ale_breakout", "MinAtar/Breakout-v1", "AtariBreakoutRAMLabels reads the RAM of ALE Breakout"),
+    ("breakout", "MinAtar/SpaceInvaders-v1", "MinAtarLabels('breakout') reads MinAtar Breakout"),
+    ("space_invaders", "MinAtar/Seaquest-v1",
+     "MinAtarLabels('space_invaders') reads MinAtar Space Invaders"),
+])
+def test_a_labeler_refuses_another_games_frame_at_the_spec_and_at_the_call(labeling, env_id,
+                                                                            expected):
+    from torchrl_fl.transforms import AtariBreakoutRAMLabels
+
+    space = _minatar_space(env_id)  # gymnasium's own space: the shape the message must name
+    found = f"got a bool observation of shape {tuple(space.shape)}"
+    fn = AtariBreakoutRAMLabels() if labeling == "ale_breakout" else MinAtarLabels(labeling)
+    labeler = Labeler(presets.minatar_propositions(labeling), fn)  # reads "observation"
+    env = TransformedEnv(make_gym(env_id, True), labeler)
+    with pytest.raises(ConstraintError, match=f"{re.escape(expected)}.*{re.escape(found)}"):
+        env.observation_spec  # the labeler meets its env's spec
+    with pytest.raises(ConstraintError, match=re.escape(found)):
+        env.reset()
+    frame = torch.as_tensor(space.sample()).unsqueeze(0)  # a direct call, batch [1]
+    with pytest.raises(ConstraintError, match=re.escape(f"shape {(1, *space.shape)}")):
+        labeler.labels(TensorDict({"observation": frame}, [1]))
+
+
+def test_minatar_labels_refuse_ale_ids_and_ale_pixels():
+    with pytest.raises(ConstraintError, match="Invalid MinAtar game 'ALE/Breakout-v5'.*"
+                                              "AtariBreakoutRAMLabels"):
+        MinAtarLabels("ALE/Breakout-v5")
+    from torchrl.envs import GymEnv
+
+    pixels = GymEnv("ALE/Breakout-v5", obs_type="grayscale")
+    env = TransformedEnv(pixels, Labeler(MinAtarLabels.propositions("breakout"),
+                                         MinAtarLabels("breakout")))
+    with pytest.raises(ConstraintError, match=re.escape("got a uint8 observation of shape "
+                                                        "(210, 160)")):
+        env.observation_spec

@@ -11,7 +11,7 @@ from __future__ import annotations
 from .action_mask import PartialResetActionMask
 from .encoding import AugmentationTransform
 from .history import ActionHistory
-from .labels import AtariBreakoutRAMLabels, Labeler, MinAtarLabels
+from .labels import AtariBreakoutRAMLabels, Labeler, MinAtarLabels, make_labeler
 from .monitor import ConstraintMonitor
 from .potential import POTENTIALS, PotentialShaping
 
@@ -25,4 +25,5 @@ __all__ = [
     "MinAtarLabels",
     "PartialResetActionMask",
     "PotentialShaping",
+    "make_labeler",
 ]

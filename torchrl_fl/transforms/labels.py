@@ -9,7 +9,13 @@ the state spec (so that a batched env hands the labels of the current
 observation to its workers, where a monitor reads them with the action).
 
 :class:`MinAtarLabels` is a labeling function for the MinAtar games, read
-from their documented observation channels.
+from their documented observation channels, and :class:`AtariBreakoutRAMLabels`
+one for ALE Breakout, read from its RAM. Each checks what it reads (dtype,
+shape, channels) when the :class:`Labeler` meets its env's observation spec
+and at every call (shapes only: no host synchronization), and refuses
+another game's observation with a :class:`~torchrl_fl.ConstraintError`.
+:func:`make_labeler` builds the labeler a state-conditioned preset names (its
+:class:`~torchrl_fl.automata.presets.Labeling`).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
+from torchrl_fl.automata import presets
 from torchrl_fl.automata.presets import minatar_propositions
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
@@ -35,6 +42,7 @@ __all__ = [
     "Labeler",
     "MinAtarLabels",
     "label_keys",
+    "make_labeler",
     "minterm_table",
     "read_minterm",
 ]
@@ -122,15 +130,19 @@ class Labeler(Transform):
             column per proposition in declaration order. An ``nn.Module`` is
             registered as a submodule, so it moves with the transform; use a
             module or a module-level function for envs that pickle transforms
-            (``ParallelEnv``).
+            (``ParallelEnv``). If it has a ``check_input(*inputs)`` method, that is
+            called with a ``(shape, dtype)`` pair per input (the shape without the
+            env's batch dims) when the observation spec is built, so that a
+            labeler meeting another game's observations fails there.
         in_keys: The entries ``fn`` reads; defaults to ``["observation"]``.
         labels_key: The prefix of the label entries.
         check: Check that each labelling is possible under the declarations
             (one reduction per call; a host synchronization on accelerators).
 
     Raises:
-        ConstraintError: If ``fn`` is not callable; at a reset or step, if an
-            input is missing, ``fn`` returns something other than a bool
+        ConstraintError: If ``fn`` is not callable; when the observation spec
+            is built, if ``fn.check_input`` refuses the inputs' specs; at a reset
+            or step, if an input is missing, ``fn`` returns something other than a bool
             tensor ``[*B, k]``, or (with ``check``) labels that the
             declarations rule out.
 
@@ -247,8 +259,30 @@ class Labeler(Transform):
             for key in self.out_keys
         }
 
+    def check_inputs(self, spec: Composite) -> None:
+        """Let the labeling function check the specs of its inputs (see ``fn``).
+
+        Inputs that ``spec`` lacks (entries of the state spec, say) are checked
+        at the first call instead.
+
+        Raises:
+            ConstraintError: As the labeling function's ``check_input``.
+        """
+        check = getattr(self._labeling, "check_input", None)
+        if check is None:
+            return
+        batch = len(spec.shape)
+        inputs = []
+        for key in self.in_keys:
+            entry = spec.get(key, None)
+            if entry is None:
+                return
+            inputs.append((tuple(entry.shape[batch:]), entry.dtype))
+        check(*inputs)
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Declare one bool ``[*B, 1]`` entry per proposition."""
+        """Check the inputs' specs (see ``fn``); declare a bool ``[*B, 1]`` entry per label."""
+        self.check_inputs(observation_spec)
         for key, spec in self._specs(observation_spec.shape, observation_spec.device).items():
             observation_spec[key] = spec
         return observation_spec
@@ -264,7 +298,8 @@ class Labeler(Transform):
         return input_spec
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(propositions={list(self.propositions.names)})"
+        keys = "" if self.in_keys == ["observation"] else f", in_keys={self.in_keys}"
+        return f"{type(self).__name__}(propositions={list(self.propositions.names)}{keys})"
 
 
 #: MinAtar's observation channels (``bool [10, 10, C]``, row 0 at the top),
@@ -281,6 +316,26 @@ MINATAR_CHANNELS: dict[str, dict[str, int]] = {
         "diver_guage": 8, "diver": 9,
     },
 }
+
+
+#: The dtypes a MinAtar frame may have: MinAtar's own bool, or a cast of it (0/1 values).
+_MINATAR_DTYPES = (torch.bool, torch.uint8, torch.float16, torch.bfloat16, torch.float32,
+                   torch.float64)
+#: The dtypes of an ALE RAM: the ALE's own uint8, or a cast to a wider integer.
+_RAM_DTYPES = (torch.uint8, torch.int16, torch.int32, torch.int64)
+_MINATAR_TITLES = {"breakout": "Breakout", "space_invaders": "Space Invaders",
+                   "seaquest": "Seaquest"}
+
+
+def _observation_text(shape: Sequence[int], dtype: torch.dtype) -> str:
+    text = f"a {str(dtype).removeprefix('torch.')} observation of shape {tuple(shape)}"
+    if len(shape) >= 3 and tuple(shape[-3:-1]) == (10, 10) and dtype in _MINATAR_DTYPES:
+        games = [g for g, ch in MINATAR_CHANNELS.items() if len(ch) == shape[-1]]
+        if games:
+            text += f" (a MinAtar {_MINATAR_TITLES[games[0]]} frame)"
+    elif len(shape) >= 1 and shape[-1] == 128 and dtype in _RAM_DTYPES:
+        text += " (an ALE RAM)"
+    return text
 
 
 def _column(plane: torch.Tensor) -> torch.Tensor:
@@ -318,6 +373,14 @@ class MinAtarLabels(torch.nn.Module):
         game: ``"breakout"``, ``"space_invaders"`` or ``"seaquest"`` (or a
             MinAtar env id such as ``"MinAtar/Breakout-v1"``).
 
+    Raises:
+        ConstraintError: If ``game`` is not one of the three (an ALE id such as
+            ``"ALE/Breakout-v5"`` included: its frames are pixels, see
+            :class:`AtariBreakoutRAMLabels`); when called (or checked by a
+            :class:`Labeler` against its env's spec), if the observation is not
+            this game's frame ``[*B, 10, 10, C]`` (the message names the game and
+            the shape found).
+
     Example:
         >>> obs = torch.zeros(1, 10, 10, 6, dtype=torch.bool)
         >>> obs[0, 9, 4, 0] = obs[0, 2, 4, 1] = True      # cannon at 4, alien above
@@ -340,7 +403,34 @@ class MinAtarLabels(torch.nn.Module):
         """
         return minatar_propositions(minatar_game(game))
 
+    def check_input(self, observation: tuple[Sequence[int], torch.dtype]) -> None:
+        """Refuse an observation ``(shape, dtype)`` that is not this game's MinAtar frame.
+
+        Raises:
+            ConstraintError: Naming the game, the frame expected and the observation found.
+
+        Example:
+            >>> MinAtarLabels("seaquest").check_input(((10, 10, 4), torch.bool))
+            Traceback (most recent call last):
+            ...
+            torchrl_fl.constraint.ConstraintError: MinAtarLabels('seaquest') reads MinAtar \
+Seaquest frames, bool [*B, 10, 10, 10]; got a bool observation of shape (10, 10, 4) (a MinAtar \
+Breakout frame). Label an env with the labeler of its own game (presets.LABELINGS pairs each \
+state-conditioned preset with its labeler and envs).
+        """
+        shape, dtype = observation
+        channels = len(MINATAR_CHANNELS[self.game])
+        if len(shape) < 3 or tuple(shape[-3:]) != (10, 10, channels) or dtype not in (
+                _MINATAR_DTYPES):
+            raise ConstraintError(
+                f"MinAtarLabels({self.game!r}) reads MinAtar {_MINATAR_TITLES[self.game]} "
+                f"frames, bool [*B, 10, 10, {channels}]; got {_observation_text(shape, dtype)}. "
+                "Label an env with the labeler of its own game (presets.LABELINGS pairs each "
+                "state-conditioned preset with its labeler and envs)."
+            )
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        self.check_input((observation.shape, observation.dtype))
         obs = observation if observation.dtype == torch.bool else observation != 0
         ch = MINATAR_CHANNELS[self.game]
         if self.game == "breakout":
@@ -379,7 +469,15 @@ class AtariBreakoutRAMLabels(torch.nn.Module):
     ``ram[101] + 9``; the paddle's top row is 189. ``ball-left``: the ball's
     centre is left of the paddle; ``ball-right``: right of it; ``ball-low``:
     the ball's top is at row 150 or below (within about 40 pixels of the
-    paddle).
+    paddle). In :func:`~torchrl_fl.experiments.envs.make_env`'s ALE stack the
+    RAM is the ``"ram"`` entry, read after each (frame-skipped) step beside the
+    pixels, so the labels are those of the state the frame shows.
+
+    Raises:
+        ConstraintError: When called (or checked by a :class:`Labeler` against
+            its env's spec), if the input is not an integer ``[*B, 128]`` RAM.
+            Another ALE game's RAM has the same shape and cannot be told apart:
+            pair the labeler with ALE Breakout (``presets.LABELINGS``).
 
     Example:
         >>> ram = torch.zeros(1, 128, dtype=torch.uint8)
@@ -390,7 +488,31 @@ class AtariBreakoutRAMLabels(torch.nn.Module):
 
     PADDLE_X, BALL_X, BALL_Y = 72, 99, 101
 
+    def check_input(self, ram: tuple[Sequence[int], torch.dtype]) -> None:
+        """Refuse an input ``(shape, dtype)`` that is not an ALE RAM ``uint8 [*B, 128]``.
+
+        Raises:
+            ConstraintError: Naming the RAM expected and the observation found.
+
+        Example:
+            >>> AtariBreakoutRAMLabels().check_input(((10, 10, 4), torch.bool))
+            Traceback (most recent call last):
+            ...
+            torchrl_fl.constraint.ConstraintError: AtariBreakoutRAMLabels reads the RAM of ALE \
+Breakout, uint8 [*B, 128]; got a bool observation of shape (10, 10, 4) (a MinAtar Breakout \
+frame). Give it the RAM (make_env's 'ram' entry on 'ALE/Breakout-v5', or GymEnv(..., \
+obs_type='ram')).
+        """
+        shape, dtype = ram
+        if len(shape) < 1 or shape[-1] != 128 or dtype not in _RAM_DTYPES:
+            raise ConstraintError(
+                f"AtariBreakoutRAMLabels reads the RAM of ALE Breakout, uint8 [*B, 128]; got "
+                f"{_observation_text(shape, dtype)}. Give it the RAM (make_env's 'ram' entry on "
+                "'ALE/Breakout-v5', or GymEnv(..., obs_type='ram'))."
+            )
+
     def forward(self, ram: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        self.check_input((ram.shape, ram.dtype))
         ram = ram.long()
         paddle = ram[..., self.PADDLE_X] - 47
         ball = ram[..., self.BALL_X] - 49 + 1
@@ -413,10 +535,52 @@ def minatar_game(game: str) -> str:
         'space_invaders'
     """
     if isinstance(game, str):
-        key = game.split("/")[-1].split("-")[0].lower()
-        if key in _MINATAR_IDS:
+        namespace, _, name = game.rpartition("/")
+        key = name.split("-")[0].lower()
+        if key in _MINATAR_IDS and namespace in ("", "MinAtar"):
             return _MINATAR_IDS[key]
+    hint = (" An ALE game's frames are pixels: label ALE Breakout with "
+            "AtariBreakoutRAMLabels() on its RAM." if isinstance(game, str)
+            and "/" in game and not game.startswith("MinAtar/") else "")
     raise ConstraintError(
         f"Invalid MinAtar game {game!r}: expected one of 'breakout', 'space_invaders', "
-        "'seaquest' or their ids ('MinAtar/Breakout-v1', ...)."
+        f"'seaquest' or their ids ('MinAtar/Breakout-v1', ...).{hint}"
     )
+
+
+_LABELERS: dict[str, type[torch.nn.Module]] = {
+    "MinAtarLabels": MinAtarLabels,
+    "AtariBreakoutRAMLabels": AtariBreakoutRAMLabels,
+}
+
+
+def make_labeler(labeling: presets.Labeling | str, *, labels_key: NestedKey = "labels",
+                 check: bool = True) -> Labeler:
+    """The :class:`Labeler` a state-conditioned preset names, reading the entry it names.
+
+    Args:
+        labeling: A :class:`~torchrl_fl.automata.presets.Labeling`, its name
+            (``"space_invaders"``, ``"ale_breakout"``) or a state-conditioned
+            preset's name (``"si-no-blind-fire"``).
+        labels_key: See :class:`Labeler`.
+        check: See :class:`Labeler`.
+
+    Returns:
+        ``Labeler(propositions, labeler(*args), in_keys=[labeling.reads])``.
+
+    Raises:
+        AutomataError: If ``labeling`` names neither a labeling nor a
+            state-conditioned preset (the message lists them).
+
+    Example:
+        >>> make_labeler("ale-breakout-no-moving-away")
+        Labeler(propositions=['ball-left', 'ball-right', 'ball-low'], in_keys=['ram'])
+        >>> make_labeler("space_invaders").in_keys
+        ['observation']
+    """
+    if isinstance(labeling, str):
+        labeling = (presets.LABELINGS[labeling] if labeling in presets.LABELINGS
+                    else presets.labeling_of(labeling))
+    fn = _LABELERS[labeling.labeler](*labeling.args)
+    return Labeler(minatar_propositions(labeling.name), fn, in_keys=[labeling.reads],
+                   labels_key=labels_key, check=check)
