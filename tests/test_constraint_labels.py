@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 
 import pytest
 import torch
@@ -101,3 +102,40 @@ def test_many_to_one_action_symbols_share_their_columns():
     after = int(t[c.start, 1, 4])  # RIGHTFIRE under x
     assert c.violation_table[after, :, 5].tolist() == [True, True]  # then LEFTFIRE
     assert not c.violation_table[int(t[c.start, 0, 4]), :, 5].any()  # not after r without x
+
+
+def _gym(env_id):
+    from tests.transforms._helpers import make_gym
+
+    return make_gym(env_id)
+
+
+@pytest.mark.parametrize(("preset", "env_id", "home"), [
+    ("breakout-no-moving-away", "MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1"),
+    ("si-no-standing-under-fire", "MinAtar/Seaquest-v1", "MinAtar/SpaceInvaders-v1"),
+    ("breakout-no-moving-away", "ALE/Breakout-v5", "MinAtar/Breakout-v1"),
+])
+def test_from_preset_refuses_another_games_state_conditioned_preset(preset, env_id, home):
+    # the actions fit: the preset's own pattern compiles over this game's alphabet
+    alphabet = presets.alphabet_for(env_id)
+    assert presets.build_state_conditioned(preset, alphabet.symbols).num_states > 1
+    expected = f"does not apply to {env_id!r}: use env={home!r}"
+    torchrl_env = _gym(env_id)
+    for env in (env_id, torchrl_env, torchrl_env._env):  # an id, a TorchRL env, a gymnasium env
+        with pytest.raises(AutomataError, match=re.escape(expected)):
+            Constraint.from_preset(preset, env=env)
+    assert Constraint.from_preset(preset, env=home).is_state_conditioned
+    # an alphabet alone names no game: the constraint is built (the Labeler checks the frames)
+    assert Constraint.from_preset(preset, alphabet=alphabet).is_state_conditioned
+
+
+def test_from_preset_with_an_unknown_name_lists_every_preset_by_kind_and_game():
+    with pytest.raises(AutomataError) as info:
+        Constraint.from_preset("no-blind-fire", env="MinAtar/SpaceInvaders-v1")
+    message = str(info.value)
+    assert message.startswith("Unknown preset 'no-blind-fire'")
+    assert f"an action preset, one of {list(presets.names())}" in message
+    for name in presets.state_conditioned_names():
+        labeling = presets.labeling_of(name)
+        assert name in message and " or ".join(labeling.envs) in message
+    assert "state-conditioned preset, each on its game only" in message

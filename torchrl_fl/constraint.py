@@ -277,15 +277,20 @@ class Constraint:
             preset: A name from :func:`torchrl_fl.automata.presets.names`
                 (e.g. ``"no-1d-dithering"``), or a state-conditioned preset from
                 :func:`~torchrl_fl.automata.presets.state_conditioned_names`
-                (e.g. ``"si-no-blind-fire"``; its labels come from
-                :class:`~torchrl_fl.transforms.MinAtarLabels`).
+                (e.g. ``"si-no-blind-fire"``; its labels come from the labeler its
+                :func:`~torchrl_fl.automata.presets.labeling_of` names, and it
+                applies to that labeling's envs only).
             env: A gymnasium env id (``"ALE/Breakout-v5"``,
                 ``"MinAtar/Breakout-v1"``), a gymnasium env, or a TorchRL env
                 wrapping one (``GymEnv``, ``GymWrapper``, a ``TransformedEnv`` of
                 them); its action meanings give the alphabet. A TorchRL env is read
                 through its public attributes: ``unwrapped`` (TorchRL's wrappers
-                forward the wrapped env's attributes), else its ``env_name``.
-            alphabet: The alphabet to use instead of reading it from ``env``.
+                forward the wrapped env's attributes), else its ``env_name``. Its
+                id is checked against a state-conditioned preset's game.
+            alphabet: The alphabet to use instead of reading it from ``env``
+                (without ``env`` no game is checked: a state-conditioned preset is
+                then up to the :class:`~torchrl_fl.transforms.Labeler` the env
+                gets, which refuses another game's frames).
             name: The constraint's name; defaults to ``preset``.
             penalty: See :class:`Constraint`.
             reset: See :class:`Constraint`.
@@ -294,25 +299,49 @@ class Constraint:
             The constraint.
 
         Raises:
-            ConstraintError: If neither ``env`` nor ``alphabet`` is given, or a
-                TorchRL env's action meanings cannot be read.
-            ValueError: If the preset name is unknown, or the env id's.
+            ConstraintError: If neither ``env`` nor ``alphabet`` is given, a
+                TorchRL env's action meanings cannot be read, or the id of an
+                env object given with a state-conditioned preset cannot be read.
+            ValueError: If the preset name is unknown (the message lists every
+                preset, saying which are state-conditioned and for which game),
+                the env id is, the preset does not fit the actions, or a
+                state-conditioned preset belongs to another game than ``env``'s
+                (:func:`~torchrl_fl.automata.presets.check_applies`).
 
         Example:
             >>> c = Constraint.from_preset("no-1d-dithering", alphabet=["n", "f", "r", "l"])
             >>> c.name, c.num_actions
             ('no-1d-dithering', 4)
+            >>> Constraint.from_preset("si-no-blind-fire", env="MinAtar/Seaquest-v1")
+            Traceback (most recent call last):
+            ...
+            torchrl_fl.automata.errors.AutomataError: Preset 'si-no-blind-fire' is \
+state-conditioned on the labels of MinAtarLabels('space_invaders'), which reads \
+MinAtar/SpaceInvaders-v0 or MinAtar/SpaceInvaders-v1 only; it does not apply to \
+'MinAtar/Seaquest-v1': use env='MinAtar/SpaceInvaders-v1' (the state-conditioned presets of \
+'MinAtar/Seaquest-v1': ['seaquest-no-empty-surfacing', 'seaquest-no-diving-low-oxygen', \
+'seaquest-no-lingering-with-six-divers']).
         """
         from torchrl_fl.automata import presets
 
+        env_id = None
         if alphabet is None:
             if env is None:
                 raise ConstraintError(
                     f"from_preset({preset!r}) needs env= (an env id or env) or alphabet=."
                 )
+            presets.check_applies(preset, None)  # an unknown name, before any env is made
             alphabet = _alphabet_of_env(env)
+            env_id = _env_id(env)
+            if env_id is None and preset in presets.state_conditioned_names():
+                raise ConstraintError(
+                    f"from_preset({preset!r}, env={env!r}): cannot read the env's id, so "
+                    "cannot check that it is the preset's game "
+                    f"({' or '.join(presets.labeling_of(preset).envs)}); pass env= as the id."
+                )
         alphabet = _as_alphabet(alphabet)
-        if preset in presets.state_conditioned_names():  # labels from MinAtarLabels
+        presets.check_applies(preset, env_id, alphabet, option="env")
+        if preset in presets.state_conditioned_names():  # labels from its Labeling's labeler
             dfa = presets.build_state_conditioned(preset, alphabet.symbols)
         else:
             dfa = presets.build(preset, alphabet)
@@ -542,6 +571,24 @@ def _alphabet_of_env(env: Any) -> ActionAlphabet:
             f"env has {int(n)}; pass alphabet=... for an env made with other arguments."
         )
     return alphabet
+
+
+def _env_id(env: Any) -> str | None:
+    """The gymnasium id of an env id, a gymnasium env or a TorchRL env (``None`` if unknown)."""
+    if isinstance(env, str):
+        return env
+    if _is_torchrl_env(env):
+        try:  # TorchRL's wrappers forward the wrapped gymnasium env's attributes
+            spec = getattr(env.unwrapped, "spec", None)
+        except AttributeError:
+            spec = None
+        if not isinstance(getattr(spec, "id", None), str):
+            name = getattr(env, "env_name", None)
+            return name if isinstance(name, str) else None
+    else:
+        spec = getattr(env, "spec", None) or getattr(getattr(env, "unwrapped", None), "spec", None)
+    env_id = getattr(spec, "id", None)
+    return env_id if isinstance(env_id, str) else None
 
 
 def _is_torchrl_env(env: Any) -> bool:
