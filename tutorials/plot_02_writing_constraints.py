@@ -257,10 +257,13 @@ for index in np.flatnonzero((joint != one_step).any(axis=1)):
 print("joint state after 'l r':", (no_ll.run("l r".split()), no_dither.run("l r".split())))
 
 ######################################################################
-# The one joint state where the two rules differ is the one reached by
-# ``l r``: the lookahead forbids ``l`` there. The
-# :class:`~torchrl_fl.ConstraintEnforcer` uses this product table by default
-# (``lookahead=True``).
+# The rules differ in two joint states. ``(0, 2)`` is the one reached by
+# ``l r``: the lookahead forbids ``l`` there. ``(0, 4)`` has the dithering
+# DFA in its accepting state, where a ``reset="none"`` monitor stays after a
+# violation; ``l`` from there leads to the same joint dead end. The table is
+# the product safety game solved on every joint state, so it is exact there
+# too. The :class:`~torchrl_fl.ConstraintEnforcer` uses this product table by
+# default (``lookahead=True``).
 #
 # From DFAs to constraints
 # ------------------------

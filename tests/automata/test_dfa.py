@@ -415,7 +415,7 @@ def test_alphabet_subset_is_fine_but_unknown_symbols_are_not():
 
 
 def _brute_product_allowed(dfas, alphabet, lookahead):
-    """Simulate the joint monitor directly (no fixed points)."""
+    """Simulate the joint monitor directly (no fixed points), from every joint state."""
     sizes = [d.num_states for d in dfas]
     joint_states = list(itertools.product(*(range(n) for n in sizes)))
     index = {state: i for i, state in enumerate(joint_states)}
@@ -439,39 +439,11 @@ def _brute_product_allowed(dfas, alphabet, lookahead):
             )
         return memo[state, k]
 
-    def single_allowed(d, q, a):
-        nxt = d.step(q, alphabet.symbol_of(a))
-        if nxt in d.accepting:
-            return False
-        return not lookahead or _survives_single(d, nxt, d.num_states + 1)
-
-    def _survives_single(d, q, k):
-        if k == 0:
-            return True
-        return any(
-            d.step(q, s) not in d.accepting and _survives_single(d, d.step(q, s), k - 1)
-            for s in alphabet.symbols
-        )
-
-    reachable = {tuple(d.start for d in dfas)}
-    frontier = list(reachable)
-    while frontier:
-        state = frontier.pop()
+    table = np.zeros((len(joint_states), alphabet.num_actions), dtype=bool)
+    for state in joint_states:  # every joint state, reachable from the start or not
         for a in range(alphabet.num_actions):
             nxt, bad = step(state, a)
-            if not bad and nxt not in reachable:
-                reachable.add(nxt)
-                frontier.append(nxt)
-    table = np.zeros((len(joint_states), alphabet.num_actions), dtype=bool)
-    for state in joint_states:
-        for a in range(alphabet.num_actions):
-            if lookahead and state in reachable:
-                nxt, bad = step(state, a)
-                table[index[state], a] = not bad and survives(nxt, horizon)
-            else:
-                table[index[state], a] = all(
-                    single_allowed(d, q, a) for d, q in zip(dfas, state, strict=True)
-                )
+            table[index[state], a] = not bad and (not lookahead or survives(nxt, horizon))
     return table
 
 
@@ -498,9 +470,12 @@ def test_product_lookahead_finds_joint_dead_ends():
     assert table[0].tolist() == [False, False]
     # Joint (0, 1, 0) ("r" from the start) is reachable: the product decides it.
     assert table[0 * 12 + 1 * 4 + 0].tolist() == [False, False]
-    # Joint (2, 0, 0) is reachable only through a violation: per-constraint AND.
+    # Joint (2, 0, 0) is reachable only through a violation ("no ll" in its accepting state,
+    # reset="none"): the game on the whole product decides it too. The per-constraint AND
+    # would allow r, into the joint dead end (0, 1, 0).
     outside = [d.allowed_table(alphabet)[q] for d, q in zip(dfas, (2, 0, 0), strict=True)]
-    assert table[2 * 12].tolist() == np.logical_and.reduce(outside).tolist() == [False, True]
+    assert np.logical_and.reduce(outside).tolist() == [False, True]
+    assert table[2 * 12].tolist() == [False, False]
 
 
 @pytest.mark.parametrize("lookahead", [True, False])
@@ -591,3 +566,23 @@ def test_lookahead_counts_only_the_symbols_actions_produce():
                                                                        [True, True]]
     never = DFA(symbols=["a", "b"], transitions=[[0, 0]], start=0, accepting=set())
     assert product_allowed_table([never, dfa], only_a).tolist() == [[False], [False]]
+
+
+@pytest.mark.parametrize("escape", [False, True])
+def test_safe_states_of_a_chain_longer_than_the_vectorized_rounds(escape):
+    # 0 -> 1 -> ... -> 40 (accepting) on every symbol: each state falls one round after its
+    # successor, 40 rounds in all, past the vectorized rounds; the attractor finishes. With
+    # an escape (b loops on state 20), the states up to 20 are safe.
+    n = 40
+    table = [[min(q + 1, n), min(q + 1, n)] for q in range(n + 1)]
+    if escape:
+        table[20][1] = 20
+    dfa = DFA(symbols=["a", "b"], transitions=table, start=0, accepting={n})
+    expected = set(range(21)) if escape else set()
+    assert dfa.safe_states() == expected
+    assert dfa.dead_ends() == set(range(n)) - expected
+    product = product_allowed_table([dfa, dfa], ActionAlphabet(["a", "b"]))
+    # joint (q, q): safe iff q is, and then only b at 20 keeps it so
+    for q in range(n):
+        row = product[q * (n + 1) + q].tolist()
+        assert row == [escape and q + 1 <= 20 and q != 20, escape and q <= 20]

@@ -138,3 +138,30 @@ def test_enforced_loss_trains_the_shared_network():
     # the optimizer sees the network's parameters only, no constraint table
     names = {name for name, _ in loss.named_parameters()}
     assert names and not any("_violation" in n or "_allowed" in n for n in names)
+
+
+@pytest.mark.parametrize("double_dqn", [False, True])
+def test_target_of_a_state_conditioned_constraint_reads_the_next_labels(double_dqn):
+    # ".* n<x>": n is forbidden exactly where x holds in the next observation.
+    from torchrl_fl.automata import Propositions
+
+    c = Constraint.from_regex("no-n-under-x", ".* n<x>", ActionAlphabet(["l", "r", "n"]),
+                              propositions=Propositions(["x"]))
+    spec = Categorical(3)
+    next_q = torch.tensor([[1.0, 2.0, 5.0], [1.0, 2.0, 5.0], [4.0, -1.0, 6.0]])
+    x_next = torch.tensor([[True], [False], [True]])
+    reward = torch.tensor([[1.0], [0.0], [0.5]])
+    not_done = torch.zeros(3, 1, dtype=torch.bool)
+    n = 3
+    batch = TensorDict({
+        "observation": torch.full((n, 3), PRED), c.state_key: torch.zeros(n, dtype=torch.long),
+        ("labels", "x"): torch.zeros(n, 1, dtype=torch.bool), "action": torch.tensor([0, 1, 2]),
+        "next": {"observation": next_q, c.state_key: torch.zeros(n, dtype=torch.long),
+                 ("labels", "x"): x_next, "reward": reward, "done": not_done.clone(),
+                 "terminated": not_done.clone()}}, [n])
+    # the max over the actions allowed under the next labels, by hand
+    allowed_max = torch.tensor([2.0, 5.0, 4.0])
+    expected = reward.squeeze(-1) + GAMMA * allowed_max
+    loss = _loss(ConstraintEnforcer(_q_actor(spec), [c]), double_dqn=double_dqn)
+    target, _ = _target_from_loss(loss, batch)
+    torch.testing.assert_close(target, expected)

@@ -142,16 +142,29 @@ def _minimal_table(
     return result, 0, sorted(int(relabel[c]) for c in np.flatnonzero(class_accepting))
 
 
+#: Vectorized rounds of the safe-set fixed point tried before the linear attractor finishes.
+_SAFE_ROUNDS = 8
+
+
 def _greatest_safe(table: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """Greatest set of candidates each with a successor in the set (-1 = no edge).
 
-    Computed as the complement of the attractor of the non-candidates: a state
-    falls once all its successors have fallen, tracked with per-state counters
-    over the reversed edges, so the work is linear in the number of edges.
+    A few vectorized rounds of "keep the states with a successor kept" settle
+    most tables (one round per step of the longest path into a fallen state).
+    If they do not, the complement of the attractor of the states fallen so
+    far finishes: a state falls once all its successors have fallen, tracked
+    with per-state counters over the reversed edges, so the work is linear in
+    the number of edges.
     """
     num_states = table.shape[0]
     table = np.where(table < 0, num_states, table)  # a sink that is never safe
     safe = np.append(candidates, False)
+    for _ in range(_SAFE_ROUNDS):
+        kept = safe[:-1] & safe[table].any(axis=1)
+        if np.array_equal(kept, safe[:-1]):
+            return kept
+        safe[:-1] = kept
+    candidates = safe[:-1].copy()
     remaining = safe[table].sum(axis=1)  # successors not (yet) fallen, with multiplicity
     sources, targets = _reversed_edges(table)
     frontier = np.flatnonzero(candidates & (remaining == 0))
@@ -186,6 +199,29 @@ def _components(states: np.ndarray, sizes: Sequence[int]) -> list[np.ndarray]:
         out.append(states % size)
         states = states // size
     return out[::-1]
+
+
+def _joint_successors(
+    tables: Sequence[np.ndarray], accepting: Sequence[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The whole product of next-state tables with the same trailing axes.
+
+    Args:
+        tables: Per component, int ``[Q_i, *K]`` (the same ``K`` for all).
+        accepting: Per component, bool ``[Q_i]``.
+
+    Returns:
+        ``(successors, bad)``: int64 ``[prod Q_i, *K]``, the row-major joint
+        successor of every joint state (``q_1`` most significant), and bool
+        ``[prod Q_i]``, whether some component of the joint state is accepting.
+    """
+    successors = np.asarray(tables[0], dtype=np.int64)
+    bad = np.asarray(accepting[0], dtype=bool)
+    for table, mask in zip(tables[1:], accepting[1:], strict=True):
+        size = table.shape[0]  # joint (j, q) -> j * size + q, broadcast over both
+        successors = (successors[:, None] * size + table[None]).reshape(-1, *table.shape[1:])
+        bad = (bad[:, None] | mask[None]).reshape(-1)
+    return successors, bad
 
 
 def _explore(

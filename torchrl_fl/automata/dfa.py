@@ -23,6 +23,7 @@ from ._graph import (
     _components,
     _explore,
     _greatest_safe,
+    _joint_successors,
     _minimal_table,
     _predecessors,
     _reachable,
@@ -752,12 +753,16 @@ def product_allowed_table(
     ``(...(q_1 * Q_2 + q_2) * Q_3 + ...) + q_n`` (``q_1`` most significant).
 
     Without lookahead an action is allowed iff no DFA enters an accepting
-    state. With lookahead, for the joint states reachable from the joint start
-    by actions that violate no constraint, an action is allowed iff it leads to
-    a joint state from which some infinite continuation never violates any
-    constraint (computed exactly on the product). Every other joint state
-    (reachable only through a violation, e.g. after one constraint reset) gets
-    the AND of the per-constraint lookahead tables.
+    state. With lookahead, an action is allowed iff it leads to a *safe* joint
+    state: one with no component accepting from which some infinite sequence
+    of the alphabet's actions never violates any constraint. The safe set is
+    the greatest fixed point of "no component accepting, with a safe
+    successor", solved on the whole product ``Q_1 x ... x Q_n``, so every row
+    is exact, for the joint states reachable from the joint start and for
+    those the monitors reach only through a violation (a ``"none"``-mode DFA
+    in its accepting state, a ``"partial"``-mode one back at its start while
+    the others are not). This is the safety game of
+    :func:`~torchrl_fl.automata.product_game` with one label.
 
     Args:
         dfas: The constraints' DFAs, at least one.
@@ -782,6 +787,8 @@ def product_allowed_table(
         >>> table = product_allowed_table([no_ll, no_rr], alphabet)
         >>> table.shape, table[0 * 3 + 0].tolist(), table[1 * 3 + 0].tolist()
         ((9, 2), [True, True], [False, True])
+        >>> table[2 * 3 + 0].tolist()   # no_ll in its accepting state: the next step counts
+        [False, True]
     """
     if isinstance(dfas, DFA) or not isinstance(dfas, Sequence) or len(dfas) == 0:
         raise AutomataError(f"Invalid dfas {dfas!r}: expected a non-empty sequence of DFA.")
@@ -798,29 +805,19 @@ def product_allowed_table(
             f"expected at most {MAX_PRODUCT_STATES}. Minimize the DFAs, or combine fewer "
             "constraints."
         )
-    actions = [dfa.action_table(alphabet) for dfa in dfas]
-    per_dfa = [dfa.allowed_table(alphabet, lookahead) for dfa in dfas]
-    combined = np.ones(sizes + [alphabet.num_actions], dtype=bool)
-    for i, table in enumerate(per_dfa):
-        shape = [1] * len(dfas) + [alphabet.num_actions]
-        shape[i] = sizes[i]
-        combined &= table.reshape(shape)
-    combined = combined.reshape(total, alphabet.num_actions)
-    if not lookahead or len(dfas) == 1:
-        return combined  # one-step tables AND exactly; one DFA is its own product
-    masks = [dfa._accepting_mask for dfa in dfas]
-    states, nxt, violating = _explore(actions, [dfa.start for dfa in dfas], masks)
-    bad_state = np.zeros(len(states), dtype=bool)
-    for mask, component in zip(masks, _components(states, sizes), strict=True):
-        bad_state |= mask[component]
-    safe = _greatest_safe(np.where(violating, -1, nxt), ~bad_state)
-    allowed = ~violating & safe[np.maximum(nxt, 0)]
-    combined[states] = allowed
-    logger.debug(
-        "product_allowed_table: %d of %d joint states reachable without violation",
-        len(states), total,
-    )
-    return combined
+    if not lookahead or len(dfas) == 1:  # one-step tables AND exactly; one DFA is its product
+        combined = np.ones(sizes + [alphabet.num_actions], dtype=bool)
+        for i, dfa in enumerate(dfas):
+            shape = [1] * len(dfas) + [alphabet.num_actions]
+            shape[i] = sizes[i]
+            combined &= dfa.allowed_table(alphabet, lookahead).reshape(shape)
+        return combined.reshape(total, alphabet.num_actions)
+    # One column per distinct symbol: actions that share a symbol share their successors.
+    _, first_action = np.unique(alphabet.symbol_ids, return_index=True)
+    tables = [dfa.action_table(alphabet)[:, first_action] for dfa in dfas]
+    successors, bad = _joint_successors(tables, [dfa._accepting_mask for dfa in dfas])
+    safe = _greatest_safe(successors, ~bad)
+    return np.ascontiguousarray(safe[successors][:, alphabet.symbol_ids])
 
 
 # ----------------------------------------------------------------- helpers

@@ -25,6 +25,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ._graph import _joint_successors
 from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
 from .drawing import dot_source
@@ -475,8 +476,11 @@ def product_game(
     With lookahead, the safety game is solved on the whole product: a joint
     state is winning if no constraint is in an accepting state and, for every
     minterm, some action leads to a winning joint state; an action is allowed
-    iff it leads to one. Without lookahead, iff no constraint enters an
-    accepting state.
+    iff it leads to one. The winning set is a greatest fixed point, so every
+    row is exact, including the joint states the monitors reach only through
+    a violation; with one minterm it is the safe set of
+    :func:`~torchrl_fl.automata.dfa.product_allowed_table`. Without
+    lookahead, iff no constraint enters an accepting state.
 
     Args:
         dfas: The constraints' DFAs (:class:`~torchrl_fl.automata.dfa.DFA` or
@@ -547,15 +551,7 @@ def product_game(
             f"The product of DFAs with {sizes} states under {num_m} minterms has "
             f"{total * num_m} rows: expected at most {limit}. Combine fewer constraints."
         )
-    components = np.unravel_index(np.arange(total), sizes)
-    joint_next = np.zeros((total, num_m, alphabet.num_actions), dtype=np.int64)
-    bad = np.zeros(total, dtype=bool)
-    violating = np.zeros_like(joint_next, dtype=bool)
-    for table, mask, q in zip(nexts, accepting, components, strict=True):
-        t = table[q]
-        joint_next = joint_next * table.shape[0] + t
-        violating |= mask[t]
-        bad |= mask[q]
+    joint_next, bad = _joint_successors(nexts, accepting)
     if not lookahead:
-        return used, minterms, nexts, ~violating
+        return used, minterms, nexts, ~bad[joint_next]
     return used, minterms, nexts, winning_mask(joint_next, bad)[joint_next]

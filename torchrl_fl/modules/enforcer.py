@@ -9,10 +9,17 @@ precomputed on the constraints' DFAs.
 **Allowed actions.** With ``lookahead=True`` (the default) an action is allowed
 if, after it, some continuation avoids every violation forever: dead ends are
 masked too, exactly, on the product of all constraints (see
-:func:`~torchrl_fl.automata.product_allowed_table`). ``lookahead=False`` is the
-paper's one-step rule: an action is allowed if it violates no constraint at
-this step. ``lookahead="per-constraint"`` ANDs each constraint's own lookahead
-table, for products too large to tabulate.
+:func:`~torchrl_fl.automata.product_allowed_table`). The safe set is solved on
+every joint state of the product, not only those reachable from the start, so
+from any joint state the monitors can be in (after violations too, in any
+reset mode) where some action leads to a safe joint state, the enforcer
+allows exactly those actions and never walks into a joint dead end. A product
+of more than :data:`~torchrl_fl.automata.dfa.MAX_PRODUCT_STATES` joint states
+is refused (:class:`~torchrl_fl.automata.AutomataError`).
+``lookahead=False`` is the paper's one-step rule: an action is allowed if it
+violates no constraint at this step. ``lookahead="per-constraint"`` ANDs each
+constraint's own lookahead table, for products too large to tabulate; it does
+not see joint dead ends.
 
 **An env's own mask.** With ``action_mask_key`` the enforcer also reads a
 mask from the input tensordict (an env's own legal-action mask, or the
@@ -22,13 +29,16 @@ those both allow.
 **State-conditioned constraints** (see the Semantics page) are read with the
 labels of the current state at ``(labels_key, name)``: the tables are then
 per joint state and minterm of the union of the used propositions, and the
-lookahead is the safety game on the product of all the constraints (the
+lookahead is the safety game on the whole product of all the constraints (the
 environment picks the labels), from
-:func:`~torchrl_fl.automata.product_game`.
+:func:`~torchrl_fl.automata.product_game`: the same rule, with the labels.
+:meth:`ConstraintEnforcer.read_minterm` reads the labels (so does
+:class:`~torchrl_fl.modules.ConstraintMask`).
 
-**When no action is allowed** (only possible after an unavoidable violation,
-with conflicting constraints, or where the constraints forbid every action the
-env's mask allows) the enforcer takes, among the actions the env's mask allows
+**When no action is allowed** (only in a joint state from which every action
+violates or, with lookahead, leads to a dead end, a state the lookahead never
+leads into itself; or where the constraints forbid every action the env's
+mask allows) the enforcer takes, among the actions the env's mask allows
 (all actions without ``action_mask_key``, or where that mask is all False),
 those that violate the fewest constraints at this step, then among them those
 of least total severity (the sum of ``|penalty|`` of the states they enter),
@@ -284,8 +294,10 @@ class ConstraintEnforcer(TensorDictModuleBase):
             ``QValueActor``, or any module producing Q-values ``[*B, A]``).
         constraints: one :class:`~torchrl_fl.constraint.Constraint` or several,
             over the same action alphabet.
-        lookahead: ``True`` (dead-end aware, on the product of all constraints),
-            ``False`` (the paper's one-step rule) or ``"per-constraint"``.
+        lookahead: ``True`` (dead-end aware, on the whole product of all
+            constraints), ``False`` (the paper's one-step rule) or
+            ``"per-constraint"`` (each constraint's own lookahead, ANDed: blind
+            to joint dead ends, for products too large to tabulate).
         action_key: where the action is written.
         action_value_key: where ``q_actor`` writes the Q-values.
         chosen_action_value_key: where the masked max is written.
@@ -304,9 +316,9 @@ class ConstraintEnforcer(TensorDictModuleBase):
             entries ``(labels_key, name)`` of the current state (written by a
             :class:`~torchrl_fl.transforms.Labeler`). The tables are then per
             joint state and minterm of the union of the used propositions, and
-            the lookahead is the safety game on the product of all constraints
-            (:func:`~torchrl_fl.automata.product_game`); ``"per-constraint"``
-            is refused.
+            the lookahead is the safety game on the whole product of all
+            constraints (:func:`~torchrl_fl.automata.product_game`);
+            ``"per-constraint"`` is refused.
 
     Raises:
         ConstraintError: if the constraints, ``lookahead``, ``q_actor`` or the

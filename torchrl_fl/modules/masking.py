@@ -74,8 +74,9 @@ class ConstraintMask(TensorDictModuleBase):
         constraints: One :class:`~torchrl_fl.constraint.Constraint` or several,
             over one action alphabet.
         lookahead: As for :class:`~torchrl_fl.ConstraintEnforcer`: ``True``
-            (dead ends masked, on the product), ``False`` (one step) or
-            ``"per-constraint"``.
+            (dead ends masked, on the whole product: from a joint state where
+            some action leads to a safe joint state, the mask holds exactly
+            those actions), ``False`` (one step) or ``"per-constraint"``.
         mask_key: Where the mask is written. Its default is not the monitor's
             ``"action_mask"``, so an env's mask is never overwritten.
         no_allowed_key: Where the flag is written (``None`` to skip).
