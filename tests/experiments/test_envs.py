@@ -186,3 +186,15 @@ def test_make_agent_enforced_training():
     assert agent.policy[-1].action_mask_key == "action_mask"
     # the enforcer wraps the very same Q-actor (shared parameters)
     assert agent.value_network.q_actor is agent.q_actor
+
+
+@pytest.mark.parametrize("names", [["no-1d-dithering"], ["ale-breakout-no-moving-away"]],
+                         ids=["pixels", "pixels+ram"])
+@pytest.mark.parametrize("frame_skip", [1, 4])
+def test_atari_stack_steps_frame_skip_emulator_frames(frame_skip, names):
+    """The ALE's own frame counter is the oracle: ``frame_skip`` frames per agent step."""
+    env = make_env(ALE, make_constraints(ALE, names), frame_skip=frame_skip, noop_max=0,
+                   seed=0)
+    ale = env.base_env._env.unwrapped.ale
+    env.rollout(10, break_when_any_done=False)
+    assert ale.getEpisodeFrameNumber() == 10 * frame_skip

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
+from torchrl.envs.utils import step_mdp
 
-from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl import Constraint
+from torchrl_fl.automata import presets
+from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.study import Study, StudyError
-from torchrl_fl.transforms import ConstraintMonitor, Labeler
+from torchrl_fl.transforms import AtariBreakoutRAMLabels, ConstraintMonitor, Labeler, MinAtarLabels
 
 SI = "MinAtar/SpaceInvaders-v1"
+ALE = "ALE/Breakout-v5"
 
 
 def _study(games):
@@ -20,11 +25,15 @@ def _study(games):
 
 def test_a_study_takes_a_state_conditioned_preset_of_its_game_only():
     assert _study({SI: ["si-no-blind-fire"]}).games == {SI: ("si-no-blind-fire",)}
-    with pytest.raises(StudyError, match="'breakout-no-moving-away' does not apply to "
-                                         "'MinAtar/SpaceInvaders-v1'"):
+    with pytest.raises(StudyError, match="'breakout-no-moving-away' is state-conditioned .* "
+                                         "does not apply to 'MinAtar/SpaceInvaders-v1': use "
+                                         r"games\['MinAtar/Breakout-v1'\]"):
         _study({SI: ["breakout-no-moving-away"]})
-    with pytest.raises(StudyError, match="does not apply"):
+    with pytest.raises(StudyError, match="does not apply to 'ALE/Breakout-v5'"):
         _study({"ALE/Breakout-v5": ["breakout-no-moving-away"]})
+    # the ALE stack labels Breakout from its RAM: its preset is studied like the others
+    assert _study({ALE: ["ale-breakout-no-moving-away"]}).games == {
+        ALE: ("ale-breakout-no-moving-away",)}
 
 
 def test_make_env_labels_before_the_monitors_and_counts_blind_shots():
@@ -76,13 +85,140 @@ def test_constraints_describe_draws_a_state_conditioned_preset(capsys, tmp_path,
     assert 'label="f<!alien-above>"' in dot.read_text()
     assert cli.main(["constraints", "describe", "si-no-blind-fire", "--game",
                      "MinAtar/Breakout-v1"]) == 2
-    assert "a preset for the labels of 'space_invaders'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "does not apply to 'MinAtar/Breakout-v1': use --game MinAtar/SpaceInvaders-v1" in err
 
 
 def test_cli_run_checks_state_conditioned_presets_against_the_game():
     from torchrl_fl.experiments import cli
 
     cli._check_game_constraints(SI, ["si-no-blind-fire", "no-1d-dithering"])
-    with pytest.raises(cli.UsageError, match="Unknown constraint 'si-no-blind-fire'.*"
-                                             "breakout-no-moving-away"):
+    with pytest.raises(cli.UsageError, match="Preset 'si-no-blind-fire' is state-conditioned .*"
+                                             "does not apply to 'MinAtar/Breakout-v1': use "
+                                             "--game MinAtar/SpaceInvaders-v1 "):
         cli._check_game_constraints("MinAtar/Breakout-v1", ["si-no-blind-fire"])
+
+
+def test_cli_train_with_another_games_preset_names_its_game_and_the_flag(capsys,
+                                                                         restore_cli_state):
+    from torchrl_fl.experiments import cli
+    from torchrl_fl.experiments.config import TrainConfig
+
+    default = TrainConfig().game
+    assert "si-no-blind-fire" not in presets.state_conditioned_for(default)
+    assert cli.main(["train", "--constraints", "si-no-blind-fire"]) == 2
+    err = capsys.readouterr().err
+    assert "Unknown constraint" not in err and "env=" not in err
+    assert (f"does not apply to {default!r}: use --game "
+            f"{presets.labeling_of('si-no-blind-fire').envs[-1]}") in err
+    # and `constraints list` shows the --game of every state-conditioned preset
+    assert cli.main(["constraints", "list"]) == 0
+    out = capsys.readouterr().out
+    for name in presets.state_conditioned_names():
+        line = next(ln for ln in out.splitlines() if ln.startswith(name + " "))
+        assert f"[{presets.labeling_of(name).envs[-1]}]" in line
+    # an unknown name: the parser's choices list every preset
+    assert cli.main(["train", "--constraints", "si-no-fire"]) == 2
+    err = capsys.readouterr().err
+    assert all(n in err for n in presets.names() + presets.state_conditioned_names())
+
+
+def _ram_labels(ram: np.ndarray) -> dict[str, bool]:
+    """Breakout's labels from the RAM, as the AtariARI addresses and the screen offsets give them.
+
+    Paddle's left pixel column ``ram[72] - 47`` (16 wide), the ball's ``ram[99] - 48``
+    (its right pixel of 2), the ball's top row ``ram[101] + 9``; low from row 150 on.
+    """
+    paddle, ball, top = int(ram[72]) - 47, int(ram[99]) - 48, int(ram[101]) + 9
+    return {"ball-left": ball < paddle, "ball-right": ball > paddle + 15, "ball-low": top >= 150}
+
+
+def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():
+    """Issue 19: on the ALE stack the RAM labeler is built, and the preset fires.
+
+    Oracle: the RAM read from the ALE interface after each step, labelled in
+    plain Python, and the one-step pattern '.* (l<ball-right & ball-low> |
+    r<ball-left & ball-low>)' replayed on the labels the action was chosen in.
+    """
+    name = "ale-breakout-no-moving-away"
+    env = make_env(ALE, make_constraints(ALE, [name]), seed=0)
+    ale = env.base_env._env.unwrapped.ale
+    symbols = presets.alphabet_for(ALE)
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)  # the random no-op starts
+    td = env.reset()
+    labels = _ram_labels(ale.getRAM())
+    low, violations, expected = 0, 0, 0
+    for _ in range(400):
+        assert {k: bool(td["labels", k]) for k in labels} == labels
+        action = int(torch.randint(0, 4, (), generator=gen))
+        td = env.step(td.set("action", torch.tensor(action)))
+        symbol = symbols.symbol_of(action)
+        expected_violation = labels["ball-low"] and (
+            (symbol == "l" and labels["ball-right"]) or (symbol == "r" and labels["ball-left"]))
+        got = bool(td["next", "constraints", name, "violation"])
+        assert got == expected_violation
+        assert torch.equal(td["next", "ram"], torch.from_numpy(ale.getRAM()))
+        low += labels["ball-low"]
+        violations += got
+        expected += expected_violation
+        td = step_mdp(td)
+        labels = _ram_labels(ale.getRAM())
+        if td["done"]:
+            td = env.reset()
+            labels = _ram_labels(ale.getRAM())
+    assert low > 20 and violations == expected > 5
+
+
+def test_the_ram_beside_the_frames_leaves_the_frames_as_they_were():
+    """Same seed, same actions: the labelled stack shows the frames of the plain stack."""
+    frames = []
+    for names in (["ale-breakout-no-moving-away"], ["no-1d-dithering"]):
+        env = make_env(ALE, make_constraints(ALE, names), seed=3)
+        torch.manual_seed(3)
+        td = env.reset()
+        gen = torch.Generator().manual_seed(3)
+        seen = [td["observation"]]
+        for _ in range(60):
+            td = env.step(td.set("action", torch.randint(0, 4, (), generator=gen)))
+            seen.append(td["next", "observation"])
+            td = step_mdp(td)
+        frames.append(torch.stack(seen))
+        assert ("ram" in td.keys()) == (names[0] != "no-1d-dithering")
+    assert frames[0].float().std() > 0 and torch.equal(frames[0], frames[1])
+
+
+def test_ale_ram_labels_in_batched_stacks_match_each_envs_ram():
+    env = make_env(ALE, make_constraints(ALE, ["ale-breakout-no-moving-away"]), seed=0,
+                   num_envs=2)
+    td = env.rollout(40, break_when_any_done=False)
+    fn = AtariBreakoutRAMLabels()
+    assert torch.equal(torch.cat([td["labels", k] for k in ("ball-left", "ball-right",
+                                                              "ball-low")], -1),
+                       fn(td["ram"]))
+    assert not torch.equal(td["ram"][:, 0], td["ram"][:, 1])
+
+
+def test_make_constraints_refuses_another_games_state_conditioned_preset():
+    with pytest.raises(ValueError, match="'breakout-no-moving-away' is state-conditioned .*does "
+                                         "not apply to 'MinAtar/SpaceInvaders-v1': use "
+                                         "game='MinAtar/Breakout-v1'"):
+        make_constraints(SI, ["breakout-no-moving-away"])
+    with pytest.raises(ValueError, match="use game='ALE/Breakout-v5'"):
+        make_constraints("MinAtar/Breakout-v1", ["ale-breakout-no-moving-away"])
+    with pytest.raises(ValueError, match="Unknown preset 'no-blind-fire'.*si-no-blind-fire"):
+        make_constraints(SI, ["no-blind-fire"])
+
+
+def test_make_env_refuses_labels_its_game_does_not_write():
+    seaquest = "MinAtar/Seaquest-v1"
+    c = Constraint.from_preset("si-no-blind-fire", alphabet=presets.alphabet_for(seaquest))
+    with pytest.raises(ConfigError, match="'si-no-blind-fire' reads labels declared as "
+                                          r"Propositions\(\['alien-above'.*MinAtarLabels\("
+                                          "'seaquest'\\)"):
+        make_env(seaquest, [c])
+    asterix = "MinAtar/Asterix-v1"  # a MinAtar game without a labeler
+    c = Constraint.from_regex("c", ".* l<alien-above>", presets.alphabet_for(asterix),
+                              propositions=MinAtarLabels.propositions("space_invaders"))
+    with pytest.raises(ConfigError, match="'MinAtar/Asterix-v1' has no labeler"):
+        make_env(asterix, [c])

@@ -279,22 +279,25 @@ class SweepArgs:
 
 
 def _check_game_constraints(game: str, constraints: Sequence[str]) -> None:
-    """Reject an unknown game or constraint, or a constraint that does not fit the game."""
-    labeled = presets.state_conditioned_for(game) if game.startswith("MinAtar/") else ()
-    unknown = [c for c in constraints if c not in presets.names() and c not in labeled]
-    if unknown:
-        raise UsageError(f"Unknown constraint {unknown[0]!r}: expected one of "
-                         f"{list(presets.names() + labeled)}.")
+    """Reject an unknown game or constraint, or a constraint that does not apply to the game.
+
+    The check is :func:`~torchrl_fl.automata.presets.check_applies`, the one that
+    ``Constraint.from_preset``, ``make_constraints`` and study files run, with
+    ``--game`` in its messages.
+    """
+    def check(name: str, alphabet: Any = None) -> None:
+        try:
+            presets.check_applies(name, game, alphabet, option="--game")
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+
+    for name in constraints:  # unknown names and other games' presets, before any env is made
+        check(name)
     if not constraints:
         raise UsageError("Expected at least one constraint, got none.")
     alphabet = presets.alphabet_for(game)  # ValueError naming the game and listing games()
     for name in constraints:
-        if name in labeled:
-            continue  # built for this game's labels and actions
-        try:
-            presets.build(name, alphabet)  # raises when the preset does not fit the alphabet
-        except ValueError as error:
-            raise UsageError(f"On {game!r}: {error}") from None
+        check(name, alphabet)
 
 
 def _check_destination(path: str | os.PathLike, what: str, *, folder: bool = False) -> Path:
@@ -364,10 +367,10 @@ def cmd_constraints_list(args: ConstraintsListArgs) -> int:
     width = max(len(n) for n in presets.names() + presets.state_conditioned_names())
     for name in presets.names():
         print(f"{name:<{width}}  {presets.describe(name)}")
-    print("\nState-conditioned (MinAtar; labels from the observation channels):")
+    print("\nState-conditioned (each on its own game only, [--game], labelled by its labeler):")
     for name in presets.state_conditioned_names():
         game, pattern, why = presets.state_conditioned(name)
-        print(f"{name:<{width}}  [{game}] {pattern!r}: {why}")
+        print(f"{name:<{width}}  [{presets.labeling_of(name).envs[-1]}] {pattern!r}: {why}")
     return 0
 
 
@@ -379,6 +382,7 @@ def _describe_state_conditioned(args: ConstraintsDescribeArgs) -> int:
         if path is not None:
             _check_destination(path, flag)
     game, pattern, why = presets.state_conditioned(args.name)
+    _check_game_constraints(args.game, [args.name])  # its game, in --game terms
     try:
         ldfa = Constraint.from_preset(args.name, env=args.game).dfa
     except ValueError as error:

@@ -20,15 +20,22 @@ the number of envs:
    interpolation (no torchvision), kept ``uint8``, 4 frames stacked with
    ``CatFrames``. MinAtar observations stay ``bool [10, 10, C]``; the
    networks convert both themselves (:mod:`torchrl_fl.modules.networks`).
+   When a state-conditioned constraint's labeler reads the RAM (ALE
+   Breakout's), the per-env gymnasium env also returns the ALE's RAM as
+   ``"ram"`` (``uint8 [128]``), read after each frame-skipped step, so the
+   labels are those of the state the last stacked frame shows.
 2. ``RewardSum`` into ``"episode_reward"``: the **raw** game reward, before
    clipping and shaping, so logs report the game score.
 3. ``SignTransform`` on the reward when ``reward_clip`` (Atari training).
-4. One ``ConstraintMonitor`` per constraint: DFA states, violations, the
+4. The ``Labeler`` that the constraints' state-conditioned presets name
+   (:func:`torchrl_fl.automata.presets.labeling_for` the game: exactly one
+   labeler per game, reading the entry it names), if any constraint reads labels.
+5. One ``ConstraintMonitor`` per constraint: DFA states, violations, the
    per-episode violation count, the ``"action_mask"``; the penalty is added to
    the (clipped) reward only when ``shaping=True``, so a violation costs the
    full penalty, as in the paper.
-5. ``ActionHistory(k)`` for the ``action-history`` method.
-6. ``StepCounter`` (episode lengths).
+6. ``ActionHistory(k)`` for the ``action-history`` method.
+7. ``StepCounter`` (episode lengths).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import gymnasium
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -70,9 +78,8 @@ from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
-    Labeler,
-    MinAtarLabels,
     PotentialShaping,
+    make_labeler,
 )
 
 __all__ = [
@@ -215,7 +222,9 @@ def make_constraints(
 
     Raises:
         ValueError: If the game or a preset name is unknown, a name is given
-            twice, or a preset does not fit the game's actions.
+            twice, or a preset does not apply to the game (its actions do not
+            fit, or a state-conditioned preset reads another game's labels:
+            :func:`torchrl_fl.automata.presets.check_applies`).
 
     Example:
         >>> [c.name for c in make_constraints("MinAtar/Breakout-v1", ["no-1d-dithering"])]
@@ -236,11 +245,59 @@ def make_constraints(
     if repeated:
         raise ConfigError(f"Constraint {repeated[0]!r} is named more than once in {list(names)}: "
                           "expected distinct preset names.")
+    from torchrl_fl.automata import presets
+
     alphabet = _alphabet(game)
+    for name in names:
+        presets.check_applies(name, game, alphabet, option="game")
     return [
         Constraint.from_preset(name, alphabet=alphabet, penalty=penalty, reset=reset)
         for name in names
     ]
+
+
+def _labeling(game: str, constraints: Sequence[Constraint]):
+    """The labeling of ``game`` if the constraints read labels; refuse labels it does not write."""
+    from torchrl_fl.automata import Propositions, presets
+
+    labeled = [c for c in constraints if c.is_state_conditioned]
+    if not labeled:
+        return None
+    labeling = presets.labeling_for(game)
+    if labeling is None:
+        raise ConfigError(
+            f"Constraint {labeled[0].name!r} reads the labels {list(labeled[0].used_propositions)}"
+            f", but {game!r} has no labeler; the state-conditioned presets and their games: "
+            f"{ {n: presets.labeling_of(n).envs[-1] for n in presets.state_conditioned_names()} }."
+        )
+    written = Propositions(labeling.propositions, exclusive=labeling.exclusive)
+    for c in labeled:
+        if c.propositions != written:
+            raise ConfigError(
+                f"Constraint {c.name!r} reads labels declared as {c.propositions!r}, but the "
+                f"labeler of {game!r} ({labeling.labeler_call}) writes {written!r}; expected a "
+                f"constraint over them, e.g. make_constraints({game!r}, "
+                f"{list(presets.state_conditioned_for(game))})."
+            )
+    return labeling
+
+
+class _WithRAM(gymnasium.ObservationWrapper):
+    """Observations ``{"observation": frame, "ram": uint8 [128]}``: the ALE's RAM beside the frame.
+
+    The RAM is read from the ALE interface when the frame is returned (after
+    the frame skip), so both describe the same emulator state.
+    """
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        super().__init__(env)
+        self.observation_space = gymnasium.spaces.Dict({
+            "observation": env.observation_space,
+            "ram": gymnasium.spaces.Box(0, 255, (128,), np.uint8),
+        })
+
+    def observation(self, observation: np.ndarray) -> dict[str, np.ndarray]:  # noqa: D102
+        return {"observation": observation, "ram": self.env.unwrapped.ale.getRAM()}
 
 
 def _without_penalty(c: Constraint) -> Constraint:
@@ -286,6 +343,7 @@ def _base_env(
     noop_max: int,
     end_of_life: bool,
     device: str,
+    ram: bool = False,
 ) -> EnvBase:
     """The per-env part of the stack (what must see the gymnasium env itself)."""
     _alphabet(game)  # registers the ids (also in ParallelEnv workers) and checks the game
@@ -296,9 +354,12 @@ def _base_env(
             [functools.partial(gymnasium.make, game)] * num_envs,
             autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
         return GymWrapper(vector, categorical_action_encoding=True, device=device)
-    env = GymEnv(game, obs_type="grayscale", frameskip=frame_skip,
-                 repeat_action_probability=repeat_action_probability,
-                 categorical_action_encoding=True, device=device)
+    # The ALE skips the frames itself (GymEnv would overwrite frameskip= with its own
+    # frame_skip); the RAM, when the labeler reads it, is that of the state the frame shows.
+    ale = gymnasium.make(game, obs_type="grayscale", frameskip=frame_skip,
+                         repeat_action_probability=repeat_action_probability)
+    env = GymWrapper(_WithRAM(ale) if ram else ale, categorical_action_encoding=True,
+                     device=device)
     transforms = []
     if noop_max > 0:
         transforms.append(NoopResetEnv(noops=noop_max, random=True))
@@ -363,8 +424,9 @@ def make_env(
         The env; its batch size is ``[num_envs]`` when ``num_envs > 1``, else ``[]``.
 
     Raises:
-        ValueError: If the game, method or a size is unknown or bad, or a
-            constraint does not fit the game's actions.
+        ValueError: If the game, method or a size is unknown or bad, a
+            constraint does not fit the game's actions, or a state-conditioned
+            constraint reads labels the game's labeler does not write.
 
     Example:
         >>> cs = make_constraints("MinAtar/Breakout-v1", ["no-1d-dithering"], penalty=-10.0)
@@ -386,10 +448,12 @@ def make_env(
                 f"Constraint {c.name!r} is over the actions {c.alphabet.action_symbols} but "
                 f"{game!r} has {alphabet.action_symbols}; build it with make_constraints."
             )
+    labeling = _labeling(game, constraints)
     create = functools.partial(
         _base_env, game, frame_skip=frame_skip,
         repeat_action_probability=repeat_action_probability, noop_max=noop_max,
-        end_of_life=end_of_life and is_atari(game), device=device)
+        end_of_life=end_of_life and is_atari(game), device=device,
+        ram=labeling is not None and labeling.reads == "ram")
     if num_envs == 1:
         base = create()
     elif parallel:
@@ -405,8 +469,8 @@ def make_env(
     transforms.append(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
     if reward_clip:
         transforms.append(SignTransform(in_keys=["reward"]))
-    if any(c.is_state_conditioned for c in constraints):  # labels before the monitors
-        transforms.append(Labeler(MinAtarLabels.propositions(game), MinAtarLabels(game)))
+    if labeling is not None:  # labels before the monitors
+        transforms.append(make_labeler(labeling))
     for c in constraints:
         transforms.append(
             ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead))

@@ -380,13 +380,12 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
             raise bad(key, f"unknown game {game!r}; expected one of {presets.games()}.")
         names = _check_names(key, constraints,
                              presets.names() + presets.state_conditioned_names(), bad)
-        # the env stacks label MinAtar observations only (ALE stacks see pixels, not RAM)
-        labeled = presets.state_conditioned_for(game) if game.startswith("MinAtar/") else ()
-        fits = presets.applicable(presets.alphabet_for(game)) + labeled
-        for name in names:
-            if name not in fits:
-                raise bad(key, f"constraint {name!r} does not apply to {game!r}; expected one "
-                               f"of {fits}.")
+        alphabet = presets.alphabet_for(game)
+        for name in names:  # the check of from_preset, make_constraints and the CLI
+            try:
+                presets.check_applies(name, game, alphabet, option="games[]")
+            except ValueError as error:
+                raise bad(key, str(error)) from None
         out[game] = names
     return out
 
