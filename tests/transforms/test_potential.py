@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import random
 
 import pytest
@@ -10,6 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, GymEnv, SerialEnv, StepCounter, TransformedEnv
 
 from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor
+from torchrl_fl.automata import PropositionError, Propositions
 from torchrl_fl.transforms import PotentialShaping
 
 REGEXES = [".* l l", ".* (l r){2}", ".* (l l l | r r r)", "(l | r)* l r r"]
@@ -137,3 +139,75 @@ def test_bad_input_is_refused():
                          Compose(PotentialShaping(c), ConstraintMonitor(c)))  # wrong order
     with pytest.raises(ConstraintError, match="put the ConstraintMonitor of 'no-ll' before"):
         env.rollout(2)
+
+
+def _quickest_violation(c, labelings):
+    """Brute force: per state, the fewest (action, labels) steps into a violation (None: never)."""
+    ldfa = c.dfa
+    out = []
+    for q in range(c.num_states):
+        frontier, seen, depth, found = {q}, set(), 0, None
+        while frontier and found is None:
+            depth += 1
+            nxt = set()
+            for state in frontier:
+                for symbol in ldfa.actions:
+                    for labels in labelings:
+                        try:
+                            t = ldfa.trace([(symbol, labels)], state=state)[-1]
+                        except PropositionError:  # ruled out by the declarations
+                            continue
+                        if t in ldfa.accepting:
+                            found = depth
+                        nxt.add(t)
+            seen |= frontier
+            frontier = nxt - seen
+        out.append(found)
+    return out
+
+
+@pytest.mark.parametrize("pattern, props", [
+    (".* f<!alien>", Propositions(["alien"])),
+    (".* f<x> f", Propositions(["x"])),
+    (".* n<x> n<!x> f", Propositions(["x", "y"])),
+    (".* (l r){2} & .* <!y>{4}", Propositions(["x", "y"])),
+    (".* l<x & y>", Propositions(["x", "y"], exclusive=[["x", "y"]])),  # x & y never holds
+    ("f<x> .{3}", Propositions(["x"])),  # only at the start of the word
+])
+def test_distance_potential_of_a_state_conditioned_constraint_uses_the_worst_labels(
+        pattern, props):
+    c = Constraint.from_regex("c", pattern, ["n", "f", "l", "r"], propositions=props)
+    assert c.is_state_conditioned
+    names = props.names
+    labelings = [{n for n, v in zip(names, bits, strict=True) if v}
+                 for bits in itertools.product([False, True], repeat=len(names))]
+    expected = _quickest_violation(c, labelings)
+    table = PotentialShaping(c, "distance", scale=-4.0, gamma_h=0.7).potential_table(0)
+    assert table.tolist() == pytest.approx(
+        [0.0 if d is None else -4.0 * 0.7 ** d for d in expected])
+    if "exclusive" in repr(props):
+        assert all(d is None for d in expected)
+
+
+def test_distance_potential_shapes_a_labelled_rollout_by_its_table():
+    # CartPole with x = "leaning right": ".* r<x> r" (push right twice while leaning right).
+    # Each step's shaping is gamma * Phi(q') - Phi(q) with the brute-force distance table.
+    from torchrl_fl.transforms import Labeler
+
+    props = Propositions(["x"])
+    c = Constraint.from_regex("c", ".* r<x> r", ["l", "r"], propositions=props, reset="none")
+    expected = [0.0 if d is None else -2.0 * 0.5 ** d
+                for d in _quickest_violation(c, [set(), {"x"}])]
+    shaping = PotentialShaping(c, "distance", gamma=0.9, scale=-2.0, gamma_h=0.5,
+                               shaping_key="shaping")
+    env = TransformedEnv(GymEnv("CartPole-v1", categorical_action_encoding=True),
+                         Compose(Labeler(props, lambda obs: obs[..., 2:3] > 0),
+                                 ConstraintMonitor(c), shaping))
+    env.set_seed(0)
+    td = env.rollout(40, break_when_any_done=False)
+    for t in range(td.shape[0]):
+        q, q_next = int(td[t][c.state_key]), int(td[t]["next", c.state_key])
+        live = not bool(td[t]["next", "terminated"])
+        term = 0.9 * expected[q_next] * live - expected[q]
+        assert float(td[t]["next", "shaping"]) == pytest.approx(term, abs=1e-5)
+    assert len({int(s) for s in td[c.state_key]}) > 1  # the rollout moved the DFA

@@ -327,6 +327,29 @@ class LabeledDFA:
         mask = winning_mask(self.action_table(alphabet), self._accepting_mask)
         return frozenset(np.flatnonzero(mask).tolist())
 
+    def distance_to_violation(self) -> np.ndarray:
+        """Per state, the fewest steps into a violation, the labels the worst allowed (-1: never).
+
+        The length of the shortest non-empty word of step symbols from the
+        state into an accepting state: the quickest violation when the actions
+        and the labels (any minterm the declarations allow) both lead there.
+        For a pattern without guards it is
+        :meth:`DFA.distance_to_violation <torchrl_fl.automata.DFA.distance_to_violation>`
+        of the action-only DFA.
+
+        Returns:
+            int64 array ``[Q]``.
+
+        Example:
+            >>> from torchrl_fl.automata import compile_guarded
+            >>> # f<x> then f violates: 2 steps from the start, 1 after an f under x
+            >>> ldfa = compile_guarded(".* f<x> f", ["n", "f"], Propositions(["x"]))
+            >>> after = ldfa.trace([("f", {"x"})])[-1]
+            >>> ldfa.distance_to_violation()[[ldfa.start, after]].tolist()
+            [2, 1]
+        """
+        return self.dfa.distance_to_violation()
+
     def allowed_table(self, alphabet: ActionAlphabet, lookahead: bool = True) -> np.ndarray:
         """Bool ``[Q, M, A]``: the actions allowed in each state under each minterm.
 

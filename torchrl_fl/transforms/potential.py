@@ -22,7 +22,16 @@ and ``Phi(q')`` is its potential.
   (:meth:`~torchrl_fl.automata.DFA.distance_to_violation`; 0 where no
   violation can be reached): the discounted penalty of the quickest way to
   violate. With ``scale < 0`` (a penalty), states close to a violation have
-  the lowest potential, so moving toward one is penalized at once.
+  the lowest potential, so moving toward one is penalized at once. For a
+  state-conditioned constraint ``d(q)`` is the same shortest word over step
+  symbols (:meth:`~torchrl_fl.automata.LabeledDFA.distance_to_violation`):
+  the labels count as the worst the declarations allow, each step's labels
+  chosen with its action to reach a violation soonest. It is not the number
+  of steps the agent can *guarantee* before a violation (the best actions
+  against the worst labels): on action-only constraints that number is
+  infinite in every safe state, so it would change their potential to 0 on
+  every safe state; the quickest violation is the one distance both kinds
+  share.
 - ``"learned"``: ``Phi(q) = scale * h(q)`` with ``h(q)`` an online estimate
   of ``E[gamma_h ** (steps to the next violation)]`` from ``q`` under the
   policy that acts (0 if it never violates): the discounted form of the
@@ -62,13 +71,8 @@ POTENTIALS: tuple[str, ...] = ("distance", "learned")
 
 
 def _distance_table(c: Constraint, gamma_h: float) -> torch.Tensor:
-    distance = getattr(c.dfa, "distance_to_violation", None)
-    if distance is None:
-        raise ConstraintError(
-            f"PotentialShaping: constraint {c.name!r} has no distance to violation on its DFA "
-            f"({type(c.dfa).__name__}); use potential='learned' or a table."
-        )
-    d = torch.as_tensor(distance(), dtype=torch.float64)
+    """``gamma_h ** d(q)`` per DFA state (0 where no violation can be reached)."""
+    d = torch.as_tensor(c.dfa.distance_to_violation(), dtype=torch.float64)
     return torch.where(d < 0, 0.0, gamma_h ** d).to(torch.float32)
 
 
