@@ -126,7 +126,11 @@ class ConstraintMonitor(Transform):
         violation_key: The violation flag's key; defaults to the
             constraint's ``violation_key``.
         lookahead: Mask actions into dead ends too (the constraint's lookahead
-            table) rather than only actions that violate at once.
+            table) rather than only actions that violate at once. The
+            combined mask of several monitors ANDs their own tables, which does
+            not see the dead ends of their product; the
+            :class:`~torchrl_fl.ConstraintEnforcer` and
+            :class:`~torchrl_fl.modules.ConstraintMask` solve the product.
         end_of_life_key: In ``"full"`` mode, the end-of-life key to OR the
             violation into when the step carries it.
         wrap_negative_actions: Read a categorical action ``i`` in ``[-A, 0)``
