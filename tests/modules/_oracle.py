@@ -97,7 +97,3 @@ class BruteForceGame:
             cost.append((sum(hits), severity))
         best = min(cost[a] for a in range(self.num_actions) if env[a])
         return [env[a] and cost[a] == best for a in range(self.num_actions)], True
-
-    def dead_end(self, joint, labels=None) -> bool:
-        """A joint state with no violation now from which no action stays winning."""
-        return not any(self.violating(joint)) and joint not in self.winning

@@ -274,8 +274,8 @@ def test_labelled_mask_is_the_product_game_of_the_current_labels(lookahead, subs
     td, rows = _every_row(cs, labelings, env_masks)
     kwargs = {"action_mask_key": "env_mask"} if with_env_mask else {}
     mask = ConstraintMask(cs, lookahead=lookahead, **kwargs)
-    assert set(mask.in_keys) >= {("labels", "x"), ("labels", "y")} & {
-        k for c in cs for k in [("labels", p) for p in c.used_propositions]}
+    used = {("labels", p) for c in cs for p in c.used_propositions}
+    assert used and used <= set(mask.in_keys)
     out = mask(td.clone())
     oracle = BruteForceGame(cs, labelings)
     expected = [oracle.mask(j, labels, env if with_env_mask else None, lookahead=lookahead)
