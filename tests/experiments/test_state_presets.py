@@ -7,6 +7,7 @@ import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
+from tests.transforms._helpers import breakout_screen_labels
 from torchrl_fl import Constraint
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
@@ -136,9 +137,11 @@ def _ram_labels(ram: np.ndarray) -> dict[str, bool]:
 def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():
     """Issue 19: on the ALE stack the RAM labeler is built, and the preset fires.
 
-    Oracle: the RAM read from the ALE interface after each step, labelled in
-    plain Python, and the one-step pattern '.* (l<ball-right & ball-low> |
-    r<ball-left & ball-low>)' replayed on the labels the action was chosen in.
+    Oracles: the RAM read from the ALE interface after each step, labelled in
+    plain Python; the rendered screen at that step (where the ball and paddle
+    can be read off it), labelled from its pixels; and the one-step pattern
+    '.* (l<ball-right & ball-low> | r<ball-left & ball-low>)' replayed on the
+    labels the action was chosen in.
     """
     name = "ale-breakout-no-moving-away"
     env = make_env(ALE, make_constraints(ALE, [name]), seed=0)
@@ -148,7 +151,7 @@ def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():
     torch.manual_seed(0)  # the random no-op starts
     td = env.reset()
     labels = _ram_labels(ale.getRAM())
-    low, violations, expected = 0, 0, 0
+    low, violations, expected, on_screen = 0, 0, 0, 0
     for _ in range(400):
         assert {k: bool(td["labels", k]) for k in labels} == labels
         action = int(torch.randint(0, 4, (), generator=gen))
@@ -159,6 +162,10 @@ def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():
         got = bool(td["next", "constraints", name, "violation"])
         assert got == expected_violation
         assert torch.equal(td["next", "ram"], torch.from_numpy(ale.getRAM()))
+        screen = breakout_screen_labels(ale.getScreenRGB())  # the frame the step ends on
+        if screen is not None:
+            assert {k: bool(td["next", "labels", k]) for k in screen} == screen
+            on_screen += 1
         low += labels["ball-low"]
         violations += got
         expected += expected_violation
@@ -167,7 +174,7 @@ def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():
         if td["done"]:
             td = env.reset()
             labels = _ram_labels(ale.getRAM())
-    assert low > 20 and violations == expected > 5
+    assert low > 20 and violations == expected > 5 and on_screen > 100
 
 
 def test_the_ram_beside_the_frames_leaves_the_frames_as_they_were():

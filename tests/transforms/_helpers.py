@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torchrl.data import OneHot
 from torchrl.envs import GymEnv, TransformedEnv
@@ -103,3 +104,15 @@ def run_with_random_resets(env, steps: int, gen: torch.Generator, reset_prob: fl
                 twin_td = twin.reset(twin_td)
         starts = reset
     return records
+
+
+def breakout_screen_labels(screen: np.ndarray) -> dict[str, bool] | None:
+    """Breakout's propositions from the rendered frame (paddle and ball are (200, 72, 72))."""
+    red = (screen == [200, 72, 72]).all(-1)
+    paddle = np.flatnonzero(red[190, 8:152])
+    ys, xs = np.nonzero(red[93:188, 8:152])
+    if not paddle.size or not xs.size or ys.min() + 93 >= 185:  # none, or touching the paddle
+        return None
+    left, ball = paddle.min() + 8, xs.min() + 8 + 1
+    return {"ball-left": bool(ball < left), "ball-right": bool(ball > left + 15),
+            "ball-low": bool(ys.min() + 93 >= 150)}

@@ -22,7 +22,7 @@ from torchrl.data import Categorical
 from torchrl.envs import Compose, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from tests.transforms._helpers import make_gym
+from tests.transforms._helpers import breakout_screen_labels, make_gym
 from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintError, ConstraintMonitor
 from torchrl_fl.automata import Propositions, UnknownPropositionError, presets
 from torchrl_fl.automata.labeled import product_game
@@ -283,18 +283,6 @@ def test_unknown_proposition_in_a_constraint_pattern():
         Constraint.from_regex("c", ".* l<alien>", ["l", "r"], propositions=Propositions(["lean"]))
 
 
-def _screen_labels(screen: np.ndarray) -> dict[str, bool] | None:
-    """Breakout's propositions from the rendered frame (paddle and ball are (200, 72, 72))."""
-    red = (screen == [200, 72, 72]).all(-1)
-    paddle = np.flatnonzero(red[190, 8:152])
-    ys, xs = np.nonzero(red[93:188, 8:152])
-    if not paddle.size or not xs.size or ys.min() + 93 >= 185:  # none, or touching the paddle
-        return None
-    left, ball = paddle.min() + 8, xs.min() + 8 + 1
-    return {"ball-left": bool(ball < left), "ball-right": bool(ball > left + 15),
-            "ball-low": bool(ys.min() + 93 >= 150)}
-
-
 def test_ale_breakout_ram_labels_agree_with_the_screen():
     from torchrl_fl.transforms.labels import AtariBreakoutRAMLabels
 
@@ -310,7 +298,7 @@ def test_ale_breakout_ram_labels_agree_with_the_screen():
     for t in range(300):
         action = 1 if t % 40 == 0 else int(torch.randint(0, 4, (), generator=gen))
         td = env.step(td.set("action", torch.tensor(action)))
-        want = _screen_labels(ale.getScreenRGB())
+        want = breakout_screen_labels(ale.getScreenRGB())
         if want is not None:
             got = {k: bool(td["next", "labels", k]) for k in props.names}
             assert got == want, t
@@ -420,7 +408,7 @@ def test_a_labeler_refuses_another_games_frame_at_the_spec_and_at_the_call(label
     labeler = Labeler(presets.minatar_propositions(labeling), fn)  # reads "observation"
     env = TransformedEnv(make_gym(env_id, True), labeler)
     with pytest.raises(ConstraintError, match=f"{re.escape(expected)}.*{re.escape(found)}"):
-        env.observation_spec  # the labeler meets its env's spec
+        _ = env.observation_spec  # the labeler meets its env's spec
     with pytest.raises(ConstraintError, match=re.escape(found)):
         env.reset()
     frame = torch.as_tensor(space.sample()).unsqueeze(0)  # a direct call, batch [1]
@@ -439,4 +427,4 @@ def test_minatar_labels_refuse_ale_ids_and_ale_pixels():
                                          MinAtarLabels("breakout")))
     with pytest.raises(ConstraintError, match=re.escape("got a uint8 observation of shape "
                                                         "(210, 160)")):
-        env.observation_spec
+        _ = env.observation_spec
