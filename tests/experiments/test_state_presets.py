@@ -229,3 +229,18 @@ def test_make_env_refuses_labels_its_game_does_not_write():
                               propositions=MinAtarLabels.propositions("space_invaders"))
     with pytest.raises(ConfigError, match="'MinAtar/Asterix-v1' has no labeler"):
         make_env(asterix, [c])
+
+
+def test_constraints_describe_names_the_moves_of_the_game(capsys, restore_cli_state):
+    from torchrl_fl.experiments import cli
+
+    for game, moves in (("MinAtar/Seaquest-v1", "l u r d (4 directions, no diagonals)"),
+                        ("ALE/Seaquest-v5", "(8 directions, 4 of them diagonal)")):
+        assert cli.main(["constraints", "describe", "no-2d-dithering", "--game", game]) == 0
+        line = next(ln for ln in capsys.readouterr().out.splitlines()
+                    if ln.startswith("description: "))
+        assert moves in line, line
+        # the oracle: the game's own action meanings, read by gymnasium
+        alphabet = presets.alphabet_for(game)
+        assert len({s for s in alphabet.symbols if s not in ("n", "f")}) == int(
+            moves.split("(")[1].split()[0])

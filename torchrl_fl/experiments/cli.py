@@ -427,7 +427,7 @@ def cmd_constraints_describe(args: ConstraintsDescribeArgs) -> int:
                         enumerate(zip(alphabet.action_names, alphabet.action_symbols,
                                       strict=True)))
     print(f"constraint: {args.name} on {args.game}")
-    print(f"description: {presets.describe(args.name)}")
+    print(f"description: {presets.describe(args.name, alphabet)}")  # its own moves
     print(f"actions: {mapping}")
     print(f"symbols: {' '.join(dfa.symbols)}")
     print(f"states: {dfa.num_states}")
