@@ -134,3 +134,18 @@ def test_violations_axis_stops_just_below_zero():
     assert high >= base.violations["c"].high  # the top of the bar is shown
     assert -0.05 * high - 1e-9 <= low < 0  # zero stays visible, just above the bottom
 
+
+
+def test_a_ppo_and_a_dqn_baseline_are_two_points_with_their_own_labels():
+    from torchrl_fl.experiments.results import EpisodeRecord, aggregate
+
+    rows = aggregate([EpisodeRecord(f"{a}-run", "G", "baseline", ("c",), 0, False, 0, 0, r,
+                                    {"c": 1}, 0, 10, False, algo=a)
+                      for a, r in (("dqn", 1.0), ("ppo", 3.0))])
+    fig = make_figure(rows)
+    ax = fig.axes[0]
+    assert len(ax.containers) == 2
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["baseline", "ppo baseline"]
+    faces = [c.lines[0].get_markerfacecolor() for c in ax.containers]
+    assert faces[0] != "none" and faces[1] == "none"  # another recipe's point is hollow

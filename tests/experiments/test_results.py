@@ -289,3 +289,40 @@ def test_format_table_has_a_column_per_constraint_when_several():
     assert header.split() == ["game", "method", "enforcer", "agents", "reward", "violations",
                               "a", "b", "intervention", "truncated"]
     assert "5.00 +-" in row and "2.00 +-" in row and "3.00 +-" in row
+
+
+def _agent(run, algo, seed, reward, enforcer=False):
+    return EpisodeRecord(run, "G", "baseline", ("c",), seed, enforcer, 0, 0, reward, {"c": 1},
+                         0, 10, False, algo=algo)
+
+
+def test_a_ppo_and_a_dqn_baseline_are_two_rows():
+    recs = [_agent("dqn-run", "dqn", 0, 1.0), _agent("ppo-run", "ppo", 0, 3.0)]
+    rows = aggregate(recs)
+    assert [(r.algo, r.method, r.n_agents, r.reward.mean) for r in rows] == [
+        ("dqn", "baseline", 1, 1.0), ("ppo", "baseline", 1, 3.0)]
+    lines = format_table(rows).splitlines()
+    assert lines[0].split()[:4] == ["game", "algo", "method", "enforcer"]
+    assert [line.split()[:5] for line in lines[1:]] == [
+        ["G", "dqn", "baseline", "off", "1"], ["G", "ppo", "baseline", "off", "1"]]
+    assert [r.to_flat()["algo"] for r in rows] == ["dqn", "ppo"]
+    # DQN alone: the table the paper's study has always printed, without the column
+    assert "algo" not in format_table(aggregate(recs[:1])).splitlines()[0]
+
+
+def test_records_without_algo_take_their_runs_recipe():
+    recs = [_agent("dqn-run", "dqn", 0, 1.0), _agent("ppo-run", "ppo", 0, 3.0)]
+    doc = Results(recs, runs=[{"run": "dqn-run", "config": {}},
+                              {"run": "ppo-run", "config": {"algo": "ppo"}}]).to_dict()
+    for e in doc["episodes"]:
+        del e["algo"]  # as written before records held the recipe
+    assert [e.algo for e in Results.from_dict(doc).episodes] == ["dqn", "ppo"]
+
+
+def test_claims_refuse_two_recipes_in_one_cell():
+    from torchrl_fl.experiments.claims import row_table
+
+    rows = aggregate([_agent("dqn-run", "dqn", 0, 1.0), _agent("ppo-run", "ppo", 0, 3.0)])
+    with pytest.raises(R.TorchrlFLError, match=r"G, c, baseline \(algo 'dqn' and 'ppo'\)"):
+        row_table(rows)
+    assert list(row_table(rows[:1])) == [("G", "c", "baseline", False)]

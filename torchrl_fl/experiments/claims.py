@@ -72,9 +72,26 @@ def format_mean(m: MeanCI | None, digits: int = 2) -> str:
 
 
 def row_table(rows: Sequence[SummaryRow]) -> dict[tuple[str, str, str, bool], SummaryRow]:
-    """Single-constraint summary rows by (game, constraint, method, enforcer)."""
-    return {(r.game, r.constraints[0], r.method, r.enforcer): r for r in rows
-            if len(r.constraints) == 1}
+    """Single-constraint summary rows by (game, constraint, method, enforcer).
+
+    A study trains every agent with one recipe, so the key leaves ``algo`` out.
+
+    Raises:
+        TorchrlFLError: If two rows share a key (agents of one method trained by two
+            recipes), rather than keep one of them silently.
+    """
+    table: dict[tuple[str, str, str, bool], SummaryRow] = {}
+    for r in rows:
+        if len(r.constraints) != 1:
+            continue
+        key = (r.game, r.constraints[0], r.method, r.enforcer)
+        if key in table:
+            raise TorchrlFLError(
+                f"Two result rows for {r.game}, {r.constraints[0]}, {r.method} (algo "
+                f"{table[key].algo!r} and {r.algo!r}): expected the agents of one recipe; "
+                "judge each recipe's agents apart.")
+        table[key] = r
+    return table
 
 
 # --------------------------------------------------------------------------- the types

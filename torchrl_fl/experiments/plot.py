@@ -145,17 +145,22 @@ def make_figure(
             if row.game != game or name not in row.constraints:
                 continue
             marker, colour = _style(row.method, spare)
-            label = row.method if len(row.constraints) == 1 else (
-                f"{row.method} ({'+'.join(row.constraints)})")
+            # DQN agents are the paper's (filled markers); another recipe's are hollow and named
+            method = row.method if row.algo == "dqn" else f"{row.algo} {row.method}"
+            face = colour if row.algo == "dqn" else "none"
+            label = method if len(row.constraints) == 1 else (
+                f"{method} ({'+'.join(row.constraints)})")
             x, y = row.reward.mean, row.violations[name].mean
             ax.errorbar(x, y, xerr=_err(row.reward.ci), yerr=_err(row.violations[name].ci),
-                        fmt=marker, color=colour, markersize=7, capsize=3, linewidth=1)
+                        fmt=marker, color=colour, markerfacecolor=face, markersize=7,
+                        capsize=3, linewidth=1)
             if row.enforcer:
                 ax.plot([x], [y], marker="o", markersize=18, markerfacecolor="none",
                         markeredgecolor=colour, markeredgewidth=1.5, linestyle="none",
                         gid=ENFORCER_GID)
             handles.setdefault(label, Line2D([], [], marker=marker, color=colour,
-                                             linestyle="none", label=label))
+                                             markerfacecolor=face, linestyle="none",
+                                             label=label))
         if any(row.enforcer for row in rows if row.game == game and name in row.constraints):
             handles["circled: with enforcer"] = Line2D(
                 [], [], marker="o", markersize=12, markerfacecolor="none",

@@ -277,6 +277,8 @@ class EpisodeRecord:
         steps: Episode length in agent steps.
         truncated: Whether the episode was cut by the step cap (or the env's
             own time limit) rather than ending.
+        algo: Training recipe of the agent (``"dqn"``, ``"ppo"``); a record written
+            before it was recorded reads as ``"dqn"``.
     """
 
     run: str
@@ -292,6 +294,7 @@ class EpisodeRecord:
     interventions: int
     steps: int
     truncated: bool
+    algo: str = "dqn"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict of the record."""
@@ -317,7 +320,7 @@ class EpisodeRecord:
                 episode=int(d["episode"]), reward=float(d["reward"]),
                 violations={str(k): int(v) for k, v in d["violations"].items()},
                 interventions=int(d["interventions"]), steps=int(d["steps"]),
-                truncated=bool(d["truncated"]),
+                truncated=bool(d["truncated"]), algo=str(d.get("algo", "dqn")),
             )
         except KeyError as err:
             raise ResultsError(
@@ -328,7 +331,7 @@ class EpisodeRecord:
 
 @dataclass(frozen=True)
 class SummaryRow:
-    """Aggregate of one (game, constraints, method, enforcer) cell.
+    """Aggregate of one (game, constraints, algo, method, enforcer) cell.
 
     Every statistic is over training seeds (agents) of per-agent means.
 
@@ -345,6 +348,8 @@ class SummaryRow:
         intervention_rate: Enforcer interventions per step.
         steps: Episode length.
         truncated_fraction: Fraction of episodes cut by the step cap.
+        algo: Training recipe of the agents (a PPO and a DQN agent of one method
+            are two rows, never one).
     """
 
     game: str
@@ -359,13 +364,14 @@ class SummaryRow:
     intervention_rate: MeanCI
     steps: MeanCI
     truncated_fraction: float
+    algo: str = "dqn"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe nested dict."""
         return {
-            "game": self.game, "constraints": list(self.constraints), "method": self.method,
-            "enforcer": self.enforcer, "n_agents": self.n_agents, "n_episodes": self.n_episodes,
-            "reward": self.reward.to_dict(),
+            "game": self.game, "constraints": list(self.constraints), "algo": self.algo,
+            "method": self.method, "enforcer": self.enforcer, "n_agents": self.n_agents,
+            "n_episodes": self.n_episodes, "reward": self.reward.to_dict(),
             "violations": {k: v.to_dict() for k, v in self.violations.items()},
             "violations_total": self.violations_total.to_dict(),
             "intervention_rate": self.intervention_rate.to_dict(),
@@ -376,8 +382,9 @@ class SummaryRow:
     def to_flat(self) -> dict[str, Any]:
         """One flat CSV row: ``reward_mean``, ``reward_ci95``, ``violations[NAME]_mean``, ..."""
         row: dict[str, Any] = {
-            "game": self.game, "constraints": "+".join(self.constraints), "method": self.method,
-            "enforcer": self.enforcer, "n_agents": self.n_agents, "n_episodes": self.n_episodes,
+            "game": self.game, "constraints": "+".join(self.constraints), "algo": self.algo,
+            "method": self.method, "enforcer": self.enforcer, "n_agents": self.n_agents,
+            "n_episodes": self.n_episodes,
         }
         stats = {"reward": self.reward, "violations_total": self.violations_total}
         stats.update({f"violations[{k}]": v for k, v in self.violations.items()})
@@ -408,12 +415,14 @@ def _agent_means(records: Sequence[EpisodeRecord]) -> dict[str, float]:
 
 
 def aggregate(records: Iterable[EpisodeRecord], confidence: float = 0.95) -> list[SummaryRow]:
-    """Aggregate episode records into one row per (game, constraints, method, enforcer).
+    """Aggregate episode records into one row per (game, constraints, algo, method, enforcer).
 
     Each agent (``run``) is first reduced to its mean over all its episodes;
     the row then holds the mean and confidence interval of those per-agent
-    means over agents. Rows come in the order their cell first appears, the
-    run without the enforcer before the run with it.
+    means over agents. Agents of one method trained by different recipes
+    (``algo``: a DQN and a PPO baseline) are separate rows. Rows come in the
+    order their cell first appears, the run without the enforcer before the
+    run with it.
 
     Args:
         records: Episode records, e.g. from
@@ -436,15 +445,15 @@ def aggregate(records: Iterable[EpisodeRecord], confidence: float = 0.95) -> lis
     """
     cells: dict[tuple, dict[str, list[EpisodeRecord]]] = {}
     for r in records:
-        key = (r.game, tuple(r.constraints), r.method, bool(r.enforcer))
+        key = (r.game, tuple(r.constraints), r.algo, r.method, bool(r.enforcer))
         cells.setdefault(key, {}).setdefault(r.run, []).append(r)
     first: dict[tuple, int] = {}
     for key in cells:
-        first.setdefault(key[:3], len(first))
-    order = sorted(cells, key=lambda k: (first[k[:3]], k[3]))
+        first.setdefault(key[:4], len(first))
+    order = sorted(cells, key=lambda k: (first[k[:4]], k[4]))
     rows = []
     for key in order:
-        game, names, method, enforcer = key
+        game, names, algo, method, enforcer = key
         agents = cells[key]
         for run, recs in agents.items():
             if len({r.train_seed for r in recs}) != 1:
@@ -463,6 +472,7 @@ def aggregate(records: Iterable[EpisodeRecord], confidence: float = 0.95) -> lis
             intervention_rate=stat("intervention_rate"),
             steps=stat("steps"),
             truncated_fraction=math.fsum(m["truncated"] for m in means) / len(means),
+            algo=algo,
         ))
     return rows
 
@@ -476,7 +486,8 @@ def format_table(rows: Sequence[SummaryRow]) -> str:
     Returns:
         The table, one line per row after a header line. ``violations`` is
         the total over constraints; when some row monitors several
-        constraints, one column per constraint follows it. A statistic over
+        constraints, one column per constraint follows it. When some row's
+        agents were not trained by DQN, an ``algo`` column precedes ``method``. A statistic over
         a single agent has no interval and shows ``(n=1)`` instead.
 
     Example:
@@ -496,11 +507,13 @@ def format_table(rows: Sequence[SummaryRow]) -> str:
     for r in rows:
         names.extend(n for n in r.constraints if n not in names)
     per = names if any(len(r.constraints) > 1 for r in rows) else []
-    header = ("game", "method", "enforcer", "agents", "reward", "violations", *per,
+    algos = ("algo",) if any(r.algo != "dqn" for r in rows) else ()
+    header = ("game", *algos, "method", "enforcer", "agents", "reward", "violations", *per,
               "intervention", "truncated")
     lines = [header]
     for r in rows:
-        lines.append((r.game, r.method, "on" if r.enforcer else "off", str(r.n_agents),
+        lines.append((r.game, *(r.algo for _ in algos), r.method, "on" if r.enforcer else "off",
+                      str(r.n_agents),
                       pm(r.reward), pm(r.violations_total),
                       *(pm(r.violations[n]) if n in r.violations else "-" for n in per),
                       f"{100 * r.intervention_rate.mean:.1f}%",
@@ -604,8 +617,13 @@ class Results:
                 or not 0 < confidence < 1):
             raise ResultsError(f"Results document: confidence {confidence!r} must be a number "
                                "in (0, 1).")
+        # Records written before they held the recipe: the run's config says which it was.
+        algos = {r.get("run"): r["config"].get("algo", "dqn") for r in d.get("runs", [])
+                 if isinstance(r, Mapping) and isinstance(r.get("config"), Mapping)}
         return cls(
-            episodes=[EpisodeRecord.from_dict(e) for e in d.get("episodes", [])],
+            episodes=[EpisodeRecord.from_dict(
+                {"algo": algos.get(e.get("run"), "dqn"), **e} if isinstance(e, Mapping) else e)
+                for e in d.get("episodes", [])],
             runs=list(d.get("runs", [])), protocol=dict(d.get("protocol", {})),
             versions=dict(d.get("versions", {})), created=str(d.get("created", "")),
             confidence=float(confidence),
