@@ -16,7 +16,7 @@ import torch
 
 import torchrl_fl
 from torchrl_fl.automata import presets
-from torchrl_fl.experiments import cli, options
+from torchrl_fl.experiments import cli, io, options
 from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.results import read_results
@@ -54,7 +54,8 @@ BAD = [
     (["train", "--game", "MinAtar/Breakout-v1", "--constraints", "no-1d-dithering",
       "no-2d-overactuating"], "no-2d-overactuating"),
     (["train", "--total-frames", "ten"], "ten"),
-    (["train", "--total-frames", "0"], "total_frames=0"),
+    (["train", "--total-frames", "0"], "--total-frames 0 must be an int >= 1"),
+    (["run", "--frames", "-5"], "--frames -5 must be an int >= 1"),
     (["train", "--loss", "hinge"], "hinge"),
     (["run", "--methods", "baseline", "dfa-twohot"], "dfa-twohot"),
     (["run", "--game", "Nope/Game-v0"], "Nope/Game-v0"),
@@ -66,35 +67,35 @@ BAD = [
     (["plot", "/nonexistent/results.json"], "/nonexistent/results.json"),
     ([], "COMMAND"),
     # a game whose observations do not fit its network, checked before anything is built
-    (["train", "--game", "Breakout"], ("game='Breakout'", "NAME-vN", "ALE/Breakout-v5")),
+    (["train", "--game", "Breakout"], ("--game Breakout ", "NAME-vN", "ALE/Breakout-v5")),
     (["train", "--game", "Breakout-v4"], ("'Breakout-v4'", "(210, 160, 3)", "[10, 10, C]")),
     (["run", "--game", "Breakout-v4"], ("'Breakout-v4'", "[10, 10, C]")),
     (["train", "--constraints", "no-1d-dithering", "no-1d-dithering"],
      "'no-1d-dithering' more than once"),
     (["run", "--constraints", "no-1d-dithering", "no-1d-dithering"], "more than once"),
     # devices, before config.json is written
-    (["train", "--device", "foo"], ("device='foo'", "'cuda:N'")),
-    (["train", "--device", "meta"], ("device='meta'", "'cpu'")),
+    (["train", "--device", "foo"], ("--device foo ", "'cuda:N'")),
+    (["train", "--device", "meta"], ("--device meta ", "'cpu'")),
     (["train", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
     (["run", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
     (["evaluate", "/nonexistent/run-folder", "--device", "meta"], "/nonexistent/run-folder"),
     # values that parse but make no sense
-    (["train", "--lr", "inf"], ("lr=inf", "finite number > 0")),
-    (["train", "--penalty", "inf"], ("penalty=inf", "<= 0")),
-    (["train", "--penalty", "-inf"], ("penalty=-inf", "<= 0")),
-    (["train", "--max-grad-norm", "inf"], ("max_grad_norm=inf", "> 0")),
+    (["train", "--lr", "inf"], ("--lr inf ", "finite number > 0")),
+    (["train", "--penalty", "inf"], ("--penalty inf ", "<= 0")),
+    (["train", "--penalty", "-inf"], ("--penalty -inf ", "<= 0")),
+    (["train", "--max-grad-norm", "inf"], ("--max-grad-norm inf ", "> 0")),
     (["train", "--batch-size", "100000000"], ("batch_size=100000000", "buffer_size=100000")),
-    (["train", "--seed", str(2**64)], (f"seed={2**64}", "[0, 2147483647]")),
-    (["run", "--seeds", "0", str(2**40)], (f"seed={2**40}", "[0, 2147483647]")),
-    (["run", "--set", "lr=inf"], "lr=inf"),
+    (["train", "--seed", str(2**64)], (f"--seed {2**64} ", "[0, 2147483647]")),
+    (["run", "--seeds", "0", str(2**40)], (f"--seeds {2**40} ", "[0, 2147483647]")),
+    (["run", "--set", "lr=inf"], "--set lr=inf "),
     (["run", "--jobs", "0"], ("--jobs", "got 0", ">= 1")),
     (["run", "--seeds", "0", "0"], ("--seeds repeats 0", "distinct")),
     (["run", "--methods", "baseline", "baseline"], ("--methods repeats baseline", "distinct")),
     # the evaluation settings of run are checked before anything is trained
-    (["run", "--episodes", "0"], ("episodes", "got 0")),
-    (["run", "--max-steps", "0"], ("max_steps", "got 0")),
-    (["run", "--test-seeds", "3", "3"], ("[3, 3]", "distinct")),
-    (["run", "--test-seeds", "-1"], ("test seed -1", "[0, 2147483647]")),
+    (["run", "--episodes", "0"], "--episodes 0 must be a positive int"),
+    (["run", "--max-steps", "0"], "--max-steps 0 must be a positive int"),
+    (["run", "--test-seeds", "3", "3"], ("--test-seeds 3 3 repeats", "distinct")),
+    (["run", "--test-seeds", "-1"], ("--test-seeds -1: a test seed", "[0, 2147483647]")),
     # one source for each option of run
     (["run", "--frames", "200", "--set", "total_frames=300"],
      ("--frames 200", "--set total_frames=300", "give one")),
@@ -240,15 +241,20 @@ def test_read_only_destination(capsys, tmp_path, trained_run, monkeypatch):
     folder = tmp_path / "read-only"
     folder.mkdir()
     folder.chmod(0o555)
-    if os.access(folder, os.W_OK):  # root writes anywhere: stand in for a read-only folder
-        real = os.access
-        monkeypatch.setattr(cli.os, "access", lambda p, mode: real(p, mode) and
-                            Path(p) != folder)
+    real = io.tempfile.mkstemp
+
+    def mkstemp(*args, dir=None, **kwargs):  # root writes anywhere: refuse as the kernel would
+        if folder in (Path(dir), *Path(dir).parents):
+            raise PermissionError(13, "Permission denied")
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(io.tempfile, "mkstemp", mkstemp)
     try:
         rc, _, err = run_main(capsys, "evaluate", trained_run, "-o", folder / "results.json")
         assert rc == 2 and len(err.splitlines()) == 1
         assert f"{str(folder)!r} is not writable" in err
-        rc, _, err = run_main(capsys, "train", "--output-dir", folder / "runs", *TINY)
+        rc, _, err = run_main(capsys, "train", "--output-dir", folder / "runs",
+                              "--total-frames", 64, *TINY)
         assert rc == 2 and len(err.splitlines()) == 1 and "is not writable" in err
         folder.chmod(0o755)
         (folder / "results.json").write_text("old\n")  # a file that is there, in that folder

@@ -164,8 +164,11 @@ def test_evaluate_agent_step_cap():
     ({"test_seeds": ()}, "test seed"), ({"episodes": 0}, "episodes"),
     ({"max_steps": 0}, "max_steps"), ({"eval_epsilon": 1.5}, "eval_epsilon"),
     ({"eval_epsilon": float("nan")}, "eval_epsilon"),
-    ({"test_seeds": (2**40,)}, r"test seed 1099511627776 must be an int in \[0, 2147483647\]"),
-    ({"test_seeds": (-1,)}, "test seed -1"), ({"test_seeds": (0, 0)}, r"\[0, 0\] repeat"),
+    ({"test_seeds": (2**40,)},
+     r"test_seeds=1099511627776: a test seed must be an int in \[0, 2147483647\]"),
+    ({"test_seeds": (-1,)}, "test_seeds=-1: a test seed"),
+    ({"test_seeds": (0, 0)}, r"test_seeds=\[0, 0\] repeats"),
+    ({"episodes": 0}, "^episodes=0 must be a positive int"),
     ({"device": "meta"}, "device='meta'"), ({"device": "cuda:99"}, "device='cuda:99'")])
 def test_evaluate_agent_rejects_bad_protocol(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -184,3 +187,10 @@ def test_evaluate_runs_rejects_bad_input(tmp_path):
         evaluate_runs([tmp_path / "a" / "run", tmp_path / "b" / "run"])
     with pytest.raises(ValueError, match="enforcer"):
         evaluate_runs([tmp_path / "run"], enforcer=())
+
+
+@pytest.mark.parametrize("algo", ["dqn", "ppo"])
+def test_records_name_the_agents_recipe(algo):
+    recs = evaluate_agent(agent_for(noop_q, algo=algo), test_seeds=(0,), episodes=1,
+                          enforcer=False, max_steps=5)
+    assert [r.algo for r in recs] == [algo]

@@ -57,7 +57,13 @@ from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
 from torchrl_fl.experiments.methods import BASELINE, DFA_ONEHOT
-from torchrl_fl.experiments.options import add_options, from_namespace, option
+from torchrl_fl.experiments.options import (
+    add_options,
+    flag_spelling,
+    from_namespace,
+    option,
+    spelled_as_flags,
+)
 
 __all__ = [
     "COMMANDS",
@@ -182,6 +188,9 @@ class EvaluateArgs:
     """Also write the plot to this PNG."""
     device: str = "cpu"
     """Torch device of the agents."""
+    progress: bool = True
+    """Show one progress bar over the episodes of all agents, as ``run`` does, instead of a log
+    line per agent and test seed."""
 
 
 @dataclass
@@ -301,7 +310,11 @@ def _check_game_constraints(game: str, constraints: Sequence[str]) -> None:
 
 
 def _check_destination(path: str | os.PathLike, what: str, *, folder: bool = False) -> Path:
-    """Refuse an output path that cannot be written, before any work is done.
+    """Refuse an output path that cannot be created and written, before any work is done.
+
+    Every command's destinations go through this one helper
+    (:func:`~torchrl_fl.experiments.io.check_writable`, which tries the path
+    and leaves no trace).
 
     Args:
         path: The file (or, with ``folder``, the folder) to be written.
@@ -312,28 +325,13 @@ def _check_destination(path: str | os.PathLike, what: str, *, folder: bool = Fal
         The path.
 
     Raises:
-        UsageError: If the path is empty, is a folder where a file is
-            expected (or the reverse), lies under a file, or lies in a
-            folder this process cannot write.
+        DestinationError: If the path is empty, is a folder where a file is
+            expected (or the reverse), lies under a file, or cannot be
+            created or written.
     """
-    if not str(path).strip():
-        raise UsageError(f"{what} is empty: expected a {'folder' if folder else 'file'} path.")
-    target = Path(path)
-    kind = "folder" if folder else "file"
-    if target.exists() and target.is_dir() != folder:
-        raise UsageError(f"{what} {str(path)!r} is a {'file' if folder else 'folder'}: "
-                         f"expected a {kind} path.")
-    parent = target if folder else target.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise UsageError(f"{what} {str(path)!r} lies under {str(parent)!r}, which is a file: "
-                         "expected a path in a folder.")
-    # Files are written atomically (a temp file in the same folder, then a rename), so it is
-    # the folder that must be writable, whether the file exists or not.
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{what} {str(path)!r}: {str(parent)!r} is not writable.")
-    return target
+    from torchrl_fl.experiments.io import check_writable
+
+    return check_writable(path, what, folder=folder)
 
 
 def _output_files(json_path: Path) -> list[Path]:
@@ -504,10 +502,12 @@ def cmd_evaluate(args: EvaluateArgs) -> int:
     _check_distinct(outputs)
     check_protocol(args.test_seeds, args.episodes, args.max_steps, args.eval_epsilon,
                    args.device)
-    results = evaluate_runs(
-        args.run_dirs, test_seeds=args.test_seeds, episodes=args.episodes,
-        enforcer=_ENFORCER_MODES[args.enforcer], lookahead=args.lookahead,
-        max_steps=args.max_steps, eval_epsilon=args.eval_epsilon, device=args.device)
+    with _quiet_logger("torchrl_fl.experiments", enabled=args.progress):
+        results = evaluate_runs(
+            args.run_dirs, test_seeds=args.test_seeds, episodes=args.episodes,
+            enforcer=_ENFORCER_MODES[args.enforcer], lookahead=args.lookahead,
+            max_steps=args.max_steps, eval_epsilon=args.eval_epsilon, device=args.device,
+            progress=args.progress)
     print(format_table(results.summary()))
     plot = Path(args.plot) if args.plot else None
     for path in _write_outputs(results, Path(args.output), plot):
@@ -574,8 +574,10 @@ class _TrainingProgress:
     def __init__(self, configs: Sequence[Any], interval: float = 1.0) -> None:
         from tqdm.auto import tqdm
 
+        from torchrl_fl.experiments.runs import planned_frames
+
         self.paths = [Path(c.output_dir) / c.name / "metrics.csv" for c in configs]
-        self.totals = [c.total_frames for c in configs]
+        self.totals = [planned_frames(c) for c in configs]  # whole batches, as the runs train
         self.interval, self.stop = interval, threading.Event()
         self.bar = tqdm(total=sum(self.totals), unit="frame", unit_scale=True,
                         dynamic_ncols=True, smoothing=0.1, delay=0.5,
@@ -617,6 +619,19 @@ def _last_frames(metrics_csv: Path) -> int:
     return 0
 
 
+def _print_notes(configs: Sequence[Any]) -> None:
+    """Say once, before a bar hides the runs' own log lines, what the runs will do unasked.
+
+    Each run logs its note (:func:`~torchrl_fl.experiments.runs.rounding_note`) at INFO,
+    which the bar's quiet logger holds back; the same note for many runs is one line here.
+    """
+    from torchrl_fl.experiments.runs import rounding_note
+
+    notes = dict.fromkeys(note for note in map(rounding_note, configs) if note is not None)
+    for note in notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+
+
 @contextlib.contextmanager
 def _quiet_logger(name: str, *, enabled: bool = True) -> Iterator[None]:
     """Raise a logger to WARNING for a while (its INFO lines would break a progress bar).
@@ -645,6 +660,8 @@ def cmd_run(args: RunArgs) -> int:
 
     out = Path(args.output_dir)
     start = time.perf_counter()
+    if args.progress:
+        _print_notes(configs)
     with _quiet_logger("torchrl_fl.experiments", enabled=args.progress):
         if args.progress:
             with _TrainingProgress(configs):
@@ -674,7 +691,11 @@ def cmd_sweep(args: SweepArgs) -> int:
     import signal
 
     from torchrl_fl.experiments.study import load_study
-    from torchrl_fl.experiments.sweep import aggregate_study, run_sweep
+    from torchrl_fl.experiments.sweep import (
+        aggregate_study,
+        check_study_destinations,
+        run_sweep,
+    )
 
     study = load_study(args.study)
     if args.jobs < 1:
@@ -682,6 +703,7 @@ def cmd_sweep(args: SweepArgs) -> int:
     if args.only_games:
         study.select_games(args.only_games)  # names a game that is not in the study
     if args.aggregate_only:
+        check_study_destinations(study, runs=False)
         for path in aggregate_study(study):
             print(f"wrote {path}")
         _print_verdicts(study)
@@ -695,12 +717,15 @@ def cmd_sweep(args: SweepArgs) -> int:
                          "with it.")
     kwargs = dict(jobs=args.jobs, games=args.only_games, backend=args.backend,
                   address=args.address)
+    if not args.dry_run:
+        check_study_destinations(study)  # before the bar and any work
     bar: Any = contextlib.nullcontext()
     if args.progress and not args.dry_run:
         status = run_sweep(study, dry_run=True, **kwargs).status
         todo = [r.config for r in study.runs(games=args.only_games)
                 if status[r.name].state in ("pending", "partial")]
         if todo:
+            _print_notes(todo)
             bar = _TrainingProgress(todo)
     before = signal.signal(signal.SIGTERM, stop)
     start = time.perf_counter()
@@ -799,6 +824,21 @@ class Command(NamedTuple):
     """Runs the command; its docstring is the command's help."""
     make: Callable[[argparse.Namespace], Any] | None = None
     """Builds ``args`` from the parsed namespace (default: ``from_namespace``)."""
+    spelling: Callable[[], Callable[[str, Any], str | None]] | None = None
+    """How the command's messages name a setting (default: the flags of ``args``)."""
+
+
+def _run_spelling() -> Callable[[str, Any], str | None]:
+    """``run``'s flags: its own options, ``--set`` for the other TrainConfig fields."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    per_run = {"seed": "seeds", "method": "methods"}
+
+    def other(name: str, value: Any) -> str | None:
+        if name == "resume":  # run always resumes: a fresh start is another folder
+            return "another --output-dir"
+        return f"--set {name}={_shown(value)}" if name in fields else None
+
+    return flag_spelling(RunArgs, renamed={**_RUN_FIELDS, **per_run}, fallback=other)
 
 
 #: The subcommands, by their words on the command line.
@@ -808,7 +848,7 @@ COMMANDS: dict[tuple[str, ...], Command] = {
     ("train",): Command(TrainArgs, cmd_train),
     ("evaluate",): Command(EvaluateArgs, cmd_evaluate),
     ("plot",): Command(PlotArgs, cmd_plot),
-    ("run",): Command(RunArgs, cmd_run, _run_args),
+    ("run",): Command(RunArgs, cmd_run, _run_args, _run_spelling),
     ("sweep",): Command(SweepArgs, cmd_sweep),
 }
 #: The help of the words that group subcommands.
@@ -847,7 +887,9 @@ def build_parser() -> argparse.ArgumentParser:
             description=doc.replace("``", ""))
         add_options(p, command.args)
         p.set_defaults(func=command.run,
-                       make=command.make or functools.partial(from_namespace, command.args))
+                       make=command.make or functools.partial(from_namespace, command.args),
+                       spelling=command.spelling or functools.partial(flag_spelling,
+                                                                      command.args))
     return parser
 
 
@@ -913,13 +955,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             parser = build_parser()
             ns = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-            args = ns.make(ns)
+            with spelled_as_flags(ns.spelling()):  # messages name the flags, not Python
+                args = ns.make(ns)
         except SystemExit as exit_:  # --help / --version
             return int(exit_.code or 0)
         options = from_namespace(GlobalArgs, ns)
         _configure_logging(options.verbose, options.quiet)
         func: Callable[[Any], int] = ns.func
-        return func(args)
+        with spelled_as_flags(ns.spelling()):
+            return func(args)
     except TorchrlFLError as err:  # ours: one line; anything else keeps its traceback
         message = _one_line(err)
         if not message.startswith(PROG):

@@ -58,7 +58,7 @@ from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
-from torchrl_fl.experiments.options import option
+from torchrl_fl.experiments.options import option, setting
 
 __all__ = [
     "ALGOS", "COLLECTORS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS",
@@ -281,13 +281,13 @@ class TrainConfig:
             )
         if not isinstance(self.game, str) or not _GAME_ID.fullmatch(self.game):
             raise ConfigError(
-                f"game={self.game!r} is not a versioned env id: expected NAME-vN or "
+                f"{setting('game', self.game)} is not a versioned env id: expected NAME-vN or "
                 "NAMESPACE/NAME-vN, e.g. 'MinAtar/Breakout-v1' or 'ALE/Breakout-v5'."
             )
         if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):
             raise ConfigError(
-                f"device={self.device!r} is not a training device: expected 'cpu', 'cuda', "
-                "'cuda:N' or 'mps'."
+                f"{setting('device', self.device)} is not a training device: expected 'cpu', "
+                "'cuda', 'cuda:N' or 'mps'."
             )
         _check_choice("algo", self.algo, ALGOS)
         _check_choice("collector", self.collector, COLLECTORS)
@@ -310,8 +310,8 @@ class TrainConfig:
         for name in ("seed", "num_workers", "num_threads", "init_random_frames", "noop_max"):
             _check_int(name, getattr(self, name), low=0)
         if self.seed > MAX_SEED:
-            raise ConfigError(f"seed={self.seed!r} must be an int in [0, {MAX_SEED}] (the range "
-                              "numpy, torch and the envs can all be seeded with).")
+            raise ConfigError(f"{setting('seed', self.seed)} must be an int in [0, {MAX_SEED}] "
+                              "(the range numpy, torch and the envs can all be seeded with).")
         _check_float("lr", self.lr, low=0.0, low_open=True)
         _check_float("penalty", self.penalty, high=0.0)  # a violation is never rewarded
         for name in ("cost_budget", "clip_epsilon", "entropy_coef", "value_coef", "lagrange_lr",
@@ -330,7 +330,8 @@ class TrainConfig:
         for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs",
                      "anneal_lr"):
             if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name}={getattr(self, name)!r} must be True or False.")
+                raise ConfigError(f"{setting(name, getattr(self, name))} must be True or "
+                                  "False.")
         method = get_method(self.method)
         if not self.constraints and (self.shaping or self.enforce_train or method.mask
                                      or method.lagrangian or self.potential != "none"):
@@ -466,12 +467,12 @@ def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
         kind = {"algo": "a training recipe", "collector": "a collector", "method": "a method",
                 "loss": "a loss", "log": "a logger", "reset": "a reset mode",
                 "potential": "a potential", "lagrange_method": "a multiplier update"}[name]
-        raise ConfigError(f"{name}={value!r} is not {kind}; expected one of {choices}.")
+        raise ConfigError(f"{setting(name, value)} is not {kind}; expected one of {choices}.")
 
 
 def _check_int(name: str, value: Any, *, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"{name}={value!r} must be an int >= {low}.")
+        raise ConfigError(f"{setting(name, value)} must be an int >= {low}.")
 
 
 def _check_float(name: str, value: Any, *, low: float | None = None, high: float | None = None,
@@ -488,7 +489,7 @@ def _check_float(name: str, value: Any, *, low: float | None = None, high: float
         else:
             expected = "" if high is None else f"<= {high:g}"
         expected = f"a finite number {expected}".rstrip() + (", or None" if none else "")
-        raise ConfigError(f"{name}={value!r} must be {expected}.")
+        raise ConfigError(f"{setting(name, value)} must be {expected}.")
 
 
 #: Preset name -> field values (fields left out keep the TrainConfig defaults).

@@ -29,6 +29,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.ray_backend import LOCAL_RAY, require_ray
 
 __all__ = ["ray_collector", "ray_init_config"]
@@ -90,7 +91,7 @@ def ray_collector(
     """
     from torchrl_fl.experiments.config import ConfigError
 
-    require_ray()
+    require_ray("collector")
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 
@@ -99,7 +100,8 @@ def ray_collector(
         raise ConfigError(f"frames_per_batch={frames_per_batch} must be a multiple of the "
                           f"number of remote collectors ({workers}), which must be >= 1.")
     if total_frames < 1:
-        raise ConfigError(f"total_frames={total_frames} must be >= 1 for a RayCollector.")
+        raise ConfigError(f"{setting('total_frames', total_frames)} must be >= 1 for a "
+                          "RayCollector.")
     devices = sorted({str(t.device) for t in getattr(policy, "parameters", list)()
                       if t.device.type != "cpu"})
     if devices:

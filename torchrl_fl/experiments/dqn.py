@@ -389,7 +389,7 @@ def load_agent(
     final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
     if not final.exists() and not ckpt.exists():
         raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                              "folder written by torchrl_fl.experiments.train.")
+                              f"folder written by {runs.train_command()}.")
     saved = load_checkpoint(final if final.exists() else ckpt, device=device)
     config = TrainConfig.from_dict(saved["config"])
     constraints = make_constraints(config)

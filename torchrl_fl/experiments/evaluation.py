@@ -42,6 +42,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from torchrl_fl.experiments.config import MAX_SEED, ConfigError
+from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 
 __all__ = ["EpisodeRecord", "check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
@@ -85,7 +86,7 @@ def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
         >>> check_protocol([0, 1], episodes=0, max_steps=100)
         Traceback (most recent call last):
         ...
-        torchrl_fl.experiments.config.ConfigError: episodes must be a positive int, got 0.
+        torchrl_fl.experiments.config.ConfigError: episodes=0 must be a positive int.
     """
     from torchrl_fl.experiments.envs import check_device
 
@@ -93,16 +94,17 @@ def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
         raise ConfigError("Expected at least one test seed, got none.")
     for seed in test_seeds:
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-            raise ConfigError(f"test seed {seed!r} must be an int in [0, {MAX_SEED}].")
+            raise ConfigError(f"{setting('test_seeds', seed)}: a test seed must be an int in "
+                              f"[0, {MAX_SEED}].")
     if len(set(test_seeds)) != len(test_seeds):
-        raise ConfigError(f"test seeds {list(test_seeds)} repeat a seed: expected distinct "
-                         "seeds (a repeated one replays the same episodes).")
+        raise ConfigError(f"{setting('test_seeds', list(test_seeds))} repeats a seed: expected "
+                          "distinct seeds (a repeated one replays the same episodes).")
     if not (isinstance(episodes, int) and episodes >= 1):
-        raise ConfigError(f"episodes must be a positive int, got {episodes!r}.")
+        raise ConfigError(f"{setting('episodes', episodes)} must be a positive int.")
     if not (isinstance(max_steps, int) and max_steps >= 1):
-        raise ConfigError(f"max_steps must be a positive int, got {max_steps!r}.")
+        raise ConfigError(f"{setting('max_steps', max_steps)} must be a positive int.")
     if isinstance(eval_epsilon, bool) or not 0.0 <= eval_epsilon <= 1.0:
-        raise ConfigError(f"eval_epsilon must be in [0, 1], got {eval_epsilon!r}.")
+        raise ConfigError(f"{setting('eval_epsilon', eval_epsilon)} must be in [0, 1].")
     check_device(device)
 
 
@@ -241,7 +243,7 @@ def evaluate_agent(
             env.close()
         for i, e in enumerate(eps):
             records.append(EpisodeRecord(
-                run=run, game=config.game, method=config.method,
+                run=run, game=config.game, method=config.method, algo=config.algo,
                 constraints=tuple(c.name for c in constraints), train_seed=int(config.seed),
                 enforcer=bool(enforcer), test_seed=int(test_seed), episode=i, **e))
         logger.info("%s enforcer=%s test seed %d: mean reward %.2f, violations %.2f", run,

@@ -7,8 +7,12 @@ destination with :func:`os.replace`, so a reader (or a resumed run) sees the old
 file or the new one, never half of one. A killed run therefore always leaves a
 loadable file; the temporary file it was writing is removed by the next write
 of the same file (:func:`remove_stale_temp_files`), never while its writer
-lives. :func:`read_json` turns a missing, unreadable or invalid file into the
-caller's error class.
+lives. A written file gets the mode an ordinary write would give it: the
+mode of the file it replaces, else ``0o666`` less the umask (not the ``0o600``
+of a temporary file). :func:`read_json` turns a missing, unreadable or invalid
+file into the caller's error class; :func:`check_writable` tries a destination
+before any work, so a path that cannot be created or written is refused in one
+line rather than after the work it would have kept.
 """
 
 from __future__ import annotations
@@ -17,18 +21,23 @@ import contextlib
 import json
 import os
 import re
+import stat
 import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
+from torchrl_fl.errors import TorchrlFLError
+
 __all__ = [
+    "DestinationError",
     "atomic_save",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "check_writable",
     "read_json",
     "remove_stale_temp_files",
 ]
@@ -38,6 +47,11 @@ _TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
 # ``.<name>.<random>.tmp``, as written before the pid was in the name: stale once this old.
 _LEGACY_TEMP = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")
 _LEGACY_STALE_S = 3600.0
+
+
+class DestinationError(TorchrlFLError):
+    """An output path that cannot be created or written (see :func:`check_writable`)."""
+
 
 def _pid_alive(pid: int) -> bool:
     if pid == os.getpid():
@@ -115,13 +129,37 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    """This process's umask (read without changing it where ``/proc`` says it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: read it by setting it, and set it back at once
+    os.umask(mask)
+    return mask
+
+
+def _new_file_mode(path: Path) -> int:
+    """The mode an ordinary write of ``path`` gives: the old file's, else 0o666 less the umask."""
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> Path:
     """Call ``write(file)`` on a temporary file next to ``path``, then move it over ``path``.
 
     The one atomic write of the application: every helper below goes through
     it. The temporary file is fsynced before :func:`os.replace`, removed on any
     error, and named after this process (see :func:`remove_stale_temp_files`,
-    which runs first, for the destination's leftovers of killed writers).
+    which runs first, for the destination's leftovers of killed writers). The
+    file gets the mode of the file it replaces, or ``0o666`` less the umask for a
+    new one, as an ordinary ``open(path, "w")`` would (the temporary file's own
+    mode is ``0o600``); missing folders get ``0o777`` less the umask.
 
     Args:
         path: Destination; missing parent folders are created.
@@ -143,6 +181,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> 
                                dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), _new_file_mode(path))
             write(f)
             f.flush()
             os.fsync(f.fileno())
@@ -152,6 +191,87 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> 
         raise
     _fsync_folder(path.parent)
     return path
+
+
+def check_writable(path: str | os.PathLike, what: str = "Output path", *,
+                   folder: bool = False) -> Path:
+    """Refuse a destination that cannot be created and written, before any work is done.
+
+    The folder that will hold the file (or, with ``folder``, the folder
+    itself) is made if missing and a temporary file is written in it, as
+    :func:`atomic_write` will; both are removed again, so a destination that
+    passes leaves no trace. Trying is the only test that holds everywhere:
+    permission bits say nothing to root, and a read-only or virtual file
+    system (``/proc``) refuses what they allow.
+
+    Args:
+        path: The file (or, with ``folder``, the folder) to be written.
+        what: How the user gave it, for the message (``"--output-dir"``,
+            ``"results_dir of study.json"``).
+        folder: The path is a folder to create or write into, not a file.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DestinationError: If the path is empty, is a folder where a file is
+            expected (or the reverse), lies under a file, or a folder of it
+            cannot be created or written.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> check_writable(d / "new" / "results.json", "-o").name, list(d.iterdir())
+        ('results.json', [])
+        >>> check_writable("/proc/runs", "--output-dir", folder=True)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.experiments.io.DestinationError: --output-dir '/proc/runs': cannot create ...
+    """
+    kind = "folder" if folder else "file"
+    if not str(path).strip():
+        raise DestinationError(f"{what} is empty: expected a {kind} path.")
+    target = Path(path)
+    shown = repr(str(path))
+    if target.exists() and target.is_dir() != folder:
+        raise DestinationError(f"{what} {shown} is a {'file' if folder else 'folder'}: "
+                               f"expected a {kind} path.")
+    home = target if folder else target.parent
+    missing = []
+    existing = home
+    while not existing.exists() and existing != existing.parent:
+        missing.append(existing)
+        existing = existing.parent
+    if not existing.is_dir():
+        raise DestinationError(f"{what} {shown} lies under {str(existing)!r}, which is a file: "
+                               "expected a path in a folder.")
+    created: list[Path] = []
+    try:
+        for folder_path in reversed(missing):
+            try:
+                folder_path.mkdir()
+            except FileExistsError:  # made meanwhile by another process
+                continue
+            except OSError as err:
+                raise DestinationError(
+                    f"{what} {shown}: cannot create the folder {str(folder_path)!r} "
+                    f"({err.strerror or err}): expected a path where this process can create "
+                    "folders and write files.") from None
+            created.append(folder_path)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name or 'probe'}.{os.getpid()}.",
+                                       suffix=".tmp", dir=home)
+        except OSError as err:
+            raise DestinationError(
+                f"{what} {shown}: {str(home)!r} is not writable ({err.strerror or err}): "
+                "expected a folder this process can write files in.") from None
+        os.close(fd)
+        os.unlink(tmp)
+    finally:
+        for folder_path in reversed(created):
+            with contextlib.suppress(OSError):
+                folder_path.rmdir()
+    return target
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

@@ -14,6 +14,11 @@ Each field of an argument dataclass is one option, declared once:
 :func:`option` declares what a type cannot say: short flags, choices taken
 from a registry, a dict filled with one flag per field of another dataclass.
 
+A message that names a setting spells it with :func:`setting`: ``name=value``
+to a Python caller, the flag that sets it (``--no-resume``, ``--frames -5``)
+inside :func:`spelled_as_flags`, which the command line wraps around each
+command, so one message serves both kinds of user.
+
 Example:
     >>> import argparse
     >>> from dataclasses import dataclass
@@ -33,16 +38,29 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
+import contextvars
 import dataclasses
 import inspect
 import textwrap
 import types
 import typing
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Option", "add_options", "field_docs", "from_namespace", "option", "parse_value"]
+__all__ = [
+    "Option",
+    "add_options",
+    "as_given",
+    "field_docs",
+    "flag_spelling",
+    "from_namespace",
+    "option",
+    "parse_value",
+    "setting",
+    "spelled_as_flags",
+]
 
 _KEY = "torchrl_fl.option"
 
@@ -275,3 +293,112 @@ def from_namespace(cls: type, ns: argparse.Namespace, *, prefix: str = "") -> An
         elif hasattr(ns, prefix + f.name):
             values[f.name] = _converted(hints[f.name], getattr(ns, prefix + f.name))
     return cls(**values)
+
+
+# --------------------------------------------------------------------------- spelling
+
+#: How the settings named in messages are spelled now: None (Python names), else a function of
+#: (name, value) giving the flag, or None for a setting that has none.
+_SPELLING: contextvars.ContextVar[Callable[[str, Any], str | None] | None] = (
+    contextvars.ContextVar("torchrl_fl.option.spelling", default=None))
+
+
+def _flag_text(flag: str, value: Any, tp: Any) -> str:
+    """``--flag VALUE`` as typed on the command line (``--flag``/``--no-flag`` for a bool)."""
+    if _plain(tp) is bool and isinstance(value, bool):
+        return flag if value else f"--no-{flag.lstrip('-')}"
+    if value is None:
+        return flag
+    return f"{flag} {_shown(value) if isinstance(value, (list, tuple)) else value}"
+
+
+def flag_spelling(cls: type, *, renamed: Mapping[str, str] | None = None,
+                  fallback: Callable[[str, Any], str | None] | None = None,
+                  ) -> Callable[[str, Any], str | None]:
+    """The flags of the options :func:`add_options` makes for ``cls``, as a spelling.
+
+    Args:
+        cls: The argument dataclass of a command.
+        renamed: Setting name -> field of ``cls`` that sets it (``total_frames`` ->
+            ``frames``).
+        fallback: Spells a setting that no field of ``cls`` has a flag for.
+
+    Returns:
+        ``spell(name, value)``: ``"--flag value"``, or the fallback's answer.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Args:
+        ...     frames: int = 10
+        ...     resume: bool = True
+        >>> spell = flag_spelling(Args, renamed={"total_frames": "frames"})
+        >>> spell("total_frames", -5), spell("resume", False), spell("lr", 1.0)
+        ('--frames -5', '--no-resume', None)
+    """
+    flags: dict[str, tuple[str, Any]] = {}
+
+    def collect(klass: type, skip: Collection[str] = ()) -> None:
+        hints = typing.get_type_hints(klass)
+        for f in dataclasses.fields(klass):
+            opt = _option(f)
+            if not f.init or f.name in skip:
+                continue
+            if opt.fields_of is not None:
+                collect(opt.fields_of, opt.skip)
+                continue
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                continue  # a positional argument: no flag to name
+            flags.setdefault(f.name, ((opt.flags or (f"--{f.name.replace('_', '-')}",))[-1],
+                                      hints[f.name]))
+
+    collect(cls)
+    renamed = dict(renamed or {})
+
+    def spell(name: str, value: Any) -> str | None:
+        key = renamed.get(name, name)
+        if key in flags:
+            flag, tp = flags[key]
+            return _flag_text(flag, value, tp)
+        return fallback(name, value) if fallback is not None else None
+
+    return spell
+
+
+@contextlib.contextmanager
+def spelled_as_flags(spell: Callable[[str, Any], str | None]) -> Iterator[None]:
+    """Within the block, :func:`setting` and :func:`as_given` give command-line spellings.
+
+    Processes forked inside the block keep the spelling, so a worker's message names
+    the flag too.
+    """
+    token = _SPELLING.set(spell)
+    try:
+        yield
+    finally:
+        _SPELLING.reset(token)
+
+
+def setting(name: str, value: Any) -> str:
+    """A setting as its user gave it: its flag on the command line, ``name=value`` from Python.
+
+    Example:
+        >>> setting("total_frames", -5)
+        'total_frames=-5'
+        >>> with spelled_as_flags(lambda name, value: f"--frames {value}"):
+        ...     setting("total_frames", -5)
+        '--frames -5'
+    """
+    spell = _SPELLING.get()
+    flag = spell(name, value) if spell is not None else None
+    return f"{name}={value!r}" if flag is None else flag
+
+
+def as_given(python: str, command: str) -> str:
+    """``command`` (what a command-line user does) inside :func:`spelled_as_flags`, else ``python``.
+
+    Example:
+        >>> as_given("torchrl_fl.experiments.recipes.train", "torchrl-fl train")
+        'torchrl_fl.experiments.recipes.train'
+    """
+    return python if _SPELLING.get() is None else command

@@ -45,6 +45,7 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.study import Resources, StudyError
 
 __all__ = ["BACKENDS", "LOCAL_RAY", "ray_session", "require_ray", "run_on_ray"]
@@ -58,13 +59,15 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 LOCAL_RAY: dict[str, Any] = {"include_dashboard": False, "object_store_memory": 100 * 1024**2,
                              "logging_level": logging.WARNING}
 
-_INSTALL = ("the Ray backend needs the optional 'ray' package: pip install 'torchrl_fl[ray]' "
-            "(in a checkout: pip install -c constraints.txt -e '.[ray]'), or use "
-            "backend='local' (--backend local)")
 
-
-def require_ray() -> Any:
+def require_ray(needed_by: str = "backend") -> Any:
     """The ``ray`` module, or a clear error saying how to install it.
+
+    Args:
+        needed_by: The setting whose value ``"ray"`` asks for Ray (``"backend"`` of a
+            sweep, ``"collector"`` of a run): the message offers its ``"local"`` value
+            instead, spelled as its user gives it
+            (:func:`~torchrl_fl.experiments.options.setting`).
 
     Returns:
         The imported ``ray`` package.
@@ -76,8 +79,10 @@ def require_ray() -> Any:
     try:
         import ray
     except ImportError as err:
-        raise StudyError(f"{_INSTALL[0].upper()}{_INSTALL[1:]} ({type(err).__name__}: "
-                         f"{err}).") from None
+        raise StudyError(
+            f"The Ray {needed_by} needs the optional 'ray' package ({type(err).__name__}: "
+            f"{err}): pip install 'torchrl_fl[ray]' (in a checkout: pip install -c "
+            f"constraints.txt -e '.[ray]'), or use {setting(needed_by, 'local')}.") from None
     return ray
 
 

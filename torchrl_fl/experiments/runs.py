@@ -45,13 +45,15 @@ from torchrl_fl.experiments.envs import (
 )
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import atomic_write, atomic_write_json
+from torchrl_fl.experiments.options import as_given, setting
 from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.transforms import PotentialShaping
 
 __all__ = [
     "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "RunFolder", "RunSchedule", "check_potential",
     "check_resumable", "cpu_settings", "env_kwargs", "make_collector", "make_logger", "open_run",
-    "package_versions", "potential_shaping", "progress_bar", "rng_state", "set_rng_state",
+    "package_versions", "planned_frames", "potential_shaping", "progress_bar", "rng_state",
+    "rounding_note", "set_rng_state", "train_command",
 ]
 
 logger = logging.getLogger(__name__)
@@ -358,6 +360,7 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
         The folder, the checkpoint to resume from, and whether the run is finished.
 
     Raises:
+        StudyError: If ``collector="ray"`` and the ``ray`` package is missing.
         ConfigError: If the device, game, constraints or logger do not fit, a
             learned potential has worker processes (:func:`check_potential`), or
             the checkpoint's config differs outside the resumable fields
@@ -377,8 +380,15 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
     check_game(config.game)
     make_constraints(config)  # each preset fits the game's actions
     if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
-        raise ConfigError("log='tensorboard' needs the tensorboard package (pip install "
-                          "tensorboard); use log='csv' otherwise.")
+        raise ConfigError(f"{setting('log', 'tensorboard')} needs the tensorboard package (pip "
+                          f"install tensorboard); use {setting('log', 'csv')} otherwise.")
+    if config.collector == "ray":
+        from torchrl_fl.experiments.ray_backend import require_ray
+
+        require_ray("collector")  # says how to install it, before a file is written
+    note = rounding_note(config)
+    if note is not None:
+        logger.info(note)
     run_dir = Path(config.output_dir) / config.name
     ckpt_path = run_dir / "checkpoint.pt"
     state = None
@@ -511,6 +521,37 @@ def _next_multiple(frames: int, period: int) -> int:
     return (frames // period + 1) * period
 
 
+def planned_frames(config: TrainConfig) -> int:
+    """The frames a run trains: ``total_frames`` rounded up to whole collector batches.
+
+    Example:
+        >>> planned_frames(TrainConfig(total_frames=1, frames_per_batch=1024))
+        1024
+    """
+    batch = config.frames_per_batch
+    return -(-config.total_frames // batch) * batch
+
+
+def rounding_note(config: TrainConfig) -> str | None:
+    """Why a run trains more frames than ``total_frames`` asks (None when it does not).
+
+    Example:
+        >>> rounding_note(TrainConfig(total_frames=1, frames_per_batch=1024))
+        'total_frames=1 is not a multiple of frames_per_batch=1024: the run trains 1024 frames (whole batches).'
+    """  # noqa: E501
+    planned = planned_frames(config)
+    if planned == config.total_frames:
+        return None
+    return (f"{setting('total_frames', config.total_frames)} is not a multiple of "
+            f"{setting('frames_per_batch', config.frames_per_batch)}: the run trains {planned} "
+            "frames (whole batches).")
+
+
+def train_command() -> str:
+    """What writes a run folder, as its user knows it (the command, or the Python function)."""
+    return as_given("torchrl_fl.experiments.recipes.train", "'torchrl-fl train'")
+
+
 def check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
     """Refuse to resume from a config that differs from ``config`` outside the resumable fields.
 
@@ -521,8 +562,9 @@ def check_resumable(saved: dict[str, Any], config: TrainConfig) -> None:
     if diff:
         details = ", ".join(f"{k}: checkpoint {old!r} vs {new!r}" for k, old, new in diff)
         raise ConfigError(
-            f"Cannot resume the run with a different config ({details}); pass resume=False to "
-            f"start over, or change only {sorted(RESUMABLE_FIELDS)}."
+            f"Cannot resume the run with a different config ({details}); pass "
+            f"{setting('resume', False)} to start over, or change only "
+            f"{sorted(RESUMABLE_FIELDS)}."
         )
 
 
@@ -530,5 +572,5 @@ def progress_bar(config: TrainConfig, frames: int):
     """A tqdm bar over the run's frames, starting at ``frames`` (a resumed run)."""
     from tqdm.auto import tqdm
 
-    return tqdm(total=config.total_frames, initial=frames, unit="frame", dynamic_ncols=True,
-                desc=f"{config.method} s{config.seed}")
+    return tqdm(total=max(planned_frames(config), frames), initial=frames, unit="frame",
+                dynamic_ncols=True, desc=f"{config.method} s{config.seed}")

@@ -92,6 +92,7 @@ from torchrl_fl.experiments.io import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    check_writable,
     read_json,
     remove_stale_temp_files,
 )
@@ -104,7 +105,6 @@ from torchrl_fl.experiments.report import (
     row_table,
 )
 from torchrl_fl.experiments.results import (
-    EpisodeRecord,
     MeanCI,
     Results,
     SummaryRow,
@@ -118,6 +118,7 @@ __all__ = [
     "RunStatus",
     "SweepSummary",
     "aggregate_study",
+    "check_study_destinations",
     "run_status",
     "run_sweep",
     "train_parallel",
@@ -532,6 +533,20 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the sweep
 
 
+def check_study_destinations(study: Study, *, runs: bool = True) -> None:
+    """Refuse a study whose ``results_dir`` (or, with ``runs``, ``runs_dir``) cannot be written.
+
+    Called before any work, so a folder that cannot be created is one line, not a
+    traceback after the first run trained.
+
+    Raises:
+        DestinationError: Naming the study key, the folder and why.
+    """
+    keys = ("results_dir", "runs_dir") if runs else ("results_dir",)
+    for key in keys:
+        check_writable(getattr(study, key), f"{study.source}: {key}", folder=True)
+
+
 @dataclass
 class SweepSummary:
     """What a sweep did.
@@ -671,6 +686,7 @@ def run_sweep(
     todo = [r for r in todo if summary.status[r.name].state != "damaged"]
     if dry_run:
         return summary
+    check_study_destinations(study)
     with _sittings_lock(study) as path:
         read_sittings(path)  # refuse now, before any work, rather than lose the record
     for name, detail in summary.conflicts:
@@ -771,7 +787,7 @@ def aggregate_study(study: Study) -> list[Path]:
     """
     out = Path(study.results_dir)
     agents = _load_agents(study)
-    episodes = [EpisodeRecord.from_dict(e) for _, d in agents for e in d["results"]["episodes"]]
+    episodes = [e for _, d in agents for e in Results.from_dict(d["results"]).episodes]
     runs = [{**d["results"]["runs"][0], "cell": d["cell"], "timing": d["timing"]}
             for _, d in agents]
     protocol = dict(agents[0][1]["results"]["protocol"]) if agents else dict(study.protocol())
