@@ -184,7 +184,8 @@ def test_aggregation_has_every_cell(finished):
         late = report.split("Violations late in training\n")[1].split("\n^^^")[0]
         assert late.count("     - no-1d-dithering") <= 2
     assert "provisional" not in report  # every cell has both of its 2 seeds
-    assert "Resumed runs: 0 of the 4 agents" in report
+    assert "Resumed runs: none of the 4 agents was resumed" in report
+    assert "so learning paused" not in report  # no run was resumed: nothing paused
     assert "figures/MinAtar-Breakout-v1__no-1d-dithering.png" in report
     for run in study.runs():
         doc = json.loads(study.agent_path(run).read_text())
@@ -579,3 +580,16 @@ def test_paper_scale_atari_cell_smoke(capsys, tmp_path):
     assert config["target_update_frames"] == 10_000 and config["preset"] == "paper-atari"
     first = next(k for k in final["model"] if k.endswith("weight"))
     assert final["model"][first].shape[1] == 4  # 4 stacked 84x84 frames into the Nature CNN
+
+
+@pytest.mark.parametrize("resumed,start", [
+    (0, "Resumed runs: none of the 3 agents was resumed from a checkpoint"),
+    (1, "Resumed runs: 1 of the 3 agents was resumed"),
+    (2, "Resumed runs: 2 of the 3 agents were resumed")])
+def test_resumed_runs_sentence(resumed, start):
+    from torchrl_fl.experiments.config import TrainConfig
+    from torchrl_fl.experiments.report import _resumed_line
+
+    line = _resumed_line(resumed, 3, TrainConfig())
+    assert line.startswith(start)
+    assert ("so learning paused" in line) == (resumed > 0)

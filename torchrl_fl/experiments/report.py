@@ -188,6 +188,20 @@ def _resumes(curve: Path, train_every: int) -> int:
                if u0 > 0 and (u1 - u0) * train_every < 0.25 * (f1 - f0))
 
 
+def _resumed_line(resumed: int, agents: int, config: Any) -> str:
+    """The report's sentence on runs resumed without their replay buffer (none is said so)."""
+    how = ("(read from the learning curves: a log interval with almost no updates; a run "
+           "resumed with its buffer does not pause)")
+    if resumed == 0:
+        return (f"Resumed runs: none of the {agents} agents was resumed from a checkpoint "
+                f"without its replay buffer, so learning never paused to refill it {how}.")
+    were = "was" if resumed == 1 else "were"
+    return (f"Resumed runs: {resumed} of the {agents} agents {were} resumed from a checkpoint "
+            "without the replay buffer (``checkpoint_buffer`` off), so learning paused while "
+            f"the buffer refilled ({config.init_random_frames:,} frames) and then sampled from "
+            f"recent transitions only for a while {how}.")
+
+
 def _late_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                          late: LateTable) -> list[str]:
     if not late:
@@ -276,15 +290,8 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
         curves_of = [(Path(study.results_dir) / d["curve"], run.config.train_every)
                      for run, d in agents if d.get("curve") and run.config.algo == "dqn"]
         resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
-        lines += [] if not curves_of else [
-            f"Resumed runs: {resumed} of the {len(agents)} agents were resumed from a "
-            "checkpoint without their replay buffer (``checkpoint_buffer`` off), so learning "
-            "paused while the buffer refilled "
-            f"({agents[0][0].config.init_random_frames:,} frames) and then sampled from recent "
-            "transitions only for a while (read from the learning curves: a log interval "
-            "with almost no updates; a run resumed with its buffer does not pause).",
-            "",
-        ]
+        lines += [] if not curves_of else [_resumed_line(resumed, len(agents),
+                                                         agents[0][0].config), ""]
     lines += ["Claims", "^^^^^^", ""]
     if not claims:
         lines += ["This study judges no claims: its study file lists none.", ""]
