@@ -593,3 +593,17 @@ def test_resumed_runs_sentence(resumed, start):
     line = _resumed_line(resumed, 3, TrainConfig())
     assert line.startswith(start)
     assert ("so learning paused" in line) == (resumed > 0)
+
+
+def test_a_typo_in_an_override_is_reported_under_its_own_key():
+    data = {"name": "typo", "games": {"MinAtar/Breakout-v1": ["no-1d-dithering"]},
+            "methods": ["baseline"], "train_seeds": [0],
+            "overrides": {"total_frames": 64, "lrr": 1e-3}}
+    with pytest.raises(StudyError) as info:
+        Study.from_dict(data, source="s.json")
+    assert str(info.value).startswith(
+        "s.json: overrides.lrr: 'lrr' is not a TrainConfig field (did you mean 'lr'?)")
+    # a bad value is named by the override whose value it is, not by one the message lists
+    data["overrides"] = {"total_frames": 64, "num_envs": 4, "frames_per_batch": 10}
+    with pytest.raises(StudyError, match=r"^s\.json: overrides\.frames_per_batch: "):
+        Study.from_dict(data, source="s.json")

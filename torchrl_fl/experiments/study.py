@@ -16,6 +16,7 @@ Example:
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
@@ -274,6 +275,11 @@ class Study:
             raise bad("overrides", f"{overrides!r} must be a mapping of TrainConfig fields.")
         hints = typing.get_type_hints(TrainConfig)
         for key, value in overrides.items():
+            if key not in hints:
+                close = difflib.get_close_matches(str(key), sorted(hints), n=1)
+                raise bad(f"overrides.{key}", f"{key!r} is not a TrainConfig field"
+                          + (f" (did you mean {close[0]!r}?)" if close else "")
+                          + f"; expected some of {sorted(hints)}.")
             if key in _SET_BY_SWEEP:
                 raise bad(f"overrides.{key}", f"{key!r} is set by the sweep for each run; "
                                               "expected it in the study's own keys.")
@@ -282,8 +288,10 @@ class Study:
         try:
             TrainConfig.from_preset(preset, **overrides)
         except ConfigError as err:
-            key = next((k for k in overrides if f"{k}=" in str(err) or repr(k) in str(err)),
-                       "")
+            # the override the message starts from (``name=value`` names it), if any
+            found = [(m.start(), k) for k in overrides
+                     if (m := re.search(rf"(?<![\w.]){re.escape(k)}=", str(err)))]
+            key = min(found)[1] if found else ""
             raise bad(f"overrides.{key}" if key else "overrides", str(err)) from None
         study = cls(
             name=name, games=games, methods=methods, train_seeds=seeds["train_seeds"],
