@@ -165,3 +165,37 @@ def test_a_trained_run_has_the_umask_modes(capsys, tmp_path, umask):
     assert {"config.json", "final.pt", "checkpoint.pt", "metrics.csv"} <= set(files)
     assert files == dict.fromkeys(files, 0o640)
     assert _mode(run_dir) == 0o750
+
+
+
+def _run_argv(out, **changes):
+    """``run`` with a tiny budget; ``changes`` replace its options (seeds=["1"], ...)."""
+    options = {"frames": ["16"], "methods": ["baseline"], "seeds": ["0"], "episodes": ["1"],
+               "test_seeds": ["0"], "max_steps": ["5"], "jobs": ["1"], **changes}
+    argv = ["-q", "run", "--no-progress", "--output-dir", out]
+    for key, values in options.items():
+        argv += [f"--{key.replace('_', '-')}", *values]
+    for setting in ("num_envs=1", "frames_per_batch=16", "init_random_frames=16",
+                    "batch_size=16", "log='none'"):
+        argv += ["--set", setting]
+    return argv
+
+
+def test_run_keeps_another_jobs_results(capsys, tmp_path):
+    rc, out, err = run_main(capsys, *_run_argv(tmp_path))
+    assert rc == 0, err
+    kept = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    assert set(kept) == {"results.json", "results.csv", "results_episodes.csv", "results.png"}
+    folders = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    for changes, words in (({"seeds": ["1"]}, "runs ['MinAtar-Breakout-v1__baseline__"),
+                           ({"episodes": ["2"]}, "episodes 1 vs 2"),
+                           ({"frames": ["32"]}, "total_frames 16 vs 32")):
+        rc, out, err = run_main(capsys, *_run_argv(tmp_path, **changes))
+        assert rc == 2 and out == "" and len(err.splitlines()) == 1, err
+        assert f"--output-dir {str(tmp_path)!r} holds the results of another job (" in err
+        assert words in err and "they are kept: give another --output-dir" in err
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == kept
+        assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == folders
+    # the same job again is allowed (it finishes what an interrupted one left)
+    rc, out, err = run_main(capsys, *_run_argv(tmp_path))
+    assert rc == 0, err

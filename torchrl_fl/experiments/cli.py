@@ -19,7 +19,9 @@ help; a new field of ``TrainConfig`` is a ``train`` flag with no other edit.
   as DOT or PNG.
 - ``torchrl-fl run``: the main job. On its defaults it trains ``baseline`` and
   ``dfa-onehot`` on MinAtar Breakout under no-1D-dithering, evaluates both with
-  and without the enforcer, prints the table and writes the plot.
+  and without the enforcer, prints the table and writes the plot. Rerun in the
+  same ``--output-dir`` it resumes; a job with other seeds, methods, frames or
+  evaluation settings is refused there, and the results it would replace are kept.
 - ``torchrl-fl sweep STUDY.json``: a whole study (games x constraints x methods
   x seeds, :mod:`torchrl_fl.experiments.sweep`) on several processes, or on a Ray
   cluster with ``--backend ray [--address ...]``; it skips finished runs and
@@ -232,7 +234,8 @@ class RunArgs:
     lookahead: bool = True
     """Dead-end aware enforcer."""
     output_dir: str = "runs/main"
-    """Folder of the runs, results and plot."""
+    """Folder of the runs, results and plot. Rerunning the same job there resumes it; a job with
+    other seeds, methods, frames or evaluation settings is refused, keeping the results there."""
     device: str = "cpu"
     """Torch device."""
     overrides: dict[str, Any] = option(default_factory=dict, flags=("--set",))
@@ -559,7 +562,47 @@ def _run_configs(args: RunArgs) -> list[Any]:
     check_protocol(args.test_seeds, args.episodes, args.max_steps, 0.0, args.device)
     for c in configs:
         _check_destination(Path(c.output_dir) / c.name, "the run folder", folder=True)
+    _check_earlier_results(out, configs, args)
     return configs
+
+
+def _check_earlier_results(out: Path, configs: Sequence[TrainConfig], args: RunArgs) -> None:
+    """Refuse to write over the results of another job in ``--output-dir`` (they are kept).
+
+    The same job run again (the same runs, settings and evaluation) may rewrite its
+    results: it finishes what an interrupted one left. Other seeds, methods, frames or
+    evaluation settings would replace the earlier tables without a word, so they are
+    refused before anything is trained, naming what differs.
+    """
+    path = out / "results.json"
+    if not path.exists():
+        return
+    from torchrl_fl.experiments.fields import config_differences
+    from torchrl_fl.experiments.results import ResultsError, read_results
+
+    keep = (f"they are kept: give another --output-dir, or delete {str(path)!r} (and its "
+            "CSV and PNG) to replace them.")
+    try:
+        earlier = read_results(path)
+    except ResultsError as err:
+        raise UsageError(f"--output-dir {str(out)!r} holds a results.json that cannot be read "
+                         f"({_one_line(err).rstrip('.')}): {keep}") from None
+    before = {r.get("run"): r.get("config", {}) for r in earlier.runs}
+    differs = []
+    if sorted(before) != sorted(c.name for c in configs):
+        differs.append(f"runs {sorted(before)} vs {sorted(c.name for c in configs)}")
+    else:
+        for c in configs:
+            differs += [f"{c.name} {key} {old!r} vs {new!r}"
+                        for key, old, new in config_differences(before[c.name], c)]
+    protocol = {"test_seeds": list(args.test_seeds), "episodes": args.episodes,
+                "max_steps": args.max_steps, "lookahead": args.lookahead}
+    differs += [f"{key} {earlier.protocol.get(key)!r} vs {value!r}"
+                for key, value in protocol.items() if earlier.protocol.get(key) != value]
+    if differs:
+        raise UsageError(f"--output-dir {str(out)!r} holds the results of another job "
+                         f"({'; '.join(differs[:3])}{'; ...' if len(differs) > 3 else ''}): "
+                         f"{keep}")
 
 
 class _TrainingProgress:
