@@ -607,3 +607,37 @@ def test_a_typo_in_an_override_is_reported_under_its_own_key():
     data["overrides"] = {"total_frames": 64, "num_envs": 4, "frames_per_batch": 10}
     with pytest.raises(StudyError, match=r"^s\.json: overrides\.frames_per_batch: "):
         Study.from_dict(data, source="s.json")
+
+
+def test_cli_sweep_ends_with_the_results_table(capsys, copy_of):
+    from torchrl_fl.experiments.results import format_table
+
+    path = copy_of / "study.json"
+    path.write_text(json.dumps(tiny_dict(copy_of)))
+    table = format_table(read_results(copy_of / "results" / "results.json").summary())
+    for extra in ([], ["--aggregate-only"]):
+        assert cli.main(["-q", "sweep", str(path), *extra]) == 0
+        out = capsys.readouterr().out
+        lines = out.splitlines()
+        header = lines.index(table.splitlines()[0])
+        assert lines[header:header + 5] == table.splitlines()  # header and 4 rows, as run's
+        assert [line.split()[1:3] for line in lines[header + 1:header + 5]] == [
+            ["baseline", "off"], ["baseline", "on"], ["dfa-onehot", "off"], ["dfa-onehot", "on"]]
+
+
+@pytest.mark.parametrize("algo,acting", [("dqn", "epsilon-greedy"),
+                                         ("ppo", "actions sampled from the policy")])
+def test_curves_title_fits_in_the_figure(copy_of, algo, acting):
+    dqn = Study.from_dict(tiny_dict(copy_of))
+    study = Study.from_dict(tiny_dict(copy_of, overrides={**TINY, "algo": algo}))
+    for ours, run in zip(dqn.runs(), study.runs(), strict=True):  # the same curves, renamed
+        study.curve_path(run).write_bytes(dqn.curve_path(ours).read_bytes())
+    fig = sweep._curves_figure(study, "MinAtar/Breakout-v1")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    title = fig.get_suptitle()
+    box = fig._suptitle.get_window_extent(canvas.get_renderer())
+    assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox)  # not cut at an edge
+    assert acting in " ".join(title.split())

@@ -749,6 +749,7 @@ def cmd_sweep(args: SweepArgs) -> int:
         check_study_destinations(study, runs=False)
         for path in aggregate_study(study):
             print(f"wrote {path}")
+        _print_results(study)
         _print_verdicts(study)
         return 0
 
@@ -814,7 +815,20 @@ def _print_sweep(study: Any, summary: Any, seconds: float) -> None:
     for name, detail in summary.conflicts:
         print(f"conflict: {name}: {detail}")
     print(f"results: {study.results_dir}")
+    _print_results(study)
     _print_verdicts(study)
+
+
+def _print_results(study: Any) -> None:
+    """The study's results table, as ``run`` prints its own (nothing before any agent is done)."""
+    path = Path(study.results_dir) / "results.json"
+    if not path.exists():
+        return
+    from torchrl_fl.experiments.results import format_table, read_results
+
+    rows = read_results(path).summary()
+    if rows:
+        print(format_table(rows))
 
 
 def _print_verdicts(study: Any) -> None:

@@ -77,6 +77,7 @@ import os
 import secrets
 import signal
 import statistics
+import textwrap
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -902,6 +903,12 @@ def _curves_figure(study: Study, game: str):
             axes[row][col].grid(True, alpha=0.3)
         if axes[0][col].lines:
             axes[0][col].legend(fontsize="small")
-    fig.suptitle("Learning curves (mean over training seeds; epsilon-greedy, shaped methods "
-                 "trained with the penalty)", fontsize="medium")
+    # wrapped to the figure's width (about 13 characters per inch at this size), so a
+    # one-panel figure does not cut it at both edges
+    acting = ("epsilon-greedy" if study.runs(games=[game])[0].config.algo == "dqn"
+              else "actions sampled from the policy")
+    title = (f"Learning curves (mean over training seeds; {acting}, shaped methods trained "
+             "with the penalty)")
+    fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth()), break_on_hyphens=False),
+                 fontsize="medium")
     return fig
