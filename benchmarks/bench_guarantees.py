@@ -1,4 +1,4 @@
-"""The masking guarantee over the whole capability matrix: the harness of tests/test_guarantees.py, longer.
+"""The masking guarantee over the whole capability matrix: tests/test_guarantees.py, longer.
 
 Draws scenarios (see ``tests/_guarantees.py``) from the exact cells of the
 capability matrix (:mod:`torchrl_fl.capabilities`: constraint kind, actor,
@@ -27,9 +27,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
+import warnings
 from collections import Counter
 from pathlib import Path
 
@@ -57,7 +59,7 @@ def sizes(stack: str, collector: str, max_batch: int, scenario_steps: int) -> di
     if stack == "parallel":
         return {"max_batch": max(4, max_batch // 2), "steps": 200}
     if stack == "minatar":
-        return {"max_batch": 32, "steps": 500}
+        return {"max_batch": 32, "steps": 1000}
     if stack in ("ale-pixels", "ale-ram"):  # a SerialEnv of up to 8 emulators
         return {"max_batch": 8, "steps": 500}
     return {"max_batch": 1, "steps": 1000}  # single
@@ -67,8 +69,9 @@ def next_scenario(seed: int, counts: dict[str, Counter], stuck: Counter,
                   args) -> tuple[G.Scenario, str | None]:
     """The scenario of ``seed`` and the value it was forced to (``"axis=value"``).
 
-    The least-covered axis value below the minimum is forced, else bulk. A value whose scenarios raised ``STUCK_AFTER`` times without a step is no longer
-    forced (the summary names it), so one broken cell cannot hold the run.
+    The least-covered axis value below the minimum is forced, else bulk. A value whose
+    scenarios raised ``STUCK_AFTER`` times without a step is no longer forced (the
+    summary names it), so one broken cell cannot hold the run.
     """
     low = [(counts[axis][v], i, axis, v) for i, (axis, values) in enumerate(cap.AXES.items())
            for v in values if counts[axis][v] < args.min_per_value
@@ -83,7 +86,7 @@ def next_scenario(seed: int, counts: dict[str, Counter], stuck: Counter,
     collectors = force.get("collector") or (("loop", "collector") if low or seed % 5 else
                                             ("collector",))
     if force.get("collector", ("",))[0] in PROCESS_COLLECTORS:
-        stacks = ("batched", "single", "serial")
+        stacks = ("batched", "vector")  # a process per worker: large native batches in it
     pairs = [(st, co) for st in stacks for co in collectors]
     k = seed % len(pairs)
     for stack, collector in pairs[k:] + pairs[:k]:  # the first pair with an exact cell
@@ -186,7 +189,7 @@ def main() -> None:
     parser.add_argument("--min-per-value", type=int, default=100_000,
                         help="env-steps each value of each axis gets first")
     parser.add_argument("--time-limit", type=float, default=600.0, help="seconds at most")
-    parser.add_argument("--results", type=Path, default=Path("results/guarantees.jsonl"),
+    parser.add_argument("--results", type=Path, default=Path("runs/guarantees.jsonl"),
                         help="the JSON lines file the scenarios are appended to (resumed)")
     parser.add_argument("--fresh", action="store_true", help="start a new results file")
     parser.add_argument("--report", action="store_true", help="print the file's summary only")
@@ -201,6 +204,8 @@ def main() -> None:
     parser.add_argument("--max-batch", type=int, default=1024, help="largest native batch")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # the envs' spec-check chatter
+    warnings.simplefilter("ignore", (UserWarning, DeprecationWarning, FutureWarning))
     if args.report:
         print(summary(read_results(args.results)))
         return

@@ -1277,14 +1277,24 @@ def _run_collector(s: Scenario, built: Scenario, result: Result) -> None:
         fns = [functools.partial(build, built, w) for w in range(built.workers)]
         collector = MultiSyncCollector(fns, policy, cat_results="stack", **common,
                                        auto_register_policy_transforms=False)
+    elif random_frames:
+        # RayCollector sets each remote collector's init_random_frames from its own argument
+        # (the experiments' ray_collector, whose recipes need no random frames, leaves it at
+        # 0): the random actor is TorchRL's RayCollector with init_random_frames
+        from torchrl.collectors.distributed import RayCollector
+
+        ray_init()
+        fns = [functools.partial(build, built, w) for w in range(built.workers)]
+        collector = RayCollector(fns, None, collector_class=Collector, collector_kwargs=kwargs,
+                                 remote_configs={"num_cpus": 1, "num_gpus": 0}, sync=True,
+                                 **common)
     else:
         from torchrl_fl.experiments.distributed import ray_collector
 
         ray_init()
         fns = [functools.partial(build, built, w) for w in range(built.workers)]
         collector = ray_collector(fns, policy, frames_per_batch=frames, total_frames=total,
-                                  collector_kwargs=dict(init_random_frames=random_frames,
-                                                        **kwargs))
+                                  collector_kwargs=kwargs)
     checker, started = None, None
     try:
         for data in collector:

@@ -155,6 +155,10 @@ CASES = {
         env="serial-in", patterns=[(".* r<x> r", "partial", -1.0), (".* l l l", "full", -2.0)],
         reset_prob=0.3, exclusive=True,
     ),
+    "random actor (init_random_frames) under ActionMask, Ray collector": _scenario(
+        env="toy-serial", batch=2, inner=8, workers=2, collector="ray", reset_prob=0.0,
+        steps=30, patterns=[(".* a", "full", -1.0), (".* (b|c)", "partial", -2.0)],
+    ),
     "mixed set, full-mode guard, Collector": _scenario(
         env="toy", batch=5, patterns=[(".* a<y> a", "full", -1.0), (".* c c", "partial", 0.0)],
         policy="masked", collector="collector", reset_prob=0.0,

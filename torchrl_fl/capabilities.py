@@ -94,8 +94,9 @@ VALUES: dict[str, str] = {
     "+env-mask": "the env writes its own action mask (ConstraintMonitor(env_mask_key=...))",
     "random": "env.rand_action under ActionMask() outermost (PartialResetActionMask where "
               "the masks come from inside a batched env's workers); in a collector, its "
-              "init_random_frames (a collector's policy=None samples from a copy of the spec "
-              "that ActionMask does not update)",
+              "init_random_frames (RayCollector's own argument, which it hands its remote "
+              "collectors); a collector's policy=None samples from a copy of the spec that "
+              "ActionMask does not update, and is the none actor",
     "enforcer": "ConstraintEnforcer over a Q-value actor",
     "masked": "masked_actor over a ProbabilisticActor (MaskedCategorical, "
               "MaskedOneHotCategorical)",
