@@ -81,7 +81,9 @@ print(f"masked PPO, violations in training: {violations}")
 #
 # Now the actor may violate, but each violation is a cost of 1, and the
 # multiplier rises while the episodes' mean cost exceeds the budget (here 0:
-# no violation at all), which weighs the cost advantage more and more.
+# no violation at all), which weighs the cost advantage more and more. The
+# first collector shut its envs down when it finished, and envs started again
+# are new, unseeded games: seed them again, so the numbers below repeat.
 
 actor = ProbabilisticActor(logits, in_keys=["logits"], return_log_prob=True,
                            distribution_class=torch.distributions.Categorical)
@@ -91,6 +93,7 @@ loss = PPOLagrangianLoss(actor, critic, cost_critic, multiplier,
                          cost_keys=[c.violation_key])
 optim = torch.optim.Adam(loss.parameters(), lr=5e-4)
 
+env.set_seed(1)
 for data in Collector(env, actor, frames_per_batch=256, total_frames=2048,
                       auto_register_policy_transforms=False):
     loss.compute_advantages(data)  # A_r, A_c and A_r - lambda * A_c, on the whole batch
@@ -103,6 +106,7 @@ for data in Collector(env, actor, frames_per_batch=256, total_frames=2048,
     if done.any():  # the mean violations per episode of the episodes that ended
         multiplier.update(data["next", c.count_key][done].float().mean())
 print(f"multiplier after training: {multiplier.value.item():.3f} (never below 0)")
+assert multiplier.value.item() >= 0.0
 
 ######################################################################
 # The recipe
@@ -112,12 +116,15 @@ print(f"multiplier after training: {multiplier.value.item():.3f} (never below 0)
 # registry's ``masked`` and ``lagrangian`` methods (and the paper's methods,
 # shaping and augmentations), checkpoints and the evaluation protocol. The
 # command line is ``torchrl-fl train --preset ppo-minatar --method lagrangian
-# --cost-budget 0.5``; in Python:
+# --cost-budget 0.5``; in Python (the run folder goes to a temporary folder,
+# not into the current one):
+
+import tempfile  # noqa: E402
 
 from torchrl_fl.experiments import TrainConfig, recipes  # noqa: E402
 
 frames = int(os.environ.get("TORCHRL_FL_TUTORIAL_FRAMES", 20_480))
-run_dir = Path(os.environ.get("TORCHRL_FL_TUTORIAL_DIR", "runs/tutorials")) / "plot_06"
+run_dir = Path(os.environ.get("TORCHRL_FL_TUTORIAL_DIR") or tempfile.mkdtemp()) / "plot_06"
 config = TrainConfig.from_preset("ppo-minatar", method="lagrangian", cost_budget=0.5,
                                  total_frames=max(frames, 1024), num_envs=4,
                                  frames_per_batch=256, log="none", output_dir=str(run_dir))

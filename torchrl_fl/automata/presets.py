@@ -339,7 +339,10 @@ def _register_envs() -> None:
     except ImportError:  # pragma: no cover - minatar is a dependency
         pass
     else:
-        minatar.gym.register_envs()
+        # Registered already (a user's own register_envs()): a second time would make
+        # Gymnasium warn "Overriding environment ... already in registry" once per game.
+        if "MinAtar/Breakout-v1" not in gymnasium.registry:
+            minatar.gym.register_envs()
 
 
 def _alphabet_of_env(env: object) -> ActionAlphabet:
