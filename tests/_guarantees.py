@@ -53,6 +53,7 @@ import random
 from collections import Counter
 from collections.abc import Iterator
 
+import gymnasium
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -311,6 +312,7 @@ class Scenario:
     workers: int = 1  # collector workers (multisync, ray)
     exclusive: bool = False  # x and y declared exclusive (toy, CartPole, pixels)
     labeler_inside: bool = False  # the Labeler in the workers, the monitors outside
+    ram_labels: bool = False  # ALE pixels with the RAM beside them, labels from the RAM
 
     @property
     def symbols(self) -> tuple[str, ...]:
@@ -331,6 +333,8 @@ class Scenario:
         """Whose labeling the stack's observations get."""
         if self.env in TOY_ENVS:
             return "toy"
+        if self.ram_labels:
+            return "ram"
         return {"minatar": "minatar", "ale-pixels": "pixels", "ale-ram": "ram"}.get(
             self.env, "cartpole"
         )
@@ -509,7 +513,8 @@ def _draw(rng, seed, steps, envs, max_batch, kinds, actors, stacks, collectors, 
     base = kind.split("+")[0]
     symbols = (TOY_SYMBOLS if env in TOY_ENVS else MINATAR_SYMBOLS if env == "minatar"
                else ALE_SYMBOLS if env.startswith("ale") else CARTPOLE_SYMBOLS)
-    props = (BREAKOUT_PROPS if env in ("minatar", "ale-ram") else GENERIC_PROPS)
+    ram_labels = base != "action-only" and env == "ale-pixels" and rng.random() < 0.5
+    props = (BREAKOUT_PROPS if env in ("minatar", "ale-ram") or ram_labels else GENERIC_PROPS)
     n = rng.choice([1, 2, 2, 3]) if base != "mixed" else rng.choice([2, 2, 3])
     no_full = env == "vec"
     modes = ["partial", "none"] + ([] if no_full else ["full"])
@@ -555,6 +560,7 @@ def _draw(rng, seed, steps, envs, max_batch, kinds, actors, stacks, collectors, 
         workers=workers if collector in ("multisync", "ray") else 1,
         exclusive=rng.random() < 0.5,
         labeler_inside=labeled and outside and rng.random() < 0.5,
+        ram_labels=ram_labels,
     )
 
 
@@ -571,7 +577,12 @@ def _monitors(constraints, env_mask: bool, casts=()):
 def _labeler(s: Scenario) -> Labeler:
     fn = {"toy": toy_labels, "cartpole": cartpole_labels, "pixels": pixel_labels,
           "minatar": MinAtarLabels("breakout"), "ram": AtariBreakoutRAMLabels()}[s.family]
-    return Labeler(s.propositions(), fn)
+    return Labeler(s.propositions(), fn, in_keys=[label_input(s)])
+
+
+def label_input(s: Scenario) -> str:
+    """The entry the labels are computed from."""
+    return "ram" if s.ram_labels else "observation"
 
 
 def _gym(categorical: bool):
@@ -598,8 +609,29 @@ def _minatar(categorical: bool, batch: int):
 
 
 def _ale(categorical: bool, obs_type: str):
+    if obs_type == "grayscale+ram":
+        from torchrl_fl.automata import presets
+
+        presets.alphabet_for(ALE_GAME)  # registers the ALE ids
+        ale = gymnasium.make(ALE_GAME, obs_type="grayscale", frameskip=4,
+                             repeat_action_probability=0.25)
+        return GymWrapper(RAMBeside(ale), categorical_action_encoding=categorical)
     return GymEnv(ALE_GAME, obs_type=obs_type, frameskip=4, repeat_action_probability=0.25,
                   categorical_action_encoding=categorical)
+
+
+class RAMBeside(gymnasium.ObservationWrapper):
+    """The screen at ``"observation"`` and the emulator's RAM at ``"ram"`` (uint8 [128]),
+    read when the (frame-skipped) step returns, as the experiments' ALE stack does."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = gymnasium.spaces.Dict(
+            {"observation": env.observation_space,
+             "ram": gymnasium.spaces.Box(0, 255, (128,), np.uint8)})
+
+    def observation(self, observation):
+        return {"observation": observation, "ram": self.env.unwrapped.ale.getRAM()}
 
 
 def _wrapped(make, transforms):
@@ -636,10 +668,10 @@ def build(s: Scenario, worker: int = 0) -> EnvBase:
     elif s.env == "minatar":
         base = _minatar(s.categorical, s.batch)
     elif s.env.startswith("ale"):
-        base = _ale(s.categorical, "grayscale" if s.env == "ale-pixels" else "ram")
-        if s.batch > 1:
-            base = SerialEnv(s.batch, functools.partial(
-                _ale, s.categorical, "grayscale" if s.env == "ale-pixels" else "ram"))
+        obs_type = ("ram" if s.env == "ale-ram" else "grayscale+ram" if s.ram_labels
+                    else "grayscale")
+        base = (_ale(s.categorical, obs_type) if s.batch == 1 else
+                SerialEnv(s.batch, functools.partial(_ale, s.categorical, obs_type)))
     else:
         batched = SerialEnv if "serial" in s.env else ParallelEnv
         if inside:
@@ -960,8 +992,9 @@ class Checker:
         """The replay's labels [B, k] of the observation in ``td``; checks the entries."""
         if not self.label_names:
             return self.labels
-        obs = td.get("observation")
-        obs = obs.reshape(self.batch, *obs.shape[obs.dim() - _obs_dims(self.s):])
+        obs = td.get(label_input(self.s))
+        dims = 1 if self.s.ram_labels else _obs_dims(self.s)
+        obs = obs.reshape(self.batch, *obs.shape[obs.dim() - dims:])
         want = torch.from_numpy(replay_labels(self.s.family, obs.numpy()))
         self.result.labeled += self.batch if which == "root" else 0
         for j, name in enumerate(self.label_names):
@@ -1330,4 +1363,5 @@ def describe(s: Scenario) -> str:
         f"reset_prob={s.reset_prob}"
         f"{' exclusive' if s.labeled and s.exclusive else ''}"
         f"{' labeler-inside' if s.labeler_inside else ''}"
+        f"{' ram-labels' if s.ram_labels else ''}"
     )

@@ -303,10 +303,11 @@ def test_draw_covers_the_matrix_and_only_exact_cells():
         seen.update(["partial-resets"] if s.reset_prob and s.rows > 1 else [])
         seen.update(["labeler-inside"] if s.labeler_inside else [])
         seen.update(["exclusive"] if s.exclusive and s.labeled else [])
+        seen.update(["ram-labels"] if s.ram_labels else [])
         if len(s.patterns) >= 2 and s.patterns[0][0] in (".* l", ".* a", ".* n"):
             seen.update(["contradictory"])
     expected = [f"{a}={v}" for a, v in AXIS_VALUES] + [
         "full", "partial", "none", "cast", "partial-resets", "labeler-inside", "exclusive",
-        "contradictory"]
+        "ram-labels", "contradictory"]
     assert [k for k in expected if not seen[k]] == []
     assert set(CATEGORIES) >= {"violation", "unflagged", "empty-mask", "replay", "labels"}
