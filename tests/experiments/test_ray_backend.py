@@ -368,3 +368,52 @@ def test_cli_address_needs_the_ray_backend(tmp_path, capsys):
     assert cli.main(["-q", "sweep", str(path), "--backend", "dask"]) == 2
     assert "dask" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_ray_token_notice_is_routed_and_other_records_pass():
+    import logging
+
+    from torchrl_fl.experiments import ray_backend
+
+    auth = logging.getLogger(ray_backend._AUTH_LOGGER)
+    seen: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            seen.append(f"{record.name} {record.levelname} {record.getMessage()}")
+
+    keep = Keep()
+    ours = logging.getLogger("torchrl_fl.experiments.ray_backend")
+    auth.addHandler(keep)
+    ours.addHandler(keep)
+    level = ours.level
+    ours.setLevel(logging.INFO)
+    notice = ("Token authentication is enabled for this Ray cluster. Set RAY_AUTH_MODE=disabled "
+              "to opt out.")
+    problem = "Token authentication is enabled but no token was found."
+    try:
+        with ray_backend.routed_token_notice():
+            auth.warning(notice)
+            auth.warning(problem)
+            auth.error(notice)
+        auth.warning(notice)  # outside the block, Ray's own warning again
+    finally:
+        auth.removeHandler(keep)
+        ours.removeHandler(keep)
+        ours.setLevel(level)
+    assert seen == [f"torchrl_fl.experiments.ray_backend INFO Ray: {notice}",
+                    f"{ray_backend._AUTH_LOGGER} WARNING {problem}",
+                    f"{ray_backend._AUTH_LOGGER} ERROR {notice}",
+                    f"{ray_backend._AUTH_LOGGER} WARNING {notice}"]
+
+
+def test_a_local_ray_starts_without_the_token_notice():
+    program = ("from torchrl_fl.experiments.ray_backend import ray_session\n"
+               "with ray_session(num_cpus=1) as ray:\n"
+               "    print(ray.is_initialized())\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_MODE")}
+    proc = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True,
+                          timeout=300, check=False, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == "True\n"
+    assert "Token authentication is enabled" not in proc.stderr, proc.stderr

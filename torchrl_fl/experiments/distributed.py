@@ -30,7 +30,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from torchrl_fl.experiments.options import setting
-from torchrl_fl.experiments.ray_backend import LOCAL_RAY, require_ray
+from torchrl_fl.experiments.ray_backend import LOCAL_RAY, require_ray, routed_token_notice
 
 __all__ = ["ray_collector", "ray_init_config"]
 
@@ -111,10 +111,11 @@ def ray_collector(
     remote = {"num_cpus": 1, "num_gpus": 0, **(remote_config or {})}
     logger.info("RayCollector: %d remote collectors, %d frames per batch.", workers,
                 frames_per_batch)
-    collector = RayCollector(
-        list(env_fns), policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-        collector_class=Collector, collector_kwargs=dict(collector_kwargs or {}), sync=True,
-        remote_configs=remote, ray_init_config=ray_init_config(workers))
+    with routed_token_notice():  # it starts a local Ray when none is initialised
+        collector = RayCollector(
+            list(env_fns), policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+            collector_class=Collector, collector_kwargs=dict(collector_kwargs or {}), sync=True,
+            remote_configs=remote, ray_init_config=ray_init_config(workers))
     if policy is not None:
         collector.update_policy_weights_(policy)  # the actors start from the learner's weights
     return collector

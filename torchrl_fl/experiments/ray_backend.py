@@ -48,7 +48,8 @@ from typing import Any
 from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.study import Resources, StudyError
 
-__all__ = ["BACKENDS", "LOCAL_RAY", "ray_session", "require_ray", "run_on_ray"]
+__all__ = ["BACKENDS", "LOCAL_RAY", "ray_session", "require_ray", "routed_token_notice",
+           "run_on_ray"]
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +59,42 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 #: How a Ray started on demand is sized (besides its CPUs): small, for a shared machine.
 LOCAL_RAY: dict[str, Any] = {"include_dashboard": False, "object_store_memory": 100 * 1024**2,
                              "logging_level": logging.WARNING}
+
+
+#: Ray's logger that announces token authentication when a local Ray starts.
+_AUTH_LOGGER = "ray._private.authentication.authentication_token_setup"
+_TOKEN_NOTICE = "Token authentication is enabled for this Ray cluster"
+
+
+class _TokenNotice(logging.Filter):
+    """Routes Ray's "Token authentication is enabled" notice to this module's log, at INFO.
+
+    Ray logs it as a warning whenever it starts a local Ray with token authentication on
+    (its default): nothing to act on, and printed in the middle of a progress bar. Every
+    other record of that logger (a token that is missing or invalid) passes as Ray wrote it.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR or not record.getMessage().startswith(_TOKEN_NOTICE):
+            return True
+        logger.info("Ray: %s", record.getMessage())
+        return False
+
+
+@contextlib.contextmanager
+def routed_token_notice() -> Iterator[None]:
+    """Within the block, Ray's token-authentication notice is an INFO line of ours.
+
+    Wrap what starts a local Ray (``ray.init``, a ``RayCollector``) in it, before a progress
+    bar is drawn; Ray's errors and other warnings are left alone.
+    """
+    auth = logging.getLogger(_AUTH_LOGGER)
+    notice = _TokenNotice()
+    auth.addFilter(notice)
+    try:
+        yield
+    finally:
+        auth.removeFilter(notice)
 
 
 def require_ray(needed_by: str = "backend") -> Any:
@@ -108,10 +145,11 @@ def ray_session(address: str | None = None, *, num_cpus: int = 2) -> Iterator[An
     started = False
     if not ray.is_initialized():
         try:
-            if address is None:
-                ray.init(num_cpus=num_cpus, **LOCAL_RAY)
-            else:
-                ray.init(address=address, logging_level=logging.WARNING)
+            with routed_token_notice():
+                if address is None:
+                    ray.init(num_cpus=num_cpus, **LOCAL_RAY)
+                else:
+                    ray.init(address=address, logging_level=logging.WARNING)
         except (ConnectionError, RuntimeError, ValueError) as err:
             where = f"the Ray cluster at {address!r}" if address else "a local Ray"
             raise StudyError(f"Could not start or join {where}: {type(err).__name__}: "
