@@ -93,3 +93,12 @@ def test_flag_spelling_follows_the_options():
     assert spell("nothing", 1) is None
     assert flag_spelling(cli.EvaluateArgs)("output", "x.json") == "--output x.json"
     assert setting("resume", False) == "resume=False"  # outside the CLI: Python's names
+
+
+def test_the_no_update_warning_names_the_flag(capsys, tmp_path):
+    rc, out, err = run_main(capsys, "train", "--total-frames", "16", "--output-dir", tmp_path,
+                            *TINY)
+    assert rc == 0, err
+    warned = [line for line in err.splitlines() if "no gradient update" in line]
+    assert len(warned) == 1 and "WARNING" in warned[0], err
+    assert " --total-frames 16 <= 16 (the buffer size" in warned[0]

@@ -72,6 +72,7 @@ from torchrl_fl.experiments.envs import (
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS
 from torchrl_fl.experiments.io import atomic_save
 from torchrl_fl.experiments.lagrange import LagrangianPenalty
+from torchrl_fl.experiments.options import setting
 
 __all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
 
@@ -192,9 +193,10 @@ def train(
     """
     learn_after = max(config.batch_size, min(config.init_random_frames, config.buffer_size))
     if config.total_frames <= learn_after:
-        logger.warning("total_frames=%d <= %d (the buffer size at which learning starts: "
+        logger.warning("%s <= %d (the buffer size at which learning starts: "
                        "max(batch_size, min(init_random_frames, buffer_size))): the run makes "
-                       "no gradient update.", config.total_frames, learn_after)
+                       "no gradient update.", setting("total_frames", config.total_frames),
+                       learn_after)
     run = runs.open_run(config, resume=resume)  # checks everything before touching a file
     if run.finished:
         return run.path
