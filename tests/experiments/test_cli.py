@@ -291,13 +291,14 @@ def test_last_frames_reads_only_whole_rows(tmp_path):
 def test_training_progress_sums_the_runs_frames(tmp_path):
     from torchrl_fl.experiments.config import TrainConfig
 
-    configs = [TrainConfig(seed=s, total_frames=100, output_dir=str(tmp_path)) for s in (0, 1)]
+    configs = [TrainConfig(seed=s, total_frames=96, frames_per_batch=8, output_dir=str(tmp_path))
+               for s in (0, 1)]
     progress = cli._TrainingProgress(configs)
     try:
-        assert progress.bar.total == 200 and progress.frames() == 0
+        assert progress.bar.total == 192 and progress.frames() == 0
         (tmp_path / configs[0].name).mkdir()
         (tmp_path / configs[0].name / "metrics.csv").write_text("frames\n64\n128\n")
-        assert progress.frames() == 100  # a run counts up to its own total
+        assert progress.frames() == 96  # a run counts up to its own total
     finally:
         progress.bar.close()
 

@@ -298,6 +298,8 @@ def evaluate_runs(
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     episodes_out: list[EpisodeRecord] = []
     runs = []
+    # every agent loaded before the bar is drawn: a folder without a model is one error line
+    agents = [(d, *load_agent(d, device=device)) for d in run_dirs]
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -306,8 +308,7 @@ def evaluate_runs(
                    unit="episode", dynamic_ncols=True,
                    desc=f"evaluating {len(run_dirs)} agents")
     try:
-        for d in run_dirs:
-            config, q_actor = load_agent(d, device=device)
+        for d, config, q_actor in agents:
             runs.append({"run": d.name, "run_dir": str(d), "config": config.to_dict()})
             for on in enforcer:
                 for seed in test_seeds:
