@@ -44,6 +44,7 @@ fully connected layer, as in the paper's Figure 2.
 
 import logging
 import os
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -55,7 +56,9 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)
 warnings.filterwarnings("ignore", message="The env passed to Collector is missing transforms")
 
 FRAMES = int(os.environ.get("TORCHRL_FL_TUTORIAL_FRAMES", 50_000))
-RUN_DIR = Path(os.environ.get("TORCHRL_FL_TUTORIAL_DIR", "runs/tutorials")) / "plot_03"
+# The runs go to a temporary folder; set TORCHRL_FL_TUTORIAL_DIR to keep them (a second
+# run of the tutorial then resumes them instead of training again).
+RUN_DIR = Path(os.environ.get("TORCHRL_FL_TUTORIAL_DIR") or tempfile.mkdtemp()) / "plot_03"
 TEST_SEEDS = (0, 1)
 EPISODES = 2 if FRAMES < 20_000 else 5
 MAX_STEPS = 500 if FRAMES < 20_000 else 2_000

@@ -68,16 +68,16 @@ BAD = [
     ([], "COMMAND"),
     # a game whose observations do not fit its network, checked before anything is built
     (["train", "--game", "Breakout"], ("--game Breakout ", "NAME-vN", "ALE/Breakout-v5")),
-    (["train", "--game", "Breakout-v4"], ("'Breakout-v4'", "(210, 160, 3)", "[10, 10, C]")),
-    (["run", "--game", "Breakout-v4"], ("'Breakout-v4'", "[10, 10, C]")),
+    (["train", "--game", "Breakout-v4"], ("--game Breakout-v4 ", "(210, 160, 3)", "[10, 10, C]")),
+    (["run", "--game", "Breakout-v4"], ("--game Breakout-v4 ", "[10, 10, C]")),
     (["train", "--constraints", "no-1d-dithering", "no-1d-dithering"],
      "'no-1d-dithering' more than once"),
     (["run", "--constraints", "no-1d-dithering", "no-1d-dithering"], "more than once"),
     # devices, before config.json is written
     (["train", "--device", "foo"], ("--device foo ", "'cuda:N'")),
     (["train", "--device", "meta"], ("--device meta ", "'cpu'")),
-    (["train", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
-    (["run", "--device", "cuda:99"], ("device='cuda:99'", "not available")),
+    (["train", "--device", "cuda:99"], ("--device cuda:99 ", "not available")),
+    (["run", "--device", "cuda:99"], ("--device cuda:99 ", "not available")),
     (["evaluate", "/nonexistent/run-folder", "--device", "meta"], "/nonexistent/run-folder"),
     # values that parse but make no sense
     (["train", "--lr", "inf"], ("--lr inf ", "finite number > 0")),

@@ -73,6 +73,7 @@ from torchrl.modules import EGreedyModule
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.methods import BASELINE, get_method
+from torchrl_fl.experiments.options import setting
 from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.transforms import (
@@ -127,24 +128,24 @@ def check_device(device: str) -> torch.device:
         torchrl_fl.experiments.config.ConfigError: device='meta' cannot run agents: expected ...
     """
     expected = "expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
+    given, cpu = setting("device", device), setting("device", "cpu")
     try:
         parsed = torch.device(device)
     except (RuntimeError, TypeError, ValueError):
-        raise ConfigError(f"device={device!r} is not a torch device: {expected}.") from None
+        raise ConfigError(f"{given} is not a torch device: {expected}.") from None
     if parsed.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
-            raise ConfigError(f"device={device!r} is not available: this machine's torch "
-                              f"{torch.__version__} sees no CUDA GPU; use device='cpu'.")
+            raise ConfigError(f"{given} is not available: this machine's torch "
+                              f"{torch.__version__} sees no CUDA GPU; use {cpu}.")
         if parsed.index is not None and parsed.index >= count:
-            raise ConfigError(f"device={device!r} is not available: expected cuda:0 to "
+            raise ConfigError(f"{given} is not available: expected cuda:0 to "
                               f"cuda:{count - 1} ({count} GPU(s) here).")
     elif parsed.type == "mps":
         if not torch.backends.mps.is_available():
-            raise ConfigError(f"device={device!r} is not available on this machine; use "
-                              "device='cpu'.")
+            raise ConfigError(f"{given} is not available on this machine; use {cpu}.")
     elif parsed.type != "cpu":
-        raise ConfigError(f"device={device!r} cannot run agents: {expected}.")
+        raise ConfigError(f"{given} cannot run agents: {expected}.")
     return parsed
 
 
@@ -162,9 +163,9 @@ def _check_observation(game: str, shape: Sequence[int]) -> None:
     shape = tuple(int(n) for n in shape)
     if not is_atari(game) and (len(shape) != 3 or shape[:2] != (10, 10)):
         raise ConfigError(
-            f"game={game!r} has observations of shape {shape}, but a game outside the ALE/ "
-            "namespace gets the MinAtar network, which expects [10, 10, C]; for an Atari game "
-            "use its ALE/ id (e.g. 'ALE/Breakout-v5')."
+            f"{setting('game', game)} has observations of shape {shape}, but a game outside "
+            "the ALE/ namespace gets the MinAtar network, which expects [10, 10, C]; for an "
+            "Atari game use its ALE/ id (e.g. 'ALE/Breakout-v5')."
         )
 
 
