@@ -183,8 +183,9 @@ recipes' masked training; for PPO use method='masked' (a masked ProbabilisticAct
 
 
 def rules_table() -> str:
-    """The application's own refused regions as a reStructuredText table (the library's,
-    :func:`torchrl_fl.capabilities.rules_table`, apply too).
+    """The application's own refused regions as a reStructuredText table.
+
+    The library's (:func:`torchrl_fl.capabilities.rules_table`) apply too.
 
     Example:
         >>> "``ale-ram``" in rules_table()
