@@ -19,8 +19,8 @@ failing seeds with one example each. ``--report`` prints that summary from
 the results file alone.
 
 Run: ``python benchmarks/bench_guarantees.py --steps 1000000 --min-per-value 20000``;
-replay one seed with ``--seed N`` (its scenario as the results file describes it is
-redrawn from the seed and the axis values given with ``--stack`` etc.).
+run one seed with ``--seed N`` (and the axis values given with ``--stack`` etc.), or
+rerun a recorded scenario with ``--rerun N --results FILE``.
 """
 
 from __future__ import annotations
@@ -183,6 +183,34 @@ def summary(rows: list[dict], elapsed: float | None = None) -> str:
     return "\n".join(lines)
 
 
+def recorded(row: dict, args) -> G.Scenario:
+    """The scenario a results row describes, drawn again from its seed and forced cell."""
+    force = dict([row["forced"].split("=")]) if row.get("forced") else {}
+    size = sizes(row["stack"], row["collector"], args.max_batch, args.scenario_steps)
+    s = G.draw(row["seed"], kinds=(force["kind"],) if "kind" in force else None,
+               actors=(force["actor"],) if "actor" in force else None,
+               stacks=(row["stack"],), collectors=(row["collector"],), **size)
+    if G.describe(s)[:600] != row["describe"]:
+        raise SystemExit(f"seed {row['seed']} draws {G.describe(s)[:300]}, but the results "
+                         f"file has {row['describe'][:300]}: run with the same --max-batch "
+                         "and --scenario-steps as the run that wrote it")
+    return s
+
+
+def rerun(args) -> None:
+    """Run the recorded scenario of ``--rerun SEED`` again, verbose."""
+    rows = [r for r in read_results(args.results) if r["seed"] == args.rerun]
+    if not rows:
+        raise SystemExit(f"seed {args.rerun} is not in {args.results}")
+    s = recorded(rows[-1], args)
+    r = G.run(s)
+    print(G.describe(s))
+    print(f"env-steps {r.steps}, violations {r.violations}, fallback rows {r.fallbacks}; "
+          f"recorded misses {rows[-1]['misses']}")
+    for k, n in r.misses.items():
+        print(f"  {k} x{n}: {r.examples[k]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1_000_000, help="env-steps to cover")
@@ -195,6 +223,8 @@ def main() -> None:
     parser.add_argument("--report", action="store_true", help="print the file's summary only")
     parser.add_argument("--first-seed", type=int, default=1000, help="first scenario seed")
     parser.add_argument("--seed", type=int, default=None, help="run this one seed, verbose")
+    parser.add_argument("--rerun", type=int, default=None,
+                        help="rerun the scenario of this seed as --results recorded it")
     parser.add_argument("--kind", default=None, help="with --seed: the forced kind")
     parser.add_argument("--actor", default=None, help="with --seed: the forced actor")
     parser.add_argument("--stack", default=None, help="with --seed: the forced stack")
@@ -208,6 +238,9 @@ def main() -> None:
     warnings.simplefilter("ignore", (UserWarning, DeprecationWarning, FutureWarning))
     if args.report:
         print(summary(read_results(args.results)))
+        return
+    if args.rerun is not None:
+        rerun(args)
         return
     if args.seed is not None:
         stack = args.stack or "batched"
