@@ -19,7 +19,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.data import Categorical
-from torchrl.envs import Compose, GymEnv, TransformedEnv
+from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import ProbabilisticActor, QValueActor
 from torchrl.modules.distributions import MaskedCategorical
 
@@ -188,6 +188,6 @@ def _block(text: str, name: str) -> str:
 def test_the_semantics_page_shows_the_data():
     text = DOCS.read_text()
     assert _block(text, "torchrl_fl.capabilities.rules_table()") == cap.rules_table()
-    for axis, values in cap.AXES.items():
+    for values in cap.AXES.values():
         for v in values:
             assert f"``{v}``" in text, v

@@ -162,7 +162,7 @@ def _replay(constraint, data, labels_of) -> None:
             symbol = f"{symbol}__{bits}"
         q = dfa.step(q, symbol)
         violated = q in dfa.accepting
-        assert bool(data["next", *c.violation_key][t]) == violated, t
+        assert bool(data[("next", *c.violation_key)][t]) == violated, t
         if violated and c.reset == "partial":
             q = c.start
 
