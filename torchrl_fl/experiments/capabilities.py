@@ -37,6 +37,9 @@ RECIPES: tuple[str, ...] = ("dqn", "dqn-lagrangian", "ppo", "ppo-lagrangian")
 #: The library's axes and the recipe.
 AXES: dict[str, tuple[str, ...]] = {**library.AXES, "recipe": RECIPES}
 
+# The actors by name (the library's axis; "masked" is also a method name, which the
+# application's generic code never spells: methods.py is where methods are named).
+_RANDOM, _ENFORCER, _MASKED, _NO_ACTOR = library.ACTORS
 _DQN = ("dqn", "dqn-lagrangian")
 _PPO = ("ppo", "ppo-lagrangian")
 _GENERIC = ("single", "serial", "parallel", "vector", "batched")
@@ -60,21 +63,21 @@ RULES: tuple[Rule, ...] = library.RULES + (
     Rule(Refused("The DQN recipes act with a Q-value actor, which masks through the enforcer: "
                  "use enforce_train=True or method='masked' (the enforcer cell), or "
                  "algo='ppo' with method='masked' for a masked ProbabilisticActor."),
-         axes={"actor": ("masked",), "recipe": _DQN}),
+         axes={"actor": (_MASKED,), "recipe": _DQN}),
     Rule(Refused("The DQN recipes' random steps (init_random_frames) are their epsilon-greedy "
                  "policy at epsilon 1, masked by the enforcer with enforce_train=True or "
                  "method='masked' (the enforcer cell) and unmasked otherwise (the none cell)."),
-         axes={"actor": ("random",), "recipe": _DQN}),
+         axes={"actor": (_RANDOM,), "recipe": _DQN}),
     Rule(Refused("The PPO recipes sample from their actor from the first frame (no random "
                  "steps): use method='masked' for masked sampling."),
-         axes={"actor": ("random",), "recipe": _PPO}),
+         axes={"actor": (_RANDOM,), "recipe": _PPO}),
     Rule(Refused("enforce_train=True is the DQN recipes' masked training; for PPO use "
                  "method='masked' (a masked ProbabilisticActor).",
                  error="enforce_train=True is the DQN recipe's masked training"),
-         axes={"actor": ("enforcer",), "recipe": _PPO}),
+         axes={"actor": (_ENFORCER,), "recipe": _PPO}),
     Rule(Refused("method='lagrangian' samples from the unmasked actor and prices violations "
                  "with the multiplier; masked PPO is method='masked'."),
-         axes={"actor": ("masked",), "recipe": ("ppo-lagrangian",)}),
+         axes={"actor": (_MASKED,), "recipe": ("ppo-lagrangian",)}),
 )
 
 
@@ -141,11 +144,11 @@ def cell_of(config: TrainConfig) -> dict[str, str]:
     kind = ("mixed" if any(labeled) and not all(labeled) else
             "state-conditioned" if labeled and all(labeled) else "action-only")
     if config.enforce_train:
-        actor = "enforcer"
+        actor = _ENFORCER
     elif method.mask:
-        actor = "enforcer" if config.algo == "dqn" else "masked"
+        actor = _ENFORCER if config.algo == "dqn" else _MASKED
     else:
-        actor = "none"
+        actor = _NO_ACTOR
     if config.game.startswith("ALE/"):
         stack = "ale-pixels"
     elif config.game.startswith("MinAtar/"):
