@@ -127,11 +127,12 @@ def test_cli_train_with_another_games_preset_names_its_game_and_the_flag(capsys,
 def _ram_labels(ram: np.ndarray) -> dict[str, bool]:
     """Breakout's labels from the RAM, as the AtariARI addresses and the screen offsets give them.
 
-    Paddle's left pixel column ``ram[72] - 47`` (16 wide), the ball's ``ram[99] - 48``
-    (its right pixel of 2), the ball's top row ``ram[101] + 9``; low from row 150 on.
+    Paddle's left pixel column ``ram[72] - 47`` (16 wide: pixel edges ``p`` to ``p + 16``),
+    the ball's centre ``ram[99] - 48`` (the edge between its 2 pixels), the ball's top row
+    ``ram[101] + 9``; low from row 150 on. A centre on a paddle edge is on neither side.
     """
     paddle, ball, top = int(ram[72]) - 47, int(ram[99]) - 48, int(ram[101]) + 9
-    return {"ball-left": ball < paddle, "ball-right": ball > paddle + 15, "ball-low": top >= 150}
+    return {"ball-left": ball < paddle, "ball-right": ball > paddle + 16, "ball-low": top >= 150}
 
 
 def test_ale_breakout_stack_labels_the_ram_of_the_state_its_frames_show():

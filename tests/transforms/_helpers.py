@@ -113,6 +113,7 @@ def breakout_screen_labels(screen: np.ndarray) -> dict[str, bool] | None:
     ys, xs = np.nonzero(red[93:188, 8:152])
     if not paddle.size or not xs.size or ys.min() + 93 >= 185:  # none, or touching the paddle
         return None
-    left, ball = paddle.min() + 8, xs.min() + 8 + 1
-    return {"ball-left": bool(ball < left), "ball-right": bool(ball > left + 15),
+    # Pixel edges: the paddle spans [left, right), the 2-pixel ball is centred at its left + 1.
+    left, right, ball = paddle.min() + 8, paddle.max() + 8 + 1, xs.min() + 8 + 1
+    return {"ball-left": bool(ball < left), "ball-right": bool(ball > right),
             "ball-low": bool(ys.min() + 93 >= 150)}

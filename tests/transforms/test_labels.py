@@ -428,3 +428,24 @@ def test_minatar_labels_refuse_ale_ids_and_ale_pixels():
     with pytest.raises(ConstraintError, match=re.escape("got a uint8 observation of shape "
                                                         "(210, 160)")):
         _ = env.observation_spec
+
+
+@pytest.mark.parametrize("ball_left_pixel", range(95, 122))
+def test_ram_labels_side_is_symmetric_about_the_paddle(ball_left_pixel):
+    """The ball is left / right when its centre is past the paddle's left / right pixel edge.
+
+    The paddle spans the pixel columns ``p .. p + 15`` (edges ``p`` and ``p + 16``), the 2-pixel
+    ball ``x, x + 1`` (centre at edge ``x + 1``); a centre on an edge is neither side.
+    """
+    from torchrl_fl.transforms import AtariBreakoutRAMLabels
+
+    paddle = 100
+    ram = torch.zeros(128, dtype=torch.uint8)
+    ram[72], ram[99], ram[101] = paddle + 47, ball_left_pixel + 49, 100
+    left, right, _ = AtariBreakoutRAMLabels()(ram).tolist()
+    centre = ball_left_pixel + 1
+    assert (left, right) == (centre < paddle, centre > paddle + 16)
+    # mirrored about the paddle's centre (p + 8), the ball is on the other side
+    mirrored = 2 * (paddle + 8) - centre - 1
+    ram[99] = mirrored + 49
+    assert AtariBreakoutRAMLabels()(ram).tolist()[:2] == [right, left]

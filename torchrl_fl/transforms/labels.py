@@ -515,9 +515,10 @@ obs_type='ram')).
         self.check_input((ram.shape, ram.dtype))
         ram = ram.long()
         paddle = ram[..., self.PADDLE_X] - 47
-        ball = ram[..., self.BALL_X] - 49 + 1
+        # In pixel edges: the paddle spans [paddle, paddle + 16), the ball [x, x + 2), centre x + 1.
+        centre = ram[..., self.BALL_X] - 49 + 1
         top = ram[..., self.BALL_Y] + 9
-        return torch.stack([ball < paddle, ball > paddle + 15, top >= 150], -1)
+        return torch.stack([centre < paddle, centre > paddle + 16, top >= 150], -1)
 
 
 _MINATAR_IDS = {"breakout": "breakout", "spaceinvaders": "space_invaders",
