@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.data import Categorical
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.data import Binary, Categorical
+from torchrl.envs import Compose, Transform, TransformedEnv
 from torchrl.modules import ProbabilisticActor, QValueActor
 from torchrl.modules.distributions import MaskedCategorical
 
@@ -79,6 +79,37 @@ def _full_on_a_vector_env(cell):
         base.close()
 
 
+class _EnvMask(Transform):
+    """An env's own mask (all actions allowed) at ``"env_mask"``, as a masked env declares it."""
+
+    def __init__(self, num_actions: int) -> None:
+        super().__init__(in_keys=[], out_keys=["env_mask"])
+        self.num_actions = num_actions
+
+    def _call(self, next_tensordict):
+        shape = (*next_tensordict.batch_size, self.num_actions)
+        return next_tensordict.set("env_mask", torch.ones(shape, dtype=torch.bool))
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        shape = (*observation_spec.shape, self.num_actions)
+        observation_spec["env_mask"] = Binary(n=self.num_actions, shape=shape, dtype=torch.bool)
+        return observation_spec
+
+
+def _env_mask_on_a_vector_env(cell):
+    base = G.SyncVecGymEnv("CartPole-v1", num_envs=2, categorical_action_encoding=True)
+    kind = cell["kind"]
+    try:
+        env = TransformedEnv(base, _EnvMask(2))
+        _monitored(env, _constraint(kind, G.CARTPOLE_SYMBOLS),
+                   not kind.startswith("action-only"), env_mask_key="env_mask")
+    finally:
+        base.close()
+
+
 def _per_constraint_lookahead(cell):
     constraints = _constraint(cell["kind"], G.CARTPOLE_SYMBOLS)
     values = TensorDictModule(torch.nn.Linear(4, 2), ["observation"], ["logits"])
@@ -99,6 +130,8 @@ BUILDERS = {
     "reset='full' cannot end single episodes": (_full_on_a_vector_env, ("kind", "stack")),
     "lookahead='per-constraint' is not available": (_per_constraint_lookahead,
                                                     ("kind", "actor")),
+    "cannot be read for the rows a GymEnv(num_envs=...) resets itself": (
+        _env_mask_on_a_vector_env, ("kind",)),
 }
 
 
@@ -142,13 +175,10 @@ def test_every_enforced_rule_has_a_builder():
     assert {r.refused.error for r in ENFORCED} == set(BUILDERS)
 
 
-def test_the_cells_the_library_does_not_refuse_yet_are_named():
-    # not exact and not refused: listed as such on the Semantics page, with what to do
-    # instead; a rule the library starts refusing moves to BUILDERS
-    open_rules = [r for r in cap.RULES if not r.refused.enforced]
-    assert [r.refused.error for r in open_rules] == [None]
-    assert open_rules[0].axes["stack"] == ("vector",)
-    assert "not exact, not refused yet" in cap.rules_table()
+def test_every_cell_that_is_not_exact_is_refused():
+    # a rule the library does not refuse yet would be listed as "not exact, not refused yet"
+    assert [r for r in cap.RULES if not r.refused.enforced] == []
+    assert "not refused yet" not in cap.rules_table()
 
 
 def test_support_answers_every_cell():

@@ -181,7 +181,8 @@ RULES: tuple[Rule, ...] = (
          lookaheads=("per-constraint",)),
     Rule(Refused("An env's own mask in a GymEnv(num_envs=N) is not re-read for the rows the "
                  "vector env resets (TorchRL does not show transforms the reset observation): "
-                 "batch the env with SerialEnv/ParallelEnv instead.", enforced=False),
+                 "batch the env with SerialEnv/ParallelEnv instead.",
+                 error="cannot be read for the rows a GymEnv(num_envs=...) resets itself"),
          axes={"kind": _ENV_MASK, "stack": ("vector",)}),
 )
 

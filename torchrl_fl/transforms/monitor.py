@@ -428,6 +428,12 @@ class ConstraintMonitor(Transform):
                 "whose vector env resets itself; use a SerialEnv/ParallelEnv of single "
                 "GymEnvs, or reset='partial'."
             )
+        if self.env_mask_key is not None and _vectorized_gym(env):
+            raise ConstraintError(
+                f"{who}: env_mask_key={self.env_mask_key!r} cannot be read for the rows a "
+                "GymEnv(num_envs=...) resets itself (its reset observation never reaches the "
+                "transforms); use a SerialEnv/ParallelEnv of single GymEnvs."
+            )
         if self.constraint.reset == "full":
             self._stop_keys = tuple(k for k in env.done_keys if k in ("done", "terminated"))
         device = env.device
