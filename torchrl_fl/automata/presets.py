@@ -430,10 +430,9 @@ class Labeling(NamedTuple):
             labeling applies to these ids and no other.
         labeler: The labeling function, a class of :mod:`torchrl_fl.transforms.labels`.
         args: Its constructor's arguments.
-        reads: The entry of the env's TensorDict the labeler reads, as
-            :func:`torchrl_fl.experiments.envs.make_env` provides it:
-            ``"observation"`` (MinAtar's frame) or ``"ram"`` (the ALE's RAM,
-            read beside the pixels).
+        reads: The entry of the env's TensorDict the labeler reads, as the
+            env stack must provide it: ``"observation"`` (MinAtar's frame) or
+            ``"ram"`` (the ALE's RAM, read beside the pixels).
         observation: What that entry holds (dtype and per-env shape), for messages.
         propositions: The proposition names, in the labeler's column order.
         exclusive: Groups of propositions of which at most one holds.

@@ -469,9 +469,9 @@ class AtariBreakoutRAMLabels(torch.nn.Module):
     ``ram[101] + 9``; the paddle's top row is 189. ``ball-left``: the ball's
     centre is left of the paddle; ``ball-right``: right of it; ``ball-low``:
     the ball's top is at row 150 or below (within about 40 pixels of the
-    paddle). In :func:`~torchrl_fl.experiments.envs.make_env`'s ALE stack the
-    RAM is the ``"ram"`` entry, read after each (frame-skipped) step beside the
-    pixels, so the labels are those of the state the frame shows.
+    paddle). Beside pixel observations, give it the RAM read after each
+    (frame-skipped) step, as a ``"ram"`` entry, so the labels are those of the
+    state the frame shows (the paper application's ALE stack does).
 
     Raises:
         ConstraintError: When called (or checked by a :class:`Labeler` against
