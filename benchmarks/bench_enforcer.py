@@ -22,8 +22,9 @@ from __future__ import annotations
 import torch
 from _timing import clock, micro_args
 
+from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.modules import ConstraintEnforcer
 
 

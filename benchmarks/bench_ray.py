@@ -89,9 +89,10 @@ def agents_per_hour(frames: int, rounds: int) -> dict[str, float]:
 def collection_fps(workers: int, envs: int, steps: int, batches: int) -> dict[str, float]:
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    from torchrl_fl.experiments.agents import make_agent
     from torchrl_fl.experiments.config import TrainConfig
     from torchrl_fl.experiments.distributed import ray_collector
-    from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+    from torchrl_fl.experiments.envs import make_constraints, make_env
 
     config = TrainConfig(game=GAME, method="dfa-onehot", enforce_train=True, num_envs=envs)
     constraints = make_constraints(config)

@@ -104,12 +104,13 @@ for config in configs:
 # :func:`~torchrl_fl.experiments.envs.make_env` builds the env stack (a
 # :class:`~torchrl_fl.ConstraintMonitor` per constraint, an
 # :class:`~torchrl_fl.ActionHistory` for ``action-history``) and
-# :func:`~torchrl_fl.experiments.envs.make_agent` the Q-value actor of each
+# :func:`~torchrl_fl.experiments.agents.make_agent` the Q-value actor of each
 # method. Its input keys show the augmentation: the DFA methods read the
 # monitor's integer DFA state, ``action-history`` the last actions; the
 # features are computed inside the model, so the replay buffer stores ints.
 
-from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+from torchrl_fl.experiments.agents import make_agent
+from torchrl_fl.experiments.envs import make_constraints, make_env
 
 for config in configs:
     constraints = make_constraints(config)

@@ -25,8 +25,9 @@ from torchrl_fl import capabilities as library
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments import capabilities as app
 from torchrl_fl.experiments import recipes, runs
+from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import make_agent, make_constraints
+from torchrl_fl.experiments.envs import make_constraints
 from torchrl_fl.experiments.ppo import make_ppo_agent
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "semantics.rst"

@@ -14,9 +14,10 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import EGreedyModule
 
+from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.distributed import ray_collector
-from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+from torchrl_fl.experiments.envs import make_constraints, make_env
 
 GAME = "MinAtar/Breakout-v1"
 WORKERS, ENVS, STEPS = 2, 2, 24

@@ -4,11 +4,11 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
     check_device,
     check_game,
-    make_agent,
     make_constraints,
     make_env,
 )

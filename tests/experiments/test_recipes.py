@@ -36,7 +36,8 @@ def test_run_names_keep_dqn_and_prefix_other_recipes():
 
 def test_masked_dqn_is_the_enforcer_in_training():
     from torchrl_fl import ConstraintEnforcer
-    from torchrl_fl.experiments.envs import make_agent, make_constraints, make_env
+    from torchrl_fl.experiments.agents import make_agent
+    from torchrl_fl.experiments.envs import make_constraints, make_env
 
     config = TrainConfig(method="masked")
     cs = make_constraints(config)

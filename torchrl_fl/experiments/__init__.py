@@ -43,7 +43,7 @@ __all__ = [
 _LAZY = {
     "load_agent": ".recipes",
     "train": ".recipes",
-    "make_agent": ".envs",
+    "make_agent": ".agents",
     "make_constraints": ".envs",
     "make_env": ".envs",
 }

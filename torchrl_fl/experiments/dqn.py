@@ -1,7 +1,7 @@
 """DQN training with TorchRL parts, under action-sequence constraints.
 
 :func:`train` reads top to bottom: envs from :func:`~torchrl_fl.experiments.envs.make_env`,
-networks from :func:`~torchrl_fl.experiments.envs.make_agent`, a TorchRL
+networks from :func:`~torchrl_fl.experiments.agents.make_agent`, a TorchRL
 ``Collector`` (``MultiSyncCollector`` with worker processes, or ``RayCollector``
 with Ray actors for ``collector="ray"``: :mod:`~torchrl_fl.experiments.distributed`),
 a replay buffer on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates, Adam,
@@ -60,12 +60,12 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from torchrl_fl.experiments import runs
+from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import (
     check_device,
     is_atari,
-    make_agent,
     make_constraints,
     make_env,
 )

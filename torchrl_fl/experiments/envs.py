@@ -1,9 +1,9 @@
-"""Environment stacks and agents for training and evaluation.
+"""Environment stacks for training and evaluation, and the constraints of a run.
 
 :func:`make_env` builds one TorchRL env for a game, with a
 :class:`~torchrl_fl.transforms.ConstraintMonitor` per constraint;
-:func:`make_agent` builds the Q-value actor a method calls for, the
-exploration policy and the value network of the DQN loss.
+:func:`make_constraints` builds a run's constraints from its preset names.
+(The networks are built by :mod:`torchrl_fl.experiments.agents`.)
 
 **The stack.** Per env sits only what must see the gymnasium env: the
 ``GymEnv`` (categorical actions, so replay buffers store action indices) and,
@@ -43,13 +43,11 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import gymnasium
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import Bounded, Composite
 from torchrl.envs import (
     CatFrames,
@@ -68,14 +66,11 @@ from torchrl.envs import (
     StepCounter,
     TransformedEnv,
 )
-from torchrl.modules import EGreedyModule
 
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.experiments.options import setting
-from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
-from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -83,10 +78,8 @@ from torchrl_fl.transforms import (
     make_labeler,
 )
 
-__all__ = [
-    "Agent", "check_device", "check_game", "is_atari", "make_agent", "make_augmentation",
-    "make_constraints", "make_env",
-]
+__all__ = ["check_device", "check_game", "check_observation", "is_atari", "make_constraints",
+           "make_env"]
 
 logger = logging.getLogger(__name__)
 
@@ -158,7 +151,7 @@ def _observation_shape(game: str) -> tuple[int, ...]:
         env.close()
 
 
-def _check_observation(game: str, shape: Sequence[int]) -> None:
+def check_observation(game: str, shape: Sequence[int]) -> None:
     """Refuse a non-ALE game whose observations the MinAtar network cannot read."""
     shape = tuple(int(n) for n in shape)
     if not is_atari(game) and (len(shape) != 3 or shape[:2] != (10, 10)):
@@ -192,7 +185,7 @@ def check_game(game: str) -> None:
     """  # noqa: E501
     _alphabet(game)  # registers the ids; a ValueError naming an unknown game
     if not is_atari(game):
-        _check_observation(game, _observation_shape(game))
+        check_observation(game, _observation_shape(game))
 
 
 def _alphabet(game: str):
@@ -490,106 +483,3 @@ def make_env(
     if seed is not None:
         env.set_seed(seed)
     return env
-
-
-class Agent(NamedTuple):
-    """What :func:`make_agent` builds.
-
-    Attributes:
-        q_actor: The greedy, unmasked Q-value actor (what evaluation loads).
-        policy: The collection policy: the training actor followed by
-            ``EGreedyModule`` (masked when enforcing in training).
-        value_network: ``DQNLoss``'s value network: ``q_actor``, or the
-            :class:`~torchrl_fl.ConstraintEnforcer` around it when enforcing
-            in training (masked targets).
-    """
-
-    q_actor: TensorDictModuleBase
-    policy: TensorDictSequential
-    value_network: TensorDictModuleBase
-
-
-def _network(config: TrainConfig, env: EnvBase, num_actions: int, aug_dim: int):
-    obs_shape = env.observation_spec["observation"].shape[len(env.batch_size):]
-    _check_observation(config.game, obs_shape)
-    if is_atari(config.game):
-        return nature_dqn(num_actions, aug_dim, in_channels=int(obs_shape[-3]))
-    return minatar_dqn(int(obs_shape[-1]), num_actions, aug_dim)
-
-
-def make_augmentation(config: TrainConfig, constraints: Sequence[Constraint],
-                      num_actions: int) -> AugmentationModule | None:
-    """The module writing the method's ``"augmentation"`` vector, or ``None`` if it has none.
-
-    Args:
-        config: The run's settings (``method``, ``history_k``, ``embedding_dim``, ``seed``).
-        constraints: The env's constraints.
-        num_actions: The env's number of actions.
-
-    Returns:
-        An :class:`~torchrl_fl.modules.AugmentationModule`, or ``None``.
-    """
-    kind = get_method(config.method).augmentation
-    if kind is None:
-        return None
-    if kind == "history":
-        return AugmentationModule({"action_history": ActionHistoryEncoder(num_actions,
-                                                                          config.history_k)})
-    kwargs = {"dim": config.embedding_dim, "seed": config.seed} if kind == "embedding" else {}
-    return AugmentationModule.for_constraints(list(constraints), encoding=kind, **kwargs)
-
-
-_augmentation = make_augmentation
-
-
-def make_agent(
-    config: TrainConfig, env: EnvBase, constraints: Sequence[Constraint] | None = None
-) -> Agent:
-    """The networks of a run: Q-value actor, exploration policy, loss value network.
-
-    ``baseline`` and ``no-augmentation`` use the plain network; ``action-history``
-    feeds the one-hot of the last ``history_k`` actions, ``dfa-onehot`` the
-    one-hot of each DFA state and ``dfa-embedding`` its node2vec embedding
-    (``embedding_dim``, seeded with ``config.seed``) to the penultimate layer.
-    With ``enforce_train`` the policy and the value network are the
-    :class:`~torchrl_fl.ConstraintEnforcer` around the Q-value actor:
-    epsilon-greedy explores only allowed actions and DQN targets maximize over
-    allowed next actions.
-
-    Args:
-        config: The run's settings.
-        env: An env from :func:`make_env` (its specs size the network).
-        constraints: The env's constraints; defaults to ``make_constraints(config)``.
-
-    Returns:
-        An :class:`Agent` ``(q_actor, policy, value_network)``; all three share
-        the Q-network's parameters.
-
-    Example:
-        >>> config = TrainConfig(method="dfa-onehot", enforce_train=True)
-        >>> cs = make_constraints(config)
-        >>> agent = make_agent(config, make_env(config.game, cs, method=config.method), cs)
-        >>> type(agent.value_network).__name__
-        'ConstraintEnforcer'
-    """
-    if constraints is None:
-        constraints = make_constraints(config)
-    action_spec = env.full_action_spec_unbatched["action"]
-    num_actions = int(action_spec.space.n)
-    augmentation = _augmentation(config, constraints, num_actions)
-    aug_dim = 0 if augmentation is None else augmentation.out_features
-    network = _network(config, env, num_actions, aug_dim).to(config.device)
-    q_actor = make_q_actor(network, action_spec, augmentation_module=augmentation).to(
-        config.device)
-    train_actor, mask_key = q_actor, None
-    if config.enforce_train or get_method(config.method).mask:
-        actors = make_enforced_actors(q_actor, list(constraints), where="train",
-                                      lookahead=config.lookahead)
-        train_actor = actors.train_actor.to(config.device)  # its tables are built on the CPU
-        mask_key = actors.exploration_mask_key
-    # The env's batched spec: EGreedyModule then samples without expanding a spec per call.
-    egreedy = EGreedyModule(env.full_action_spec["action"].clone(),
-                            eps_init=float(config.eps_start),
-                            eps_end=float(config.eps_end), annealing_num_steps=config.eps_frames,
-                            action_mask_key=mask_key, device=config.device)
-    return Agent(q_actor, TensorDictSequential(train_actor, egreedy), train_actor)

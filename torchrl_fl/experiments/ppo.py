@@ -65,12 +65,12 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_fl.experiments import runs
+from torchrl_fl.experiments.agents import make_augmentation
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import (
     check_device,
     is_atari,
-    make_augmentation,
     make_constraints,
     make_env,
 )
