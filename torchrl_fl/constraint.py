@@ -27,7 +27,7 @@ from torchrl_fl.automata.labeled import LabeledDFA
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.errors import TorchrlFLError
 
-__all__ = ["RESET_MODES", "Constraint", "ConstraintError", "MissingKeyError"]
+__all__ = ["RESET_MODES", "Constraint", "ConstraintError", "MissingKeyError", "no_allowed_rule"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +47,52 @@ class MissingKeyError(ConstraintError, KeyError):
     """
 
     __str__ = BaseException.__str__  # the message as written (KeyError would quote it)
+
+
+def no_allowed_rule(
+    count: torch.Tensor,
+    severity: torch.Tensor | None = None,
+    candidates: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The actions to allow in a row where no action is allowed (the Semantics page's rule).
+
+    Among the candidate actions, those violating the fewest constraints, then,
+    among them, those of least total severity (``|penalty|``). The monitor, the
+    enforcer and the masks all call this one function.
+
+    Args:
+        count: ``[..., A]``, per action the number of constraints it would
+            violate (or any score where lower is better, such as a rank). A
+            floating ``inf`` marks an action that is not a candidate.
+        severity: ``[..., A]``, the total severity of those violations, the
+            tie-break; ``None`` to rank by ``count`` alone.
+        candidates: bool ``[..., A]``, the actions that may be chosen (an env's
+            own mask); ``None`` for every action with a finite ``count``.
+
+    Returns:
+        bool ``[..., A]``: the chosen actions; all False only in a row without
+        candidates.
+
+    Example:
+        >>> count = torch.tensor([[1, 1, 2], [1, 0, 0]])
+        >>> severity = torch.tensor([[5.0, 1.0, 0.5], [0.0, 3.0, 2.0]])
+        >>> no_allowed_rule(count, severity).tolist()
+        [[False, True, False], [False, False, True]]
+        >>> no_allowed_rule(count, severity, torch.tensor([[True, False, True]] * 2)).tolist()
+        [[True, False, False], [False, False, True]]
+    """
+    if candidates is not None:
+        highest = math.inf if count.is_floating_point() else torch.iinfo(count.dtype).max
+        count = count.masked_fill(~candidates, highest)
+    fewest = count == count.amin(-1, keepdim=True)
+    if candidates is not None:
+        fewest = fewest & candidates
+    elif count.is_floating_point():
+        fewest = fewest & (count < math.inf)
+    if severity is None:
+        return fewest
+    severity = severity.masked_fill(~fewest, math.inf)
+    return fewest & (severity == severity.amin(-1, keepdim=True))
 
 
 def _as_alphabet(alphabet: ActionAlphabet | Sequence[str]) -> ActionAlphabet:

@@ -103,7 +103,7 @@ from torchrl_fl import _fast
 from torchrl_fl.automata import AlphabetError, product_allowed_table
 from torchrl_fl.automata.dfa import MAX_PRODUCT_STATES
 from torchrl_fl.automata.labeled import product_game
-from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
+from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError, no_allowed_rule
 from torchrl_fl.transforms.labels import label_keys, minterm_table, read_minterm
 
 __all__ = [
@@ -225,19 +225,14 @@ def _choose(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The mask to choose from and the no-allowed flag, from the rule's inputs ``[N, A]``.
 
-    ``allowed & candidates`` where it is not empty; elsewhere, among ``candidates``
-    (all actions if ``None``), those violating the fewest constraints, then of
-    least severity.
+    ``allowed & candidates`` where it is not empty; elsewhere
+    :func:`~torchrl_fl.constraint.no_allowed_rule` among ``candidates`` (all
+    actions if ``None``).
     """
     if candidates is not None:
         allowed = allowed & candidates
-        count = count.masked_fill(~candidates, torch.iinfo(count.dtype).max)
     no_allowed = ~allowed.any(-1)
-    fewest = count == count.amin(-1, keepdim=True)
-    if candidates is not None:
-        fewest &= candidates
-    severity = torch.where(fewest, severity, math.inf)
-    fallback = fewest & (severity == severity.amin(-1, keepdim=True))
+    fallback = no_allowed_rule(count, severity, candidates)
     return torch.where(no_allowed.unsqueeze(-1), fallback, allowed), no_allowed
 
 
@@ -256,11 +251,10 @@ def _rank(count: torch.Tensor, severity: torch.Tensor) -> torch.Tensor:
 def _choose_ranked(
     allowed: torch.Tensor, rank: torch.Tensor, candidates: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_choose` restricted to ``candidates``, from tabulated ranks."""
+    """:func:`_choose` restricted to ``candidates``, from tabulated ranks (see :func:`_rank`)."""
     allowed = allowed & candidates
     no_allowed = ~allowed.any(-1)
-    rank = rank.masked_fill(~candidates, torch.iinfo(rank.dtype).max)
-    fallback = candidates & (rank == rank.amin(-1, keepdim=True))
+    fallback = no_allowed_rule(rank, None, candidates)
     return torch.where(no_allowed.unsqueeze(-1), fallback, allowed), no_allowed
 
 

@@ -4,8 +4,9 @@
 state-conditioned constraints, the labels of the current observation), the mask the
 :class:`~torchrl_fl.ConstraintEnforcer` chooses from: the product-lookahead
 allowed actions by default, ANDed with an env's own mask if one is given, and,
-where no action is allowed, the enforcer's no-allowed rule (the actions that
-violate the fewest constraints, then the least severe ones), with a flag. The
+where no action is allowed, the no-allowed rule
+(:func:`~torchrl_fl.constraint.no_allowed_rule`: the actions that violate the
+fewest constraints, then the least severe ones), with a flag. The
 mask is never all False, so a masked distribution never has a NaN
 log-probability. The tables and the rule are the enforcer's own: the module
 holds a :class:`~torchrl_fl.ConstraintEnforcer`, reads the labels with its
