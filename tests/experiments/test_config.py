@@ -31,21 +31,22 @@ PAPER_5_1 = {
 
 def test_paper_atari_is_section_5_1():
     config = TrainConfig.from_preset("paper-atari")
-    assert {k: getattr(config, k) for k in PAPER_5_1} == PAPER_5_1
+    assert {k: config.value(k) for k in PAPER_5_1} == PAPER_5_1
     assert config.preset == "paper-atari"
-    assert config.reward_clip is True  # Mnih et al.; the penalty is added after clipping
-    assert config.double_dqn is False and config.max_grad_norm is None
+    assert config.atari.reward_clip is True  # Mnih et al.; the penalty is added after clipping
+    assert config.dqn.double_dqn is False and config.max_grad_norm is None
 
 
 def test_minatar_preset_values():
     config = TrainConfig.from_preset("minatar")
     assert config.game == "MinAtar/Breakout-v1"
-    assert (config.loss, config.batch_size, config.buffer_size) == ("smooth_l1", 32, 100_000)
-    assert (config.eps_start, config.eps_end, config.eps_frames) == (1.0, 0.1, 100_000)
-    assert config.init_random_frames == 5_000
+    dqn = config.dqn
+    assert (dqn.loss, dqn.batch_size, dqn.buffer_size) == ("smooth_l1", 32, 100_000)
+    assert (dqn.eps_start, dqn.eps_end, dqn.eps_frames) == (1.0, 0.1, 100_000)
+    assert config.dqn.init_random_frames == 5_000
     # a target update every 1000 gradient updates
-    assert config.target_update_frames / config.train_every == 1000
-    assert config.reward_clip is False
+    assert config.dqn.target_update_frames / config.dqn.train_every == 1000
+    assert config.atari.reward_clip is False
     assert config.penalty < 0
 
 
@@ -64,7 +65,7 @@ def test_round_trip_through_json(preset, method):
 
 def test_overrides_and_lists():
     config = TrainConfig.from_preset("paper-atari", lr=1e-4, constraints=["a", "b"])
-    assert config.lr == 1e-4 and config.loss == "l1"
+    assert config.lr == 1e-4 and config.dqn.loss == "l1"
     assert config.constraints == ("a", "b")
 
 
@@ -133,7 +134,7 @@ def test_limits_are_accepted():
     # The edges of each range are valid values, and the largest seed seeds what training seeds.
     config = TrainConfig(seed=MAX_SEED, penalty=0.0, batch_size=100_000, buffer_size=100_000,
                          gamma=1.0, max_grad_norm=1e9, device="cuda:1")
-    assert (config.seed, config.batch_size, config.device) == (MAX_SEED, 100_000, "cuda:1")
+    assert (config.seed, config.dqn.batch_size, config.device) == (MAX_SEED, 100_000, "cuda:1")
     np.random.seed(config.seed + 1000 * 8 + 64)  # worker 8, env 64: still below 2**32
     torch.manual_seed(config.seed)
 
@@ -143,3 +144,68 @@ def test_bad_values_are_refused_through_from_preset_too():
         TrainConfig.from_preset("minatar", constraints=["no-1d-dithering"] * 2)
     with pytest.raises(ConfigError, match="lr=inf"):
         TrainConfig().replace(lr=math.inf)
+
+
+# ------------------------------------------------------------------ sections
+
+def _other_value(name, value):
+    """A valid value of setting ``name`` other than ``value``."""
+    special = {"algo": "ppo", "game": "ALE/Pong-v5", "constraints": ("no-1d-overactuating",),
+               "method": "dfa-onehot", "collector": "ray", "device": "cuda:1", "loss": "l2",
+               "reset": "none", "potential": "distance", "lagrange_method": "gradient",
+               "log": "none", "run_name": "my-run", "max_grad_norm": 3.0, "output_dir": "x",
+               "preset": "mine", "num_workers": 2, "eps_end": 0.05, "gamma": 0.5, "gae_lambda": 0.5,
+               "repeat_action_probability": 0.5, "penalty": -3.0, "eps_start": 0.5,
+               "buffer_size": 200_000, "frames_per_batch": 16}
+    if name in special:
+        return special[name]
+    if isinstance(value, bool):
+        return not value
+    return value + 1 if isinstance(value, int) else value + 0.125
+
+
+def test_every_setting_has_one_flat_name_and_one_home():
+    from torchrl_fl.experiments.config import SECTIONS
+    from torchrl_fl.experiments.options import flat_hints
+
+    default = TrainConfig(num_workers=1)  # so that collector="ray" is valid too
+    names = TrainConfig.setting_names()
+    assert len(set(names)) == len(names) == len(flat_hints(TrainConfig))
+    assert set(names) == set(flat_hints(TrainConfig)) == set(default.to_dict())
+    homes = {}
+    for name in names:
+        changed = default.replace(**{name: _other_value(name, default.value(name))})
+        common = [n for n in names if not any(hasattr(getattr(default, k), n) for k in SECTIONS)]
+        moved = [key for key in SECTIONS if getattr(changed, key) != getattr(default, key)]
+        moved += ["common"] * any(changed.value(n) != default.value(n) for n in common)
+        # the value lands in exactly one section (or in the common part), under its own name
+        assert moved in (["common"], [k for k in SECTIONS if hasattr(getattr(changed, k), name)])
+        assert changed.value(name) == _other_value(name, default.value(name))
+        assert changed.to_dict()[name] == changed.value(name) or name == "constraints"
+        homes[name] = moved[0]
+    assert homes["batch_size"] == "dqn" and homes["ppo_epochs"] == "ppo"
+    assert homes["lagrange_kp"] == "lagrangian" and homes["frame_skip"] == "atari"
+    assert homes["log_every_frames"] == "output" and homes["seed"] == "common"
+
+
+def test_sections_are_checked_on_their_own_and_whole():
+    from torchrl_fl.experiments.config import DQNSettings, PPOSettings
+
+    with pytest.raises(ConfigError, match="batch_size=0 must be an int >= 1"):
+        DQNSettings(batch_size=0)
+    with pytest.raises(ConfigError, match="clip_epsilon=-1"):
+        PPOSettings(clip_epsilon=-1)
+    config = TrainConfig(dqn=DQNSettings(batch_size=64), buffer_size=128, seed=3)
+    assert (config.dqn.batch_size, config.dqn.buffer_size, config.seed) == (64, 128, 3)
+    assert config.replace(dqn=DQNSettings()).dqn == DQNSettings()
+    with pytest.raises(ConfigError, match="dqn=.*DQNSettings"):
+        TrainConfig(dqn={"batch_size": 64})
+    # a check across sections: PPO's minibatches divide the common batch
+    with pytest.raises(ConfigError, match="num_minibatches=3"):
+        TrainConfig(algo="ppo", frames_per_batch=8, num_minibatches=3)
+    with pytest.raises(ConfigError, match="Unknown TrainConfig setting 'learning_rate'"):
+        TrainConfig(learning_rate=1.0)
+    with pytest.raises(ConfigError, match="learning_rate"):
+        TrainConfig().replace(learning_rate=1.0)
+    with pytest.raises(ConfigError, match="Unknown TrainConfig setting 'dqn'"):
+        TrainConfig().value("dqn")

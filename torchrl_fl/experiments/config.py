@@ -1,9 +1,18 @@
-"""The training configuration: one dataclass, four presets, JSON round trip.
+"""The training configuration: common settings and one section per concern, four presets.
 
-:class:`TrainConfig` holds every setting of a DQN or PPO run (``algo``); each field has a
-docstring, which is its ``--help`` in ``torchrl-fl train`` (the CLI is generated
-from the fields: :mod:`torchrl_fl.experiments.options`). Presets give the base
-values and every field can be overridden:
+:class:`TrainConfig` holds every setting of a DQN or PPO run (``algo``): the
+common ones (what to train, for how long, on what, with which constraints), then
+one section per learner and per concern, each a small frozen dataclass checked
+on its own: :class:`DQNSettings` (``config.dqn``), :class:`PPOSettings`
+(``config.ppo``), :class:`LagrangianSettings` (``config.lagrangian``),
+:class:`AtariSettings` (``config.atari``) and :class:`OutputSettings`
+(``config.output``). Every setting has one flat name, unique across sections:
+it is the keyword of :class:`TrainConfig`, :meth:`~TrainConfig.replace` and
+:meth:`~TrainConfig.from_preset`, the key of :meth:`~TrainConfig.to_dict` and of
+study files, and the flag of ``torchrl-fl train`` (``batch_size`` ->
+``--batch-size``), whose help is the docstring under the field (the CLI is
+generated from the fields: :mod:`torchrl_fl.experiments.options`). Presets give
+the base values and every setting can be overridden:
 
 - ``"paper-atari"``: the paper's section 5.1 settings, exactly: Atari
   Breakout, mean absolute error loss (``"l1"``), Adam with learning rate
@@ -41,8 +50,10 @@ Atari, each is ``frame_skip`` emulator frames: the paper's "steps").
 
 Example:
     >>> config = TrainConfig.from_preset("minatar", method="dfa-onehot", seed=3)
-    >>> config.method, config.seed, config.loss
+    >>> config.method, config.seed, config.dqn.loss
     ('dfa-onehot', 3, 'smooth_l1')
+    >>> config.replace(batch_size=64).dqn.batch_size
+    64
     >>> TrainConfig.from_dict(config.to_dict()) == config
     True
 """
@@ -58,11 +69,14 @@ from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
-from torchrl_fl.experiments.options import option, setting
+from torchrl_fl.experiments.options import option, section, setting
+from torchrl_fl.objectives import MULTIPLIER_METHODS
 
 __all__ = [
-    "ALGOS", "COLLECTORS", "LAGRANGE_METHODS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS",
-    "POTENTIAL_CHOICES", "PRESETS", "RESETS", "ConfigError", "TrainConfig",
+    "ALGOS", "COLLECTORS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
+    "PRESETS", "RESETS", "AtariSettings", "ConfigError", "DQNSettings", "LagrangianSettings",
+    "OutputSettings", "PPOSettings", "TrainConfig", "check_bool", "check_choice", "check_float",
+    "check_int",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
@@ -70,7 +84,7 @@ METHODS: tuple[str, ...] = method_names()
 #: Where the collector workers run: processes of this machine, or Ray actors
 #: (:mod:`torchrl_fl.experiments.distributed`).
 COLLECTORS: tuple[str, ...] = ("local", "ray")
-#: Training recipes (:mod:`torchrl_fl.experiments.recipes`): DQN or PPO.
+#: The learners (:mod:`torchrl_fl.experiments.dqn`, :mod:`torchrl_fl.experiments.ppo`).
 ALGOS: tuple[str, ...] = ("dqn", "ppo")
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
 LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
@@ -80,9 +94,6 @@ LOGGERS: tuple[str, ...] = ("csv", "tensorboard", "none")
 RESETS: tuple[str, ...] = ("full", "partial", "none")
 #: Potential-based shaping over DFA states (:class:`~torchrl_fl.transforms.PotentialShaping`).
 POTENTIAL_CHOICES: tuple[str, ...] = ("none", "distance", "learned")
-#: Lagrange multiplier updates (:class:`~torchrl_fl.objectives.LagrangeMultiplier`).
-LAGRANGE_METHODS: tuple[str, ...] = ("gradient", "pid")
-
 
 #: The largest training seed: env ``i`` of worker ``w`` is seeded with ``seed + 1000 * w + i``,
 #: which must stay below numpy's bound of 2**32.
@@ -92,6 +103,73 @@ _GAME_ID = re.compile(r"(?:[A-Za-z0-9_.-]+/)?[A-Za-z0-9_.-]+-v\d+")
 _DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
 
 
+class ConfigError(TorchrlFLError):
+    """A training setting has a bad value; the message names it and what was expected."""
+
+
+# ------------------------------------------------------------------------ shared checkers
+
+def check_int(name: str, value: Any, *, low: int = 0) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is an int (not a bool) >= ``low``.
+
+    Example:
+        >>> check_int("num_envs", 0, low=1)
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.experiments.config.ConfigError: num_envs=0 must be an int >= 1.
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError(f"{setting(name, value)} must be an int >= {low}.")
+
+
+def check_float(name: str, value: Any, *, low: float | None = None, high: float | None = None,
+                low_open: bool = False, none: bool = False) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is a finite number in the range given.
+
+    Args:
+        name: The setting, for the message.
+        value: Its value (an int or a float, not a bool; ``None`` too if ``none``).
+        low: The lowest value allowed (excluded if ``low_open``).
+        high: The highest value allowed.
+        low_open: ``low`` itself is not allowed.
+        none: ``None`` is allowed.
+    """
+    if none and value is None:
+        return
+    ok = (not isinstance(value, bool) and isinstance(value, (int, float))
+          and math.isfinite(value)
+          and (low is None or (value > low if low_open else value >= low))
+          and (high is None or value <= high))
+    if not ok:
+        if low is not None and high is not None:
+            expected = f"in [{low:g}, {high:g}]"
+        elif low is not None:
+            expected = f"{'>' if low_open else '>='} {low:g}"
+        else:
+            expected = "" if high is None else f"<= {high:g}"
+        expected = f"a finite number {expected}".rstrip() + (", or None" if none else "")
+        raise ConfigError(f"{setting(name, value)} must be {expected}.")
+
+
+def check_bool(name: str, value: Any) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is ``True`` or ``False``."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{setting(name, value)} must be True or False.")
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...], *, what: str) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is one of ``choices``.
+
+    Args:
+        name: The setting, for the message.
+        value: Its value.
+        choices: The allowed values.
+        what: What a value is, for the message (``"a loss"``).
+    """
+    if value not in choices:
+        raise ConfigError(f"{setting(name, value)} is not {what}; expected one of {choices}.")
+
+
 def _constraint_names() -> tuple[str, ...]:
     """The preset constraint names (the choices of ``constraints``), state-conditioned ones too."""
     from torchrl_fl.automata import presets
@@ -99,32 +177,225 @@ def _constraint_names() -> tuple[str, ...]:
     return tuple(presets.names()) + presets.state_conditioned_names()
 
 
-class ConfigError(TorchrlFLError):
-    """A training setting has a bad value; the message names it and what was expected."""
+# ------------------------------------------------------------------------------ sections
+
+@dataclass(frozen=True)
+class DQNSettings:
+    """The DQN learner's settings (``config.dqn``): loss, replay, exploration, target."""
+
+    loss: str = option("smooth_l1", choices=LOSSES)
+    """DQNLoss distance: l1 (mean absolute error, the paper), smooth_l1 (Huber) or l2."""
+    double_dqn: bool = False
+    """Double DQN targets (not in the paper)."""
+    batch_size: int = 32
+    """Minibatch size of each gradient update (at most buffer_size)."""
+    buffer_size: int = 100_000
+    """Replay memory capacity, in transitions."""
+    init_random_frames: int = 5_000
+    """Uniformly random agent steps before learning starts (and before epsilon starts to decay)."""
+    train_every: int = 4
+    """Agent steps per gradient update (the paper: a minibatch every 4 steps)."""
+    target_update_frames: int = 4_000
+    """Agent steps between hard target network updates (every target_update_frames / train_every
+    updates)."""
+    eps_start: float = 1.0
+    """Initial exploration epsilon."""
+    eps_end: float = 0.1
+    """Final exploration epsilon."""
+    eps_frames: int = 100_000
+    """Agent steps over which epsilon decays linearly from eps_start to eps_end."""
+    checkpoint_buffer: bool = False
+    """Save the replay buffer in each checkpoint, so a resumed run learns on from the same
+    transitions instead of refilling an empty buffer (the whole storage: at buffer_size 100K,
+    85 MB per checkpoint for MinAtar Breakout and 205 MB for Seaquest; tens of GB for the paper's
+    Atari 1M)."""
+
+    def __post_init__(self) -> None:
+        _check_dqn(self)
 
 
 @dataclass(frozen=True)
+class PPOSettings:
+    """The PPO learner's settings (``config.ppo``): epochs, minibatches, the clipped loss."""
+
+    ppo_epochs: int = 4
+    """PPO only: passes over each collected batch."""
+    num_minibatches: int = 4
+    """PPO only: minibatches per pass (frames_per_batch must be a multiple)."""
+    clip_epsilon: float = 0.2
+    """PPO only: the clipping range of the probability ratio."""
+    gae_lambda: float = 0.95
+    """PPO only: the GAE lambda (of the reward and of the cost)."""
+    entropy_coef: float = 0.01
+    """PPO only: the entropy bonus coefficient."""
+    value_coef: float = 0.5
+    """PPO only: the critics' loss coefficient."""
+    anneal_lr: bool = False
+    """PPO only: decay the learning rate linearly to 0 over total_frames."""
+
+    def __post_init__(self) -> None:
+        _check_ppo(self)
+
+
+@dataclass(frozen=True)
+class LagrangianSettings:
+    """The Lagrange multiplier of the ``lagrangian`` method (``config.lagrangian``)."""
+
+    cost_budget: float = 1.0
+    """Lagrangian methods: the violations per episode allowed per constraint, >= 0."""
+    lagrange_method: str = option("pid", choices=MULTIPLIER_METHODS)
+    """Lagrangian methods: multiplier update, gradient (projected ascent) or pid."""
+    lagrange_lr: float = 0.05
+    """Lagrangian methods: the ascent step (gradient) or the integral gain (pid)."""
+    lagrange_kp: float = 0.1
+    """Lagrangian methods, pid: the proportional gain."""
+    lagrange_kd: float = 0.0
+    """Lagrangian methods, pid: the derivative gain."""
+
+    def __post_init__(self) -> None:
+        _check_lagrangian(self)
+
+
+@dataclass(frozen=True)
+class AtariSettings:
+    """How an Atari game is played and rewarded (``config.atari``)."""
+
+    frame_stack: int = 4
+    """Atari only: frames stacked per state (the paper: 4)."""
+    frame_skip: int = 4
+    """Atari only: emulator frames per agent step (ALE v5 frameskip)."""
+    repeat_action_probability: float = 0.25
+    """Atari only: sticky-action probability (the ALE v5 default)."""
+    noop_max: int = 30
+    """Atari only: at most this many random no-op steps after each reset (0 disables)."""
+    reward_clip: bool = False
+    """Clip the game reward to its sign in training (Mnih et al.; Atari); the shaping penalty is
+    added after."""
+
+    def __post_init__(self) -> None:
+        _check_atari(self)
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """Where a run's files go and how often they are written (``config.output``)."""
+
+    output_dir: str = "runs"
+    """Folder holding the run folders."""
+    run_name: str | None = None
+    """Run folder name; default '<game>__<method>__<constraints>__s<seed>' (the method prefixed
+    with 'ppo-' for algo=ppo; stable, so a rerun resumes it)."""
+    checkpoint_every_frames: int = 50_000
+    """Agent steps between checkpoints (and one at the end)."""
+    log: str = option("csv", choices=LOGGERS)
+    """Logger: csv (TorchRL CSVLogger), tensorboard (needs the tensorboard package) or none."""
+    log_every_frames: int = 5_000
+    """Agent steps between two rows of training metrics."""
+
+    def __post_init__(self) -> None:
+        _check_output(self)
+
+
+def _check_dqn(s: DQNSettings) -> None:
+    check_choice("loss", s.loss, LOSSES, what="a loss")
+    for name in ("batch_size", "buffer_size", "train_every", "target_update_frames",
+                 "eps_frames"):
+        check_int(name, getattr(s, name), low=1)
+    check_int("init_random_frames", s.init_random_frames, low=0)
+    for name in ("eps_start", "eps_end"):
+        check_float(name, getattr(s, name), low=0.0, high=1.0)
+    for name in ("double_dqn", "checkpoint_buffer"):
+        check_bool(name, getattr(s, name))
+    if s.batch_size > s.buffer_size:
+        raise ConfigError(
+            f"batch_size={s.batch_size} must be <= buffer_size={s.buffer_size}: a "
+            "minibatch is drawn from the replay buffer, which never holds more."
+        )
+
+
+def _check_ppo(s: PPOSettings) -> None:
+    for name in ("ppo_epochs", "num_minibatches"):
+        check_int(name, getattr(s, name), low=1)
+    for name in ("clip_epsilon", "entropy_coef", "value_coef"):
+        check_float(name, getattr(s, name), low=0.0)
+    check_float("gae_lambda", s.gae_lambda, low=0.0, high=1.0)
+    check_bool("anneal_lr", s.anneal_lr)
+
+
+def _check_lagrangian(s: LagrangianSettings) -> None:
+    check_choice("lagrange_method", s.lagrange_method, MULTIPLIER_METHODS,
+                 what="a multiplier update")
+    for name in ("cost_budget", "lagrange_lr", "lagrange_kp", "lagrange_kd"):
+        check_float(name, getattr(s, name), low=0.0)
+
+
+def _check_atari(s: AtariSettings) -> None:
+    for name in ("frame_stack", "frame_skip"):
+        check_int(name, getattr(s, name), low=1)
+    check_int("noop_max", s.noop_max, low=0)
+    check_float("repeat_action_probability", s.repeat_action_probability, low=0.0, high=1.0)
+    check_bool("reward_clip", s.reward_clip)
+
+
+def _check_output(s: OutputSettings) -> None:
+    check_choice("log", s.log, LOGGERS, what="a logger")
+    for name in ("checkpoint_every_frames", "log_every_frames"):
+        check_int(name, getattr(s, name), low=1)
+    if s.run_name is not None and not re.fullmatch(r"[A-Za-z0-9_.=+-]+", s.run_name):
+        raise ConfigError(
+            f"run_name={s.run_name!r} must be a plain folder name (letters, digits, "
+            "'_', '.', '=', '+', '-')."
+        )
+
+
+#: Section attribute of :class:`TrainConfig` -> its dataclass.
+SECTIONS: dict[str, type] = {"dqn": DQNSettings, "ppo": PPOSettings,
+                             "lagrangian": LagrangianSettings, "atari": AtariSettings,
+                             "output": OutputSettings}
+#: Flat setting name -> the section holding it.
+_SECTION_OF: dict[str, str] = {f.name: key for key, cls in SECTIONS.items()
+                               for f in dataclasses.fields(cls)}
+#: The flat settings in the order :meth:`TrainConfig.to_dict` writes them (as files always had).
+_FILE_ORDER: tuple[str, ...] = (
+    "algo", "game", "constraints", "method", "preset", "seed", "total_frames",
+    "frames_per_batch", "num_envs", "parallel_envs", "num_workers", "collector", "device",
+    "num_threads", "lr", "gamma", "loss", "double_dqn", "max_grad_norm", "batch_size",
+    "buffer_size", "init_random_frames", "train_every", "target_update_frames", "eps_start",
+    "eps_end", "eps_frames", "ppo_epochs", "num_minibatches", "clip_epsilon", "gae_lambda",
+    "entropy_coef", "value_coef", "anneal_lr", "penalty", "reset", "history_k",
+    "embedding_dim", "enforce_train", "lookahead", "potential", "cost_budget",
+    "lagrange_method", "lagrange_lr", "lagrange_kp", "lagrange_kd", "frame_stack",
+    "frame_skip", "repeat_action_probability", "noop_max", "reward_clip", "output_dir",
+    "run_name", "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames",
+)
+
+
+@dataclass(frozen=True, init=False)
 class TrainConfig:
     """Every setting of one training run (DQN or PPO: ``algo``).
 
-    Build it with :meth:`from_preset` (a preset plus overrides) or directly.
-    Values are checked on construction; lists given for tuple fields are
-    turned into tuples.
+    Build it with :meth:`from_preset` (a preset plus overrides) or directly:
+    ``TrainConfig(**settings)`` takes every setting by its flat name (``seed=1,
+    batch_size=64``; a section's settings go to their section) and whole sections
+    (``dqn=DQNSettings(...)``). Values are checked on construction, each section by
+    itself, then what spans sections; lists given for tuple fields are turned into
+    tuples.
 
     Raises:
-        ConfigError: If a field has a bad value (the message names the field,
-            the value and what was expected).
+        ConfigError: If a setting is unknown or has a bad value (the message names
+            the setting, the value and what was expected).
 
     Example:
         >>> TrainConfig(total_frames=1000).method
         'baseline'
+        >>> TrainConfig(batch_size=64).dqn.batch_size
+        64
         >>> TrainConfig(method="dfa-twohot")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         torchrl_fl.experiments.config.ConfigError: method='dfa-twohot' is not a method; ...
     """
 
-    # ---------------------------------------------------------------- what
     algo: str = option("dqn", choices=ALGOS)
     """Training recipe: dqn (torchrl_fl.experiments.dqn) or ppo (torchrl_fl.experiments.ppo)."""
     game: str = "MinAtar/Breakout-v1"
@@ -140,7 +411,6 @@ class TrainConfig:
     """The preset the other values came from (recorded for reference)."""
     seed: int = 0
     """Training seed (torch, numpy, random and the envs), in [0, 2**31 - 1]."""
-    # ------------------------------------------------------------ how long
     total_frames: int = 1_000_000
     """Agent steps to train for, summed over envs."""
     frames_per_batch: int = 8
@@ -163,50 +433,12 @@ class TrainConfig:
     num_threads: int = 1
     """torch.set_num_threads during training (0 keeps torch's default); 1 is fastest for MinAtar-
     sized networks."""
-    # ------------------------------------------------------------- the DQN
     lr: float = 2.5e-4
     """Adam learning rate."""
     gamma: float = 0.99
     """Discount factor."""
-    loss: str = option("smooth_l1", choices=LOSSES)
-    """DQNLoss distance: l1 (mean absolute error, the paper), smooth_l1 (Huber) or l2."""
-    double_dqn: bool = False
-    """Double DQN targets (not in the paper)."""
     max_grad_norm: float | None = None
     """Clip the gradient norm to this value (None: no clipping)."""
-    batch_size: int = 32
-    """Minibatch size of each gradient update (at most buffer_size)."""
-    buffer_size: int = 100_000
-    """Replay memory capacity, in transitions."""
-    init_random_frames: int = 5_000
-    """Uniformly random agent steps before learning starts (and before epsilon starts to decay)."""
-    train_every: int = 4
-    """Agent steps per gradient update (the paper: a minibatch every 4 steps)."""
-    target_update_frames: int = 4_000
-    """Agent steps between hard target network updates (every target_update_frames / train_every
-    updates)."""
-    eps_start: float = 1.0
-    """Initial exploration epsilon."""
-    eps_end: float = 0.1
-    """Final exploration epsilon."""
-    eps_frames: int = 100_000
-    """Agent steps over which epsilon decays linearly from eps_start to eps_end."""
-    # ------------------------------------------------------------- the PPO
-    ppo_epochs: int = 4
-    """PPO only: passes over each collected batch."""
-    num_minibatches: int = 4
-    """PPO only: minibatches per pass (frames_per_batch must be a multiple)."""
-    clip_epsilon: float = 0.2
-    """PPO only: the clipping range of the probability ratio."""
-    gae_lambda: float = 0.95
-    """PPO only: the GAE lambda (of the reward and of the cost)."""
-    entropy_coef: float = 0.01
-    """PPO only: the entropy bonus coefficient."""
-    value_coef: float = 0.5
-    """PPO only: the critics' loss coefficient."""
-    anneal_lr: bool = False
-    """PPO only: decay the learning rate linearly to 0 over total_frames."""
-    # ------------------------------------------------------- the constraints
     penalty: float = -10.0
     """Shaping reward on each violation, <= 0 (the paper: -1000); the baseline is trained without
     it."""
@@ -226,141 +458,45 @@ class TrainConfig:
     potential: str = option("none", choices=POTENTIAL_CHOICES)
     """Dense potential-based shaping in training, gamma*Phi(q') - Phi(q) over DFA states: none,
     distance (Phi = penalty * 0.9**distance to violation) or learned (an online estimate)."""
-    cost_budget: float = 1.0
-    """Lagrangian methods: the violations per episode allowed per constraint, >= 0."""
-    lagrange_method: str = option("pid", choices=LAGRANGE_METHODS)
-    """Lagrangian methods: multiplier update, gradient (projected ascent) or pid."""
-    lagrange_lr: float = 0.05
-    """Lagrangian methods: the ascent step (gradient) or the integral gain (pid)."""
-    lagrange_kp: float = 0.1
-    """Lagrangian methods, pid: the proportional gain."""
-    lagrange_kd: float = 0.0
-    """Lagrangian methods, pid: the derivative gain."""
-    # ---------------------------------------------------------------- Atari
-    frame_stack: int = 4
-    """Atari only: frames stacked per state (the paper: 4)."""
-    frame_skip: int = 4
-    """Atari only: emulator frames per agent step (ALE v5 frameskip)."""
-    repeat_action_probability: float = 0.25
-    """Atari only: sticky-action probability (the ALE v5 default)."""
-    noop_max: int = 30
-    """Atari only: at most this many random no-op steps after each reset (0 disables)."""
-    reward_clip: bool = False
-    """Clip the game reward to its sign in training (Mnih et al.; Atari); the shaping penalty is
-    added after."""
-    # -------------------------------------------------------------- outputs
-    output_dir: str = "runs"
-    """Folder holding the run folders."""
-    run_name: str | None = None
-    """Run folder name; default '<game>__<method>__<constraints>__s<seed>' (the method prefixed
-    with 'ppo-' for algo=ppo; stable, so a rerun resumes it)."""
-    checkpoint_every_frames: int = 50_000
-    """Agent steps between checkpoints (and one at the end)."""
-    checkpoint_buffer: bool = False
-    """Save the replay buffer in each checkpoint, so a resumed run learns on from the same
-    transitions instead of refilling an empty buffer (the whole storage: at buffer_size 100K,
-    85 MB per checkpoint for MinAtar Breakout and 205 MB for Seaquest; tens of GB for the paper's
-    Atari 1M)."""
-    log: str = option("csv", choices=LOGGERS)
-    """Logger: csv (TorchRL CSVLogger), tensorboard (needs the tensorboard package) or none."""
-    log_every_frames: int = 5_000
-    """Agent steps between two rows of training metrics."""
+    # ------------------------------------------------------------ sections
+    dqn: DQNSettings = section(DQNSettings)
+    """The DQN learner's settings."""
+    ppo: PPOSettings = section(PPOSettings)
+    """The PPO learner's settings."""
+    lagrangian: LagrangianSettings = section(LagrangianSettings)
+    """The Lagrange multiplier's settings."""
+    atari: AtariSettings = section(AtariSettings)
+    """How Atari games are played."""
+    output: OutputSettings = section(OutputSettings)
+    """Where the run's files go."""
 
-    def __post_init__(self) -> None:
-        if isinstance(self.constraints, str):
-            raise ConfigError(
-                f"constraints={self.constraints!r} must be a sequence of preset names, "
-                f"e.g. ({self.constraints!r},)."
-            )
-        object.__setattr__(self, "constraints", tuple(self.constraints))
-        repeated = sorted({c for c in self.constraints if self.constraints.count(c) > 1})
-        if repeated:
-            raise ConfigError(
-                f"constraints={self.constraints!r} names {repeated[0]!r} more than once: expected "
-                "distinct preset names (a repeated constraint would be penalized twice)."
-            )
-        if not isinstance(self.game, str) or not _GAME_ID.fullmatch(self.game):
-            raise ConfigError(
-                f"{setting('game', self.game)} is not a versioned env id: expected NAME-vN or "
-                "NAMESPACE/NAME-vN, e.g. 'MinAtar/Breakout-v1' or 'ALE/Breakout-v5'."
-            )
-        if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):
-            raise ConfigError(
-                f"{setting('device', self.device)} is not a training device: expected 'cpu', "
-                "'cuda', 'cuda:N' or 'mps'."
-            )
-        _check_choice("algo", self.algo, ALGOS)
-        _check_choice("collector", self.collector, COLLECTORS)
-        _check_choice("method", self.method, METHODS)
-        _check_choice("loss", self.loss, LOSSES)
-        _check_choice("log", self.log, LOGGERS)
-        _check_choice("reset", self.reset, RESETS)
-        _check_choice("potential", self.potential, POTENTIAL_CHOICES)
-        _check_choice("lagrange_method", self.lagrange_method, LAGRANGE_METHODS)
-        if self.algo not in get_method(self.method).algos:
-            raise ConfigError(
-                f"method={self.method!r} is not trained by algo={self.algo!r}; expected algo in "
-                f"{get_method(self.method).algos}."
-            )
-        for name in ("total_frames", "frames_per_batch", "num_envs", "batch_size", "buffer_size",
-                     "train_every", "target_update_frames", "eps_frames", "history_k",
-                     "embedding_dim", "frame_stack", "frame_skip", "checkpoint_every_frames",
-                     "log_every_frames", "ppo_epochs", "num_minibatches"):
-            _check_int(name, getattr(self, name), low=1)
-        for name in ("seed", "num_workers", "num_threads", "init_random_frames", "noop_max"):
-            _check_int(name, getattr(self, name), low=0)
-        if self.seed > MAX_SEED:
-            raise ConfigError(f"{setting('seed', self.seed)} must be an int in [0, {MAX_SEED}] "
-                              "(the range numpy, torch and the envs can all be seeded with).")
-        _check_float("lr", self.lr, low=0.0, low_open=True)
-        _check_float("penalty", self.penalty, high=0.0)  # a violation is never rewarded
-        for name in ("cost_budget", "clip_epsilon", "entropy_coef", "value_coef", "lagrange_lr",
-                     "lagrange_kp", "lagrange_kd"):
-            _check_float(name, getattr(self, name), low=0.0)
-        for name in ("gamma", "eps_start", "eps_end", "repeat_action_probability", "gae_lambda"):
-            _check_float(name, getattr(self, name), low=0.0, high=1.0)
-        if self.batch_size > self.buffer_size:
-            raise ConfigError(
-                f"batch_size={self.batch_size} must be <= buffer_size={self.buffer_size}: a "
-                "minibatch is drawn from the replay buffer, which never holds more."
-            )
-        if self.max_grad_norm is not None:
-            _check_float("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True,
-                         none=True)
-        for name in ("double_dqn", "enforce_train", "lookahead", "reward_clip", "parallel_envs",
-                     "anneal_lr"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{setting(name, getattr(self, name))} must be True or "
-                                  "False.")
-        method = get_method(self.method)
-        if not self.constraints and (self.shaping or self.enforce_train or method.mask
-                                     or method.lagrangian or self.potential != "none"):
-            raise ConfigError(
-                f"method={self.method!r} (enforce_train={self.enforce_train}) needs at least one "
-                "constraint; got constraints=()."
-            )
-        if self.algo == "ppo" and self.frames_per_batch % self.num_minibatches:
-            raise ConfigError(
-                f"frames_per_batch={self.frames_per_batch} must be a multiple of "
-                f"num_minibatches={self.num_minibatches} (PPO splits each batch into "
-                "num_minibatches equal minibatches)."
-            )
-        if self.collector == "ray" and self.num_workers < 1:
-            raise ConfigError(
-                f"collector='ray' needs num_workers >= 1 (the remote collectors), got "
-                f"num_workers={self.num_workers}."
-            )
-        workers = max(self.num_workers, 1)
-        if self.frames_per_batch % (self.num_envs * workers):
-            raise ConfigError(
-                f"frames_per_batch={self.frames_per_batch} must be a multiple of num_envs * "
-                f"max(num_workers, 1) = {self.num_envs * workers}."
-            )
-        if self.run_name is not None and not re.fullmatch(r"[A-Za-z0-9_.=+-]+", self.run_name):
-            raise ConfigError(
-                f"run_name={self.run_name!r} must be a plain folder name (letters, digits, "
-                "'_', '.', '=', '+', '-')."
-            )
+    def __init__(self, **settings: Any) -> None:
+        common = {f.name: f for f in dataclasses.fields(self) if f.name not in SECTIONS}
+        flat: dict[str, dict[str, Any]] = {key: {} for key in SECTIONS}
+        for name, value in settings.items():
+            if name in common or name in SECTIONS:
+                continue
+            if name not in _SECTION_OF:
+                raise ConfigError(f"Unknown TrainConfig setting {name!r}; expected some of "
+                                  f"{sorted(_FILE_ORDER)}.")
+            flat[_SECTION_OF[name]][name] = value
+        for name, f in common.items():
+            value = settings[name] if name in settings else f.default
+            object.__setattr__(self, name, value)
+        for key, cls in SECTIONS.items():
+            given = settings.get(key)
+            if given is not None and not isinstance(given, cls):
+                raise ConfigError(f"{key}={given!r} must be a {cls.__name__}.")
+            part = given if given is not None else cls()
+            object.__setattr__(self, key, dataclasses.replace(part, **flat[key])
+                               if flat[key] else part)
+        self._check()
+
+    def _check(self) -> None:
+        """Check the common settings, then what spans sections."""
+        _check_constraints(self)
+        _check_common(self)
+        _check_across_sections(self)
 
     # ------------------------------------------------------------ derived
     @property
@@ -370,31 +506,50 @@ class TrainConfig:
 
     @property
     def name(self) -> str:
-        """The run folder name: :attr:`run_name`, or game, method, constraints and seed.
+        """The run folder name: ``output.run_name``, or game, method, constraints and seed.
 
         Example:
             >>> TrainConfig(method="dfa-onehot", seed=2).name
             'MinAtar-Breakout-v1__dfa-onehot__no-1d-dithering__s2'
         """
-        if self.run_name is not None:
-            return self.run_name
+        if self.output.run_name is not None:
+            return self.output.run_name
         game = re.sub(r"[^A-Za-z0-9_.-]+", "-", self.game)
         constraints = "+".join(self.constraints) or "none"
         method = self.method if self.algo == "dqn" else f"{self.algo}-{self.method}"
         return f"{game}__{method}__{constraints}__s{self.seed}"
 
+    def value(self, name: str) -> Any:
+        """A setting by its flat name, wherever it lives.
+
+        Example:
+            >>> TrainConfig(batch_size=64).value("batch_size"), TrainConfig().value("seed")
+            (64, 0)
+        """
+        if name in _SECTION_OF:
+            return getattr(getattr(self, _SECTION_OF[name]), name)
+        if name in SECTIONS or name not in _FILE_ORDER:
+            raise ConfigError(f"Unknown TrainConfig setting {name!r}; expected one of "
+                              f"{sorted(_FILE_ORDER)}.")
+        return getattr(self, name)
+
     # --------------------------------------------------------- conversion
+    @staticmethod
+    def setting_names() -> tuple[str, ...]:
+        """Every setting's flat name, in the order :meth:`to_dict` writes them."""
+        return _FILE_ORDER
+
     def to_dict(self) -> dict[str, Any]:
-        """The fields as JSON-safe values (tuples become lists).
+        """The settings by flat name, as JSON-safe values (tuples become lists).
 
         Returns:
-            ``{field: value}`` for every field.
+            ``{setting: value}`` for every setting, in the order files have them.
 
         Example:
             >>> TrainConfig().to_dict()["constraints"]
             ['no-1d-dithering']
         """
-        out = dataclasses.asdict(self)
+        out = {name: self.value(name) for name in _FILE_ORDER}
         out["constraints"] = list(self.constraints)
         return out
 
@@ -403,23 +558,23 @@ class TrainConfig:
         """Rebuild a config from :meth:`to_dict` output.
 
         Args:
-            data: ``{field: value}``; fields left out take their defaults.
+            data: ``{setting: value}`` by flat name; settings left out take their defaults.
 
         Returns:
             The config.
 
         Raises:
-            ConfigError: If a key is not a field, or a value is bad.
+            ConfigError: If a key is not a setting, or a value is bad.
 
         Example:
             >>> TrainConfig.from_dict({"method": "dfa-onehot"}).method
             'dfa-onehot'
         """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
+        unknown = sorted(set(data) - set(_FILE_ORDER))
         if unknown:
             raise ConfigError(
-                f"Unknown TrainConfig field(s) {unknown}; expected some of {sorted(names)}."
+                f"Unknown TrainConfig field(s) {unknown}; expected some of "
+                f"{sorted(_FILE_ORDER)}."
             )
         return cls(**dict(data))
 
@@ -429,7 +584,7 @@ class TrainConfig:
 
         Args:
             preset: A name in :data:`PRESETS` (``"minatar"`` or ``"paper-atari"``).
-            **overrides: Field values replacing the preset's.
+            **overrides: Setting values (by flat name) replacing the preset's.
 
         Returns:
             The config (its ``preset`` field set to ``preset``).
@@ -439,7 +594,7 @@ class TrainConfig:
 
         Example:
             >>> c = TrainConfig.from_preset("paper-atari", total_frames=1000)
-            >>> c.loss, c.total_frames, c.penalty
+            >>> c.dqn.loss, c.total_frames, c.penalty
             ('l1', 1000, -1000.0)
         """
         if preset not in PRESETS:
@@ -447,49 +602,98 @@ class TrainConfig:
         return cls.from_dict({**PRESETS[preset], "preset": preset, **overrides})
 
     def replace(self, **changes: Any) -> TrainConfig:
-        """A copy with some fields changed (checked like a new config).
-
-        Args:
-            **changes: New field values.
-
-        Returns:
-            The new config.
+        """A copy with some settings changed (by flat name; checked like a new config).
 
         Example:
-            >>> TrainConfig().replace(seed=5).seed
-            5
+            >>> TrainConfig().replace(seed=5, batch_size=64).dqn.batch_size
+            64
         """
-        return dataclasses.replace(self, **changes)
+        unknown = sorted(set(changes) - set(_FILE_ORDER) - set(SECTIONS))
+        if unknown:
+            raise ConfigError(f"Unknown TrainConfig field(s) {unknown}; expected some of "
+                              f"{sorted(_FILE_ORDER)}.")
+        kept = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return type(self)(**{**kept, **changes})
 
 
-def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        kind = {"algo": "a training recipe", "collector": "a collector", "method": "a method",
-                "loss": "a loss", "log": "a logger", "reset": "a reset mode",
-                "potential": "a potential", "lagrange_method": "a multiplier update"}[name]
-        raise ConfigError(f"{setting(name, value)} is not {kind}; expected one of {choices}.")
+# ------------------------------------------------------------------- common checks
+
+def _check_constraints(c: TrainConfig) -> None:
+    if isinstance(c.constraints, str):
+        raise ConfigError(
+            f"constraints={c.constraints!r} must be a sequence of preset names, "
+            f"e.g. ({c.constraints!r},)."
+        )
+    object.__setattr__(c, "constraints", tuple(c.constraints))
+    repeated = sorted({name for name in c.constraints if c.constraints.count(name) > 1})
+    if repeated:
+        raise ConfigError(
+            f"constraints={c.constraints!r} names {repeated[0]!r} more than once: expected "
+            "distinct preset names (a repeated constraint would be penalized twice)."
+        )
 
 
-def _check_int(name: str, value: Any, *, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"{setting(name, value)} must be an int >= {low}.")
+def _check_common(c: TrainConfig) -> None:
+    if not isinstance(c.game, str) or not _GAME_ID.fullmatch(c.game):
+        raise ConfigError(
+            f"{setting('game', c.game)} is not a versioned env id: expected NAME-vN or "
+            "NAMESPACE/NAME-vN, e.g. 'MinAtar/Breakout-v1' or 'ALE/Breakout-v5'."
+        )
+    if not isinstance(c.device, str) or not _DEVICE.fullmatch(c.device):
+        raise ConfigError(
+            f"{setting('device', c.device)} is not a training device: expected 'cpu', "
+            "'cuda', 'cuda:N' or 'mps'."
+        )
+    check_choice("algo", c.algo, ALGOS, what="a training recipe")
+    check_choice("collector", c.collector, COLLECTORS, what="a collector")
+    check_choice("method", c.method, METHODS, what="a method")
+    check_choice("reset", c.reset, RESETS, what="a reset mode")
+    check_choice("potential", c.potential, POTENTIAL_CHOICES, what="a potential")
+    if c.algo not in get_method(c.method).algos:
+        raise ConfigError(
+            f"method={c.method!r} is not trained by algo={c.algo!r}; expected algo in "
+            f"{get_method(c.method).algos}."
+        )
+    for name in ("total_frames", "frames_per_batch", "num_envs", "history_k", "embedding_dim"):
+        check_int(name, getattr(c, name), low=1)
+    for name in ("seed", "num_workers", "num_threads"):
+        check_int(name, getattr(c, name), low=0)
+    if c.seed > MAX_SEED:
+        raise ConfigError(f"{setting('seed', c.seed)} must be an int in [0, {MAX_SEED}] "
+                          "(the range numpy, torch and the envs can all be seeded with).")
+    check_float("lr", c.lr, low=0.0, low_open=True)
+    check_float("penalty", c.penalty, high=0.0)  # a violation is never rewarded
+    check_float("gamma", c.gamma, low=0.0, high=1.0)
+    check_float("max_grad_norm", c.max_grad_norm, low=0.0, low_open=True, none=True)
+    for name in ("enforce_train", "lookahead", "parallel_envs"):
+        check_bool(name, getattr(c, name))
 
 
-def _check_float(name: str, value: Any, *, low: float | None = None, high: float | None = None,
-                 low_open: bool = False, none: bool = False) -> None:
-    ok = (not isinstance(value, bool) and isinstance(value, (int, float))
-          and math.isfinite(value)
-          and (low is None or (value > low if low_open else value >= low))
-          and (high is None or value <= high))
-    if not ok:
-        if low is not None and high is not None:
-            expected = f"in [{low:g}, {high:g}]"
-        elif low is not None:
-            expected = f"{'>' if low_open else '>='} {low:g}"
-        else:
-            expected = "" if high is None else f"<= {high:g}"
-        expected = f"a finite number {expected}".rstrip() + (", or None" if none else "")
-        raise ConfigError(f"{setting(name, value)} must be {expected}.")
+def _check_across_sections(c: TrainConfig) -> None:
+    method = get_method(c.method)
+    if not c.constraints and (c.shaping or c.enforce_train or method.mask
+                              or method.lagrangian or c.potential != "none"):
+        raise ConfigError(
+            f"method={c.method!r} (enforce_train={c.enforce_train}) needs at least one "
+            "constraint; got constraints=()."
+        )
+    if c.algo == "ppo" and c.frames_per_batch % c.ppo.num_minibatches:
+        raise ConfigError(
+            f"frames_per_batch={c.frames_per_batch} must be a multiple of "
+            f"num_minibatches={c.ppo.num_minibatches} (PPO splits each batch into "
+            "num_minibatches equal minibatches)."
+        )
+    if c.collector == "ray" and c.num_workers < 1:
+        raise ConfigError(
+            f"collector='ray' needs num_workers >= 1 (the remote collectors), got "
+            f"num_workers={c.num_workers}."
+        )
+    workers = max(c.num_workers, 1)
+    if c.frames_per_batch % (c.num_envs * workers):
+        raise ConfigError(
+            f"frames_per_batch={c.frames_per_batch} must be a multiple of num_envs * "
+            f"max(num_workers, 1) = {c.num_envs * workers}."
+        )
 
 
 #: Preset name -> field values (fields left out keep the TrainConfig defaults).

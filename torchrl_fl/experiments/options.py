@@ -9,7 +9,11 @@ Each field of an argument dataclass is one option, declared once:
   values, ``Literal[...]`` -> its choices, ``dict`` -> repeated ``KEY=VALUE``;
 - its default is the default (the namespace leaves an option out until it is
   given, so a caller can tell a given value from a default one);
-- the docstring written under it is its help.
+- the docstring written under it is its help;
+- a field declared with :func:`section` holds a dataclass of further settings,
+  whose fields are options of their own at the same level (``config.dqn.loss``
+  is ``--loss``), so one flat name per setting serves the flag and the Python
+  keyword.
 
 :func:`option` declares what a type cannot say: short flags, choices taken
 from a registry, a dict filled with one flag per field of another dataclass.
@@ -58,6 +62,7 @@ __all__ = [
     "from_namespace",
     "option",
     "parse_value",
+    "section",
     "setting",
     "spelled_as_flags",
 ]
@@ -82,6 +87,8 @@ class Option:
         skip: Fields of ``fields_of`` left out.
         presets: A function returning named instances of ``fields_of``,
             whose values the help shows as the defaults.
+        section: The field holds a dataclass whose fields are options at the
+            same level (:func:`section`).
     """
 
     flags: tuple[str, ...] = ()
@@ -93,6 +100,7 @@ class Option:
     fields_of: type | None = None
     skip: tuple[str, ...] = ()
     presets: Callable[[], Mapping[str, Any]] | None = None
+    section: bool = False
 
 
 def option(default: Any = dataclasses.MISSING, *,
@@ -109,6 +117,30 @@ def option(default: Any = dataclasses.MISSING, *,
     """
     return dataclasses.field(default=default, default_factory=default_factory,
                              metadata={_KEY: Option(**cli)})
+
+
+def section(cls: type) -> Any:
+    """A dataclass field holding a section ``cls`` of settings (default: ``cls()``).
+
+    Its fields are options at the level of the field's own class: flags, the
+    ``fields_of`` dict and spellings name them without the section.
+    """
+    return dataclasses.field(default_factory=cls, metadata={_KEY: Option(section=True)})
+
+
+def _section_type(cls: type, f: dataclasses.Field) -> type:
+    return typing.get_type_hints(cls)[f.name]
+
+
+def flat_hints(cls: type) -> dict[str, Any]:
+    """The type of every option of ``cls`` by name, the fields of its sections included."""
+    hints: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if _option(f).section:
+            hints.update(flat_hints(_section_type(cls, f)))
+        else:
+            hints[f.name] = typing.get_type_hints(cls)[f.name]
+    return hints
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -200,7 +232,8 @@ def _default_help(f: dataclasses.Field, presets: Mapping[str, Any]) -> str:
     return "" if value is None or value == {} else f" (default: {_shown(value)})"
 
 
-def add_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
+def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type, *,
+                prefix: str = "",
                 skip: Sequence[str] = (), presets: Mapping[str, Any] | None = None) -> None:
     """Add one option per field of the dataclass ``cls`` to ``parser``.
 
@@ -218,6 +251,11 @@ def add_options(parser: argparse.ArgumentParser, cls: type, *, prefix: str = "",
     for f in dataclasses.fields(cls):
         opt = _option(f)
         if not f.init or f.name in skip:
+            continue
+        if opt.section:  # its options, under a heading of their own in the help
+            group = parser.add_argument_group(f"{f.name} settings", docs.get(f.name))
+            add_options(group, hints[f.name], prefix=prefix, skip=skip,
+                        presets={k: getattr(v, f.name) for k, v in (presets or {}).items()})
             continue
         if opt.fields_of is not None:
             add_options(parser, opt.fields_of, prefix=f"{prefix}{f.name}.", skip=opt.skip,
@@ -285,9 +323,12 @@ def from_namespace(cls: type, ns: argparse.Namespace, *, prefix: str = "") -> An
         opt = _option(f)
         if not f.init:
             continue
+        if opt.section:
+            values[f.name] = from_namespace(hints[f.name], ns, prefix=prefix)
+            continue
         if opt.fields_of is not None:
             inner = f"{prefix}{f.name}."
-            nested = typing.get_type_hints(opt.fields_of)
+            nested = flat_hints(opt.fields_of)
             values[f.name] = {key[len(inner):]: _converted(nested[key[len(inner):]], value)
                               for key, value in vars(ns).items() if key.startswith(inner)}
         elif hasattr(ns, prefix + f.name):
@@ -343,6 +384,9 @@ def flag_spelling(cls: type, *, renamed: Mapping[str, str] | None = None,
         for f in dataclasses.fields(klass):
             opt = _option(f)
             if not f.init or f.name in skip:
+                continue
+            if opt.section:
+                collect(hints[f.name], skip)
                 continue
             if opt.fields_of is not None:
                 collect(opt.fields_of, opt.skip)

@@ -35,12 +35,9 @@ from torchrl.objectives.value import GAE
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.objectives.updates import MULTIPLIER_METHODS
 
 __all__ = ["MULTIPLIER_METHODS", "LagrangeMultiplier", "LagrangianError", "PPOLagrangianLoss"]
-
-#: The update rules of :class:`LagrangeMultiplier`.
-MULTIPLIER_METHODS: tuple[str, ...] = ("gradient", "pid")
-
 
 class LagrangianError(TorchrlFLError):
     """A Lagrangian setting or input is bad; the message names it and what was expected."""
