@@ -51,9 +51,16 @@ def si_labels(obs: np.ndarray) -> dict[str, bool]:
     }
 
 
+def stacked_monitors(constraints, **monitor_kw):
+    """One monitor per constraint, sharing the action mask: all but the last write its tally."""
+    last = len(constraints) - 1
+    return [ConstraintMonitor(c, write_tally=i < last, **monitor_kw)
+            for i, c in enumerate(constraints)]
+
+
 def make_si_monitored(constraints, **monitor_kw):
     props = MinAtarLabels.propositions("space_invaders")
-    monitors = [ConstraintMonitor(c, **monitor_kw) for c in constraints]
+    monitors = stacked_monitors(constraints, **monitor_kw)
     return TransformedEnv(make_gym(SI, True),
                           Compose(Labeler(props, MinAtarLabels("space_invaders")), *monitors))
 
@@ -182,7 +189,7 @@ def test_enforcer_never_violates_a_state_conditioned_preset(game):
     props = MinAtarLabels.propositions(game)
     env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, env_id, True)),
                          Compose(Labeler(props, MinAtarLabels(game)),
-                                 *[ConstraintMonitor(c) for c in cs]))
+                                 *stacked_monitors(cs)))
     env.set_seed(2)
     gen = torch.Generator().manual_seed(2)
     enforcer = ConstraintEnforcer(random_q(alphabet.num_actions, gen), cs,
@@ -220,7 +227,7 @@ def test_mask_never_lets_a_violation_through_on_random_guarded_constraints(seed)
                                 reset=rng.choice(MODES[1:])) for i, p in enumerate(patterns)]
     env = TransformedEnv(SerialEnv(3, functools.partial(make_gym, "CartPole-v1", True)),
                          Compose(Labeler(props, CartPoleLabels()),
-                                 *[ConstraintMonitor(c) for c in cs]))
+                                 *stacked_monitors(cs)))
     env.set_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     enforcer = ConstraintEnforcer(
@@ -341,7 +348,7 @@ def test_two_state_conditioned_monitors_combine_their_masks():
     env = TransformedEnv(SerialEnv(2, functools.partial(make_gym, SI, True)),
                          Compose(Labeler(MinAtarLabels.propositions("space_invaders"),
                                          MinAtarLabels("space_invaders")),
-                                 *[ConstraintMonitor(c) for c in cs]))
+                                 *stacked_monitors(cs)))
     env.set_seed(4)
     records = run(env, 120, torch.Generator().manual_seed(4), reset_prob=0.05)
     checked = 0
