@@ -8,10 +8,12 @@ Example:
 
 from __future__ import annotations
 
+from torchrl_fl._lazy import lazy_attributes
+
 from .action_mask import PartialResetActionMask
 from .encoding import AugmentationTransform
 from .history import ActionHistory
-from .labels import AtariBreakoutRAMLabels, Labeler, MinAtarLabels, make_labeler
+from .labels import Labeler, make_labeler
 from .monitor import ConstraintMonitor
 from .potential import POTENTIALS, PotentialShaping
 
@@ -27,3 +29,8 @@ __all__ = [
     "PotentialShaping",
     "make_labeler",
 ]
+
+# The paper's labeling functions live with the games (torchrl_fl.games.labelers), which
+# importing this package does not import: they are loaded on first use.
+__getattr__, __dir__ = lazy_attributes(globals(), dict.fromkeys(
+    ("AtariBreakoutRAMLabels", "MinAtarLabels"), "torchrl_fl.games.labelers"))
