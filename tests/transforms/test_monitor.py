@@ -13,7 +13,7 @@ from torchrl.envs.transforms import ActionMask, Transform
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from tests.transforms._helpers import LR, lr_constraint, make_gym, make_monitored
-from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor
+from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor, ConstraintSet
 from torchrl_fl.automata.dfa import DFA
 
 L, R = 0, 1
@@ -106,10 +106,13 @@ def test_full_mode_ors_into_end_of_life_when_present():
     assert nxt[c.violation_key].item() and nxt["end-of-life"].item() and nxt["done"].item()
 
 
-def test_two_monitors_and_their_masks():
+@pytest.mark.parametrize("declared", ["set", "write_tally"])
+def test_two_monitors_and_their_masks(declared):
     a = lr_constraint(".* l{2}", name="a")
     b = lr_constraint(".* r{2}", name="b")
-    env = TransformedEnv(make_gym(), Compose(ConstraintMonitor(a), ConstraintMonitor(b)))
+    monitors = (ConstraintSet([a, b]) if declared == "set"
+                else Compose(ConstraintMonitor(a, write_tally=True), ConstraintMonitor(b)))
+    env = TransformedEnv(make_gym(), monitors)
     check_env_specs(env)
     env.set_seed(0)
     torch.manual_seed(0)
@@ -121,11 +124,40 @@ def test_two_monitors_and_their_masks():
     assert (rollout["next", "action_mask"].sum(-1) == 1).any()
 
 
+def test_undeclared_stacking_over_one_mask_is_refused_with_the_way_out():
+    a = lr_constraint(".* l{2}", name="a")
+    b = lr_constraint(".* r{2}", name="b")
+    env = TransformedEnv(make_gym(), Compose(ConstraintMonitor(a), ConstraintMonitor(b)))
+    with pytest.raises(ConstraintError, match=(
+            r"ConstraintMonitor\('b'\): the mask 'action_mask' written upstream comes without "
+            r"its tally \('constraints', 'mask_tally'\).*write_tally=True.*ConstraintSet")):
+        env.reset()
+    # the first monitor alone never changes: no other transform rewrote its keys
+    assert ("constraints", "mask_tally") not in env.transform[0].out_keys
+
+
+def test_constraint_set_refuses_what_cannot_be_shared():
+    a = lr_constraint(".* l{2}", name="a")
+    b = lr_constraint(".* r{2}", name="b")
+    with pytest.raises(ConstraintError, match=r"\['state_key'\] would name one entry"):
+        ConstraintSet([a, b], state_key="s")
+    with pytest.raises(ConstraintError, match=r"\['cost_key'\] would name one entry for 2"):
+        ConstraintSet([a, b], cost_key="cost")
+    with pytest.raises(ConstraintError, match=r"distinct, got \['a', 'a'\]"):
+        ConstraintSet([a, a])
+    with pytest.raises(ConstraintError, match="at least one"):
+        ConstraintSet([])
+    with pytest.raises(ConstraintError, match="expects Constraints, got str"):
+        ConstraintSet(["a"])
+    single = ConstraintSet(a, cost_key="cost")
+    assert [m.write_tally for m in single.monitors] == [False]
+    assert [m.write_tally for m in ConstraintSet([a, b]).monitors] == [True, False]
+
+
 def test_action_mask_on_the_outer_env_makes_random_actions_safe():
     c = lr_constraint(".* l{3}")
     d = lr_constraint(".* (r l){2}", name="d")
-    env = TransformedEnv(make_gym(), Compose(ConstraintMonitor(c), ConstraintMonitor(d),
-                                             ActionMask()))
+    env = TransformedEnv(make_gym(), Compose(ConstraintSet([c, d]), ActionMask()))
     env.set_seed(1)
     torch.manual_seed(1)
     rollout = env.rollout(300, break_when_any_done=False)  # actions from env.rand_action
@@ -242,8 +274,7 @@ def test_pickle_and_state_dict_round_trip():
 def test_native_autoreset_restarts_only_the_reset_rows():
     a = lr_constraint(".* l{2}", name="a")
     b = lr_constraint(".* r{2}", name="b")
-    env = TransformedEnv(SerialEnv(3, make_gym),
-                         Compose(ConstraintMonitor(a), ConstraintMonitor(b)))
+    env = TransformedEnv(SerialEnv(3, make_gym), ConstraintSet([a, b]))
     env.set_seed(0)
     td = env.reset()
     td = step_mdp(env.step(td.set("action", torch.eye(2, dtype=torch.int64)[[L, R, L]])))

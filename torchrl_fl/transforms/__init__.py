@@ -1,4 +1,5 @@
-"""TorchRL transforms: the constraint monitor, the action history and the augmentation vector.
+"""TorchRL transforms: the constraint monitor (alone or as a ConstraintSet), the action history
+and the augmentation vector.
 
 Example:
     >>> from torchrl_fl.transforms import ActionHistory, AugmentationTransform, ConstraintMonitor
@@ -11,6 +12,7 @@ from __future__ import annotations
 from torchrl_fl._lazy import lazy_attributes
 
 from .action_mask import PartialResetActionMask
+from .constraint_set import ConstraintSet
 from .encoding import AugmentationTransform
 from .history import ActionHistory
 from .labels import Labeler, make_labeler
@@ -23,6 +25,7 @@ __all__ = [
     "AtariBreakoutRAMLabels",
     "AugmentationTransform",
     "ConstraintMonitor",
+    "ConstraintSet",
     "Labeler",
     "MinAtarLabels",
     "PartialResetActionMask",

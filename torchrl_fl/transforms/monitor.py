@@ -1,5 +1,10 @@
 """The constraint monitor: a TorchRL transform that runs a DFA over the actions taken.
 
+This module holds the transform and its step and reset; the tables it indexes
+are built in :mod:`~torchrl_fl.transforms.monitor_tables`, the combined mask in
+:mod:`~torchrl_fl.transforms.combined_mask`, the specs in
+:mod:`~torchrl_fl.transforms.monitor_specs`.
+
 :class:`ConstraintMonitor` follows TorchRL's ``StepCounter``: the DFA state is
 carried in a TensorDict key, declared in both the observation and the state
 specs (so batched envs pass it to their workers), reset per env with
@@ -23,9 +28,9 @@ and in ``next``, where reset writes ``False`` / ``0``):
 - ``("constraints", "mask_tally")``: float32 ``[*B, 2, A]``, per action the
   number of constraints it would violate at once (``inf`` where the env's
   mask forbids it) and their total severity, summed over monitors; written
-  only where the joint rule of a monitor after this one needs it (every
-  monitor after the first, the first when a monitor after it in this process
-  asks for it, or with ``write_tally=True``);
+  by a monitor declared with ``write_tally=True`` (the first of several
+  monitors over one mask; :class:`~torchrl_fl.transforms.ConstraintSet` does
+  it) and updated by every monitor that joins its mask;
 - ``cost_key`` (off by default): float ``[*B, 1]``, the violation as a cost.
 
 A state-conditioned constraint also reads the labels ``("labels", name)`` of
@@ -38,31 +43,35 @@ for the mask of the next action.
 from __future__ import annotations
 
 import logging
-import math
-from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
-from torchrl.envs.transforms import Compose, Transform, TransformedEnv, VecGymEnvTransform
+from torchrl.data import Composite
+from torchrl.envs.transforms import Transform
 
 from torchrl_fl._fast import get as _get
 from torchrl_fl._fast import set_entries as _set_group
 from torchrl_fl._fast import set_entry as _set
 from torchrl_fl.constraint import Constraint, ConstraintError
-from torchrl_fl.transforms._rows import PackedRows
 from torchrl_fl.transforms.actions import ActionFormat, read_action_format
-from torchrl_fl.transforms.labels import label_keys, minterm_table, read_minterm
-
-#: A state-conditioned step row holds the mask of the labels in ``next`` too
-#: (one gather a step) while the step table has at most this many rows.
-_MAX_FOLDED_ROWS = 2**15
+from torchrl_fl.transforms.combined_mask import CombinedMask
+from torchrl_fl.transforms.labels import label_keys, read_minterm
+from torchrl_fl.transforms.monitor_specs import (
+    declare_outputs,
+    joins_upstream_mask,
+    state_specs,
+    vectorized_gym,
+)
+from torchrl_fl.transforms.monitor_tables import MonitorTables
 
 __all__ = ["ConstraintMonitor"]
 
 logger = logging.getLogger(__name__)
+
+#: The buffers holding what the monitor wrote last (see ``ConstraintMonitor._restart``).
+_LAST_WRITTEN = ("_last_state", "_last_count", "_last_mask", "_last_tally", "_last_flag")
 
 
 class ConstraintMonitor(Transform):
@@ -74,6 +83,11 @@ class ConstraintMonitor(Transform):
     batched env), and, where that AND is empty, applies the joint rule of the
     Semantics page (fewest violating constraints, then least severe, among the
     actions the env's own mask allows) and sets the ``mask_fallback_key`` flag.
+    The joint rule reads the tally of the monitors before it, which the first
+    of them writes only when declared with ``write_tally=True``: build several
+    monitors with :class:`~torchrl_fl.transforms.ConstraintSet`, which does it,
+    or pass ``write_tally=True`` to the first one; a monitor that finds a
+    mask upstream without its tally refuses when the specs are built.
     Reset modes follow the Semantics page: ``"full"`` ORs the violation into
     ``terminated`` and ``done`` (and ``end-of-life`` when present),
     ``"partial"`` writes the start state in ``next`` after a violating step,
@@ -112,10 +126,9 @@ class ConstraintMonitor(Transform):
         tally_key: The per-action tally float32 ``[*B, 2, A]`` carried from
             monitor to monitor: row 0 counts the constraints each action would
             violate at once (``inf`` where the env's mask forbids it), row 1 sums
-            their severities. The joint rule reads it. A monitor that chains on
-            the mask of monitors before it writes it; the first one writes it
-            only if a monitor after it in the same process asks for it (which
-            happens when the specs are built) or with ``write_tally``.
+            their severities. The joint rule reads it. A monitor that joins
+            the mask of monitors before it updates it; the first one writes it
+            with ``write_tally=True``.
         cost_key: If given, also write each violation there as a float cost
             ``[*B, 1]``.
         count_key: The per-episode violation count: ``True`` for
@@ -137,10 +150,11 @@ class ConstraintMonitor(Transform):
             as ``i + A``, for envs that accept negative actions and wrap them
             that way (MinAtar and ALE index their action sets with it). By
             default any action outside ``[0, A)`` is an error.
-        write_tally: Write the tally even when no monitor in this process
-            follows: needed by the one monitor inside a batched env's workers
-            when another monitor outside chains on its mask (that one refuses a
-            mask without its tally, with a message that says so).
+        write_tally: Write the tally, so that monitors after this one (in the
+            same ``Compose``, around this env, or around a batched env whose
+            workers hold this monitor) can join its mask; they refuse a mask
+            without its tally, with a message that says so. A monitor that
+            joins a mask upstream updates the tally it found in any case.
         labels_key: For a state-conditioned constraint, the prefix of the label
             entries ``(labels_key, name)`` (bool ``[*B, 1]``, written by a
             :class:`~torchrl_fl.transforms.Labeler` before the monitor). The
@@ -151,7 +165,8 @@ class ConstraintMonitor(Transform):
     Raises:
         ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
             keys collide; when the specs are built, if the env's action space
-            does not fit it, or the env declares ``mask_key`` itself; at a step,
+            does not fit it, the env declares ``mask_key`` itself, or a mask
+            upstream comes without its tally; at a step,
             if an action is not one of the env's actions.
 
     Example:
@@ -172,6 +187,9 @@ class ConstraintMonitor(Transform):
         2 False
         0 True
     """
+
+    invertible = False
+
 
     invertible = False
 
@@ -199,18 +217,43 @@ class ConstraintMonitor(Transform):
             raise ConstraintError(
                 f"ConstraintMonitor expects a Constraint, got {type(constraint).__name__}."
             )
-        if count_key is True:
-            count_key = constraint.count_key
-        elif count_key is False:
-            count_key = None
-        keys = {
-            "action_key": action_key, "reward_key": reward_key, "mask_key": mask_key,
-            "env_mask_key": env_mask_key, "mask_fallback_key": mask_fallback_key,
-            "tally_key": tally_key, "cost_key": cost_key, "count_key": count_key,
-            "state_key": constraint.state_key if state_key is None else state_key,
-            "violation_key": constraint.violation_key if violation_key is None else violation_key,
-            "end_of_life_key": end_of_life_key,
-        }
+        self.constraint = constraint
+        written = self._read_keys(
+            action_key=action_key, reward_key=reward_key, mask_key=mask_key,
+            env_mask_key=env_mask_key, mask_fallback_key=mask_fallback_key, tally_key=tally_key,
+            cost_key=cost_key, count_key=count_key, state_key=state_key,
+            violation_key=violation_key, end_of_life_key=end_of_life_key)
+        self.lookahead = bool(lookahead)
+        self.wrap_negative_actions = bool(wrap_negative_actions)
+        self.write_tally = bool(write_tally)
+        in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
+        self._label_keys = label_keys(constraint.used_propositions, labels_key)
+        in_keys += self._label_keys
+        super().__init__(in_keys=in_keys, out_keys=[
+            k for k in written if self.write_tally or k != self.tally_key])
+        self._tables = MonitorTables(constraint, self.lookahead)
+        self._plan_writes()
+        self._mask = None if self.mask_key is None else CombinedMask(
+            self.owner, self._mask_t, self._tally_t, self._flag_t, self._env_mask_t)
+        if self._mask is not None:
+            self._mask.configure(joins_upstream=False, writes_tally=self.write_tally)
+        self._format: ActionFormat | None = None
+        self._stop_keys: tuple[NestedKey, ...] = ()
+        self._reward_has_dim = True
+        self._pack_rows()
+        for name in _LAST_WRITTEN:  # nothing written yet: empty
+            self.register_buffer(name, torch.zeros(0), persistent=False)
+
+    def _read_keys(self, **keys: Any) -> list[tuple]:
+        """Check and set the key attributes; returns the keys the monitor writes."""
+        name = self.constraint.name
+        if keys["count_key"] is True:
+            keys["count_key"] = self.constraint.count_key
+        elif keys["count_key"] is False:
+            keys["count_key"] = None
+        for arg in ("state_key", "violation_key"):
+            if keys[arg] is None:
+                keys[arg] = getattr(self.constraint, arg)
         for arg, key in keys.items():
             if key is not None and not isinstance(key, (str, tuple)):
                 raise ConstraintError(f"{arg} must be a nested key or None, got {key!r}.")
@@ -220,7 +263,7 @@ class ConstraintMonitor(Transform):
                 raise ConstraintError(f"{arg} must be a nested key, got None.")
         if self.env_mask_key is not None and self.env_mask_key == self.mask_key:
             raise ConstraintError(
-                f"ConstraintMonitor({constraint.name!r}): mask_key and env_mask_key are both "
+                f"ConstraintMonitor({name!r}): mask_key and env_mask_key are both "
                 f"{self.mask_key!r}; the combined mask needs a key of its own, e.g. "
                 f"env_mask_key={self.env_mask_key!r}, mask_key=('constraints', 'action_mask')."
             )
@@ -232,140 +275,56 @@ class ConstraintMonitor(Transform):
             self.env_mask_key is not None and self.env_mask_key in written
         ):
             raise ConstraintError(
-                f"ConstraintMonitor({constraint.name!r}): the keys it writes must be distinct "
+                f"ConstraintMonitor({name!r}): the keys it writes must be distinct "
                 f"(and differ from env_mask_key={self.env_mask_key!r}); got {written}."
             )
-        self.constraint = constraint
-        self.lookahead = bool(lookahead)
-        self.wrap_negative_actions = bool(wrap_negative_actions)
-        in_keys = [self.action_key] + ([] if self.env_mask_key is None else [self.env_mask_key])
-        self._label_keys = label_keys(constraint.used_propositions, labels_key)
-        in_keys += self._label_keys
-        super().__init__(in_keys=in_keys, out_keys=written)
-        self._written = written
-        self._write_tally = bool(write_tally)
-        self._tally_wanted = self._write_tally  # or asked for downstream, or carried on
-        self._set_tally_wanted(self._write_tally)
-        self._build_tables()
-        self._plan_writes()
-        self._format: ActionFormat | None = None
-        self._stop_keys: tuple[NestedKey, ...] = ()
-        self._chained = False
-        self._alone = True
-        self.__dict__["_kept"] = None
-
-    # --------------------------------------------------------------- tables
-    def _build_tables(self) -> None:
-        """One packed row per ``(state, action)`` for the step, one per state for resets.
-
-        Step row ``a * Q + q`` (action-major, so that an invalid action falls
-        outside the table) holds the state to store after the step (the start
-        state after a violation in ``"partial"`` mode), the violation flag, the
-        penalty, and, for that stored state, the allowed actions and the tally
-        (the number of constraints, here 0 or 1, and the severity each next
-        action would violate with): the rule's raw row, whether it is empty, and
-        the mask of this constraint alone (the joint rule where the raw row is
-        empty). Reset row ``q`` holds the mask fields for state ``q``. See
-        :class:`PackedRows`.
-        """
-        c = self.constraint
-        q, a = c.num_states, c.num_actions
-        m = c.num_labels
-        # folded: step row ((a * M + m) * M + m') * Q + q, with the mask for the labels m'
-        # of next; else step row (a * M + m) * Q + q and the mask rows q * M + m' apart
-        self._folded = c.is_state_conditioned and a * m * m * q <= _MAX_FOLDED_ROWS
-        if c.is_state_conditioned:
-            nxt = c.transition_table.permute(2, 1, 0)  # [A, M, Q]
-            viol = c.violation_table.permute(2, 1, 0)
-            if self._folded:
-                nxt = nxt.unsqueeze(2).expand(a, m, m, q)
-                viol = viol.unsqueeze(2).expand(a, m, m, q)
-            nxt, viol = nxt.reshape(-1), viol.reshape(-1)
-            raw = c.allowed_table(self.lookahead, fallback=False).reshape(q * m, a)
-            tally = torch.stack([c.violation_table.float(), c.severity_table], 2).reshape(
-                q * m, 2, a
-            )
-        else:
-            nxt = c.transition_table.t().reshape(-1)
-            viol = c.violation_table.t().reshape(-1)
-            raw = c.allowed_table(self.lookahead, fallback=False)  # [Q, A], rows may be empty
-            tally = torch.stack([c.violation_table.float(), c.severity_table], 1)  # [Q, 2, A]
-        stored = torch.where(viol, c.start, nxt) if c.reset == "partial" else nxt
-        empty = ~raw.any(-1, keepdim=True)  # [Q, 1]: the rule's row is empty
-        mask = torch.where(empty, _joint_rule(tally), raw)  # this constraint alone
-        penalty = c.penalty_table.index_select(0, nxt).unsqueeze(-1)
-        # the fields on the CPU; _plan_reads packs the ones a step and a reset read
-        self._step_fields = {"state": stored, "violation": viol.unsqueeze(-1), "penalty": penalty}
-        if not c.is_state_conditioned or self._folded:  # the mask rows, in the step row
-            rows = stored
-            if self._folded:  # mask row stored * M + m' (m' cycles fastest but for q)
-                labels_next = torch.arange(m).reshape(1, 1, m, 1).expand(a, m, m, q)
-                rows = stored * m + labels_next.reshape(-1)
-            self._step_fields.update({
-                "mask": mask.index_select(0, rows), "raw": raw.index_select(0, rows),
-                "fallback": empty.index_select(0, rows), "tally": tally.index_select(0, rows),
-            })
-        self._num_labels = m
-        # labels code -> minterm index; None where every code is a minterm (the identity)
-        k = len(c.used_propositions)
-        self._label_lut = None if len(c.minterms) == 2**k else minterm_table(c.minterms)
-        self._reset_fields = {"mask": mask, "raw": raw, "fallback": empty, "tally": tally}
-        self._start = torch.tensor(c.start, dtype=torch.int64)
-        self._has_penalty = bool(penalty.any())
-        self._num_letters = a
-        self._num_states = q
-        self._reward_has_dim = True
-        self._alone = True
-        self._plan_reads()
+        return written
 
     @property
-    def _needs_tally(self) -> bool:
-        """Whether the rows hold the tally (to write it, or for the joint rule over masks)."""
-        return self.mask_key is not None and (self._tally_wanted or not self._alone)
+    def owner(self) -> str:
+        """How messages name this monitor: ``ConstraintMonitor('name')``."""
+        return f"ConstraintMonitor({self.constraint.name!r})"
 
-    def _plan_reads(self) -> None:
-        """Which fields a step and a reset read, packed into the rows they gather.
+    # --------------------------------------------------------------- tables
+    def _pack_rows(self) -> None:
+        """Pack the table rows with the fields a step and a reset read.
 
-        No mask: no mask, tally or flag. Alone (no monitor upstream, no env mask):
-        the monitor's own mask and flag, written as they are, and its tally only if
-        it writes it. Otherwise the rule's raw row, to AND with the others, the
-        flag and the tally. The rows hold those fields only, so that a gather
-        fetches no more bytes than the step uses.
+        No mask: no mask field. Standalone (no monitor upstream, no env mask):
+        the monitor's own mask and flag, written as they are, and its tally only
+        if it writes it. Otherwise the rule's raw row, to AND with the others,
+        the flag and the tally.
         """
-        fields = ["state", "violation"]
-        own = ["mask" if self._alone else "raw", "fallback"]
-        if self._needs_tally:
-            own.append("tally")
-        if self.mask_key is not None and (not self._label_keys or self._folded):
-            fields += own
-        if self._has_penalty:
-            fields.append("penalty")
-        squeeze = () if self._reward_has_dim else ("penalty",)
-        device = self._start.device
-        self._step_rows = PackedRows(**{f: self._step_fields[f] for f in fields}).to(device)
-        self._reset_rows = PackedRows(**{f: self._reset_fields[f] for f in own}).to(device)
-        self._step_reader = self._step_rows.reader(*fields, squeeze=squeeze)
-        self._reset_reader = self._reset_rows.reader(*own)
-
-    def _tables_to(self, device: Any) -> None:
-        self._start = self._start.to(device)
-        if self._label_lut is not None:
-            self._label_lut = self._label_lut.to(device)
-        self._plan_reads()
-        kept = self.__dict__.get("_kept")
-        if kept is not None:
-            self.__dict__["_kept"] = _tree_to(kept, device)
+        fields = None
+        if self._mask is not None:
+            fields = ["mask" if self._mask.standalone else "raw", "fallback"]
+            if self._mask.reads_tally:
+                fields.append("tally")
+        self._tables.pack(fields, with_penalty=self._tables.has_penalty,
+                          squeeze_penalty=not self._reward_has_dim)
 
     def _apply(self, fn: Any, recurse: bool = True) -> ConstraintMonitor:
-        # The tables are plain int64/bool attributes, not buffers: a dtype cast
+        # The tables and the last-written buffers keep their dtypes: a dtype cast
         # (``.to(torch.float64)``, ``.half()``, even ``.type(...)``) must not touch
         # them. Only the device a probe tensor goes to is followed.
-        out = super()._apply(fn, recurse)
-        device = fn(torch.empty(0, device=self._start.device)).device
-        if device != self._start.device:
-            self._tables_to(device)
+        last = {name: self._buffers.pop(name) for name in _LAST_WRITTEN}
+        try:
+            out = super()._apply(fn, recurse)
+        finally:
+            self._buffers.update(last)
+        device = fn(torch.empty(0, device=self._tables.device)).device
+        if device != self._tables.device:
+            self._move_to(device)
         self._format = None  # re-read the (possibly moved) parent on next use
         return out
+
+    def _move_to(self, device: torch.device) -> None:
+        """Move the tables and the last-written buffers to ``device``."""
+        self._tables.to(device)
+        self._pack_rows()
+        for name in _LAST_WRITTEN:
+            value = self._buffers[name]
+            if value is not None:
+                self._buffers[name] = value.to(device)
 
     def set_container(self, container: Any) -> None:  # noqa: D102
         super().set_container(container)
@@ -404,31 +363,47 @@ class ConstraintMonitor(Transform):
         if group:
             _set_group(td, self._prefix, group)
 
-    # ------------------------------------------------------ parent-dependent
-    @property
-    def _who(self) -> str:
-        return f"ConstraintMonitor({self.constraint.name!r})"
+    def _remember(self, state: torch.Tensor, count: torch.Tensor | None,
+                  combined: tuple | None) -> None:
+        """Keep what was written last in the buffers, for the rows a partial reset keeps."""
+        buffers = self._buffers
+        buffers["_last_state"] = state
+        buffers["_last_count"] = count
+        if combined is not None:
+            buffers["_last_mask"], buffers["_last_tally"], buffers["_last_flag"] = combined
 
+    def _last_written(self, batch: torch.Size) -> tuple | None:
+        """``(state, count, combined)`` written last, if for a batch of this shape."""
+        buffers = self._buffers
+        state = buffers["_last_state"]
+        if state is None or state.shape != batch:
+            return None
+        mask = buffers["_last_mask"]
+        combined = None if mask is None or mask.shape[:-1] != batch else (
+            mask, buffers["_last_tally"], buffers["_last_flag"])
+        return state, buffers["_last_count"], combined
+
+    # ------------------------------------------------------ parent-dependent
     def _configure(self, env: Any) -> None:
         """Read the parent's action and done specs once (never on the hot path)."""
-        who = self._who
+        who = self.owner
         self._format = read_action_format(env, self.action_key, self.constraint.num_actions, who,
                                           self.wrap_negative_actions)
         reward_spec = env.full_reward_spec.get(self.reward_key, None)
-        if self._has_penalty and reward_spec is None:
+        if self._tables.has_penalty and reward_spec is None:
             raise ConstraintError(
                 f"{who}: the penalty needs a reward at {self.reward_key!r}, which the env does "
                 f"not declare; expected one of {list(env.full_reward_spec.keys(True, True))}."
             )
         self._reward_has_dim = reward_spec is None or len(reward_spec.shape) > len(env.batch_size)
-        self._plan_reads()
-        if self.constraint.reset == "full" and _vectorized_gym(env):
+        self._pack_rows()
+        if self.constraint.reset == "full" and vectorized_gym(env):
             raise ConstraintError(
                 f"{who}: reset='full' cannot end single episodes of a GymEnv(num_envs=...), "
                 "whose vector env resets itself; use a SerialEnv/ParallelEnv of single "
                 "GymEnvs, or reset='partial'."
             )
-        if self.env_mask_key is not None and _vectorized_gym(env):
+        if self.env_mask_key is not None and vectorized_gym(env):
             raise ConstraintError(
                 f"{who}: env_mask_key={self.env_mask_key!r} cannot be read for the rows a "
                 "GymEnv(num_envs=...) resets itself (its reset observation never reaches the "
@@ -437,8 +412,8 @@ class ConstraintMonitor(Transform):
         if self.constraint.reset == "full":
             self._stop_keys = tuple(k for k in env.done_keys if k in ("done", "terminated"))
         device = env.device
-        if device is not None and self._start.device != torch.device(device):
-            self._tables_to(device)
+        if device is not None and self._tables.device != torch.device(device):
+            self._move_to(torch.device(device))
 
     def _ensure_configured(self) -> None:
         """Build the env's specs (which configures and validates) if not done yet."""
@@ -446,86 +421,11 @@ class ConstraintMonitor(Transform):
             container = self.container
             if container is None:
                 raise ConstraintError(
-                    f"ConstraintMonitor({self.constraint.name!r}) has no parent env; "
-                    "use it inside a TransformedEnv."
+                    f"{self.owner} has no parent env; use it inside a TransformedEnv."
                 )
             container.output_spec  # noqa: B018  (computing the specs calls _configure)
             if self._format is None:
                 self._configure(self.parent)
-
-    def _check_mask_specs(self, observation_spec: Composite) -> None:
-        """Chain on a mask declared by monitors upstream; refuse one the env declares."""
-        who, n = self._who, self._num_letters
-        for key in (self.mask_key, self.env_mask_key):
-            spec = None if key is None else observation_spec.get(key, None)
-            if spec is not None and spec.shape[-1] != n:
-                raise ConstraintError(
-                    f"{who}: the env declares {key!r} with shape {tuple(spec.shape)}; expected "
-                    f"last dim {n} (the number of actions)."
-                )
-        if self.env_mask_key is not None and observation_spec.get(self.env_mask_key, None) is None:
-            raise ConstraintError(
-                f"{who}: env_mask_key={self.env_mask_key!r} is not in the env's observation "
-                f"spec; expected one of {list(observation_spec.keys(True, True))}."
-            )
-        existing = observation_spec.get(self.mask_key, None)
-        upstream = existing is not None and (
-            observation_spec.get(self.mask_fallback_key, None) is not None
-        )
-        if existing is not None and not upstream:
-            raise ConstraintError(
-                f"{who}: the env declares {self.mask_key!r} itself (no ConstraintMonitor "
-                "upstream writes it), and a monitor never writes into a key the env reads. "
-                f"Keep them apart: ConstraintMonitor(..., env_mask_key={self.mask_key!r}, "
-                "mask_key=('constraints', 'action_mask')), and ActionMask(action_key="
-                f"{self.action_key!r}, mask_key=('constraints', 'action_mask'))."
-            )
-        if not upstream and any(
-            observation_spec.get(k, None) is not None for k in (self.tally_key,
-                                                                self.mask_fallback_key)
-        ):
-            raise ConstraintError(
-                f"{who}: {self.tally_key!r} or {self.mask_fallback_key!r} is already written "
-                f"upstream, by a monitor whose mask is not at {self.mask_key!r}; monitors with "
-                "separate masks need separate tally_key and mask_fallback_key."
-            )
-        if upstream and observation_spec.get(self.tally_key, None) is None:
-            self._ask_upstream_for_tally()
-        self._chained = upstream
-        self._alone = not upstream and self.env_mask_key is None
-        # a monitor after another carries the tally on (one further on may need it)
-        self._set_tally_wanted(self._write_tally or upstream or self.__dict__.get("_asked", False))
-        self._plan_reads()
-
-    def _ask_upstream_for_tally(self) -> None:
-        """Make the monitors upstream that write this mask write their tally too.
-
-        A monitor alone writes no tally; the first monitor after it asks for it
-        here, when it reads the specs. Only monitors in this process can be asked.
-        """
-        keys = (self.mask_key, self.tally_key, self.mask_fallback_key)
-        found = [m for m in _monitors_before(self)
-                 if (m.mask_key, m.tally_key, m.mask_fallback_key) == keys]
-        if not found:
-            raise ConstraintError(
-                f"{self._who}: the mask {self.mask_key!r} written upstream comes without its "
-                f"tally {self.tally_key!r}, which the joint rule needs, and the monitor that "
-                "writes it is out of reach (inside a batched env's workers?). Pass "
-                "write_tally=True to that monitor."
-            )
-        for monitor in found:
-            monitor._request_tally()
-
-    def _request_tally(self) -> None:
-        self.__dict__["_asked"] = True
-        if not self._tally_wanted:
-            self._set_tally_wanted(True)
-            self._plan_reads()
-
-    def _set_tally_wanted(self, wanted: bool) -> None:
-        """Write the tally or not; ``out_keys`` lists it only when written."""
-        self._tally_wanted = wanted
-        self.out_keys = [k for k in self._written if wanted or k != self.tally_key]
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Declare the state, violation, count, cost, mask, tally and flag entries."""
@@ -533,33 +433,19 @@ class ConstraintMonitor(Transform):
         missing = [k for k in self._label_keys if observation_spec.get(k, None) is None]
         if missing:
             raise ConstraintError(
-                f"{self._who}: the constraint reads the labels {missing}, which the env does not "
-                "declare; expected a Labeler of these propositions before the monitor, e.g. "
+                f"{self.owner}: the constraint reads the labels {missing}, which the env does "
+                "not declare; expected a Labeler of these propositions before the monitor, e.g. "
                 "TransformedEnv(env, Compose(Labeler(propositions, fn), ConstraintMonitor(c)))."
             )
-        batch = observation_spec.shape
-        device = observation_spec.device
-        if self.mask_key is not None:
-            self._check_mask_specs(observation_spec)
-            n = self._num_letters
-            observation_spec[self.mask_key] = Binary(
-                n=n, shape=(*batch, n), device=device, dtype=torch.bool
-            )
-            if self._tally_wanted:
-                observation_spec[self.tally_key] = Unbounded(
-                    shape=(*batch, 2, n), device=device, dtype=torch.float32
-                )
-            observation_spec[self.mask_fallback_key] = Categorical(
-                2, shape=(*batch, 1), device=device, dtype=torch.bool
-            )
-        observation_spec[self.violation_key] = Categorical(
-            2, shape=(*batch, 1), device=device, dtype=torch.bool
-        )
-        if self.cost_key is not None:
-            observation_spec[self.cost_key] = Unbounded(
-                shape=(*batch, 1), device=device, dtype=torch.float32
-            )
-        for key, spec in self._state_specs(batch, device).items():
+        if self._mask is not None:
+            joins = joins_upstream_mask(self, observation_spec)
+            # a monitor joining a mask updates the tally it found there
+            self._mask.configure(joins_upstream=joins, writes_tally=self.write_tally or joins)
+            self._pack_rows()
+        declare_outputs(self, observation_spec,
+                        writes_tally=self._mask is not None and self._mask.writes_tally)
+        batch, device = observation_spec.shape, observation_spec.device
+        for key, spec in state_specs(self, batch, device).items():
             observation_spec[key] = spec
         return observation_spec
 
@@ -569,73 +455,9 @@ class ConstraintMonitor(Transform):
             input_spec["full_state_spec"] = Composite(
                 shape=input_spec.shape, device=input_spec.device
             )
-        for key, spec in self._state_specs(input_spec.shape, input_spec.device).items():
+        for key, spec in state_specs(self, input_spec.shape, input_spec.device).items():
             input_spec[("full_state_spec", *_as_tuple(key))] = spec
         return input_spec
-
-    def _state_specs(self, batch: Sequence[int], device: Any) -> dict[NestedKey, Any]:
-        specs: dict[NestedKey, Any] = {
-            self.state_key: Categorical(
-                self._num_states, shape=tuple(batch), device=device, dtype=torch.int64
-            )
-        }
-        if self.count_key is not None:
-            specs[self.count_key] = Bounded(
-                low=0, high=torch.iinfo(torch.int64).max, shape=(*batch, 1),
-                device=device, dtype=torch.int64,
-            )
-        return specs
-
-    # ----------------------------------------------------------------- masks
-    def _combine(self, out: TensorDictBase, own: Sequence[torch.Tensor]) -> tuple:
-        """Write the combined mask, tally and flag into ``out`` (reset output or ``next``).
-
-        ``own`` is this monitor's ``(mask, fallback, tally)``: alone, its mask
-        (the joint rule already applied to its own empty rows), otherwise the
-        raw row of its rule; whether that row is empty; and its tally. Monitors
-        upstream wrote theirs into ``out`` already; the env's own mask is in
-        ``out`` too. Returns the written ``(mask, tally, flag)``.
-        """
-        mask, flag = own[0], own[1]  # mask: the raw row unless alone
-        tally = own[2] if len(own) > 2 else None
-        if not self._alone:
-            if self._chained:
-                upstream = _get(out, self._mask_t)
-                if upstream is not None:
-                    mask = mask & upstream
-                    up_tally = _get(out, self._tally_t)
-                    if up_tally is not None:
-                        tally = tally + up_tally
-                    up_flag = _get(out, self._flag_t)
-                    if up_flag is not None:
-                        flag = flag | up_flag
-            if self._env_mask_t is not None:
-                env_mask = _get(out, self._env_mask_t)
-                if env_mask is None:
-                    raise ConstraintError(
-                        f"{self._who}: the env's mask {self.env_mask_key!r} is missing from "
-                        "its output; expected the key the env declares (env_mask_key)."
-                    )
-                if env_mask.dtype != torch.bool:
-                    env_mask = env_mask.bool()
-                mask = mask & env_mask
-                count, severity = tally.unbind(-2)
-                tally = torch.stack([count.masked_fill(~env_mask, math.inf), severity], -2)
-            flag = flag | ~mask.any(-1, keepdim=True)
-            # on the CPU, skip the rule when no row needs it; elsewhere never synchronize
-            if flag.device.type != "cpu" or bool(flag.any()):
-                mask = torch.where(flag, _joint_rule(tally), mask)
-        _set(out, self._mask_t, mask)
-        if not self._tally_wanted:
-            tally = None
-            _set(out, self._flag_t, flag)
-        elif self._tally_t[:-1] == self._flag_t[:-1]:
-            _set_group(out, self._tally_t[:-1], {self._tally_t[-1]: tally,
-                                                 self._flag_t[-1]: flag})
-        else:
-            _set(out, self._tally_t, tally)
-            _set(out, self._flag_t, flag)
-        return mask, tally, flag
 
     # ---------------------------------------------------------------- reset
     def _reset(
@@ -658,21 +480,19 @@ class ConstraintMonitor(Transform):
         The rows that do not reset keep their state, count and combined mask,
         tally and flag. The state and count are read from ``tensordict``, or,
         when TorchRL stripped them from it (``maybe_reset``/``step_and_maybe_reset``
-        reset with only the ``_reset`` entries), taken from what this monitor
-        wrote last; so are the combined mask, tally and flag (never part of the
-        reset input). A batched env's reset output is not read for those rows (it
-        may hold what its workers wrote at their last reset). So the reset
-        output, and transforms after the monitor such as ``ActionMask``, see
-        every row's true state and mask.
+        reset with only the ``_reset`` entries), taken from the buffers holding
+        what this monitor wrote last; so are the combined mask, tally and flag
+        (never part of the reset input). A batched env's reset output is not read
+        for those rows (it may hold what its workers wrote at their last reset).
+        So the reset output, and transforms after the monitor such as
+        ``ActionMask``, see every row's true state and mask.
         """
         self._ensure_configured()
         batch = tensordict_reset.batch_size
         reset = _get(tensordict, ("_reset",))
         if reset is not None and bool(reset.all()):
             reset = None
-        kept = self.__dict__.get("_kept")
-        if kept is not None and kept[0].shape != batch:
-            kept = None
+        last = self._last_written(batch)
         old: dict[str, torch.Tensor | None] = {}
         state = None
         if reset is not None:
@@ -680,18 +500,45 @@ class ConstraintMonitor(Transform):
             if state is not None:
                 old = {slot: _get(tensordict, self._entry_keys[slot])
                        for slot in self._DTYPES if slot in self._entry_keys}
-            elif kept is not None:
-                state, old["count"] = kept[0], kept[1]
-        values: dict[str, torch.Tensor] = {}
+            elif last is not None:
+                state, old["count"] = last[0], last[1]
         if state is None:
             reset = None
-            state = self._start.expand(batch).clone()
+        elif reset is not None:
+            reset = reset.reshape(state.shape)
+        values = self._restarted_values(state, reset, old, batch)
+        state = values["state"]
+        self._write(tensordict_reset, values)
+        combined = None
+        if self._mask is not None:
+            tables = self._tables
+            if self._label_keys:
+                own = self._mask_fields(tensordict_reset, state, "reset output")
+            else:
+                own = tables.reset_rows.unpack(tables.reset_rows.gather(state),
+                                               tables.reset_reader)
+            combined = self._mask.write(tensordict_reset, own)
+            if reset is not None and last is not None and last[2] is not None:
+                # the input never holds the mask (not a state entry): the last written one
+                combined = self._mask.keep_rows(tensordict_reset, reset, combined, last[2])
+        self._remember(state, values.get("count"), combined)
+        return tensordict_reset
+
+    def _restarted_values(self, state: torch.Tensor | None, reset: torch.Tensor | None,
+                          old: dict, batch: torch.Size) -> dict[str, torch.Tensor]:
+        """The violation, count, cost and state after a reset (every row when ``state`` is None).
+
+        ``reset`` is shaped like ``state``; ``old`` holds the violation, count
+        and cost of the rows that do not reset, where known.
+        """
+        values: dict[str, torch.Tensor] = {}
+        if state is None:
+            state = self._tables.start.expand(batch).clone()
             for slot, dtype in self._DTYPES.items():
                 if slot in self._entry_keys:
                     values[slot] = torch.zeros((*batch, 1), dtype=dtype, device=state.device)
         else:
-            reset = reset.reshape(state.shape)
-            state = torch.where(reset, self._start, state)
+            state = torch.where(reset, self._tables.start, state)
             flag = reset.unsqueeze(-1)
             for slot, dtype in self._DTYPES.items():
                 if slot in self._entry_keys:
@@ -702,35 +549,7 @@ class ConstraintMonitor(Transform):
                         else prev.masked_fill(flag, 0)
                     )
         values["state"] = state
-        self._write(tensordict_reset, values)
-        combined = None
-        if self._mask_t is not None:
-            rows = self._reset_rows
-            if self._label_keys:
-                own = self._mask_fields(tensordict_reset, state, "reset output")
-            else:
-                own = rows.unpack(rows.gather(state), self._reset_reader)
-            combined = self._combine(tensordict_reset, own)
-            if reset is not None and kept is not None and kept[2] is not None:
-                # the input never holds the mask (not a state entry): the kept one
-                combined = self._keep_rows(tensordict_reset, reset, combined, kept[2])
-        self.__dict__["_kept"] = (state, values.get("count"), combined)
-        return tensordict_reset
-
-    def _keep_rows(self, out: TensorDictBase, reset: torch.Tensor, fresh: tuple,
-                   previous: tuple) -> tuple:
-        """Fresh values where the env resets, the previous ones elsewhere; written to ``out``."""
-        mask_reset = reset.unsqueeze(-1)
-        mask = torch.where(mask_reset, fresh[0], previous[0])
-        tally = fresh[1]
-        if tally is not None and previous[1] is not None:
-            tally = torch.where(mask_reset.unsqueeze(-1), tally, previous[1])
-        flag = torch.where(mask_reset, fresh[2], previous[2])
-        _set(out, self._mask_t, mask)
-        if tally is not None:
-            _set(out, self._tally_t, tally)
-        _set(out, self._flag_t, flag)
-        return mask, tally, flag
+        return values
 
     # ----------------------------------------------------------------- step
     def _letter_rows(self, tensordict: TensorDictBase, state: torch.Tensor,
@@ -743,23 +562,24 @@ class ConstraintMonitor(Transform):
         action = _get(tensordict, self._action_t)
         if action is None:
             raise ConstraintError(
-                f"ConstraintMonitor({self.constraint.name!r}): the action key "
+                f"{self.owner}: the action key "
                 f"{self.action_key!r} is missing from the step's input tensordict."
             )
         if self._label_keys:
-            m, q = self._num_labels, self._num_states
+            tables = self._tables
+            m, q = tables.num_labels, tables.num_states
             label = self._minterm(tensordict, state, "step's input")
-            if self._folded:
+            if tables.folded:
                 following = self._minterm(next_tensordict, state, "step's output ('next')")
                 label = torch.add(following, label, alpha=m)
                 return self._format.rows(action, torch.add(state, label, alpha=q), m * m * q)
             return self._format.rows(action, torch.add(state, label, alpha=q), m * q)
-        return self._format.rows(action, state, self._num_states)
+        return self._format.rows(action, state, self._tables.num_states)
 
     def _minterm(self, tensordict: TensorDictBase, state: torch.Tensor, where: str) -> torch.Tensor:
         """The minterm index ``[*B]`` of the labels in ``tensordict`` (negative if ruled out)."""
-        return read_minterm(tensordict, self._label_keys, self._label_lut, state.shape,
-                            self._who, where)
+        return read_minterm(tensordict, self._label_keys, self._tables.label_lut, state.shape,
+                            self.owner, where)
 
     def _out_of_range(self, tensordict: TensorDictBase, state: torch.Tensor,
                       next_tensordict: TensorDictBase | None = None) -> ConstraintError:
@@ -768,15 +588,16 @@ class ConstraintMonitor(Transform):
             return error
         if self._label_keys:
             error = self._impossible_labels(tensordict, state, "step's input")
-            if error is None and self._folded:
+            if error is None and self._tables.folded:
                 error = self._impossible_labels(next_tensordict, state, "step's output ('next')")
             if error is not None:
                 return error
-        bad = (state < 0) | (state >= self._num_states)
+        num_states = self._tables.num_states
+        bad = (state < 0) | (state >= num_states)
         where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() and bad.any() else ()
         return ConstraintError(
-            f"{self._who}: invalid DFA state {state[where].item()} in env {where} at "
-            f"{self.state_key!r}; expected a state in [0, {self._num_states})."
+            f"{self.owner}: invalid DFA state {state[where].item()} in env {where} at "
+            f"{self.state_key!r}; expected a state in [0, {num_states})."
         )
 
     def _impossible_labels(
@@ -789,20 +610,21 @@ class ConstraintMonitor(Transform):
         row = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
         got = {k[-1]: bool(_get(tensordict, k).reshape(state.shape)[row]) for k in self._label_keys}
         return ConstraintError(
-            f"{self._who}: the labels {got} in env {row} of the {where} are ruled out by the "
+            f"{self.owner}: the labels {got} in env {row} of the {where} are ruled out by the "
             f"declarations {self.constraint.propositions!r}; expected one of the minterms "
             f"{list(self.constraint.minterms)} of {list(self.constraint.used_propositions)}."
         )
 
     def _mask_fields(self, out: TensorDictBase, state: torch.Tensor, where: str) -> tuple:
         """The mask fields for ``state`` under the labels in ``out`` (state-conditioned)."""
-        rows = self._reset_rows
-        index = torch.add(self._minterm(out, state, where), state, alpha=self._num_labels)
+        rows = self._tables.reset_rows
+        index = torch.add(self._minterm(out, state, where), state,
+                          alpha=self._tables.num_labels)
         try:
             got = rows.gather(index)
         except IndexError:
             raise self._impossible_labels(out, state, where) from None
-        return rows.unpack(got, self._reset_reader)
+        return rows.unpack(got, self._tables.reset_reader)
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
@@ -812,17 +634,17 @@ class ConstraintMonitor(Transform):
         state = _get(tensordict, self._entry_keys["state"])
         if state is None:
             raise ConstraintError(
-                f"ConstraintMonitor({self.constraint.name!r}): {self.state_key!r} is missing "
-                "from the step's input; step from the output of env.reset() (or of "
-                "step_mdp on the previous step)."
+                f"{self.owner}: {self.state_key!r} is missing from the step's input; step "
+                "from the output of env.reset() (or of step_mdp on the previous step)."
             )
-        rows = self._step_rows
+        tables = self._tables
+        rows = tables.step_rows
         idx = self._letter_rows(tensordict, state, next_tensordict)
         try:
             got = rows.gather(idx)
         except IndexError:
             raise self._out_of_range(tensordict, state, next_tensordict) from None
-        fields = rows.unpack(got, self._step_reader)
+        fields = rows.unpack(got, tables.step_reader)
         state, violation = fields[0], fields[1]
         values = {"state": state, "violation": violation}
         if "count" in self._entry_keys:
@@ -831,7 +653,7 @@ class ConstraintMonitor(Transform):
         if "cost" in self._entry_keys:
             values["cost"] = violation.float()
         self._write(next_tensordict, values)
-        if self._has_penalty:
+        if tables.has_penalty:
             reward = _get(next_tensordict, self._reward_t)
             penalty = fields[-1]
             if penalty.dtype != reward.dtype:
@@ -844,20 +666,20 @@ class ConstraintMonitor(Transform):
             if eol is not None:
                 next_tensordict.set(self.end_of_life_key, eol | violation)
         combined = None
-        if self._mask_t is not None:
-            if self._label_keys and not self._folded:
-                own = self._mask_fields(next_tensordict, state, "step's output ('next')")
+        if self._mask is not None:
+            if tables.step_has_mask:
+                own = fields[2:5 if self._mask.reads_tally else 4]
             else:
-                own = fields[2:5 if self._needs_tally else 4]
-            combined = self._combine(next_tensordict, own)
-        self.__dict__["_kept"] = (state, values.get("count"), combined)
+                own = self._mask_fields(next_tensordict, state, "step's output ('next')")
+            combined = self._mask.write(next_tensordict, own)
+        self._remember(state, values.get("count"), combined)
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Not supported: the monitor is stateful and runs inside an env."""
         raise ConstraintError(
-            f"ConstraintMonitor({self.constraint.name!r}) only runs inside an env "
-            "(its step and reset); it cannot be applied to stored data."
+            f"{self.owner} only runs inside an env (its step and reset); it cannot be "
+            "applied to stored data."
         )
 
     def __repr__(self) -> str:
@@ -865,61 +687,6 @@ class ConstraintMonitor(Transform):
             f"{type(self).__name__}(constraint={self.constraint.name!r}, "
             f"reset={self.constraint.reset!r}, mask_key={self.mask_key!r})"
         )
-
-
-def _tree_to(value: Any, device: Any) -> Any:
-    if isinstance(value, tuple):
-        return tuple(_tree_to(v, device) for v in value)
-    return None if value is None else value.to(device)
-
-
-def _joint_rule(tally: torch.Tensor) -> torch.Tensor:
-    """The actions to allow where no action is allowed: ``[*B, 2, A] -> [*B, A]``.
-
-    Among the actions the env allows (finite count), those violating the fewest
-    constraints, then among them the least severe. All False only where the
-    env's own mask is.
-    """
-    count, severity = tally.unbind(-2)
-    best = count == count.amin(-1, keepdim=True)
-    best = best & (count < math.inf)
-    severity = severity.masked_fill(~best, math.inf)
-    return best & (severity == severity.amin(-1, keepdim=True))
-
-
-def _monitors_before(monitor: ConstraintMonitor) -> list[ConstraintMonitor]:
-    """The monitors of this process that come before ``monitor`` in its env stack.
-
-    Walks the env that contains it (its ``Compose`` in order, up to it) and then
-    the transformed envs it wraps (``parent`` would give clones).
-    """
-
-    def flat(transform: Any) -> list[Any]:
-        if isinstance(transform, Compose):
-            return [leaf for t in transform for leaf in flat(t)]
-        return [transform]
-
-    found: list[ConstraintMonitor] = []
-    env = monitor.container
-    first = True
-    while isinstance(env, TransformedEnv):
-        for t in flat(env.transform):
-            if first and t is monitor:
-                break
-            if isinstance(t, ConstraintMonitor):
-                found.append(t)
-        first = False
-        env = env.base_env
-    return found
-
-
-def _vectorized_gym(env: Any) -> bool:
-    """Whether ``env`` wraps a gymnasium vector env (TorchRL adds a VecGymEnvTransform)."""
-    transform = getattr(env, "transform", None)
-    if transform is None:
-        return False
-    transforms = list(transform) if isinstance(transform, Compose) else [transform]
-    return any(isinstance(t, VecGymEnvTransform) for t in transforms)
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
