@@ -28,12 +28,14 @@ the number of envs:
    clipping and shaping, so logs report the game score.
 3. ``SignTransform`` on the reward when ``reward_clip`` (Atari training).
 4. The ``Labeler`` that the constraints' state-conditioned presets name
-   (:func:`torchrl_fl.automata.presets.labeling_for` the game: exactly one
+   (:func:`torchrl_fl.games.labelings.labeling_for` the game: exactly one
    labeler per game, reading the entry it names), if any constraint reads labels.
 5. One ``ConstraintMonitor`` per constraint: DFA states, violations, the
-   per-episode violation count, the ``"action_mask"``; the penalty is added to
-   the (clipped) reward only when ``shaping=True``, so a violation costs the
-   full penalty, as in the paper.
+   per-episode violation count, the ``"action_mask"`` (ANDed over the
+   monitors: each but the last writes its tally, ``write_tally=True``, for
+   the next one's joint rule); the penalty is added to the (clipped) reward
+   only when ``shaping=True``, so a violation costs the full penalty, as in
+   the paper.
 6. ``ActionHistory(k)`` for the ``action-history`` method.
 7. ``StepCounter`` (episode lengths).
 """
@@ -42,7 +44,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import gymnasium
 import numpy as np
@@ -64,13 +66,17 @@ from torchrl.envs import (
     SerialEnv,
     SignTransform,
     StepCounter,
+    Transform,
     TransformedEnv,
 )
 
+from torchrl_fl.automata import ActionAlphabet, Propositions, presets
 from torchrl_fl.constraint import Constraint
-from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
+from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig, check_choice, check_int
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.experiments.options import setting
+from torchrl_fl.games import labelings
+from torchrl_fl.games.envs import alphabet_for
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -189,9 +195,7 @@ def check_game(game: str) -> None:
 
 
 def _alphabet(game: str):
-    from torchrl_fl.automata import presets
-
-    return presets.alphabet_for(game)  # registers the ALE and MinAtar ids; cached per id
+    return alphabet_for(game)  # registers the ALE and MinAtar ids; cached per id
 
 
 def make_constraints(
@@ -239,8 +243,6 @@ def make_constraints(
     if repeated:
         raise ConfigError(f"Constraint {repeated[0]!r} is named more than once in {list(names)}: "
                           "expected distinct preset names.")
-    from torchrl_fl.automata import presets
-
     alphabet = _alphabet(game)
     for name in names:
         presets.check_applies(name, game, alphabet, option="game")
@@ -252,17 +254,17 @@ def make_constraints(
 
 def _labeling(game: str, constraints: Sequence[Constraint]):
     """The labeling of ``game`` if the constraints read labels; refuse labels it does not write."""
-    from torchrl_fl.automata import Propositions, presets
-
     labeled = [c for c in constraints if c.is_state_conditioned]
     if not labeled:
         return None
-    labeling = presets.labeling_for(game)
+    labeling = labelings.labeling_for(game)
     if labeling is None:
+        games = {n: labelings.labeling_of(n).envs[-1]
+                 for n in labelings.state_conditioned_names()}
         raise ConfigError(
             f"Constraint {labeled[0].name!r} reads the labels {list(labeled[0].used_propositions)}"
             f", but {game!r} has no labeler; the state-conditioned presets and their games: "
-            f"{ {n: presets.labeling_of(n).envs[-1] for n in presets.state_conditioned_names()} }."
+            f"{games}."
         )
     written = Propositions(labeling.propositions, exclusive=labeling.exclusive)
     for c in labeled:
@@ -271,7 +273,7 @@ def _labeling(game: str, constraints: Sequence[Constraint]):
                 f"Constraint {c.name!r} reads labels declared as {c.propositions!r}, but the "
                 f"labeler of {game!r} ({labeling.labeler_call}) writes {written!r}; expected a "
                 f"constraint over them, e.g. make_constraints({game!r}, "
-                f"{list(presets.state_conditioned_for(game))})."
+                f"{list(labelings.state_conditioned_for(game))})."
             )
     return labeling
 
@@ -429,12 +431,39 @@ def make_env(
         >>> td["next", "constraints", "no-1d-dithering", "violation"].shape
         torch.Size([3, 1])
     """
-    if method not in METHODS:
-        raise ConfigError(f"method={method!r} is not a method; expected one of {METHODS}.")
-    for name, value in (("num_envs", num_envs), ("history_k", history_k),
-                        ("frame_stack", frame_stack), ("frame_skip", frame_skip)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ConfigError(f"{name}={value!r} must be an int >= 1.")
+    alphabet = _check_stack(game, constraints, method, num_envs=num_envs, history_k=history_k,
+                            frame_stack=frame_stack, frame_skip=frame_skip)
+    labeling = _labeling(game, constraints)
+    create = functools.partial(
+        _base_env, game, frame_skip=frame_skip,
+        repeat_action_probability=repeat_action_probability, noop_max=noop_max,
+        end_of_life=end_of_life and is_atari(game), device=device,
+        ram=labeling is not None and labeling.reads == "ram")
+    transforms = [*_observation_transforms(game, frame_stack),
+                  RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
+    if reward_clip:
+        transforms.append(SignTransform(in_keys=["reward"]))
+    if labeling is not None:  # labels before the monitors
+        transforms.append(make_labeler(labeling))
+    transforms += _monitors(constraints, shaping=shaping, lookahead=lookahead)
+    if get_method(method).augmentation == "history":
+        transforms.append(ActionHistory(history_k, alphabet.num_actions))
+    if potential != "none":
+        transforms.append(PotentialShaping(constraints, potential, gamma=gamma,
+                                           scale=potential_scale))
+    transforms.append(StepCounter())
+    env = _stacked(_batched(create, game, num_envs, parallel), transforms)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _check_stack(game: str, constraints: Sequence[Constraint], method: str,
+                 **sizes: int) -> ActionAlphabet:
+    """The game's alphabet, once the method, the sizes and the constraints' actions are checked."""
+    check_choice("method", method, METHODS, what="a method")
+    for name, value in sizes.items():
+        check_int(name, value, low=1)
     alphabet = _alphabet(game)
     for c in constraints:
         if c.alphabet != alphabet:
@@ -442,44 +471,45 @@ def make_env(
                 f"Constraint {c.name!r} is over the actions {c.alphabet.action_symbols} but "
                 f"{game!r} has {alphabet.action_symbols}; build it with make_constraints."
             )
-    labeling = _labeling(game, constraints)
-    create = functools.partial(
-        _base_env, game, frame_skip=frame_skip,
-        repeat_action_probability=repeat_action_probability, noop_max=noop_max,
-        end_of_life=end_of_life and is_atari(game), device=device,
-        ram=labeling is not None and labeling.reads == "ram")
-    if num_envs == 1:
-        base = create()
-    elif parallel:
-        base = ParallelEnv(num_envs, EnvCreator(create), mp_start_method="fork")
-    elif is_atari(game):
-        base = SerialEnv(num_envs, create)
-    else:
-        base = create(num_envs=num_envs)
+    return alphabet
 
-    transforms = []
+
+def _batched(create: Callable[..., EnvBase], game: str, num_envs: int,
+             parallel: bool) -> EnvBase:
+    """``num_envs`` per-env stacks, batched as the module doc says (one env: unbatched)."""
+    if num_envs == 1:
+        return create()
+    if parallel:
+        return ParallelEnv(num_envs, EnvCreator(create), mp_start_method="fork")
     if is_atari(game):
-        transforms += [_Downsample(84), CatFrames(N=frame_stack, dim=-3, in_keys=["observation"])]
-    transforms.append(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
-    if reward_clip:
-        transforms.append(SignTransform(in_keys=["reward"]))
-    if labeling is not None:  # labels before the monitors
-        transforms.append(make_labeler(labeling))
-    for c in constraints:
-        transforms.append(
-            ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead))
-    if get_method(method).augmentation == "history":
-        transforms.append(ActionHistory(history_k, alphabet.num_actions))
-    if potential != "none":
-        transforms.append(PotentialShaping(constraints, potential, gamma=gamma,
-                                           scale=potential_scale))
-    transforms.append(StepCounter())
-    if isinstance(base, TransformedEnv):  # Atari's per-env transforms: extend that stack
-        env = base
-        for t in transforms:
-            env.append_transform(t)
-    else:
-        env = TransformedEnv(base, Compose(*transforms))
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+        return SerialEnv(num_envs, create)
+    return create(num_envs=num_envs)
+
+
+def _observation_transforms(game: str, frame_stack: int) -> list[Transform]:
+    """Atari: 84x84 frames, ``frame_stack`` of them; MinAtar observations stay as they are."""
+    if not is_atari(game):
+        return []
+    return [_Downsample(84), CatFrames(N=frame_stack, dim=-3, in_keys=["observation"])]
+
+
+def _monitors(constraints: Sequence[Constraint], *, shaping: bool,
+              lookahead: bool) -> list[ConstraintMonitor]:
+    """One monitor per constraint, sharing ``"action_mask"``.
+
+    Every monitor but the last writes its tally (``write_tally=True``), which
+    the next one needs to combine the masks by the joint rule.
+    """
+    last = len(constraints) - 1
+    return [ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead,
+                              write_tally=i < last)
+            for i, c in enumerate(constraints)]
+
+
+def _stacked(base: EnvBase, transforms: Sequence[Transform]) -> TransformedEnv:
+    """``base`` with ``transforms`` after its own (Atari's per-env stack is extended)."""
+    if not isinstance(base, TransformedEnv):
+        return TransformedEnv(base, Compose(*transforms))
+    for t in transforms:
+        base.append_transform(t)
+    return base
