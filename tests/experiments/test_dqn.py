@@ -10,9 +10,10 @@ from tensordict import TensorDict
 from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.checkpoint import load_checkpoint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
-from torchrl_fl.experiments.dqn import _loss, epsilon_at, load_agent, train
+from torchrl_fl.experiments.dqn import _loss, epsilon_at, train
 from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.io import atomic_save
+from torchrl_fl.experiments.recipes import load_agent
 
 
 def tiny(tmp_path, **changes) -> TrainConfig:

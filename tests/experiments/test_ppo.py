@@ -9,9 +9,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_fl.experiments import cli, ppo, recipes
+from torchrl_fl.experiments import cli, ppo, recipes, runs
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import make_constraints
+from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.evaluation import evaluate_runs
 
 DITHER = ("no-1d-dithering",)  # a random policy violates it several times per episode
@@ -87,7 +87,8 @@ def test_load_agent_is_the_argmax_of_the_policy_logits(tmp_path):
     loaded_config, q_actor = recipes.load_agent(run)
     assert loaded_config == config
     cs = make_constraints(config)
-    env, _ = ppo._env(config.replace(num_envs=1, frames_per_batch=2), cs, 0, training=False)
+    env = make_env(config.game, cs, seed=0,
+                   **{**runs.env_kwargs(config, training=False), "num_envs": 1})
     agent = ppo.make_ppo_agent(config, env, cs)
     agent.q_actor.load_state_dict(torch.load(run / "final.pt", weights_only=True)["model"])
     td = env.rollout(20, break_when_any_done=False)
@@ -132,7 +133,7 @@ def test_bad_ppo_settings_are_clear_errors(tmp_path):
 def test_the_mask_is_stored_in_the_rollout_with_the_action(tmp_path):
     config = _config(tmp_path, method="masked")
     cs = make_constraints(config)
-    env, _ = ppo._env(config, cs, 0, training=True)
+    env = runs.EnvFactory(config, cs, 0)()
     agent = ppo.make_ppo_agent(config, env, cs)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(50, agent.policy, break_when_any_done=False)
@@ -150,9 +151,9 @@ def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
 
     config = _config(tmp_path, method=method)
     cs = make_constraints(config)
-    env, _ = ppo._env(config, cs, 0, training=True)
-    agent = ppo.make_ppo_agent(config, env, cs)
-    learner = ppo._Learner(config, agent, cs)
+    env = runs.EnvFactory(config, cs, 0)()
+    learner = ppo.PPOLearner(config, env, cs)
+    agent = learner.agent
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(32, agent.policy, break_when_any_done=False)
     reference = ClipPPOLoss(agent.policy, agent.critic, clip_epsilon=config.clip_epsilon,
@@ -206,7 +207,7 @@ def test_worker_batches_are_on_policy(tmp_path, monkeypatch):
     config = _config(tmp_path, method="masked", num_workers=2, num_envs=2, total_frames=384,
                      ppo_epochs=2, lr=1e-3)
     agents, seen = [], []
-    make_agent, learn = ppo.make_ppo_agent, ppo._Learner.learn
+    make_agent, learn = ppo.make_ppo_agent, ppo.PPOLearner.learn
     monkeypatch.setattr(ppo, "make_ppo_agent", lambda *a: agents.append(make_agent(*a))
                         or agents[-1])
 
@@ -229,9 +230,9 @@ def test_worker_batches_are_on_policy(tmp_path, monkeypatch):
             seen.append(((log_prob() - data[key]).abs().max().item(),
                          (first - data[key]).abs().max().item(),
                          (got["advantage"] - expected["advantage"]).abs().max().item()))
-        learn(learner, data, frames)
+        return learn(learner, data, frames)
 
-    monkeypatch.setattr(ppo._Learner, "learn", checked_learn)
+    monkeypatch.setattr(ppo.PPOLearner, "learn", checked_learn)
     recipes.train(config)
     batches = seen[1:]
     assert len(batches) == 3  # 384 frames, 128 a batch (64 from each worker)
@@ -246,8 +247,9 @@ def test_masked_ppo_with_a_state_conditioned_constraint_samples_and_updates_unde
     config = _config(tmp_path, method="masked", game="MinAtar/SpaceInvaders-v1",
                      constraints=("si-no-blind-fire",))
     cs = make_constraints(config)
-    env, _ = ppo._env(config, cs, 0, training=True)
-    agent = ppo.make_ppo_agent(config, env, cs)
+    env = runs.EnvFactory(config, cs, 0)()
+    learner = ppo.PPOLearner(config, env, cs)
+    agent = learner.agent
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(60, agent.collection_policy, break_when_any_done=False)
     fire = [a for a in range(cs[0].num_actions) if cs[0].alphabet.symbol_of(a) == "f"]
@@ -257,7 +259,6 @@ def test_masked_ppo_with_a_state_conditioned_constraint_samples_and_updates_unde
     assert mask[..., [a for a in range(mask.shape[-1]) if a not in fire]].all()
     assert (~above).any() and above.any()
     assert not data["next", "constraints", "si-no-blind-fire", "violation"].any()
-    learner = ppo._Learner(config, agent, cs)
     learner.advantages(data)
     flat = data.reshape(-1).select(*learner.minibatch_keys, strict=False)
     # the loss's actor reads the stored mask; the masked policy recomputes it (states, labels)

@@ -1,4 +1,4 @@
-"""recipes.train dispatches on config.algo with the caller's keyword arguments."""
+"""recipes.train dispatches on config.algo; the one training loop drives any learner."""
 
 from __future__ import annotations
 
@@ -74,18 +74,18 @@ def test_dqn_lagrangian_prices_the_cost_with_the_multiplier(tmp_path):
     from tensordict import TensorDict
 
     from torchrl_fl.experiments.envs import make_constraints
-    from torchrl_fl.experiments.lagrange import LagrangianPenalty
+    from torchrl_fl.experiments.training import EpisodeCostMultiplier
 
     config = TrainConfig(method="lagrangian", constraints=("no-1d-dithering",
                                                            "no-1d-overactuating"))
-    penalty = LagrangianPenalty.from_config(config, make_constraints(config))
+    penalty = EpisodeCostMultiplier.for_method(config, make_constraints(config))
     penalty.multiplier.value.copy_(torch.tensor([0.5, 2.0]))
     v1, v2 = penalty.cost_keys
     batch = TensorDict({("next", "reward"): torch.tensor([[1.0], [0.0], [3.0]]),
                         v1: torch.tensor([[True], [False], [True]]),
                         v2: torch.tensor([[True], [True], [False]])}, [3])
-    assert penalty.apply(batch)["next", "reward"].squeeze(-1).tolist() == [-1.5, -2.0, 2.5]
-    assert LagrangianPenalty.from_config(config.replace(method="baseline"), []) is None
+    assert penalty.price(batch)["next", "reward"].squeeze(-1).tolist() == [-1.5, -2.0, 2.5]
+    assert EpisodeCostMultiplier.for_method(config.replace(method="baseline"), []) is None
     # in training, the multiplier rises over a zero budget (the greedy-random agent violates)
     run = recipes.train(TrainConfig(
         method="lagrangian", cost_budget=0.0, lagrange_method="gradient", lagrange_lr=0.5,
@@ -93,3 +93,67 @@ def test_dqn_lagrangian_prices_the_cost_with_the_multiplier(tmp_path):
         frames_per_batch=64, log="none", output_dir=str(tmp_path)))
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     assert state["learner"]["multiplier"]["value"].item() > 0.0
+
+
+class _RandomLearner:
+    """The smallest learner: a uniform random policy that counts the frames it is given."""
+
+    def __init__(self, config, env, constraints):
+        from torchrl.envs.utils import RandomPolicy
+
+        from torchrl_fl.experiments.agents import make_agent
+
+        self.policy = RandomPolicy(env.full_action_spec)
+        self.q_actor = make_agent(config, env, constraints).q_actor
+        self.updates, self.seen, self.explored = 0, [], []
+
+    def learn(self, data, frames):
+        self.seen.append((tuple(data.shape), frames))
+        self.updates += 1
+        return {"seen": float(frames)}
+
+    def explore(self, frames):
+        self.explored.append(frames)
+
+    def metrics(self):
+        return {"loss": 0.5, "epsilon": 1.0}
+
+    def state_dict(self):
+        return {"updates": self.updates}
+
+    def load_state_dict(self, state):
+        self.updates = state["updates"]
+
+
+def test_the_loop_drives_any_learner_and_resumes_it(tmp_path):
+    import csv
+
+    import torch
+
+    from torchrl_fl.experiments import training
+
+    config = TrainConfig(total_frames=96, num_envs=2, frames_per_batch=32,
+                         log_every_frames=32, checkpoint_every_frames=64,
+                         output_dir=str(tmp_path))
+    learners = []
+
+    def make(*args):
+        learners.append(_RandomLearner(*args))
+        return learners[-1]
+
+    run = training.train(config, make, callback=lambda row: row["frames"] >= 64)
+    first = learners[0]
+    assert first.seen == [((2, 16), 32), ((2, 16), 64)] and first.explored == [0, 32, 64]
+    saved = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert (saved["frames"], saved["updates"], saved["learner"]) == (64, 2, {"updates": 2})
+    assert not (run / "final.pt").exists()  # stopped by the callback
+    training.train(config, make)
+    assert learners[1].seen == [((2, 16), 96)] and learners[1].updates == 3
+    with (run / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["frames"], r["updates"], r["loss"], r["epsilon"]) for r in rows] == [
+        ("32", "1", "0.5", "1.0"), ("64", "2", "0.5", "1.0"), ("96", "3", "0.5", "1.0")]
+    final = torch.load(run / "final.pt", weights_only=True)
+    assert (final["frames"], final["updates"]) == (96, 3)
+    logged = (run / "logs" / "scalars" / "train" / "seen.csv").read_text().split()
+    assert logged == ["32,32.0", "64,64.0", "96,96.0"]

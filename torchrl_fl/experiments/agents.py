@@ -121,8 +121,9 @@ def make_agent(
         train_actor = actors.train_actor.to(config.device)  # its tables are built on the CPU
         mask_key = actors.exploration_mask_key
     # The env's batched spec: EGreedyModule then samples without expanding a spec per call.
+    dqn = config.dqn
     egreedy = EGreedyModule(env.full_action_spec["action"].clone(),
-                            eps_init=float(config.eps_start),
-                            eps_end=float(config.eps_end), annealing_num_steps=config.eps_frames,
-                            action_mask_key=mask_key, device=config.device)
+                            eps_init=float(dqn.eps_start), eps_end=float(dqn.eps_end),
+                            annealing_num_steps=dqn.eps_frames, action_mask_key=mask_key,
+                            device=config.device)
     return Agent(q_actor, TensorDictSequential(train_actor, egreedy), train_actor)

@@ -1,11 +1,11 @@
-"""DQN training with TorchRL parts, under action-sequence constraints.
+"""The DQN learner: replay buffer, DQN loss, target updates, epsilon-greedy exploration.
 
-:func:`train` reads top to bottom: envs from :func:`~torchrl_fl.experiments.envs.make_env`,
-networks from :func:`~torchrl_fl.experiments.agents.make_agent`, a TorchRL
-``Collector`` (``MultiSyncCollector`` with worker processes, or ``RayCollector``
-with Ray actors for ``collector="ray"``: :mod:`~torchrl_fl.experiments.distributed`),
-a replay buffer on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates, Adam,
-epsilon-greedy exploration, TorchRL loggers, checkpoints.
+:class:`DQNLearner` is what :func:`~torchrl_fl.experiments.training.train`'s loop
+drives for ``algo="dqn"``; :func:`train` runs that loop with it. The networks come
+from :func:`~torchrl_fl.experiments.agents.make_agent` (the Q-value actor, the
+method's augmentation, the enforced training actor); the learner adds a replay
+buffer on ``LazyTensorStorage``, ``DQNLoss`` with ``HardUpdate`` target updates,
+Adam and the epsilon schedule.
 
 **Schedule.** The first ``init_random_frames`` steps act uniformly at random
 (among allowed actions when enforcing in training), then epsilon decays
@@ -15,7 +15,9 @@ gradient update per ``train_every`` steps collected once the buffer holds
 ``max(batch_size, init_random_frames)`` transitions (fractions carry over),
 and an iteration's updates draw their minibatches in one uniform sample (the
 same distribution as separate draws, for less overhead). The target network
-is copied every ``target_update_frames / train_every`` updates.
+is copied every ``target_update_frames / train_every`` updates. A Lagrangian
+method trains on ``r - lambda . cost``, the multiplier stepped after each batch
+(:class:`~torchrl_fl.experiments.training.EpisodeCostMultiplier`).
 
 **CPU settings.** During :func:`train`, torch uses ``num_threads`` threads and
 flushes denormal floats to zero (Adam on CPU is several times faster); both are restored
@@ -46,37 +48,29 @@ frame count). Only the fields in
 from __future__ import annotations
 
 import logging
-import math
-import random
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import EnvBase
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from torchrl_fl.experiments import runs
+from torchrl_fl.constraint import Constraint
+from torchrl_fl.experiments import training
 from torchrl_fl.experiments.agents import make_agent
-from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.envs import (
-    check_device,
-    is_atari,
-    make_constraints,
-    make_env,
-)
+from torchrl_fl.experiments.envs import is_atari
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS
-from torchrl_fl.experiments.io import atomic_save
-from torchrl_fl.experiments.lagrange import LagrangianPenalty
 from torchrl_fl.experiments.options import setting
+from torchrl_fl.experiments.training import EpisodeCostMultiplier, LossWindow
 
-__all__ = ["RESUMABLE_FIELDS", "epsilon_at", "load_agent", "train"]
+__all__ = ["RESUMABLE_FIELDS", "DQNLearner", "epsilon_at", "greedy_actor", "train"]
 
 logger = logging.getLogger(__name__)
+
 
 def epsilon_at(config: TrainConfig, frames: int) -> float:
     """Exploration epsilon after ``frames`` agent steps.
@@ -85,7 +79,7 @@ def epsilon_at(config: TrainConfig, frames: int) -> float:
     ``eps_start`` to ``eps_end`` over ``eps_frames`` steps.
 
     Args:
-        config: The run's settings.
+        config: The run's settings (``config.dqn``).
         frames: Agent steps collected so far.
 
     Returns:
@@ -96,13 +90,11 @@ def epsilon_at(config: TrainConfig, frames: int) -> float:
         >>> epsilon_at(c, 5), epsilon_at(c, 60), epsilon_at(c, 1000)
         (1.0, 0.55, 0.1)
     """
-    if frames < config.init_random_frames:
+    dqn = config.dqn
+    if frames < dqn.init_random_frames:
         return 1.0
-    progress = min(1.0, (frames - config.init_random_frames) / config.eps_frames)
-    return (1.0 - progress) * config.eps_start + progress * config.eps_end
-
-
-# --------------------------------------------------------------------------- pieces
+    progress = min(1.0, (frames - dqn.init_random_frames) / dqn.eps_frames)
+    return (1.0 - progress) * dqn.eps_start + progress * dqn.eps_end
 
 
 class _ParamsView(TensorDictModuleBase):
@@ -138,38 +130,139 @@ class _ParamsView(TensorDictModuleBase):
 def _loss(config: TrainConfig, value_network: TensorDictModuleBase, action_spec):
     if isinstance(getattr(value_network, "q_actor", None), TensorDictModuleBase):
         value_network = _ParamsView(value_network)
-    loss = DQNLoss(value_network, loss_function=config.loss, delay_value=True,
-                   double_dqn=config.double_dqn, action_space=action_spec)
+    loss = DQNLoss(value_network, loss_function=config.dqn.loss, delay_value=True,
+                   double_dqn=config.dqn.double_dqn, action_space=action_spec)
     if is_atari(config.game):
         loss.set_keys(done="end-of-life", terminated="end-of-life")
     loss.make_value_estimator(gamma=config.gamma)
     # HardUpdate copies on the call after `interval` counted ones: interval n - 1 gives period n.
-    period = max(1, round(config.target_update_frames / config.train_every))
+    period = max(1, round(config.dqn.target_update_frames / config.dqn.train_every))
     return loss, HardUpdate(loss, value_network_update_interval=period - 1)
 
 
-# --------------------------------------------------------------------------- train
+def _learning_starts(config: TrainConfig) -> int:
+    """The buffer size at which learning starts."""
+    dqn = config.dqn
+    return max(dqn.batch_size, min(dqn.init_random_frames, dqn.buffer_size))
 
 
-def train(
-    config: TrainConfig,
-    *,
-    progress: bool = False,
-    resume: bool = True,
-    callback: Callable[[dict[str, float]], Any] | None = None,
-) -> Path:
+class DQNLearner:
+    """The networks, replay buffer, DQN loss, optimizer, target updates and update schedule.
+
+    Args:
+        config: The run's settings (the common ones and ``config.dqn``).
+        env: The training env (its specs size the networks).
+        constraints: The env's constraints.
+    """
+
+    def __init__(self, config: TrainConfig, env: EnvBase,
+                 constraints: list[Constraint]) -> None:
+        self.config, self.settings = config, config.dqn
+        agent = make_agent(config, env, constraints)
+        self.q_actor, self.policy = agent.q_actor, agent.policy
+        self.egreedy = agent.policy[-1]
+        #: The Lagrangian methods' multiplier (``None`` for the others).
+        self.costs = EpisodeCostMultiplier.for_method(config, constraints)
+        self.loss, self.target_updater = _loss(config, agent.value_network,
+                                               env.full_action_spec_unbatched["action"])
+        self.params = list(self.loss.parameters())
+        fused = torch.device(config.device).type in ("cpu", "cuda")
+        self.optimizer = torch.optim.Adam(self.params, lr=config.lr, fused=fused)
+        self.buffer = ReplayBuffer(
+            storage=LazyTensorStorage(self.settings.buffer_size, device=config.device))
+        self.stored = self.loss.in_keys  # what the loss reads, at the root and in "next"
+        if self.costs is not None:  # and the costs, priced by the multiplier when sampled
+            self.stored = [*self.stored, *self.costs.cost_keys]
+        self.learn_after = _learning_starts(config)
+        # Updates earned by the transitions stored (one per train_every), not yet run.
+        self.updates, self.updates_due, self.learning = 0, 0.0, False
+        self.losses = LossWindow()
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """Store the batch, step the multiplier, and run the updates earned so far."""
+        data = data.reshape(-1)
+        self._store(data)
+        scalars = {} if self.costs is None else self.costs.update(data)
+        self._update()
+        return scalars
+
+    def _store(self, data: TensorDictBase) -> None:
+        """Store a flat batch of transitions and earn one update per ``train_every`` of them."""
+        self.buffer.extend(data.select(*self.stored))
+        if len(self.buffer) >= self.learn_after:
+            new = data.numel() if self.learning else len(self.buffer) - self.learn_after
+            self.updates_due += new / self.settings.train_every
+            self.learning = True
+
+    def _update(self) -> None:
+        n, size = int(self.updates_due), self.settings.batch_size
+        if n == 0:
+            return
+        # One draw for all n minibatches: the same distribution as n draws (uniform, with
+        # replacement, from the same buffer), for a fraction of the cost.
+        batches = self.buffer.sample(n * size)
+        if self.costs is not None:  # a Lagrangian method: r - lambda . cost
+            batches = self.costs.price(batches)
+        for i in range(n):
+            loss = self.loss(batches[i * size:(i + 1) * size])["loss"]
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.config.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
+            self.optimizer.step()
+            self.target_updater.step()
+            self.losses.add(loss)
+        self.updates += n
+        self.updates_due -= n
+
+    def explore(self, frames: int) -> None:
+        """Set epsilon for the next batch (:func:`epsilon_at`)."""
+        self.egreedy.eps.fill_(epsilon_at(self.config, frames))
+
+    def metrics(self) -> dict[str, float]:
+        """The mean loss since the last call and the current epsilon."""
+        return {"loss": self.losses.mean(), "epsilon": float(self.egreedy.eps)}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Counters, loss (online and target networks), optimizer, target schedule, multiplier.
+
+        The replay buffer too with ``checkpoint_buffer``.
+        """
+        state = {"updates": self.updates, "credit": self.updates_due,
+                 "loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "target_updater": self.target_updater.state_dict()}
+        if self.settings.checkpoint_buffer and len(self.buffer):
+            state["buffer"] = self.buffer.state_dict()  # storage, write cursor, sampler
+        if self.costs is not None:
+            state["multiplier"] = self.costs.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s state (without a buffer, learning waits for a refill)."""
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.target_updater.load_state_dict(state["target_updater"])
+        self.updates, self.updates_due = int(state["updates"]), float(state["credit"])
+        if self.costs is not None:
+            self.costs.load_state_dict(state["multiplier"])
+        if "buffer" in state:  # saved with checkpoint_buffer: learn on without refilling
+            self.buffer.load_state_dict(state["buffer"])
+            self.learning = len(self.buffer) >= self.learn_after
+
+
+def greedy_actor(config: TrainConfig, env: EnvBase,
+                 constraints: list[Constraint]) -> TensorDictModuleBase:
+    """The unmasked Q-value actor of a DQN run's networks (what ``final.pt`` holds)."""
+    return make_agent(config.replace(enforce_train=False), env, constraints).q_actor
+
+
+def train(config: TrainConfig, **kwargs: Any) -> Path:
     """Train one DQN agent; resume its run folder's checkpoint if there is one.
 
     Args:
         config: The run's settings.
-        progress: Show a tqdm progress bar (frames per second, raw episode
-            reward, violations per episode).
-        resume: Continue from ``checkpoint.pt`` when the run folder has one;
-            ``False`` deletes the folder's previous outputs and starts over.
-        callback: Called with each ``metrics.csv`` row (a dict); if it returns
-            ``True``, training stops after saving a checkpoint (resume later
-            with the same config). An exception it raises stops training
-            without one, as a crash would.
+        **kwargs: ``progress``, ``resume``, ``callback``, as
+            :func:`torchrl_fl.experiments.training.train` takes them.
 
     Returns:
         The run folder (see the module docstring for its files).
@@ -191,216 +284,10 @@ def train(
         >>> sorted(p.name for p in run_dir.iterdir())
         ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
     """
-    learn_after = max(config.batch_size, min(config.init_random_frames, config.buffer_size))
+    learn_after = _learning_starts(config)
     if config.total_frames <= learn_after:
         logger.warning("%s <= %d (the buffer size at which learning starts: "
                        "max(batch_size, min(init_random_frames, buffer_size))): the run makes "
                        "no gradient update.", setting("total_frames", config.total_frames),
                        learn_after)
-    run = runs.open_run(config, resume=resume)  # checks everything before touching a file
-    if run.finished:
-        return run.path
-    with runs.cpu_settings(config.num_threads):
-        return _train(config, run.path, run.checkpoint, progress=progress, callback=callback)
-
-
-class _Learner:
-    """Replay buffer, DQN loss, optimizer, target updates and the update schedule."""
-
-    def __init__(self, config: TrainConfig, value_network: TensorDictModuleBase, action_spec,
-                 penalty: LagrangianPenalty | None = None):
-        self.config, self.penalty = config, penalty
-        self.loss, self.target_updater = _loss(config, value_network, action_spec)
-        self.params = list(self.loss.parameters())
-        fused = torch.device(config.device).type in ("cpu", "cuda")
-        self.optimizer = torch.optim.Adam(self.params, lr=config.lr, fused=fused)
-        self.buffer = ReplayBuffer(
-            storage=LazyTensorStorage(config.buffer_size, device=config.device))
-        self.stored = self.loss.in_keys  # what the loss reads, at the root and in "next"
-        if penalty is not None:  # and the costs, priced by the multiplier when sampled
-            self.stored = [*self.stored, *penalty.cost_keys]
-        self.learn_after = max(config.batch_size,
-                               min(config.init_random_frames, config.buffer_size))
-        self.updates, self.credit, self.learning = 0, 0.0, False
-        self.loss_sum, self.window_updates = torch.zeros(()), 0
-
-    def add(self, data: TensorDictBase) -> None:
-        """Store a flat batch of transitions and earn one update per ``train_every`` of them."""
-        self.buffer.extend(data.select(*self.stored))
-        if len(self.buffer) >= self.learn_after:
-            new = data.numel() if self.learning else len(self.buffer) - self.learn_after
-            self.credit += new / self.config.train_every
-            self.learning = True
-
-    def learn(self) -> None:
-        """Run the updates earned so far."""
-        n, size = int(self.credit), self.config.batch_size
-        if n == 0:
-            return
-        # One draw for all n minibatches: the same distribution as n draws (uniform, with
-        # replacement, from the same buffer), for a fraction of the cost.
-        batches = self.buffer.sample(n * size)
-        if self.penalty is not None:  # a Lagrangian method: r - lambda . cost
-            batches = self.penalty.apply(batches)
-        for i in range(n):
-            loss = self.loss(batches[i * size:(i + 1) * size])["loss"]
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.config.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
-            self.optimizer.step()
-            self.target_updater.step()
-            self.loss_sum += loss.detach()
-        self.updates += n
-        self.window_updates += n
-        self.credit -= n
-
-    def mean_loss(self) -> float:
-        """Mean loss since the last call (NaN without updates)."""
-        out = float(self.loss_sum) / self.window_updates if self.window_updates else math.nan
-        self.loss_sum.zero_()
-        self.window_updates = 0
-        return out
-
-    def state_dict(self) -> dict[str, Any]:
-        state = {"updates": self.updates, "credit": self.credit, "loss": self.loss.state_dict(),
-                 "optimizer": self.optimizer.state_dict(),
-                 "target_updater": self.target_updater.state_dict()}
-        if self.config.checkpoint_buffer and len(self.buffer):
-            state["buffer"] = self.buffer.state_dict()  # storage, write cursor, sampler
-        if self.penalty is not None:
-            state["multiplier"] = self.penalty.state_dict()
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.target_updater.load_state_dict(state["target_updater"])
-        self.updates, self.credit = int(state["updates"]), float(state["credit"])
-        if self.penalty is not None:
-            self.penalty.load_state_dict(state["multiplier"])
-        if "buffer" in state:  # saved with checkpoint_buffer: learn on without refilling
-            self.buffer.load_state_dict(state["buffer"])
-            self.learning = len(self.buffer) >= self.learn_after
-
-
-def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: bool,
-           callback: Callable[[dict[str, float]], Any] | None) -> Path:
-    frames = 0 if state is None else int(state["frames"])
-    torch.manual_seed(config.seed)
-    random.seed(config.seed)
-    np.random.seed(config.seed)
-    constraints = make_constraints(config)
-    # a resumed run plays new episodes: its envs get a seed derived from the frame count
-    factory = runs.EnvFactory(
-        config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
-    env = factory()
-    shaping = runs.potential_shaping(env)
-    agent = make_agent(config, env, constraints)
-    learner = _Learner(config, agent.value_network, env.full_action_spec_unbatched["action"],
-                       LagrangianPenalty.from_config(config, constraints))
-    if state is not None:
-        learner.load_state_dict(state["learner"])
-        if shaping is not None and state.get("potential") is not None:
-            shaping.load_state_dict(state["potential"])
-        runs.set_rng_state(state["rng"])
-        logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
-    egreedy = agent.policy[-1]
-    egreedy.eps.fill_(epsilon_at(config, frames))
-
-    def save(path: Path, **extra: Any) -> None:
-        atomic_save({"format": runs.CHECKPOINT_FORMAT, "config": config.to_dict(), "frames": frames,
-                     "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
-                    path)
-
-    stopped = False
-    if frames < config.total_frames:
-        metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                               runs.make_logger(config, run_dir), frames)
-        if frames == 0 and metrics.logger is not None:
-            metrics.logger.log_hparams(config.to_dict())
-        count_keys = [c.count_key for c in constraints]
-        collector = runs.make_collector(config, factory, env, agent.policy)
-        schedule = runs.RunSchedule(config, metrics, frames, progress=progress, callback=callback)
-        try:
-            for data in collector:
-                data = data.reshape(-1)
-                frames += data.numel()
-                metrics.add_batch(data, count_keys)
-                learner.add(data)
-                if learner.penalty is not None and learner.penalty.update(data) is not None:
-                    learner.penalty.log(metrics.logger, frames)
-                learner.learn()
-                egreedy.eps.fill_(epsilon_at(config, frames))
-                if config.num_workers:
-                    collector.update_policy_weights_()
-                schedule.advance(frames)
-                if schedule.row_due():
-                    schedule.write_row(learner.updates, learner.mean_loss(), float(egreedy.eps))
-                if schedule.checkpoint_due():
-                    save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
-                         rng=runs.rng_state(),
-                         potential=None if shaping is None else shaping.state_dict())
-                if schedule.stopped or schedule.done:
-                    break
-        finally:
-            collector.shutdown()
-            schedule.close()
-        stopped = schedule.stopped
-    else:
-        env.close()
-    if not stopped:
-        save(run_dir / "final.pt", versions=runs.package_versions())
-        logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
-    return run_dir
-
-
-# --------------------------------------------------------------------------- load
-
-
-def load_agent(
-    run_dir: str | Path, *, device: str = "cpu"
-) -> tuple[TrainConfig, TensorDictModuleBase]:
-    """The config and the trained greedy Q-value actor of a run.
-
-    Reads ``final.pt``, or ``checkpoint.pt`` for a run that has not finished.
-
-    Args:
-        run_dir: A run folder written by :func:`train`.
-        device: Where the actor is placed.
-
-    Returns:
-        ``(config, q_actor)``: ``q_actor`` is the unmasked Q-value actor for envs
-        from :func:`~torchrl_fl.experiments.envs.make_env` with the config's game,
-        constraints and method (wrap it in a ``ConstraintEnforcer`` to enforce).
-
-    Raises:
-        CheckpointError: If the folder has neither file, or the file is damaged.
-        ConfigError: If ``device`` is not available here.
-
-    Example:
-        >>> import tempfile
-        >>> config = TrainConfig(total_frames=16, init_random_frames=16, num_envs=1,
-        ...                      frames_per_batch=8, log="none", output_dir=tempfile.mkdtemp())
-        >>> config2, actor = load_agent(train(config))
-        >>> config2 == config, type(actor).__name__
-        (True, 'QValueActor')
-    """
-    check_device(device)
-    run_dir = Path(run_dir)
-    final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
-    if not final.exists() and not ckpt.exists():
-        raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                              f"folder written by {runs.train_command()}.")
-    saved = load_checkpoint(final if final.exists() else ckpt, device=device)
-    config = TrainConfig.from_dict(saved["config"])
-    constraints = make_constraints(config)
-    env = make_env(config.game, constraints, **{**runs.env_kwargs(config, training=False),
-                                                "num_envs": 1})
-    try:
-        agent = make_agent(config.replace(device=device, enforce_train=False), env, constraints)
-    finally:
-        env.close()
-    agent.q_actor.load_state_dict(saved["model"])
-    return config, agent.q_actor.eval()
-
+    return training.train(config, DQNLearner, **kwargs)

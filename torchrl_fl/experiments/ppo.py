@@ -1,19 +1,15 @@
-"""PPO training with TorchRL parts, under action-sequence constraints.
+"""The PPO learner: one shared network, GAE, the clipped PPO loss (or PPO-Lagrangian).
 
-The policy-gradient recipe beside :mod:`torchrl_fl.experiments.dqn`, with the
-same config (``algo="ppo"``; presets ``"ppo-minatar"`` and ``"ppo-atari"``),
-envs, methods, evaluation, run folder and CLI (``torchrl-fl train --algo ppo``).
-:func:`train` reads top to bottom: envs from
-:func:`~torchrl_fl.experiments.envs.make_env` (plus
-:class:`~torchrl_fl.transforms.PotentialShaping` when ``potential`` is set), one
-shared network with the method's augmentation at the penultimate layer (the
-DQN's :func:`~torchrl_fl.modules.minatar_dqn` / :func:`~torchrl_fl.modules.nature_dqn`,
-whose last layer gives the logits, the state value and, for the Lagrangian,
-one cost value per constraint), a ``ProbabilisticActor``, the DQN recipe's
-collectors (:func:`~torchrl_fl.experiments.runs.make_collector`: in process, or
-``num_workers`` worker processes, or Ray actors with ``collector="ray"``), GAE and
-``ClipPPOLoss`` (or :class:`~torchrl_fl.objectives.PPOLagrangianLoss`), Adam, the DQN recipe's
-metrics, logger and checkpoints.
+:class:`PPOLearner` is what :func:`~torchrl_fl.experiments.training.train`'s loop
+drives for ``algo="ppo"`` (presets ``"ppo-minatar"`` and ``"ppo-atari"``;
+``torchrl-fl train --algo ppo``); :func:`train` runs that loop with it. Its
+networks (:func:`make_ppo_agent`): one shared network with the method's
+augmentation at the penultimate layer
+(:func:`~torchrl_fl.experiments.agents.network_for`, whose last layer gives the
+logits, the state value and, for the Lagrangian, one cost value per constraint)
+and a ``ProbabilisticActor``; the learner adds GAE, ``ClipPPOLoss`` (or
+:class:`~torchrl_fl.objectives.PPOLagrangianLoss`) and Adam. Envs, collectors,
+metrics, checkpoints, resuming and the run folder are the loop's, as for DQN.
 
 **Methods.** The method's ``shaping`` adds the penalty to the reward, its
 ``augmentation`` feeds the network, its ``mask`` puts a
@@ -21,8 +17,8 @@ metrics, logger and checkpoints.
 ``MaskedCategorical``, the mask stored in the rollout so the loss recomputes the
 log-probabilities under it), and its ``lagrangian`` trains with a learned
 multiplier per constraint on the violations per episode, held to
-``cost_budget`` (the multiplier is updated after each batch from the episodes
-that ended in it; logged as ``train/lagrange/<constraint>``).
+``cost_budget`` (the multiplier is updated after each batch's updates from the
+episodes that ended in it; logged as ``train/lagrange/<constraint>``).
 
 **Schedule.** Each collector iteration yields ``frames_per_batch`` steps
 (``num_envs`` envs per worker, ``frames_per_batch / (num_envs * max(num_workers, 1))``
@@ -39,50 +35,35 @@ normalized per minibatch, gradient norm clipped to ``max_grad_norm``); with
 **Evaluation** loads the greedy actor (the argmax of the logits, the mode of
 the policy) as a Q-value actor over the logits, so the evaluation protocol and
 the enforcer apply to PPO agents unchanged.
-
-The run folder and resuming follow the DQN recipe (``config.json``,
-``checkpoint.pt``, ``final.pt``, ``metrics.csv``, ``logs/``); a checkpoint also
-holds the multiplier and a learned potential.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import random
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import MaskedCategorical
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_fl.experiments import runs
-from torchrl_fl.experiments.agents import make_augmentation
-from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
+from torchrl_fl.constraint import Constraint
+from torchrl_fl.experiments import training
+from torchrl_fl.experiments.agents import make_augmentation, network_for
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import (
-    check_device,
-    is_atari,
-    make_constraints,
-    make_env,
-)
-from torchrl_fl.experiments.io import atomic_save
-from torchrl_fl.experiments.lagrange import LagrangianPenalty
+from torchrl_fl.experiments.envs import is_atari
 from torchrl_fl.experiments.methods import get_method
-from torchrl_fl.modules import make_q_actor, masked_actor, minatar_dqn, nature_dqn
+from torchrl_fl.experiments.training import EpisodeCostMultiplier, LossWindow
+from torchrl_fl.modules import make_q_actor, masked_actor
 from torchrl_fl.objectives import PPOLagrangianLoss
 
-__all__ = ["PPOAgent", "load_agent", "make_ppo_agent", "train"]
-
-logger = logging.getLogger(__name__)
+__all__ = ["MASK_KEY", "PPOAgent", "PPOLearner", "greedy_actor", "make_ppo_agent", "train"]
 
 #: Where the constraint mask is written for the actor (and stored in the rollout).
 MASK_KEY = ("constraints", "actor_mask")
@@ -158,18 +139,12 @@ class PPOAgent:
         self.collection_policy = policy if collection_policy is None else collection_policy
 
 
-def _network(config: TrainConfig, env, num_outputs: int, aug_dim: int) -> nn.Module:
-    obs_shape = env.observation_spec["observation"].shape[len(env.batch_size):]
-    if is_atari(config.game):
-        return nature_dqn(num_outputs, aug_dim, in_channels=int(obs_shape[-3]))
-    return minatar_dqn(int(obs_shape[-1]), num_outputs, aug_dim)
-
-
 def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     """The actor, critics and greedy actor of a PPO run.
 
     Args:
-        config: The run's settings (``method``, ``lookahead``, ``device`` are read).
+        config: The run's settings (``method``, ``lookahead``, ``device`` and the
+            augmentation's settings are read).
         env: An env from :func:`~torchrl_fl.experiments.envs.make_env` (its specs
             size the network).
         constraints: The env's constraints.
@@ -183,7 +158,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     num_costs = len(constraints) if method.lagrangian else 0
     augmentation = make_augmentation(config, constraints, num_actions)
     aug_dim = 0 if augmentation is None else augmentation.out_features
-    network = _network(config, env, num_actions + 1 + num_costs, aug_dim)
+    network = network_for(config, env, num_actions + 1 + num_costs, aug_dim)
     in_keys = ["observation"] + ([] if augmentation is None else ["augmentation"])
     modules = [] if augmentation is None else [augmentation]
     modules += [TensorDictModule(network, in_keys, ["ppo_out"]),
@@ -211,36 +186,41 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
                     collection_policy)
 
 
-def _env(config: TrainConfig, constraints, seed: int, *, training: bool):
-    env = make_env(config.game, constraints, seed=seed,
-                   **runs.env_kwargs(config, training=training))
-    return env, runs.potential_shaping(env)
+class PPOLearner:
+    """The PPO (or PPO-Lagrangian) loss, GAE, the optimizer and the multiplier.
 
+    Args:
+        config: The run's settings (the common ones, ``config.ppo``, ``config.lagrangian``).
+        env: The training env (its specs size the network).
+        constraints: The env's constraints.
+    """
 
-class _Learner:
-    """The PPO (or PPO-Lagrangian) loss, the optimizer and the multiplier."""
-
-    def __init__(self, config: TrainConfig, agent: PPOAgent, constraints) -> None:
-        self.config = config
-        common = dict(clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coef,
-                      critic_coeff=config.value_coef, loss_critic_type="l2",
+    def __init__(self, config: TrainConfig, env: EnvBase,
+                 constraints: list[Constraint]) -> None:
+        self.config, self.settings = config, config.ppo
+        self.agent = make_ppo_agent(config, env, constraints)
+        self.q_actor, self.policy = self.agent.q_actor, self.agent.collection_policy
+        ppo = self.settings
+        common = dict(clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coef,
+                      critic_coeff=ppo.value_coef, loss_critic_type="l2",
                       normalize_advantage=True)
-        self.penalty = LagrangianPenalty.from_config(config, constraints)
-        self.multiplier = None if self.penalty is None else self.penalty.multiplier
+        #: The Lagrangian methods' multiplier (``None`` for the others).
+        self.costs = EpisodeCostMultiplier.for_method(config, constraints)
+        self.multiplier = None if self.costs is None else self.costs.multiplier
         # One pass of the shared network per minibatch: the loss's critics read the values
         # the actor wrote; GAE reads the real critics (checked in tests/experiments/test_ppo.py).
         if self.multiplier is not None:
             self.loss = PPOLagrangianLoss(
-                agent.loss_actor, _StoredValue("state_value"), _StoredValue("cost_value"),
+                self.agent.loss_actor, _StoredValue("state_value"), _StoredValue("cost_value"),
                 self.multiplier, cost_keys=[c.violation_key for c in constraints],
-                gamma=config.gamma, lmbda=config.gae_lambda, value_network=agent.critic,
-                cost_value_network=agent.cost_critic, **common)
+                gamma=config.gamma, lmbda=ppo.gae_lambda, value_network=self.agent.critic,
+                cost_value_network=self.agent.cost_critic, **common)
         else:
-            self.loss = ClipPPOLoss(agent.loss_actor, _StoredValue("state_value"), **common)
+            self.loss = ClipPPOLoss(self.agent.loss_actor, _StoredValue("state_value"), **common)
         # GAE on the values stored in the rollout (the collection actor's pass, the same weights:
         # no update runs between collection and GAE) and the next observations' values.
-        self.critic = agent.critic
-        self.gae = GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=None)
+        self.critic = self.agent.critic
+        self.gae = GAE(gamma=config.gamma, lmbda=ppo.gae_lambda, value_network=None)
         if is_atari(config.game):
             self.loss.set_keys(done="end-of-life", terminated="end-of-life")
             self.gae.set_keys(done="end-of-life", terminated="end-of-life")
@@ -255,13 +235,13 @@ class _Learner:
         self.params = list(dict.fromkeys(self.loss.parameters()))
         fused = torch.device(config.device).type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=fused)
-        self.updates = 0
-        self.loss_sum, self.window_updates = torch.zeros(()), 0
+        self.updates, self.losses = 0, LossWindow()
         self.keys = ["loss_objective", "loss_critic", "loss_entropy"] + (
             ["loss_cost_critic"] if self.multiplier is not None else [])
 
     @torch.no_grad()
     def advantages(self, data: TensorDictBase) -> None:
+        """Write the advantages and value targets of a rollout (the values stored or computed)."""
         value_key = self.gae.tensor_keys.value
         if self.multiplier is not None:  # its GAE runs the critics on both steps itself
             self.loss.compute_advantages(
@@ -298,18 +278,19 @@ class _Learner:
         next_value[fresh] = self.critic(nxt[fresh].select(*in_keys)).get(key)
         nxt.set(key, next_value)
 
-    def learn(self, data: TensorDictBase, frames: int) -> None:
-        config = self.config
-        if config.anneal_lr:
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """GAE on the batch, ``ppo_epochs`` passes of minibatch updates, then a multiplier step."""
+        config, ppo = self.config, self.settings
+        if ppo.anneal_lr:
             lr = config.lr * max(0.0, 1.0 - frames / config.total_frames)
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
         self.advantages(data)
         flat = data.reshape(-1).select(*self.minibatch_keys, strict=False)
-        size = flat.numel() // config.num_minibatches
-        for _ in range(config.ppo_epochs):
+        size = flat.numel() // ppo.num_minibatches
+        for _ in range(ppo.ppo_epochs):
             order = torch.randperm(flat.numel(), device=flat.device)
-            for i in range(config.num_minibatches):
+            for i in range(ppo.num_minibatches):
                 out = self.loss(flat[order[i * size:(i + 1) * size]])
                 loss = sum(out[k] for k in self.keys)
                 self.optimizer.zero_grad(set_to_none=True)
@@ -317,26 +298,29 @@ class _Learner:
                 if config.max_grad_norm is not None:
                     torch.nn.utils.clip_grad_norm_(self.params, config.max_grad_norm)
                 self.optimizer.step()
-                self.loss_sum += loss.detach()
+                self.losses.add(loss)
                 self.updates += 1
-                self.window_updates += 1
+        return {} if self.costs is None else self.costs.update(data)
 
-    def mean_loss(self) -> float:
-        out = float(self.loss_sum) / self.window_updates if self.window_updates else math.nan
-        self.loss_sum.zero_()
-        self.window_updates = 0
-        return out
+    def explore(self, frames: int) -> None:
+        """Nothing: the policy explores by sampling."""
+
+    def metrics(self) -> dict[str, float]:
+        """The mean loss since the last call (no epsilon: NaN)."""
+        return {"loss": self.losses.mean(), "epsilon": math.nan}
 
     def state_dict(self) -> dict[str, Any]:
+        """The counter, the loss's and optimizer's states and the multiplier's (or ``None``)."""
         return {"updates": self.updates, "loss": self.loss.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
-                "multiplier": None if self.penalty is None else self.penalty.state_dict()}
+                "multiplier": None if self.costs is None else self.costs.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s state."""
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
-        if self.penalty is not None:
-            self.penalty.load_state_dict(state["multiplier"])
+        if self.costs is not None:
+            self.costs.load_state_dict(state["multiplier"])
         self.updates = int(state["updates"])
 
 
@@ -344,26 +328,22 @@ def _is_next(key) -> bool:
     return isinstance(key, tuple) and key[0] == "next"
 
 
-def _check(config: TrainConfig) -> None:
-    if config.algo != "ppo":
-        raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
-                          "torchrl_fl.experiments.recipes.train to dispatch on it.")
-    if config.enforce_train:
-        raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
-                          "use a method with the constraint mask.")
+def greedy_actor(config: TrainConfig, env: EnvBase,
+                 constraints: list[Constraint]) -> TensorDictModuleBase:
+    """The greedy actor of a PPO run's network: a Q-value actor over the logits."""
+    return make_ppo_agent(config, env, constraints).q_actor
 
 
-def train(
-    config: TrainConfig,
-    *,
-    progress: bool = False,
-    resume: bool = True,
-    callback: Callable[[dict[str, float]], Any] | None = None,
-) -> Path:
+def train(config: TrainConfig, **kwargs: Any) -> Path:
     """Train one PPO agent; resume its run folder's checkpoint if there is one.
 
-    Same arguments, return value and run folder as
-    :func:`torchrl_fl.experiments.dqn.train`.
+    Args:
+        config: The run's settings (``algo="ppo"``).
+        **kwargs: ``progress``, ``resume``, ``callback``, as
+            :func:`torchrl_fl.experiments.training.train` takes them.
+
+    Returns:
+        The run folder, as :func:`torchrl_fl.experiments.dqn.train` writes it.
 
     Raises:
         ConfigError: If the config is not a PPO config, uses ``enforce_train`` or a
@@ -380,108 +360,10 @@ def train(
         >>> sorted(p.name for p in run_dir.iterdir())
         ['checkpoint.pt', 'config.json', 'final.pt', 'metrics.csv']
     """
-    _check(config)
-    run = runs.open_run(config, resume=resume)  # checks everything before touching a file
-    if run.finished:
-        return run.path
-    with runs.cpu_settings(config.num_threads):
-        return _train(config, run.path, run.checkpoint, progress=progress, callback=callback)
-
-
-def _train(config: TrainConfig, run_dir: Path, state: dict | None, *, progress: bool,
-           callback: Callable[[dict[str, float]], Any] | None) -> Path:
-    frames = 0 if state is None else int(state["frames"])
-    torch.manual_seed(config.seed)
-    random.seed(config.seed)
-    np.random.seed(config.seed)
-    constraints = make_constraints(config)
-    # a resumed run plays new episodes: its envs get a seed derived from the frame count
-    factory = runs.EnvFactory(
-        config, constraints, config.seed if frames == 0 else (config.seed * 7919 + frames) % 2**31)
-    env = factory()
-    shaping = runs.potential_shaping(env)
-    agent = make_ppo_agent(config, env, constraints)
-    learner = _Learner(config, agent, constraints)
-    if state is not None:
-        learner.load_state_dict(state["learner"])
-        if shaping is not None and state.get("potential") is not None:
-            shaping.load_state_dict(state["potential"])
-        runs.set_rng_state(state["rng"])
-        logger.info("Resuming %s from frame %d (%d updates).", run_dir, frames, learner.updates)
-
-    def save(path: Path, **extra: Any) -> None:
-        atomic_save({"format": runs.CHECKPOINT_FORMAT, "config": config.to_dict(), "frames": frames,
-                     "updates": learner.updates, "model": agent.q_actor.state_dict(), **extra},
-                    path)
-
-    stopped = False
-    if frames < config.total_frames:
-        metrics = runs.Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                               runs.make_logger(config, run_dir), frames)
-        if frames == 0 and metrics.logger is not None:
-            metrics.logger.log_hparams(config.to_dict())
-        count_keys = [c.count_key for c in constraints]
-        collector = runs.make_collector(config, factory, env, agent.collection_policy)
-        schedule = runs.RunSchedule(config, metrics, frames, progress=progress, callback=callback)
-        try:
-            for data in collector:
-                frames += data.numel()
-                metrics.add_batch(data.reshape(-1), count_keys)
-                learner.learn(data, frames)
-                if learner.penalty is not None and learner.penalty.update(data) is not None:
-                    learner.penalty.log(metrics.logger, frames)
-                if config.num_workers:  # on-policy: the next batch is collected with these weights
-                    collector.update_policy_weights_()
-                schedule.advance(frames)
-                if schedule.row_due():
-                    schedule.write_row(learner.updates, learner.mean_loss(), math.nan)
-                if schedule.checkpoint_due():
-                    save(run_dir / "checkpoint.pt", learner=learner.state_dict(),
-                         rng=runs.rng_state(),
-                         potential=None if shaping is None else shaping.state_dict())
-                if schedule.stopped or schedule.done:
-                    break
-        finally:
-            collector.shutdown()
-            schedule.close()
-        stopped = schedule.stopped
-    else:
-        env.close()
-    if not stopped:
-        save(run_dir / "final.pt", versions=runs.package_versions())
-        logger.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
-    return run_dir
-
-
-def load_agent(
-    run_dir: str | Path, *, device: str = "cpu"
-) -> tuple[TrainConfig, TensorDictModuleBase]:
-    """The config and the greedy actor of a PPO run (a Q-value actor over the logits).
-
-    Args:
-        run_dir: A run folder written by :func:`train`.
-        device: Where the actor is placed.
-
-    Returns:
-        ``(config, q_actor)``, as :func:`torchrl_fl.experiments.dqn.load_agent`.
-
-    Raises:
-        CheckpointError: If the folder has neither ``final.pt`` nor ``checkpoint.pt``.
-    """
-    check_device(device)
-    run_dir = Path(run_dir)
-    final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
-    if not final.exists() and not ckpt.exists():
-        raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                              f"folder written by {runs.train_command()}.")
-    saved = load_checkpoint(final if final.exists() else ckpt, device=device)
-    config = TrainConfig.from_dict(saved["config"])
-    constraints = make_constraints(config)
-    env, _ = _env(config.replace(num_envs=1, frames_per_batch=config.num_minibatches),
-                  constraints, 0, training=False)
-    try:
-        agent = make_ppo_agent(config.replace(device=device), env, constraints)
-    finally:
-        env.close()
-    agent.q_actor.load_state_dict(saved["model"])
-    return config, agent.q_actor.eval()
+    if config.algo != "ppo":
+        raise ConfigError(f"ppo.train needs algo='ppo', got algo={config.algo!r}; train through "
+                          "torchrl_fl.experiments.recipes.train to dispatch on it.")
+    if config.enforce_train:
+        raise ConfigError("enforce_train=True is the DQN recipe's masked training; for PPO "
+                          "use a method with the constraint mask.")
+    return training.train(config, PPOLearner, **kwargs)

@@ -1,12 +1,14 @@
-"""One entry point for every training recipe: :func:`train` dispatches on ``config.algo``.
+"""Training and loading a run, whatever its algorithm: :func:`train` and :func:`load_agent`.
 
-The sweep and the CLI train through :func:`train`, so a study or a command
+The sweep, the CLI and evaluation go through these two, so a study or a command
 line picks the algorithm with the ``algo`` field of
 :class:`~torchrl_fl.experiments.config.TrainConfig` (``"dqn"``, the default,
-or ``"ppo"``) and nothing else changes: every recipe takes the same keyword
-arguments (``progress``, ``resume``, ``callback``) and returns the run
-folder, whose files follow the same layout (``config.json``,
+or ``"ppo"``) and nothing else changes: every recipe runs the one training
+loop (:func:`torchrl_fl.experiments.training.train`) with its learner, takes
+the same keyword arguments (``progress``, ``resume``, ``callback``) and
+returns the run folder, whose files follow the same layout (``config.json``,
 ``checkpoint.pt``, ``final.pt``, ``metrics.csv``, ``logs/``).
+:func:`load_agent` rebuilds any run's greedy actor from its saved model.
 
 Example:
     >>> recipe_module("dqn").__name__
@@ -24,11 +26,16 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_fl.experiments import runs
+from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ALGOS, ConfigError, TrainConfig
+from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 
 __all__ = ["RECIPES", "load_agent", "recipe_module", "train"]
 
-#: ``algo`` -> the module holding that recipe's ``train`` and ``load_agent``.
+#: ``algo`` -> the module holding that recipe's learner, ``train`` and ``greedy_actor``.
 RECIPES: dict[str, str] = {"dqn": "torchrl_fl.experiments.dqn", "ppo": "torchrl_fl.experiments.ppo"}
 
 
@@ -39,7 +46,7 @@ def recipe_module(algo: str) -> ModuleType:
         algo: One of :data:`~torchrl_fl.experiments.config.ALGOS`.
 
     Returns:
-        The module (it has ``train`` and ``load_agent``).
+        The module (it has ``train`` and ``greedy_actor``).
 
     Raises:
         ConfigError: If ``algo`` is not a recipe.
@@ -63,19 +70,50 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
     return recipe_module(config.algo).train(config, **kwargs)
 
 
-def load_agent(run_dir: str | Path, *, device: str = "cpu") -> tuple[TrainConfig, Any]:
-    """The config and trained actor of a run folder, whichever recipe wrote it.
+def load_agent(
+    run_dir: str | Path, *, device: str = "cpu"
+) -> tuple[TrainConfig, TensorDictModuleBase]:
+    """The config and the trained greedy actor of a run folder, whichever recipe wrote it.
+
+    Reads ``final.pt``, or ``checkpoint.pt`` for a run that has not finished.
 
     Args:
         run_dir: A run folder written by :func:`train`.
         device: Where the actor is placed.
 
     Returns:
-        ``(config, actor)`` as the recipe's ``load_agent`` returns them.
-    """
-    from torchrl_fl.experiments.io import read_json
+        ``(config, q_actor)``: ``q_actor`` is the unmasked Q-value actor (for PPO,
+        over the policy's logits: the argmax is the policy's mode) for envs from
+        :func:`~torchrl_fl.experiments.envs.make_env` with the config's game,
+        constraints and method (wrap it in a ``ConstraintEnforcer`` to enforce).
 
-    path = Path(run_dir) / "config.json"
-    # a folder without config.json gets the DQN recipe's error about what is missing
-    algo = read_json(path).get("algo", "dqn") if path.is_file() else "dqn"
-    return recipe_module(algo).load_agent(run_dir, device=device)
+    Raises:
+        CheckpointError: If the folder has neither file, or the file is damaged.
+        ConfigError: If ``device`` is not available here.
+
+    Example:
+        >>> import tempfile
+        >>> config = TrainConfig(total_frames=16, init_random_frames=16, num_envs=1,
+        ...                      frames_per_batch=8, log="none", output_dir=tempfile.mkdtemp())
+        >>> config2, actor = load_agent(train(config))
+        >>> config2 == config, type(actor).__name__
+        (True, 'QValueActor')
+    """
+    check_device(device)
+    run_dir = Path(run_dir)
+    final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
+    if not final.exists() and not ckpt.exists():
+        raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
+                              f"folder written by {runs.train_command()}.")
+    saved = load_checkpoint(final if final.exists() else ckpt, device=device)
+    config = TrainConfig.from_dict(saved["config"])
+    constraints = make_constraints(config)
+    env = make_env(config.game, constraints, **{**runs.env_kwargs(config, training=False),
+                                                "num_envs": 1})
+    try:
+        actor = recipe_module(config.algo).greedy_actor(
+            config.replace(device=device, enforce_train=False), env, constraints)
+    finally:
+        env.close()
+    actor.load_state_dict(saved["model"])
+    return config, actor.eval()

@@ -1,16 +1,17 @@
-"""What the training recipes share: envs and collectors, process settings, metrics, resume checks.
+"""The parts of a training run that the loop (:mod:`~torchrl_fl.experiments.training`) calls.
 
-The DQN recipe (:mod:`~torchrl_fl.experiments.dqn`) and the PPO recipe
-(:mod:`~torchrl_fl.experiments.ppo`) write the same run folder: ``config.json``,
-atomic checkpoints in :data:`CHECKPOINT_FORMAT`, ``metrics.csv`` (one
-:class:`Metrics` row per logging window) and the TorchRL logger's files. Both
-check the config and open that folder with :func:`open_run` (refusing to resume
-a changed config with :func:`check_resumable`), collect through
-:func:`make_collector` (in process, in worker processes or on Ray actors, the
-envs built by an :class:`EnvFactory`), run under :func:`cpu_settings`, time
-their rows, checkpoints and stop with a :class:`RunSchedule`, and save and
-restore RNG states with :func:`rng_state` / :func:`set_rng_state` and a learned
-potential with :func:`potential_shaping`'s state dict.
+Every run writes the same folder: ``config.json``, atomic checkpoints in
+:data:`CHECKPOINT_FORMAT`, ``metrics.csv`` (one :class:`Metrics` row per
+logging window) and the TorchRL logger's files. Here: checking the config and
+opening that folder (:func:`open_run`, refusing to resume a changed config with
+:func:`check_resumable`), the training envs (:func:`env_kwargs`, an
+:class:`EnvFactory`, :func:`potential_shaping`), the collector
+(:func:`make_collector`: in process, in worker processes or on Ray actors), the
+process settings (:func:`cpu_settings`), the metrics rows and the logger, the
+schedule of rows, checkpoints and stop (:class:`RunSchedule`, its progress bar),
+the RNG states a checkpoint holds (:func:`rng_state` / :func:`set_rng_state`),
+and what a run's messages say of its frames (:func:`planned_frames`,
+:func:`rounding_note`, :func:`train_command`).
 """
 
 from __future__ import annotations
@@ -68,12 +69,13 @@ def env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
     Training envs shape, clip rewards, end episodes at a lost life (Atari) and add
     the configured potential; evaluation envs do none of these.
     """
+    atari = config.atari
     return dict(
         method=config.method, num_envs=config.num_envs, parallel=config.parallel_envs,
         shaping=config.shaping if training else False, history_k=config.history_k,
-        reward_clip=config.reward_clip and training, end_of_life=training and is_atari(config.game),
-        frame_stack=config.frame_stack, frame_skip=config.frame_skip,
-        repeat_action_probability=config.repeat_action_probability, noop_max=config.noop_max,
+        reward_clip=atari.reward_clip and training, end_of_life=training and is_atari(config.game),
+        frame_stack=atari.frame_stack, frame_skip=atari.frame_skip,
+        repeat_action_probability=atari.repeat_action_probability, noop_max=atari.noop_max,
         lookahead=config.lookahead, potential=config.potential if training else "none",
         potential_scale=config.penalty or -1.0, gamma=config.gamma,
     )
@@ -228,14 +230,14 @@ def cpu_settings(num_threads: int) -> Iterator[None]:
 
 
 def make_logger(config: TrainConfig, run_dir: Path):
-    """The run's TorchRL logger (``config.log``: csv, tensorboard or none) in ``run_dir/logs``.
+    """The run's TorchRL logger (``config.output.log``: csv, tensorboard or none) in ``logs/``.
 
     Raises:
         ConfigError: For ``log="tensorboard"`` without the tensorboard package.
     """
-    if config.log == "none":
+    if config.output.log == "none":
         return None
-    if config.log == "tensorboard":
+    if config.output.log == "tensorboard":
         try:
             from torchrl.record.loggers.tensorboard import TensorboardLogger
 
@@ -379,7 +381,7 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
     check_device(config.device)
     check_game(config.game)
     make_constraints(config)  # each preset fits the game's actions
-    if config.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+    if config.output.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
         raise ConfigError(f"{setting('log', 'tensorboard')} needs the tensorboard package (pip "
                           f"install tensorboard); use {setting('log', 'csv')} otherwise.")
     if config.collector == "ray":
@@ -389,7 +391,7 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
     note = rounding_note(config)
     if note is not None:
         logger.info(note)
-    run_dir = Path(config.output_dir) / config.name
+    run_dir = Path(config.output.output_dir) / config.name
     ckpt_path = run_dir / "checkpoint.pt"
     state = None
     if resume and ckpt_path.exists():
@@ -454,8 +456,8 @@ class RunSchedule:
                  callback: Callable[[dict[str, float]], Any] | None) -> None:
         self.config, self.metrics, self.callback = config, metrics, callback
         self.frames, self.stopped = frames, False
-        self.next_row = _next_multiple(frames, config.log_every_frames)
-        self.next_checkpoint = _next_multiple(frames, config.checkpoint_every_frames)
+        self.next_row = _next_multiple(frames, config.output.log_every_frames)
+        self.next_checkpoint = _next_multiple(frames, config.output.checkpoint_every_frames)
         self.bar = progress_bar(config, frames) if progress else None
 
     @property
@@ -475,7 +477,7 @@ class RunSchedule:
         A yes moves the row schedule past the frames collected.
         """
         if self.frames >= self.next_row or self.done:
-            self.next_row = _next_multiple(self.frames, self.config.log_every_frames)
+            self.next_row = _next_multiple(self.frames, self.config.output.log_every_frames)
             return True
         return False
 
@@ -506,7 +508,7 @@ class RunSchedule:
         """
         if self.frames >= self.next_checkpoint or self.stopped or self.done:
             self.next_checkpoint = _next_multiple(self.frames,
-                                                  self.config.checkpoint_every_frames)
+                                                  self.config.output.checkpoint_every_frames)
             return True
         return False
 
