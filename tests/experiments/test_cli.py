@@ -17,7 +17,10 @@ import torch
 import torchrl_fl
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments import cli, io, options
-from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
+from torchrl_fl.experiments.cli import progress
+from torchrl_fl.experiments.cli import run as run_command
+from torchrl_fl.experiments.cli import train as train_command
+from torchrl_fl.experiments.config import METHODS, PRESETS, SECTIONS, TrainConfig
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.results import read_results
 
@@ -149,8 +152,8 @@ def test_run_set_sets_the_options_with_flags(tmp_path):
     assert (args.frames, args.game, args.constraints, args.output_dir) == (
         300, "MinAtar/Seaquest-v1", ("no-1d-dithering",), str(tmp_path))
     assert args.overrides == {"lr": 1e-4}
-    configs = cli._run_configs(args)
-    assert {(c.total_frames, c.game, c.lr, c.output_dir) for c in configs} == {
+    configs = run_command.run_configs(args)
+    assert {(c.total_frames, c.game, c.lr, c.output.output_dir) for c in configs} == {
         (300, "MinAtar/Seaquest-v1", 1e-4, str(tmp_path))}
     assert not list(tmp_path.iterdir())
     # flags alone still give the defaults of RunArgs
@@ -158,7 +161,7 @@ def test_run_set_sets_the_options_with_flags(tmp_path):
     assert ns.make(ns) == cli.RunArgs()
     # the Python API has one place for each option too
     with pytest.raises(cli.UsageError, match="'game'.*RunArgs.game"):
-        cli.cmd_run(cli.RunArgs(overrides={"game": "MinAtar/Seaquest-v1"},
+        run_command.cmd_run(cli.RunArgs(overrides={"game": "MinAtar/Seaquest-v1"},
                                 output_dir=str(tmp_path)))
     assert not list(tmp_path.iterdir())
 
@@ -281,11 +284,11 @@ def test_output_dir_that_is_a_file(capsys, tmp_path, command):
 
 def test_last_frames_reads_only_whole_rows(tmp_path):
     path = tmp_path / "metrics.csv"
-    assert cli._last_frames(path) == 0
+    assert progress.last_frames(path) == 0
     path.write_text("frames,updates\n")
-    assert cli._last_frames(path) == 0
+    assert progress.last_frames(path) == 0
     path.write_text("frames,updates\n64,0\n128,16\n19")  # a row being written
-    assert cli._last_frames(path) == 128
+    assert progress.last_frames(path) == 128
 
 
 def test_training_progress_sums_the_runs_frames(tmp_path):
@@ -293,14 +296,14 @@ def test_training_progress_sums_the_runs_frames(tmp_path):
 
     configs = [TrainConfig(seed=s, total_frames=96, frames_per_batch=8, output_dir=str(tmp_path))
                for s in (0, 1)]
-    progress = cli._TrainingProgress(configs)
+    bar = progress.TrainingProgress(configs)
     try:
-        assert progress.bar.total == 192 and progress.frames() == 0
+        assert bar.bar.total == 192 and bar.frames() == 0
         (tmp_path / configs[0].name).mkdir()
         (tmp_path / configs[0].name / "metrics.csv").write_text("frames\n64\n128\n")
-        assert progress.frames() == 96  # a run counts up to its own total
+        assert bar.frames() == 96  # a run counts up to its own total
     finally:
-        progress.bar.close()
+        bar.bar.close()
 
 
 def test_gymnasium_warnings_are_one_plain_line():
@@ -346,13 +349,21 @@ def _squashed(text):
     return "".join(text.replace("``", "").split())
 
 
+def _setting_docs() -> dict[str, str]:
+    """The docstring of every TrainConfig setting by its flat name (sections' fields too)."""
+    docs = {k: v for k, v in options.field_docs(TrainConfig).items() if k not in SECTIONS}
+    for section in SECTIONS.values():
+        docs.update(options.field_docs(section))
+    return docs
+
+
 def test_each_train_config_field_is_one_flag_with_its_doc_as_help():
     train = _subparser(cli.build_parser(), "train")
-    docs = options.field_docs(TrainConfig)
+    docs = _setting_docs()
     actions = {}
     for action in train._actions:
         actions.setdefault(action.dest, []).append(action)
-    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    names = list(TrainConfig.setting_names())
     assert {d for d in actions if d.startswith("overrides.")} == {
         f"overrides.{name}" for name in names if name != "preset"}
     assert [a.option_strings for a in actions["preset"]] == [["--preset"]]  # train's own
@@ -369,7 +380,7 @@ def test_each_train_config_field_is_one_flag_with_its_doc_as_help():
 def test_train_help_lists_the_field_docs(capsys):
     rc, out, _ = run_main(capsys, "train", "--help")
     assert rc == 0
-    docs = options.field_docs(TrainConfig)
+    docs = {**options.field_docs(TrainConfig), **_setting_docs()}
     for name, doc in docs.items():
         if name != "preset":  # --preset is train's own (TrainArgs.preset)
             assert _squashed(doc) in _squashed(out)
@@ -393,7 +404,8 @@ class _WarmupTrainArgs(cli.TrainArgs):
 
 
 def test_a_new_config_field_is_a_flag_with_no_other_edit(capsys, monkeypatch):
-    monkeypatch.setitem(cli.COMMANDS, ("train",), cli.Command(_WarmupTrainArgs, cli.cmd_train))
+    monkeypatch.setitem(cli.COMMANDS, ("train",),
+                        cli.Command(_WarmupTrainArgs, train_command.cmd_train))
     rc, out, _ = run_main(capsys, "train", "--help")
     assert rc == 0 and "Agent steps of learning-rate warm-up. (default: 7)" in " ".join(
         out.split())
@@ -536,7 +548,7 @@ def test_evaluate_enforcer_flags(flags, mode):
     ns = cli.build_parser().parse_args(["evaluate", "some/run", *flags])
     args = ns.make(ns)
     assert args.enforcer == mode and args.run_dirs == ["some/run"]
-    assert cli._ENFORCER_MODES[mode] == {"both": (False, True), "on": (True,),
+    assert train_command.ENFORCER_MODES[mode] == {"both": (False, True), "on": (True,),
                                          "off": (False,)}[mode]
 
 

@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from torchrl_fl.experiments import cli, runs
+from torchrl_fl.experiments.cli.run import run_spelling
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.evaluation import evaluate_runs
 from torchrl_fl.experiments.options import flag_spelling, setting, spelled_as_flags
@@ -47,7 +48,7 @@ def test_a_resume_conflict_names_no_resume(capsys, tmp_path):
 
 
 def test_run_names_resume_as_another_output_dir():
-    with spelled_as_flags(cli._run_spelling()):
+    with spelled_as_flags(run_spelling()):
         assert setting("resume", False) == "another --output-dir"
         assert setting("total_frames", 7) == "--frames 7"
         assert setting("seed", 3) == "--seeds 3"

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from torchrl_fl.experiments import cli, runs
+from torchrl_fl.experiments.cli.progress import TrainingProgress
 from torchrl_fl.experiments.config import TrainConfig
 
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
@@ -30,7 +31,7 @@ def test_bars_count_the_frames_that_will_run(tmp_path):
         assert bar.total == 16
     finally:
         bar.close()
-    progress = cli._TrainingProgress([config, config.replace(seed=1)])
+    progress = TrainingProgress([config, config.replace(seed=1)])
     try:
         assert progress.bar.total == 32 and progress.totals == [16, 16]
     finally:

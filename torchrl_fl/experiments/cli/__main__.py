@@ -1,0 +1,7 @@
+"""``python -m torchrl_fl.experiments.cli``: the ``torchrl-fl`` command."""
+
+import sys
+
+from torchrl_fl.experiments.cli import main
+
+sys.exit(main())
