@@ -116,7 +116,7 @@ def _literals(path: Path) -> set[str]:
 def test_generic_code_names_no_method_and_no_game():
     """Method names come from experiments/methods.py; games from the study or a claim."""
     package = ROOT / "torchrl_fl" / "experiments"
-    for path in sorted(package.glob("*.py")):
+    for path in sorted(package.rglob("*.py")):
         if path.name != "methods.py":
             assert not _literals(path) & set(METHODS), path.name
     games = re.compile(r"Breakout|Seaquest|SpaceInvaders|Space Invaders")

@@ -353,9 +353,10 @@ def test_paper_atari_study_is_the_papers_matrix():
     assert study.resources == Resources(cpus=2, gpus=1, memory_gb=64)
     config = study.runs()[0].config
     # section 5.1 of the paper
-    assert (config.total_frames, config.buffer_size, config.loss, config.lr, config.penalty,
-            config.batch_size, config.train_every, config.target_update_frames,
-            config.eps_frames, config.frame_stack) == (
+    assert (config.total_frames, config.dqn.buffer_size, config.dqn.loss, config.lr,
+            config.penalty, config.dqn.batch_size, config.dqn.train_every,
+            config.dqn.target_update_frames, config.dqn.eps_frames,
+            config.atari.frame_stack) == (
         10_000_000, 1_000_000, "l1", 2.5e-4, -1000.0, 32, 4, 10_000, 10_000_000, 4)
 
 

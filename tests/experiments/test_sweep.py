@@ -215,19 +215,19 @@ def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
     assert _resumes(curve([0, 300, 612, 924]), train_every=16) == 0
 
 
-def test_late_training_averages_the_last_fifth_of_the_curve(tmp_path):
-    from torchrl_fl.experiments.report import _late_training
+def test_end_of_training_means_average_the_last_fifth_of_the_curve(tmp_path):
+    from torchrl_fl.experiments.report import _end_of_training_means
 
     path = tmp_path / "metrics.csv"
     # 10 intervals of 10 frames; the last fifth is frames 90 and 100 (frame 80 is not > 80)
     rows = [f"{10 * i},{v},{r}" for i, (v, r) in enumerate(
         [(9, 0)] * 7 + [(5, 1), (2, 3), (4, 5)], start=1)]
     path.write_text("frames,violations/c,episode_reward\n" + "\n".join(rows) + "\n")
-    assert _late_training(path, "c", total_frames=100) == (3.0, 4.0)
+    assert _end_of_training_means(path, "c", total_frames=100) == (3.0, 4.0)
     # an interval in which no episode ended has empty cells and is left out
     path.write_text("frames,violations/c,episode_reward\n90,,\n100,1,2\n")
-    assert _late_training(path, "c", total_frames=100) == (1.0, 2.0)
-    assert all(math.isnan(x) for x in _late_training(path, "other", total_frames=100))
+    assert _end_of_training_means(path, "c", total_frames=100) == (1.0, 2.0)
+    assert all(math.isnan(x) for x in _end_of_training_means(path, "other", total_frames=100))
 
 
 def _record(monkeypatch):
@@ -321,7 +321,7 @@ def test_one_failing_run_does_not_stop_the_others(tmp_path, monkeypatch):
             raise ValueError("boom")
         return {"run": task[1].name, "state": "evaluated"}
 
-    monkeypatch.setattr(sweep, "_do_run", fake)  # forked workers see it too
+    monkeypatch.setattr(sweep, "_train_and_evaluate", fake)  # forked workers see it too
     summary = run_sweep(study, jobs=2)
     assert summary.failed == [(bad, "ValueError: boom")]
     assert sorted(summary.finished) == sorted(r.name for r in study.runs() if r.name != bad)
@@ -334,7 +334,7 @@ def test_train_parallel_returns_in_order_and_raises(tmp_path, monkeypatch):
     def fake(config):
         if config.seed == 1:
             raise ValueError(f"seed {config.seed} failed")
-        return Path(config.output_dir) / config.name
+        return Path(config.output.output_dir) / config.name
 
     monkeypatch.setattr(sweep, "_train_task", fake)
     with pytest.raises(ValueError, match="seed 1 failed"):
@@ -480,27 +480,28 @@ def test_claim_2_cannot_be_told_where_the_ordered_methods_tie(tmp_path):
     assert claim.to_dict()["tied"] == 2
 
 
-def test_claim_2_ranks_on_late_training_where_the_test_ties(tmp_path):
+def test_claim_2_ranks_on_the_end_of_training_where_the_test_ties(tmp_path):
     from torchrl_fl.experiments.results import mean_ci
 
     study = Study.from_dict(tiny_dict(tmp_path, **PAPER_LIKE))
     cells = _augmented_at_zero()
     panels = [(g, c) for g, cs in PAPER_LIKE["games"].items() for c in cs]
 
-    def late(order):
+    def end_of_training(order):
         return {(g, c, m): (mean_ci([rate, rate + 0.01, rate + 0.02]), mean_ci([1.0, 2.0]))
                 for g, c in panels for m, rate in order.items()}
 
     paper = {"no-augmentation": 0.5, "action-history": 0.3, "dfa-embedding": 0.2,
              "dfa-onehot": 0.1}
-    claim = evaluate_claims(study, _rows(cells), late(paper))[1]
+    claim = evaluate_claims(study, _rows(cells), end_of_training(paper))[1]
     assert (claim.verdict, claim.measured, claim.tied) == ("holds", 3, 0)
     assert all("per training episode), fewest first: dfa-onehot 0.110 ± " in line
                for line in claim.evidence)
     reversed_ = {**paper, "action-history": 0.1, "dfa-onehot": 0.3}
-    assert evaluate_claims(study, _rows(cells), late(reversed_))[1].verdict == "does not hold"
+    reversed_claim = evaluate_claims(study, _rows(cells), end_of_training(reversed_))[1]
+    assert reversed_claim.verdict == "does not hold"
     # a cell missing from the training table: the panel stays tied on the test
-    partial = {k: v for k, v in late(paper).items() if k[2] != "dfa-embedding"}
+    partial = {k: v for k, v in end_of_training(paper).items() if k[2] != "dfa-embedding"}
     assert evaluate_claims(study, _rows(cells), partial)[1].verdict == "cannot tell (tied)"
 
 

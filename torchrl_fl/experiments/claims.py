@@ -43,15 +43,16 @@ if TYPE_CHECKING:
     from torchrl_fl.experiments.study import Study
 
 __all__ = [
-    "CLAIMS", "LATE_FRACTION", "Claim", "ClaimContext", "ClaimVerdict", "LateTable", "Outcome",
-    "evaluate_claims", "format_mean", "register_claim", "row_table",
+    "CLAIMS", "END_OF_TRAINING_SHARE", "Claim", "ClaimContext", "ClaimVerdict",
+    "EndOfTrainingTable", "Outcome", "evaluate_claims", "format_mean", "register_claim",
+    "row_table",
 ]
 
-#: The share of training at the end over which the late-training table averages.
-LATE_FRACTION = 0.2
+#: The share of training, at its end, over which the end-of-training table averages.
+END_OF_TRAINING_SHARE = 0.2
 
-LateTable = dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]
-"""(game, constraint, method) -> (violations, reward) per training episode late in training."""
+EndOfTrainingTable = dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]
+"""(game, constraint, method) -> (violations, reward) per training episode at the end."""
 
 NOT_MEASURED = "not yet measured"
 TIED = "cannot tell (tied)"
@@ -156,18 +157,19 @@ class Outcome:
 
 @dataclass(frozen=True)
 class ClaimContext:
-    """What a judge reads: the study, its summary rows and the late-training table.
+    """What a judge reads: the study, its summary rows and the end-of-training table.
 
     Attributes:
         study: The study (its panels and methods).
         rows: Summary rows (:func:`~torchrl_fl.experiments.results.aggregate`).
-        late: Violations and reward late in training, per cell.
+        end_of_training: Violations and reward per training episode over the last
+            :data:`END_OF_TRAINING_SHARE` of training, per cell.
         table: ``rows`` by (game, constraint, method, enforcer) (:func:`row_table`).
     """
 
     study: Study
     rows: Sequence[SummaryRow]
-    late: LateTable = field(default_factory=dict)
+    end_of_training: EndOfTrainingTable = field(default_factory=dict)
     table: dict[tuple[str, str, str, bool], SummaryRow] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -242,7 +244,7 @@ def register_claim(claim: Claim) -> Claim:
 
 
 def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
-                    late: LateTable | None = None) -> list[ClaimVerdict]:
+                    end_of_training: EndOfTrainingTable | None = None) -> list[ClaimVerdict]:
     """Judge each claim ``study`` names on its summary rows, in the study's order.
 
     A claim is judged on the panels (game, constraint) that have every cell
@@ -254,13 +256,13 @@ def evaluate_claims(study: Study, rows: Sequence[SummaryRow],
     Args:
         study: The study (its claims, panels and methods).
         rows: Summary rows (:func:`~torchrl_fl.experiments.results.aggregate`).
-        late: Violations and reward late in training, per cell (the sweep
+        end_of_training: Violations and reward at the end of training, per cell (the sweep
             reads them from the learning curves).
 
     Returns:
         One :class:`ClaimVerdict` per claim of ``study.claims``.
     """
-    context = ClaimContext(study, rows, late or {})
+    context = ClaimContext(study, rows, end_of_training or {})
     verdicts = []
     for number, name in enumerate(study.claims, 1):
         claim = CLAIMS[name]
@@ -370,7 +372,7 @@ def violations_in_order(claim: Claim, ctx: ClaimContext,
                         panels: list[tuple[str, str]]) -> Outcome:
     """Per panel (enforcer off): the violations of ``params["order"]`` follow that order.
 
-    Where the greedy test episodes tie, the panel is ranked on the late-training table.
+    Where the greedy test episodes tie, the panel is ranked on the end-of-training table.
     """
     order = [m for m in claim.params["order"] if m in ctx.study.methods]
     first, last = claim.params["order"][0], claim.params["order"][-1]
@@ -385,7 +387,7 @@ def violations_in_order(claim: Claim, ctx: ClaimContext,
         clear = None  # whether the ranking used the training measure, and how clearly
         used.append((game, c))
         line = f"{panel_label(game, c)}, test, fewest first: {_ranking(stats)}"
-        trained = {m: ctx.late.get((game, c, m)) for m in shaped}
+        trained = {m: ctx.end_of_training.get((game, c, m)) for m in shaped}
         if tie and all(t is not None for t in trained.values()):
             # the greedy test episodes cannot rank: rank on the training episodes
             stats = {m: t[0] for m, t in trained.items()}
@@ -509,7 +511,7 @@ register_claim(Claim(
          f"shaped methods and {' <= '.join(_short(m) for m in _ORDER)}; partly where one of the "
          f"two is true; ties count as in order. Where {_ORDER[0]}, {_ORDER[1]} and {_ORDER[2]} "
          "all tie in the greedy test episodes (typically at zero), the panel is ranked on the "
-         f"violations per training episode over the last {LATE_FRACTION:.0%} of training "
+         f"violations per training episode over the last {END_OF_TRAINING_SHARE:.0%} of training "
          "(epsilon at its floor) instead; a panel tied on both decides nothing.",
     judge=violations_in_order, params={"order": _ORDER}))
 

@@ -6,7 +6,7 @@ resources the study asks for (:class:`~torchrl_fl.experiments.study.Resources`:
 CPUs, GPUs, memory), and calls back in the driver as each one finishes, so the
 sweep aggregates and judges the claims after every agent, as the local backend
 does. Everything that makes the local backend safe lives in the task itself
-(``sweep._do_run``) and so holds here too:
+(``sweep._train_and_evaluate``) and so holds here too:
 
 - a finished agent is skipped, a part-trained one resumes from its checkpoint;
 - a per-run lock file (``runs_dir/.<run>.lock``, ``flock``) keeps two sweeps, or

@@ -1,12 +1,13 @@
-"""A study's ``report.rst``, and the files it is built from (learning curves, sittings).
+"""A study's ``report.rst``, and the files it is built from (learning curves, sessions).
 
 :func:`render_report` writes the Sphinx fragment that
 :func:`~torchrl_fl.experiments.sweep.aggregate_study` saves as
 ``results_dir/report.rst``: progress, the verdicts of the study's claims
-(:mod:`torchrl_fl.experiments.claims`), every cell, the late-training table,
-figures and learning curves. :func:`late_training_table` reads the
-late-training measure from the learning curves; :func:`read_curve` and
-:func:`read_sittings` read and check the files the sweep writes.
+(:mod:`torchrl_fl.experiments.claims`), every cell, the end-of-training table,
+figures and learning curves, one function per section. :func:`end_of_training_table`
+reads violations and reward over the last part of training from the learning
+curves; :func:`read_curve` and :func:`read_sessions` (the sweep's sessions in
+``sittings.json``) read and check the files the sweep writes.
 
 Example:
     >>> from torchrl_fl.experiments.claims import evaluate_claims
@@ -31,9 +32,9 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_fl.experiments.claims import (
-    LATE_FRACTION,
+    END_OF_TRAINING_SHARE,
     ClaimVerdict,
-    LateTable,
+    EndOfTrainingTable,
     format_mean,
     row_table,
 )
@@ -42,7 +43,7 @@ from torchrl_fl.experiments.names import short_game, utc_now
 from torchrl_fl.experiments.results import SummaryRow, mean_ci
 from torchrl_fl.experiments.study import Run, Study, StudyError
 
-__all__ = ["late_training_table", "read_curve", "read_sittings", "render_report"]
+__all__ = ["end_of_training_table", "read_curve", "read_sessions", "render_report"]
 
 
 # --------------------------------------------------------------------------- files read
@@ -97,24 +98,27 @@ def read_curve(path: Path, ints: Sequence[str] = ("frames",)) -> list[dict[str, 
     return rows
 
 
-def read_sittings(path: Path) -> list[dict[str, Any]]:
-    """The sittings recorded in ``sittings.json`` (none when it does not exist), checked.
+def read_sessions(path: Path) -> list[dict[str, Any]]:
+    """The sweep's sessions recorded in ``sittings.json`` (none when it does not exist), checked.
+
+    Each session is one ``sweep`` command: its ``id``, ``started`` and ``updated``
+    times, ``jobs``, ``backend`` and the runs it ``finished`` and ``failed``.
 
     Raises:
-        StudyError: If the file is not valid JSON or not a list of sittings (the
+        StudyError: If the file is not valid JSON or not a list of sessions (the
             message names the file; it is never written over).
     """
     if not path.exists():
         return []
     fix = "fix it or move it away (the sweep never writes over it)"
-    sittings = read_json(path, error=StudyError, what="Sittings file", fix=fix)
+    sessions = read_json(path, error=StudyError, what="Sittings file", fix=fix)
 
     def damaged(problem: str) -> StudyError:
         return StudyError(f"Sittings file {str(path)!r} is damaged ({problem}): {fix}.")
 
-    if not isinstance(sittings, list):
-        raise damaged(f"expected a JSON list of sittings, got {type(sittings).__name__}")
-    for i, s in enumerate(sittings):
+    if not isinstance(sessions, list):
+        raise damaged(f"expected a JSON list of sittings, got {type(sessions).__name__}")
+    for i, s in enumerate(sessions):
         if not isinstance(s, dict):
             raise damaged(f"sitting {i} is {s!r}, not a JSON object")
         for key in ("started", "updated"):
@@ -122,17 +126,20 @@ def read_sittings(path: Path) -> list[dict[str, Any]]:
                 datetime.fromisoformat(s[key])
             except (KeyError, TypeError, ValueError):
                 raise damaged(f"sitting {i} has {key}={s.get(key)!r}, not an ISO time") from None
-    return sittings
+    return sessions
 
 
-def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[float, float]:
-    """(violations, reward) per training episode over the last :data:`LATE_FRACTION` of frames.
+def _end_of_training_means(curve: Path, constraint: str,
+                           total_frames: int) -> tuple[float, float]:
+    """(violations, reward) per training episode over the last 20% of frames.
+
+    The share is :data:`~torchrl_fl.experiments.claims.END_OF_TRAINING_SHARE`.
 
     These are the epsilon-greedy training episodes (shaped methods with the
     penalty): unlike the greedy test episodes, they show how well an agent
     recovers from the random actions that epsilon forces on it.
     """
-    start = total_frames * (1 - LATE_FRACTION)
+    start = total_frames * (1 - END_OF_TRAINING_SHARE)
     rows = [r for r in read_curve(curve)
             if int(r["frames"]) > start and r.get("episode_reward")
             and r.get(f"violations/{constraint}")]
@@ -142,17 +149,18 @@ def _late_training(curve: Path, constraint: str, total_frames: int) -> tuple[flo
             math.fsum(float(r["episode_reward"]) for r in rows) / len(rows))
 
 
-def late_training_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> LateTable:
-    """Per cell, :func:`_late_training` of each agent's curve, as mean and 95% CI over seeds."""
+def end_of_training_table(study: Study,
+                          agents: Sequence[tuple[Run, dict[str, Any]]]) -> EndOfTrainingTable:
+    """Per cell, the end-of-training means of each agent's curve, with a 95% CI over seeds."""
     per_cell: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
     for run, doc in agents:
         curve = Path(study.results_dir) / doc["curve"] if doc.get("curve") else None
         if curve is None or not curve.exists():
             continue
-        late = _late_training(curve, run.cell.constraint, run.config.total_frames)
-        if not math.isnan(late[0]):
+        means = _end_of_training_means(curve, run.cell.constraint, run.config.total_frames)
+        if not math.isnan(means[0]):
             key = (run.cell.game, run.cell.constraint, run.cell.method)
-            per_cell.setdefault(key, []).append(late)
+            per_cell.setdefault(key, []).append(means)
     return {key: (mean_ci(v for v, _ in got), mean_ci(r for _, r in got))
             for key, got in per_cell.items()}
 
@@ -198,31 +206,32 @@ def _resumed_line(resumed: int, agents: int, config: Any) -> str:
     were = "was" if resumed == 1 else "were"
     return (f"Resumed runs: {resumed} of the {agents} agents {were} resumed from a checkpoint "
             "without the replay buffer (``checkpoint_buffer`` off), so learning paused while "
-            f"the buffer refilled ({config.init_random_frames:,} frames) and then sampled from "
-            f"recent transitions only for a while {how}.")
+            f"the buffer refilled ({config.dqn.init_random_frames:,} frames) and then sampled "
+            f"from recent transitions only for a while {how}.")
 
 
-def _late_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
-                         late: LateTable) -> list[str]:
-    if not late:
+def _end_of_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+                           end_of_training: EndOfTrainingTable) -> list[str]:
+    """The section ranking the methods on the training episodes at the end of training."""
+    if not end_of_training:
         return []
-    eps_end = agents[0][0].config.eps_end
+    eps_end = agents[0][0].config.dqn.eps_end
     random_actions = (
         f"epsilon is at its floor ({eps_end:g}), so every agent is forced into random actions"
         if agents[0][0].config.algo == "dqn" else
         "every agent samples its actions from its stochastic policy")
     lines = ["Violations late in training", "^^^^^^^^^^^^^^^^^^^^^^^^^^^", "",
              f"The greedy test episodes above cannot rank methods that all reach zero. The "
-             f"training episodes can: over the last {LATE_FRACTION:.0%} of each run's frames "
-             f"{random_actions}, and an agent that has learned the constraint avoids completing "
-             "a violation after one. Means over training seeds ± 95% half-widths of each run's "
-             "mean over those log intervals (the shaped methods' training reward includes no "
-             "penalty: it is the raw game reward).", "",
+             f"training episodes can: over the last {END_OF_TRAINING_SHARE:.0%} of each run's "
+             f"frames {random_actions}, and an agent that has learned the constraint avoids "
+             "completing a violation after one. Means over training seeds ± 95% half-widths of "
+             "each run's mean over those log intervals (the shaped methods' training reward "
+             "includes no penalty: it is the raw game reward).", "",
              ".. list-table::", "   :header-rows: 1", "",
              "   * - game", "     - constraint", "     - method", "     - agents",
              "     - violations per training episode", "     - training reward"]
     for cell in study.cells():
-        got = late.get((cell.game, cell.constraint, cell.method))
+        got = end_of_training.get((cell.game, cell.constraint, cell.method))
         if not got:
             continue
         lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
@@ -241,20 +250,12 @@ def _rst_escape(text: str) -> str:
     return text.replace("*", r"\*").replace("`", r"\`").replace("|", r"\|")
 
 
-def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
-            rows: Sequence[SummaryRow], claims: Sequence[ClaimVerdict], late: LateTable,
-            figures: Mapping[tuple[str, str], Path], curves: Mapping[str, Path]) -> str:
-    """The Sphinx fragment (``report.rst``) included by the docs' study page."""
-    rel = Path(os.path.relpath(Path(study.results_dir).resolve(),
-                               Path(study.docs_dir).resolve())).as_posix()
-    table = row_table(rows)
-    cells = study.cells()
-    done = {r.cell.name: 0 for r in study.runs()}
-    for run, _ in agents:
-        done[run.cell.name] += 1
+def _progress_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+                    agents_per_cell: Mapping[str, int]) -> list[str]:
+    """The report's head: where it comes from, how far the study is, its protocol."""
     planned = len(study.train_seeds)
-    complete = sum(n == planned for n in done.values())
-    lines = [
+    complete = sum(n == planned for n in agents_per_cell.values())
+    return [
         ".. This file is written by torchrl_fl.experiments.sweep.aggregate_study; do not edit.",
         "",
         f"*Generated from {len(agents)} agent files on {utc_now()}.*",
@@ -262,37 +263,45 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
         "Progress",
         "^^^^^^^^",
         "",
-        f"{len(agents)} of {len(done) * planned} agents trained and evaluated; "
-        f"{complete} of {len(cells)} cells have all {planned} training seeds. "
+        f"{len(agents)} of {len(agents_per_cell) * planned} agents trained and evaluated; "
+        f"{complete} of {len(study.cells())} cells have all {planned} training seeds. "
         f"Protocol: test seeds {list(study.test_seeds)}, {study.episodes} episodes each, "
         f"greedy, partial reset, raw reward, step cap {study.max_steps}, with and without the "
         f"enforcer (lookahead {'on' if study.lookahead else 'off'}).",
         "",
     ]
-    if agents:
-        timings = [d["timing"] for _, d in agents]
-        fps = sorted(t["train_fps"] for t in timings if t.get("train_fps"))
-        train_wall = math.fsum(t.get("train_loop_s", 0.0) for t in timings)
-        train_cpu = math.fsum(t.get("train_cpu_s", 0.0) for t in timings)
-        eval_wall = math.fsum(t.get("eval_wall_s", 0.0) for t in timings)
-        eval_cpu = math.fsum(t.get("eval_cpu_s", 0.0) for t in timings)
-        n_sittings, sitting_s, jobs = _sittings(study)
-        lines += [
-            f"Time so far: {n_sittings} sitting(s) of the sweep, {_duration(sitting_s)} wall "
-            f"in all, {jobs} runs at a time. Summed over the {len(agents)} agents: training "
-            f"{_duration(train_wall)} wall ({_duration(train_cpu)} CPU), evaluation "
-            f"{_duration(eval_wall)} wall ({_duration(eval_cpu)} CPU)."
-            + (f" Training frames per second per run: median {statistics.median(fps):.0f} "
-               f"(min {fps[0]:.0f}, max {fps[-1]:.0f})." if fps else ""),
-            "",
-        ]
-        # only a replay buffer's refill pauses learning: the DQN recipe's runs
-        curves_of = [(Path(study.results_dir) / d["curve"], run.config.train_every)
-                     for run, d in agents if d.get("curve") and run.config.algo == "dqn"]
-        resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
-        lines += [] if not curves_of else [_resumed_line(resumed, len(agents),
-                                                         agents[0][0].config), ""]
-    lines += ["Claims", "^^^^^^", ""]
+
+
+def _time_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> list[str]:
+    """Time spent so far (sessions, training, evaluation) and runs resumed without a buffer."""
+    timings = [d["timing"] for _, d in agents]
+    fps = sorted(t["train_fps"] for t in timings if t.get("train_fps"))
+    train_wall = math.fsum(t.get("train_loop_s", 0.0) for t in timings)
+    train_cpu = math.fsum(t.get("train_cpu_s", 0.0) for t in timings)
+    eval_wall = math.fsum(t.get("eval_wall_s", 0.0) for t in timings)
+    eval_cpu = math.fsum(t.get("eval_cpu_s", 0.0) for t in timings)
+    sessions, session_s, jobs = _session_totals(study)
+    lines = [
+        f"Time so far: {sessions} sitting(s) of the sweep, {_duration(session_s)} wall "
+        f"in all, {jobs} runs at a time. Summed over the {len(agents)} agents: training "
+        f"{_duration(train_wall)} wall ({_duration(train_cpu)} CPU), evaluation "
+        f"{_duration(eval_wall)} wall ({_duration(eval_cpu)} CPU)."
+        + (f" Training frames per second per run: median {statistics.median(fps):.0f} "
+           f"(min {fps[0]:.0f}, max {fps[-1]:.0f})." if fps else ""),
+        "",
+    ]
+    # only a replay buffer's refill pauses learning: the DQN recipe's runs
+    curves_of = [(Path(study.results_dir) / d["curve"], run.config.dqn.train_every)
+                 for run, d in agents if d.get("curve") and run.config.algo == "dqn"]
+    resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
+    if curves_of:
+        lines += [_resumed_line(resumed, len(agents), agents[0][0].config), ""]
+    return lines
+
+
+def _claim_lines(claims: Sequence[ClaimVerdict], planned: int) -> list[str]:
+    """Each claim with its verdict, how much it rests on, its rule and its evidence."""
+    lines = ["Claims", "^^^^^^", ""]
     if not claims:
         lines += ["This study judges no claims: its study file lists none.", ""]
     for c in claims:
@@ -301,27 +310,41 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                   f"   Rule: {_rst_escape(c.rule)}", ""]
         lines += [f"   - {_rst_escape(e)}" for e in c.evidence]
         lines += [""]
-    lines += ["Every cell", "^^^^^^^^^^", "",
-              "Means over training seeds ± 95% confidence half-widths (t-distribution; none "
-              "with a single agent); violations per episode of the cell's constraint; "
-              "\"—\": no agent yet.", "",
-              ".. list-table::", "   :header-rows: 1", "",
-              "   * - game", "     - constraint", "     - method", "     - agents",
-              "     - reward", "     - violations", "     - reward (enforcer)",
-              "     - violations (enforcer)", "     - interventions per step"]
-    for cell in cells:
+    return lines
+
+
+def _cell_lines(study: Study, rows: Sequence[SummaryRow],
+                agents_per_cell: Mapping[str, int]) -> list[str]:
+    """The table of every cell: reward and violations with and without the enforcer."""
+    table = row_table(rows)
+    planned = len(study.train_seeds)
+    lines = ["Every cell", "^^^^^^^^^^", "",
+             "Means over training seeds ± 95% confidence half-widths (t-distribution; none "
+             "with a single agent); violations per episode of the cell's constraint; "
+             "\"—\": no agent yet.", "",
+             ".. list-table::", "   :header-rows: 1", "",
+             "   * - game", "     - constraint", "     - method", "     - agents",
+             "     - reward", "     - violations", "     - reward (enforcer)",
+             "     - violations (enforcer)", "     - interventions per step"]
+    for cell in study.cells():
         off = table.get((cell.game, cell.constraint, cell.method, False))
         on = table.get((cell.game, cell.constraint, cell.method, True))
         lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
-                  f"     - {cell.method}", f"     - {done[cell.name]}/{planned}",
+                  f"     - {cell.method}", f"     - {agents_per_cell[cell.name]}/{planned}",
                   f"     - {format_mean(off.reward) if off else '—'}",
                   f"     - {format_mean(off.violations_total) if off else '—'}",
                   f"     - {format_mean(on.reward) if on else '—'}",
                   f"     - {format_mean(on.violations_total) if on else '—'}",
                   f"     - {format_mean(on.intervention_rate, 3) if on else '—'}"]
-    lines += [""]
-    lines += _late_training_lines(study, agents, late)
-    lines += ["Figures", "^^^^^^^", ""]
+    return [*lines, ""]
+
+
+def _figure_lines(study: Study, figures: Mapping[tuple[str, str], Path],
+                  curves: Mapping[str, Path]) -> list[str]:
+    """The figure directives: one per panel, then the learning curves of each game."""
+    rel = Path(os.path.relpath(Path(study.results_dir).resolve(),
+                               Path(study.docs_dir).resolve())).as_posix()
+    lines = ["Figures", "^^^^^^^", ""]
     if not figures:
         lines += ["No panel has an evaluated agent yet.", ""]
     for (game, constraint), path in figures.items():
@@ -338,14 +361,45 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
                   "   :width: 90%", "",
                   f"   {short_game(game)}: training episode reward and violations per "
                   "episode against frames (mean over the seeds done so far).", ""]
+    return lines
+
+
+def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+                  rows: Sequence[SummaryRow], claims: Sequence[ClaimVerdict],
+                  end_of_training: EndOfTrainingTable, figures: Mapping[tuple[str, str], Path],
+                  curves: Mapping[str, Path]) -> str:
+    """The Sphinx fragment (``report.rst``) included by the docs' study page.
+
+    Args:
+        study: The study.
+        agents: Each evaluated run with its agent file.
+        rows: The summary rows over every agent.
+        claims: The verdicts on the study's claims.
+        end_of_training: The end-of-training table (:func:`end_of_training_table`).
+        figures: The PNG of each (game, constraint) panel drawn so far.
+        curves: The learning-curve PNG of each game drawn so far.
+
+    Returns:
+        The text of ``report.rst``.
+    """
+    agents_per_cell = {r.cell.name: 0 for r in study.runs()}
+    for run, _ in agents:
+        agents_per_cell[run.cell.name] += 1
+    lines = _progress_lines(study, agents, agents_per_cell)
+    if agents:
+        lines += _time_lines(study, agents)
+    lines += _claim_lines(claims, len(study.train_seeds))
+    lines += _cell_lines(study, rows, agents_per_cell)
+    lines += _end_of_training_lines(study, agents, end_of_training)
+    lines += _figure_lines(study, figures, curves)
     return "\n".join(lines).rstrip() + "\n"
 
 
-def _sittings(study: Study) -> tuple[int, float, str]:
-    """(number of sittings, their summed wall time in s, jobs per sitting) from sittings.json."""
-    sittings = read_sittings(Path(study.results_dir) / "sittings.json")
+def _session_totals(study: Study) -> tuple[int, float, str]:
+    """(number of sessions, their summed wall time in s, jobs per session) from sittings.json."""
+    sessions = read_sessions(Path(study.results_dir) / "sittings.json")
     wall = math.fsum((datetime.fromisoformat(s["updated"]) - datetime.fromisoformat(
-        s["started"])).total_seconds() for s in sittings)
-    jobs = "/".join(str(j) for j in sorted({s.get("jobs") for s in sittings
+        s["started"])).total_seconds() for s in sessions)
+    jobs = "/".join(str(j) for j in sorted({s.get("jobs") for s in sessions
                                              if isinstance(s.get("jobs"), int)})) or "?"
-    return len(sittings), wall, jobs
+    return len(sessions), wall, jobs

@@ -28,9 +28,17 @@ from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.claims import CLAIMS
-from torchrl_fl.experiments.config import METHODS, PRESETS, ConfigError, TrainConfig
+from torchrl_fl.experiments.config import (
+    METHODS,
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    check_float,
+    check_int,
+)
 from torchrl_fl.experiments.io import read_json
 from torchrl_fl.experiments.names import short_game, slug
+from torchrl_fl.experiments.options import flat_hints
 
 __all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 
@@ -92,7 +100,7 @@ class Run:
     @property
     def run_dir(self) -> Path:
         """The run folder."""
-        return Path(self.config.output_dir) / self.config.name
+        return Path(self.config.output.output_dir) / self.config.name
 
 
 @dataclass(frozen=True)
@@ -232,16 +240,7 @@ class Study:
         def bad(key: str, message: str) -> StudyError:
             return StudyError(f"{source}: {key}: {message}")
 
-        if not isinstance(data, Mapping):
-            raise StudyError(f"{source}: expected a JSON object of study keys, got "
-                             f"{type(data).__name__}.")
-        unknown = sorted(set(data) - set(_KEYS))
-        if unknown:
-            raise bad(unknown[0], f"unknown study key {unknown[0]!r}; expected some of "
-                                  f"{sorted(_KEYS)}.")
-        missing = [k for k in _REQUIRED if k not in data]
-        if missing:
-            raise bad(missing[0], f"missing study key {missing[0]!r} ({_KEYS[missing[0]]}).")
+        _check_keys(data, source, bad)
         name = data["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
             raise bad("name", f"{name!r} must be a plain folder name (letters, digits, "
@@ -249,59 +248,20 @@ class Study:
         preset = data.get("preset", "minatar")
         if preset not in PRESETS:
             raise bad("preset", f"unknown preset {preset!r}; expected one of {tuple(PRESETS)}.")
-        games = _check_games(data["games"], bad)
-        methods = _check_names("methods", data["methods"], METHODS, bad)
-        claims = _check_claims(data.get("claims", []), bad)
-        resources = _check_resources(data.get("resources", {}), bad)
         seeds = {k: _check_seeds(k, data[k], bad) for k in ("train_seeds", "test_seeds")
                  if k in data}
-        ints = {}
-        for key in ("episodes", "max_steps"):
-            if key in data:
-                value = data[key]
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                    raise bad(key, f"{value!r} must be an int >= 1.")
-                ints[key] = value
-        if not isinstance(data.get("lookahead", True), bool):
-            raise bad("lookahead", f"{data['lookahead']!r} must be true or false.")
-        eps = data.get("eval_epsilon", 0.0)
-        if isinstance(eps, bool) or not isinstance(eps, int | float) or not 0 <= eps <= 1:
-            raise bad("eval_epsilon", f"{eps!r} must be a number in [0, 1].")
-        for key in ("description", "runs_dir", "results_dir", "docs_dir", "device"):
-            if key in data and not isinstance(data[key], str):
-                raise bad(key, f"{data[key]!r} must be a string.")
-        overrides = data.get("overrides", {})
-        if not isinstance(overrides, Mapping):
-            raise bad("overrides", f"{overrides!r} must be a mapping of TrainConfig fields.")
-        hints = typing.get_type_hints(TrainConfig)
-        for key, value in overrides.items():
-            if key not in hints:
-                close = difflib.get_close_matches(str(key), sorted(hints), n=1)
-                raise bad(f"overrides.{key}", f"{key!r} is not a TrainConfig field"
-                          + (f" (did you mean {close[0]!r}?)" if close else "")
-                          + f"; expected some of {sorted(hints)}.")
-            if key in _SET_BY_SWEEP:
-                raise bad(f"overrides.{key}", f"{key!r} is set by the sweep for each run; "
-                                              "expected it in the study's own keys.")
-            if key in hints:
-                _check_override(f"overrides.{key}", value, hints[key], bad)
-        try:
-            TrainConfig.from_preset(preset, **overrides)
-        except ConfigError as err:
-            # the override the message starts from (``name=value`` names it), if any
-            found = [(m.start(), k) for k in overrides
-                     if (m := re.search(rf"(?<![\w.]){re.escape(k)}=", str(err)))]
-            key = min(found)[1] if found else ""
-            raise bad(f"overrides.{key}" if key else "overrides", str(err)) from None
         study = cls(
-            name=name, games=games, methods=methods, train_seeds=seeds["train_seeds"],
-            test_seeds=seeds.get("test_seeds", (0, 1, 2)), **ints,
-            lookahead=data.get("lookahead", True), eval_epsilon=float(eps), preset=preset,
-            overrides=dict(overrides), runs_dir=data.get("runs_dir", f"runs/{name}"),
+            name=name, games=_check_games(data["games"], bad),
+            methods=_check_names("methods", data["methods"], METHODS, bad),
+            train_seeds=seeds["train_seeds"], test_seeds=seeds.get("test_seeds", (0, 1, 2)),
+            **_check_protocol(data, bad), preset=preset,
+            overrides=_check_overrides(data.get("overrides", {}), preset, bad),
+            runs_dir=data.get("runs_dir", f"runs/{name}"),
             results_dir=data.get("results_dir", f"results/{name}"),
             docs_dir=data.get("docs_dir", "docs"), device=data.get("device", "cpu"),
-            claims=claims, resources=resources, description=data.get("description", ""),
-            source=source)
+            claims=_check_claims(data.get("claims", []), bad),
+            resources=_check_resources(data.get("resources", {}), bad),
+            description=data.get("description", ""), source=source)
         if Path(study.results_dir).resolve() == Path(study.runs_dir).resolve():
             raise bad("results_dir", f"{study.results_dir!r} must differ from runs_dir: "
                                      "checkpoints never go with the results.")
@@ -374,6 +334,73 @@ class Study:
     def curve_path(self, run: Run) -> Path:
         """``results_dir/curves/<run>.csv``."""
         return Path(self.results_dir) / "curves" / f"{run.name}.csv"
+
+
+#: How :meth:`Study.from_dict` reports a bad key: ``bad(key, message)``.
+_Bad = Callable[[str, str], StudyError]
+
+
+def _check_keys(data: Any, source: str, bad: _Bad) -> None:
+    """Refuse data that is not a mapping, an unknown key, a missing one or a non-string text."""
+    if not isinstance(data, Mapping):
+        raise StudyError(f"{source}: expected a JSON object of study keys, got "
+                         f"{type(data).__name__}.")
+    unknown = sorted(set(data) - set(_KEYS))
+    if unknown:
+        raise bad(unknown[0], f"unknown study key {unknown[0]!r}; expected some of "
+                              f"{sorted(_KEYS)}.")
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        raise bad(missing[0], f"missing study key {missing[0]!r} ({_KEYS[missing[0]]}).")
+    for key in ("description", "runs_dir", "results_dir", "docs_dir", "device"):
+        if key in data and not isinstance(data[key], str):
+            raise bad(key, f"{data[key]!r} must be a string.")
+
+
+def _check_protocol(data: Mapping[str, Any], bad: _Bad) -> dict[str, Any]:
+    """The evaluation settings given (episodes, max_steps, eval_epsilon, lookahead), checked."""
+    protocol: dict[str, Any] = {}
+    for key in ("episodes", "max_steps", "eval_epsilon"):
+        if key not in data:
+            continue
+        try:
+            if key == "eval_epsilon":
+                check_float(key, data[key], low=0.0, high=1.0)
+            else:
+                check_int(key, data[key], low=1)
+        except ConfigError as err:
+            raise bad(key, str(err)) from None
+        protocol[key] = float(data[key]) if key == "eval_epsilon" else data[key]
+    if not isinstance(data.get("lookahead", True), bool):
+        raise bad("lookahead", f"{data['lookahead']!r} must be true or false.")
+    protocol["lookahead"] = data.get("lookahead", True)
+    return protocol
+
+
+def _check_overrides(overrides: Any, preset: str, bad: _Bad) -> dict[str, Any]:
+    """Check the TrainConfig overrides: names, the sweep's own fields, types, the whole config."""
+    if not isinstance(overrides, Mapping):
+        raise bad("overrides", f"{overrides!r} must be a mapping of TrainConfig fields.")
+    hints = flat_hints(TrainConfig)
+    for key, value in overrides.items():
+        if key not in hints:
+            close = difflib.get_close_matches(str(key), sorted(hints), n=1)
+            raise bad(f"overrides.{key}", f"{key!r} is not a TrainConfig field"
+                      + (f" (did you mean {close[0]!r}?)" if close else "")
+                      + f"; expected some of {sorted(hints)}.")
+        if key in _SET_BY_SWEEP:
+            raise bad(f"overrides.{key}", f"{key!r} is set by the sweep for each run; "
+                                          "expected it in the study's own keys.")
+        _check_override(f"overrides.{key}", value, hints[key], bad)
+    try:
+        TrainConfig.from_preset(preset, **overrides)
+    except ConfigError as err:
+        # the override the message starts from (``name=value`` names it), if any
+        found = [(m.start(), k) for k in overrides
+                 if (m := re.search(rf"(?<![\w.]){re.escape(k)}=", str(err)))]
+        key = min(found)[1] if found else ""
+        raise bad(f"overrides.{key}" if key else "overrides", str(err)) from None
+    return dict(overrides)
 
 
 def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str, tuple[str, ...]]:

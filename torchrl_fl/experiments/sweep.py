@@ -1,4 +1,4 @@
-"""Run a whole study (games x constraints x methods x seeds) across several sittings.
+"""Run a whole study (games x constraints x methods x seeds), stopped and resumed at will.
 
 A *study* is a JSON file (``studies/minatar.json`` is the paper's study at
 CPU scale): the games, the constraints of each game, the methods, the training
@@ -11,7 +11,7 @@ work that is missing:
 1. **train** each run on one of ``jobs`` worker processes (each with one torch
    thread), or as a Ray task on a local Ray or a cluster (``backend="ray"``,
    :mod:`~torchrl_fl.experiments.ray_backend`), resuming a killed run from its
-   checkpoint (:func:`~torchrl_fl.experiments.dqn.train`);
+   checkpoint (:func:`~torchrl_fl.experiments.recipes.train`);
 2. **evaluate** each trained agent with and without the enforcer (the paper's
    protocol, :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`) and write
    its *agent file* at once, atomically;
@@ -47,9 +47,10 @@ Files (paths relative to the working directory):
 - ``results_dir/claims.json`` and ``report.rst``: the claims the study names judged
   on the results (:func:`~torchrl_fl.experiments.claims.evaluate_claims`), and a
   Sphinx fragment with all of it;
-- ``results_dir/sittings.json``: when each sitting ran and what it finished (one
-  entry per sitting, with a unique ``id``; updated under ``runs_dir/.sittings.lock``,
-  so sweeps running side by side lose no entry).
+- ``results_dir/sittings.json``: when each session of the sweep (one ``sweep``
+  command) ran and what it finished (one entry per session, with a unique ``id``;
+  updated under ``runs_dir/.sittings.lock``, so sweeps running side by side lose no
+  entry).
 
 Only small text and PNG files go under ``results_dir``, never checkpoints.
 
@@ -68,6 +69,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import io
 import json
 import logging
@@ -85,9 +87,9 @@ from multiprocessing.connection import wait as wait_connections
 from pathlib import Path
 from typing import Any
 
-from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError
-from torchrl_fl.experiments.claims import LateTable, evaluate_claims
-from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError, load_checkpoint
+from torchrl_fl.experiments.claims import EndOfTrainingTable, evaluate_claims
+from torchrl_fl.experiments.config import ConfigError, TrainConfig, check_choice, check_int
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import (
     atomic_write_bytes,
@@ -98,10 +100,12 @@ from torchrl_fl.experiments.io import (
     remove_stale_temp_files,
 )
 from torchrl_fl.experiments.names import slug, utc_now
+from torchrl_fl.experiments.plot import METHOD_STYLES, make_figure, save_figure
+from torchrl_fl.experiments.ray_backend import BACKENDS, require_ray, run_on_ray
 from torchrl_fl.experiments.report import (
-    late_training_table,
+    end_of_training_table,
     read_curve,
-    read_sittings,
+    read_sessions,
     render_report,
     row_table,
 )
@@ -233,8 +237,6 @@ def _saved(path: Path) -> tuple[int, dict[str, Any]] | None:
     """
     if not path.exists():
         return None
-    from torchrl_fl.experiments.checkpoint import load_checkpoint
-
     state = load_checkpoint(path)
     return int(state["frames"]), dict(state["config"])
 
@@ -285,7 +287,7 @@ def run_status(study: Study, run: Run) -> RunStatus:
 
 #: Errors whose message says all there is (the file, what is wrong, what to do): logged
 #: in one line, without a traceback.
-_EXPLAINED = (StudyError, ResultsError, ConfigError)
+_SELF_EXPLAINING_ERRORS = (StudyError, ResultsError, ConfigError)
 
 
 def _item_name(item: Any) -> str:
@@ -299,7 +301,7 @@ def _child_main(fn: Callable[[Any], Any], item: Any, conn: Any) -> None:
         value = fn(item)
     except BaseException as err:  # noqa: BLE001 - reported to the parent
         logger.error("%s failed: %s: %s", _item_name(item), type(err).__name__, err,
-                     exc_info=not isinstance(err, (KeyboardInterrupt, *_EXPLAINED)))
+                     exc_info=not isinstance(err, (KeyboardInterrupt, *_SELF_EXPLAINING_ERRORS)))
         try:
             conn.send((False, err))
         except Exception:  # noqa: BLE001 - an exception that does not pickle
@@ -367,7 +369,7 @@ class _LogProgress:
 
 
 def _train_task(config: TrainConfig) -> Path:
-    from torchrl_fl.experiments import recipes
+    from torchrl_fl.experiments import recipes  # lazy: training imports torch
 
     return recipes.train(config, progress=False, resume=True,
                          callback=_LogProgress(f"{config.method} s{config.seed}"))
@@ -393,12 +395,12 @@ def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
     Raises:
         Exception: The first failure of a run (after the other runs finished).
     """
-    from torchrl_fl.experiments import recipes
+    from torchrl_fl.experiments import recipes  # lazy: training imports torch
 
     jobs = max(1, min(jobs, len(configs)))
     for i, c in enumerate(configs, 1):
         logger.info("run %d/%d: %s seed %d, %d frames -> %s", i, len(configs), c.method, c.seed,
-                    c.total_frames, Path(c.output_dir) / c.name)
+                    c.total_frames, Path(c.output.output_dir) / c.name)
     if jobs == 1:
         return [recipes.train(c, progress=progress, resume=True,
                               callback=None if progress else _LogProgress(f"{c.method} s{c.seed}"))
@@ -423,9 +425,7 @@ def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
 @contextlib.contextmanager
 def _run_lock(run: Run) -> Iterator[bool]:
     """Hold ``runs_dir/.<run>.lock`` (True), or yield False if another process holds it."""
-    import fcntl
-
-    path = Path(run.config.output_dir) / f".{run.name}.lock"
+    path = Path(run.config.output.output_dir) / f".{run.name}.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:
         try:
@@ -452,7 +452,10 @@ _TIMING_FIX = "delete it (the run's training time then counts from this sitting 
 
 
 def _read_timing(path: Path) -> dict[str, float]:
-    """The run's training time over the sittings so far (``sweep_timing.json``), checked."""
+    """The run's training time over the sessions so far (``sweep_timing.json``), checked.
+
+    Its ``"sittings"`` key counts the sessions that trained the run.
+    """
     if not path.exists():
         return {"train_wall_s": 0.0, "train_cpu_s": 0.0, "sittings": 0}
     timing = read_json(path, error=StudyError, what="Timing file", fix=_TIMING_FIX)
@@ -464,12 +467,76 @@ def _read_timing(path: Path) -> dict[str, float]:
     return timing
 
 
-def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
-    """Train (or resume) one run if needed, evaluate it, write its curve and agent file."""
-    import torch
+def _train(run: Run, timing: dict[str, float], timing_path: Path) -> dict[str, float]:
+    """Train (or resume) ``run`` and add this session's training time to its timing file."""
+    from torchrl_fl.experiments import recipes  # lazy: training imports torch
 
-    from torchrl_fl.experiments import evaluation, recipes
+    logger.info("Training %s (%d frames).", run.name, run.config.total_frames)
+    wall, cpu = _clocks()
+    recipes.train(run.config, progress=False, resume=True, callback=_LogProgress(run.name))
+    now_wall, now_cpu = _clocks()
+    timing = {"train_wall_s": timing["train_wall_s"] + now_wall - wall,
+              "train_cpu_s": timing["train_cpu_s"] + now_cpu - cpu,
+              "sittings": timing["sittings"] + 1}
+    atomic_write_json(timing_path, timing)
+    return timing
 
+
+def _evaluate(study: Study, run: Run) -> tuple[Results, float, float]:
+    """The study's protocol on the trained ``run``, with its wall and CPU seconds."""
+    import torch  # lazy: the sweep's driver reads and aggregates files without torch
+
+    from torchrl_fl.experiments import evaluation  # lazy: evaluation imports torch
+
+    logger.info("Evaluating %s.", run.name)
+    wall, cpu = _clocks()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, run.config.num_threads))
+    try:
+        results = evaluation.evaluate_runs(
+            [run.run_dir], test_seeds=study.test_seeds, episodes=study.episodes,
+            enforcer=(False, True), lookahead=study.lookahead, max_steps=study.max_steps,
+            eval_epsilon=study.eval_epsilon, device=study.device)
+    finally:
+        torch.set_num_threads(threads)
+    now_wall, now_cpu = _clocks()
+    return results, now_wall - wall, now_cpu - cpu
+
+
+def _write_agent_file(study: Study, run: Run, timing: dict[str, float]) -> None:
+    """Copy the run's learning curve, evaluate it and write its agent file (atomically)."""
+    metrics = run.run_dir / "metrics.csv"
+    if metrics.exists():
+        data = metrics.read_bytes()
+        read_curve(metrics)  # a damaged curve is reported, never copied
+        atomic_write_bytes(study.curve_path(run), data)
+    results, eval_wall, eval_cpu = _evaluate(study, run)
+    train_s = _curve_seconds(metrics) if metrics.exists() else 0.0
+    doc = {
+        "schema": AGENT_SCHEMA, "study": study.name, "cell": run.cell.name,
+        "panel": run.cell.panel, "run": run.name, "seed": run.seed,
+        "curve": str(study.curve_path(run).relative_to(study.results_dir))
+        if metrics.exists() else None,
+        "timing": {**timing, "train_frames": run.config.total_frames,
+                   "train_loop_s": train_s,
+                   "train_fps": run.config.total_frames / train_s if train_s else None,
+                   "eval_wall_s": eval_wall, "eval_cpu_s": eval_cpu,
+                   "eval_steps": sum(e.steps for e in results.episodes)},
+        "results": results.to_dict(),
+    }
+    # one line of JSON: the agent files are for machines (and about 10 KB each)
+    atomic_write_text(study.agent_path(run),
+                      json.dumps(doc, sort_keys=True, allow_nan=False) + "\n")
+    logger.info("Wrote %s.", study.agent_path(run))
+
+
+def _train_and_evaluate(task: tuple[Study, Run]) -> dict[str, Any]:
+    """Train (or resume) one run if needed, evaluate it, write its curve and agent file.
+
+    Runs in a worker process (or a Ray task) under the run's lock; returns the
+    run's ``state``: ``"busy"`` (another process holds the lock), ``"done"``
+    (another sweep finished it meanwhile) or ``"evaluated"``.
+    """
     study, run = task
     with _run_lock(run) as locked:
         if not locked:
@@ -482,52 +549,11 @@ def _do_run(task: tuple[Study, Run]) -> dict[str, Any]:
             return {"run": run.name, "state": "done"}
         if status.state in ("conflict", "damaged"):
             raise StudyError(f"{run.name}: {status.detail}.")
-        timing = _read_timing(run.run_dir / "sweep_timing.json")
         timing_path = run.run_dir / "sweep_timing.json"
+        timing = _read_timing(timing_path)
         if status.state != "trained":
-            logger.info("Training %s (%d frames).", run.name, run.config.total_frames)
-            wall, cpu = _clocks()
-            recipes.train(run.config, progress=False, resume=True,
-                          callback=_LogProgress(run.name))
-            now_wall, now_cpu = _clocks()
-            timing = {"train_wall_s": timing["train_wall_s"] + now_wall - wall,
-                      "train_cpu_s": timing["train_cpu_s"] + now_cpu - cpu,
-                      "sittings": timing["sittings"] + 1}
-            atomic_write_json(timing_path, timing)
-        metrics = run.run_dir / "metrics.csv"
-        if metrics.exists():
-            data = metrics.read_bytes()
-            read_curve(metrics)  # a damaged curve is reported, never copied
-            atomic_write_bytes(study.curve_path(run), data)
-        logger.info("Evaluating %s.", run.name)
-        wall, cpu = _clocks()
-        threads = torch.get_num_threads()
-        torch.set_num_threads(max(1, run.config.num_threads))
-        try:
-            results = evaluation.evaluate_runs(
-                [run.run_dir], test_seeds=study.test_seeds, episodes=study.episodes,
-                enforcer=(False, True), lookahead=study.lookahead, max_steps=study.max_steps,
-                eval_epsilon=study.eval_epsilon, device=study.device)
-        finally:
-            torch.set_num_threads(threads)
-        now_wall, now_cpu = _clocks()
-        train_s = _curve_seconds(metrics) if metrics.exists() else 0.0
-        doc = {
-            "schema": AGENT_SCHEMA, "study": study.name, "cell": run.cell.name,
-            "panel": run.cell.panel, "run": run.name, "seed": run.seed,
-            "curve": str(study.curve_path(run).relative_to(study.results_dir))
-            if metrics.exists() else None,
-            "timing": {**timing, "train_frames": run.config.total_frames,
-                       "train_loop_s": train_s,
-                       "train_fps": run.config.total_frames / train_s if train_s else None,
-                       "eval_wall_s": now_wall - wall, "eval_cpu_s": now_cpu - cpu,
-                       "eval_steps": sum(e.steps for e in results.episodes)},
-            "results": results.to_dict(),
-        }
-        # one line of JSON: the agent files are for machines (and about 10 KB each)
-        atomic_write_text(study.agent_path(run),
-                          json.dumps(doc, sort_keys=True, allow_nan=False) + "\n")
-        logger.info("Wrote %s.", study.agent_path(run))
+            timing = _train(run, timing, timing_path)
+        _write_agent_file(study, run, timing)
         return {"run": run.name, "state": "evaluated"}
 
 
@@ -580,8 +606,6 @@ class SweepSummary:
 @contextlib.contextmanager
 def _file_lock(path: Path) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``path`` (blocking; created if missing)."""
-    import fcntl
-
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
@@ -592,34 +616,132 @@ def _file_lock(path: Path) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _sittings_lock(study: Study) -> Iterator[Path]:
+def _sessions_lock(study: Study) -> Iterator[Path]:
     """Hold ``runs_dir/.sittings.lock`` (blocking) and yield ``results_dir/sittings.json``.
 
-    The lock file goes with the run locks, out of the results (which are committed).
+    ``sittings.json`` records the sweep's sessions (one per ``sweep`` command); the
+    lock file goes with the run locks, out of the results (which are committed).
     """
-    import fcntl
-
     lock = Path(study.runs_dir) / ".sittings.lock"
-    lock.parent.mkdir(parents=True, exist_ok=True)
     Path(study.results_dir).mkdir(parents=True, exist_ok=True)
-    with lock.open("a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield Path(study.results_dir) / "sittings.json"
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    with _file_lock(lock):
+        yield Path(study.results_dir) / "sittings.json"
 
 
-def _record_sitting(study: Study, sitting: dict[str, Any]) -> None:
-    """Add or update this sitting in ``sittings.json`` (read, changed and written under a lock).
+def _record_session(study: Study, session: dict[str, Any]) -> None:
+    """Add or update this session in ``sittings.json`` (read, changed and written under a lock).
 
     Raises:
-        StudyError: If ``sittings.json`` is not a valid list of sittings (it is left as it is).
+        StudyError: If ``sittings.json`` is not a valid list of sessions (it is left as it is).
     """
-    with _sittings_lock(study) as path:
-        sittings = read_sittings(path)
-        sittings = [s for s in sittings if s.get("id") != sitting["id"]] + [dict(sitting)]
-        atomic_write_json(path, sittings)
+    with _sessions_lock(study) as path:
+        sessions = read_sessions(path)
+        sessions = [s for s in sessions if s.get("id") != session["id"]] + [dict(session)]
+        atomic_write_json(path, sessions)
+
+
+#: The former name of :func:`_record_session`, which tests/experiments/test_run_files.py uses.
+_record_sitting = _record_session
+
+
+def _check_sweep_arguments(study: Study, jobs: Any, backend: str, address: str | None) -> None:
+    """Refuse a bad ``jobs``, backend or address before any work (and say how to get Ray)."""
+    check_int("jobs", jobs, low=1)
+    check_choice("backend", backend, BACKENDS, what="a sweep backend")
+    if address is not None and backend != "ray":
+        raise StudyError(f"address={address!r} names a Ray cluster; expected backend='ray' "
+                         f"with it, got backend={backend!r}.")
+    if backend == "ray":
+        require_ray()  # before any work: say how to install it
+        if study.device.startswith("cuda") and study.resources.gpus == 0:
+            raise StudyError(f"{study.source}: device={study.device!r} on the Ray backend needs "
+                             "a GPU per agent: expected resources.gpus > 0 (Ray hides the GPUs "
+                             "from tasks that ask for none).")
+
+
+def _survey(study: Study, runs: Sequence[Run]) -> tuple[SweepSummary, list[Run]]:
+    """Each run's status before the sweep, and the runs it has to work on."""
+    summary = SweepSummary(runs=[r.name for r in runs])
+    summary.status = {r.name: run_status(study, r) for r in runs}
+    summary.skipped = [r.name for r in runs if summary.status[r.name].state == "done"]
+    summary.conflicts = [(r.name, summary.status[r.name].detail) for r in runs
+                         if summary.status[r.name].state == "conflict"]
+    todo = [r for r in runs
+            if summary.status[r.name].state not in ("done", "conflict", "damaged")]
+    return summary, todo
+
+
+class _Session:
+    """One ``sweep`` command at work: its record in ``sittings.json`` and its summary.
+
+    After each finished run (:meth:`on_result`) the record is updated and the whole
+    study aggregated again, so the tables, figures and report are never more than
+    one run behind.
+    """
+
+    def __init__(self, study: Study, summary: SweepSummary, todo: Sequence[Run], *,
+                 jobs: int, backend: str) -> None:
+        self.study, self.summary, self.todo = study, summary, list(todo)
+        damaged = [(r, summary.status[r].detail) for r in summary.runs
+                   if summary.status[r].state == "damaged"]
+        for name, detail in summary.conflicts:
+            logger.error("%s: %s.", name, detail)
+        for name, detail in damaged:
+            logger.error("%s: %s.", name, detail)
+            summary.failed.append((name, detail))
+        started = utc_now()
+        self.record = {"id": f"{started}/{os.getpid()}/{secrets.token_hex(4)}",
+                       "started": started, "updated": started, "jobs": jobs,
+                       "backend": backend, "finished": [],
+                       "failed": [name for name, _ in damaged]}
+
+    def record_and_aggregate(self) -> None:
+        """Write this session's record, then aggregate the study (a failure is logged)."""
+        study = self.study
+        try:
+            _record_session(study, self.record)
+            # One aggregation at a time over all sweeps of the study: the last one to run
+            # then sees every agent file written before it, and no older table overwrites it.
+            with _file_lock(Path(study.runs_dir) / ".aggregate.lock"):
+                self.summary.written = aggregate_study(study)
+        except (StudyError, ResultsError) as err:  # a damaged file: said in one line
+            logger.error("Aggregating %s failed; the runs go on (rerun with --aggregate-only "
+                         "once it is fixed): %s", study.name, err)
+        except Exception:  # noqa: BLE001 - the agent file is written; keep training
+            logger.exception("Aggregating %s failed; the runs go on (rerun with "
+                             "--aggregate-only once it is fixed).", study.name)
+
+    def on_result(self, i: int, ok: bool, value: Any) -> None:
+        """Count what became of ``todo[i]``, record it and aggregate."""
+        run, summary = self.todo[i], self.summary
+        if not ok:
+            summary.failed.append((run.name, f"{type(value).__name__}: {value}"))
+            self.record["failed"].append(run.name)
+        elif value["state"] == "busy":
+            summary.busy.append(run.name)
+        elif value["state"] == "done":  # another sweep finished it first: not this session's
+            summary.skipped.append(run.name)
+        else:
+            summary.finished.append(run.name)
+            self.record["finished"].append(run.name)
+        self.record["updated"] = utc_now()
+        self.record_and_aggregate()
+        logger.info("%s: %d/%d runs done (%d failed).", self.study.name,
+                    len(summary.skipped) + len(summary.finished), len(summary.runs),
+                    len(summary.failed))
+
+
+def _one_after_another(tasks: Sequence[tuple[Study, Run]],
+                       on_result: Callable[[int, bool, Any], None]) -> None:
+    """:func:`_train_and_evaluate` each task in this process; a failure does not stop the rest."""
+    for i, task in enumerate(tasks):
+        try:
+            value, ok = _train_and_evaluate(task), True
+        except Exception as err:  # noqa: BLE001 - one failed run does not stop the study
+            logger.error("%s failed: %s", task[1].name, err,
+                         exc_info=not isinstance(err, _SELF_EXPLAINING_ERRORS))
+            value, ok = err, False
+        on_result(i, ok, value)
 
 
 def run_sweep(
@@ -653,112 +775,40 @@ def run_sweep(
         The :class:`SweepSummary`.
 
     Raises:
-        StudyError: If a game in ``games`` is not in the study, ``jobs < 1``, the backend
-            is unknown, ``backend="ray"`` without the ``ray`` package (the message says how
-            to install it), an address without the Ray backend, or
-            ``results_dir/sittings.json`` is damaged (nothing is trained then, and the
-            file is left as it is).
+        ConfigError: If ``jobs`` is not an int >= 1 or the backend is unknown.
+        StudyError: If a game in ``games`` is not in the study, ``backend="ray"`` without
+            the ``ray`` package (the message says how to install it), an address without
+            the Ray backend, or ``results_dir/sittings.json`` is damaged (nothing is
+            trained then, and the file is left as it is).
     """
-    from torchrl_fl.experiments.ray_backend import BACKENDS, require_ray
-
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise StudyError(f"jobs={jobs!r} must be an int >= 1.")
-    if backend not in BACKENDS:
-        raise StudyError(f"backend={backend!r} is not a sweep backend; expected one of "
-                         f"{BACKENDS}.")
-    if address is not None and backend != "ray":
-        raise StudyError(f"address={address!r} names a Ray cluster; expected backend='ray' "
-                         f"with it, got backend={backend!r}.")
-    if backend == "ray":
-        require_ray()  # before any work: say how to install it
-        if study.device.startswith("cuda") and study.resources.gpus == 0:
-            raise StudyError(f"{study.source}: device={study.device!r} on the Ray backend needs "
-                             "a GPU per agent: expected resources.gpus > 0 (Ray hides the GPUs "
-                             "from tasks that ask for none).")
+    _check_sweep_arguments(study, jobs, backend, address)
     runs = study.runs(games=games)
-    summary = SweepSummary(runs=[r.name for r in runs])
-    summary.status = {r.name: run_status(study, r) for r in runs}
-    todo = [r for r in runs if summary.status[r.name].state not in ("done", "conflict")]
-    summary.skipped = [r.name for r in runs if summary.status[r.name].state == "done"]
-    summary.conflicts = [(r.name, summary.status[r.name].detail) for r in runs
-                         if summary.status[r.name].state == "conflict"]
-    damaged = [(r.name, summary.status[r.name].detail) for r in runs
-               if summary.status[r.name].state == "damaged"]
-    todo = [r for r in todo if summary.status[r.name].state != "damaged"]
+    summary, todo = _survey(study, runs)
     if dry_run:
         return summary
     check_study_destinations(study)
-    with _sittings_lock(study) as path:
-        read_sittings(path)  # refuse now, before any work, rather than lose the record
-    for name, detail in summary.conflicts:
-        logger.error("%s: %s.", name, detail)
-    for name, detail in damaged:
-        logger.error("%s: %s.", name, detail)
-        summary.failed.append((name, detail))
+    with _sessions_lock(study) as path:
+        read_sessions(path)  # refuse now, before any work, rather than lose the record
+    session = _Session(study, summary, todo, jobs=jobs, backend=backend)
     logger.info("%s: %d runs, %d done, %d to do, %d at a time.", study.name, len(runs),
                 len(summary.skipped), len(todo), jobs)
-    started = utc_now()
-    sitting = {"id": f"{started}/{os.getpid()}/{secrets.token_hex(4)}", "started": started,
-               "updated": started, "jobs": jobs, "backend": backend, "finished": [],
-               "failed": [name for name, _ in damaged]}
-
-    def record_and_aggregate() -> None:
-        try:
-            _record_sitting(study, sitting)
-            # One aggregation at a time over all sweeps of the study: the last one to run
-            # then sees every agent file written before it, and no older table overwrites it.
-            with _file_lock(Path(study.runs_dir) / ".aggregate.lock"):
-                summary.written = aggregate_study(study)
-        except (StudyError, ResultsError) as err:  # a damaged file: said in one line
-            logger.error("Aggregating %s failed; the runs go on (rerun with --aggregate-only "
-                         "once it is fixed): %s", study.name, err)
-        except Exception:  # noqa: BLE001 - the agent file is written; keep training
-            logger.exception("Aggregating %s failed; the runs go on (rerun with "
-                             "--aggregate-only once it is fixed).", study.name)
-
-    record_and_aggregate()
-
-    def done(i: int, ok: bool, value: Any) -> None:
-        run = todo[i]
-        if not ok:
-            summary.failed.append((run.name, f"{type(value).__name__}: {value}"))
-            sitting["failed"].append(run.name)
-        elif value["state"] == "busy":
-            summary.busy.append(run.name)
-        elif value["state"] == "done":  # another sweep finished it first: not this sitting's
-            summary.skipped.append(run.name)
-        else:
-            summary.finished.append(run.name)
-            sitting["finished"].append(run.name)
-        sitting["updated"] = utc_now()
-        record_and_aggregate()
-        logger.info("%s: %d/%d runs done (%d failed).", study.name,
-                    len(summary.skipped) + len(summary.finished), len(runs), len(summary.failed))
-
+    session.record_and_aggregate()
     tasks = [(study, r) for r in todo]
     if tasks:
-        # Import the training code once, here: every forked worker of this sitting then runs
+        # Import the training code once, here: every forked worker of this session then runs
         # the same code, even if the files change on disk while the study runs.
         from torchrl_fl.experiments import dqn, evaluation, ppo, recipes  # noqa: F401
     if backend == "ray":
-        from torchrl_fl.experiments.ray_backend import run_on_ray
-
         # an agent collecting through a RayCollector starts num_workers actors of one CPU
         extra = max((r.config.num_workers for r in todo if r.config.collector == "ray"),
                     default=0)
-        run_on_ray(_do_run, tasks, done, resources=study.resources, address=address, jobs=jobs,
-                   extra_cpus=extra, names=[f"agent:{r.name}" for r in todo])
+        run_on_ray(_train_and_evaluate, tasks, session.on_result, resources=study.resources,
+                   address=address, jobs=jobs, extra_cpus=extra,
+                   names=[f"agent:{r.name}" for r in todo])
     elif jobs == 1:
-        for i, task in enumerate(tasks):
-            try:
-                value, ok = _do_run(task), True
-            except Exception as err:  # noqa: BLE001 - one failed run does not stop the study
-                logger.error("%s failed: %s", task[1].name, err,
-                             exc_info=not isinstance(err, _EXPLAINED))
-                value, ok = err, False
-            done(i, ok, value)
+        _one_after_another(tasks, session.on_result)
     elif tasks:
-        _in_processes(_do_run, tasks, jobs, done)
+        _in_processes(_train_and_evaluate, tasks, jobs, session.on_result)
     return summary
 
 
@@ -794,37 +844,34 @@ def aggregate_study(study: Study) -> list[Path]:
     protocol = dict(agents[0][1]["results"]["protocol"]) if agents else dict(study.protocol())
     results = Results(episodes, runs=runs, protocol={**protocol, "study": study.name})
     rows = results.summary()
-    late = late_training_table(study, agents)
+    end_of_training = end_of_training_table(study, agents)
     written = [write_results(results, out / "results.json"),
                write_summary_csv(rows, out / "results.csv"),
-               _write_cells_csv(study, rows, late, out / "cells.csv")]
+               _write_cells_csv(study, rows, end_of_training, out / "cells.csv")]
     figures = {}
     for game, constraint in study.panels():
         panel_rows = [r for r in rows if r.game == game and r.constraints == (constraint,)]
         if panel_rows:
-            from torchrl_fl.experiments.plot import make_figure, save_figure
-
             path = out / "figures" / f"{slug(game)}__{constraint}.png"
             figures[(game, constraint)] = save_figure(make_figure(panel_rows), path)
     curves = {}
     for game in study.games:
         fig = _curves_figure(study, game)
         if fig is not None:
-            from torchrl_fl.experiments.plot import save_figure
-
             curves[game] = save_figure(fig, out / "figures" / f"curves__{slug(game)}.png")
-    claims = evaluate_claims(study, rows, late)
+    claims = evaluate_claims(study, rows, end_of_training)
     written.append(atomic_write_json(out / "claims.json", {
         "study": study.name, "updated": utc_now(),
         "claims": [c.to_dict() for c in claims]}))
     written += [*figures.values(), *curves.values()]
-    written.append(atomic_write_text(out / "report.rst", render_report(study, agents, rows, claims,
-                                                                   late, figures, curves)))
+    report = render_report(study, agents, rows, claims, end_of_training, figures, curves)
+    written.append(atomic_write_text(out / "report.rst", report))
     return written
 
 
-def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], late: LateTable,
-                     path: Path) -> Path:
+def _write_cells_csv(study: Study, rows: Sequence[SummaryRow],
+                     end_of_training: EndOfTrainingTable, path: Path) -> Path:
+    """``cells.csv``: one line per cell, with and without the enforcer, and at training's end."""
     table = row_table(rows)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -846,27 +893,23 @@ def _write_cells_csv(study: Study, rows: Sequence[SummaryRow], late: LateTable,
             for stat in ("reward", "violations_total"):
                 m = getattr(row, stat) if row is not None else MeanCI(math.nan, math.nan, 0)
                 values += [num(m.mean), num(m.ci)]
-        trained = late.get((cell.game, cell.constraint, cell.method))
-        late_values = [num(x) for m in trained for x in (m.mean, m.ci)] if trained else [""] * 4
+        trained = end_of_training.get((cell.game, cell.constraint, cell.method))
+        end_values = [num(x) for m in trained for x in (m.mean, m.ci)] if trained else [""] * 4
         writer.writerow([cell.name, cell.game, cell.constraint, cell.method,
                          off.n_agents if off else 0, len(study.train_seeds), *values,
-                         num(on.intervention_rate.mean) if on else "", *late_values])
+                         num(on.intervention_rate.mean) if on else "", *end_values])
     return atomic_write_text(path, buf.getvalue())
 
 
 def _curves_figure(study: Study, game: str):
     """Learning curves of one game (reward and violations against frames, mean over seeds)."""
-    from matplotlib.figure import Figure
-
-    from torchrl_fl.experiments.plot import METHOD_STYLES
-
     constraints = study.games[game]
     data: dict[tuple[str, str], dict[int, list[tuple[float, float]]]] = {}
     for run in study.runs(games=[game]):
         path = study.curve_path(run)
         if not path.exists():
             continue
-        step = run.config.log_every_frames
+        step = run.config.output.log_every_frames
         series = data.setdefault((run.cell.constraint, run.cell.method), {})
         for r in read_curve(path):
             reward = r.get("episode_reward") or ""
@@ -876,6 +919,8 @@ def _curves_figure(study: Study, game: str):
                 series.setdefault(key, []).append((float(reward), float(viol)))
     if not data:
         return None
+    # lazy: matplotlib takes longer to import than the rest of the sweep's driver
+    from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter
 
     fig = Figure(figsize=(5.0 * len(constraints), 7.0), layout="constrained")
