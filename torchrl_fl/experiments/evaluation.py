@@ -45,7 +45,7 @@ from torchrl_fl.experiments.config import MAX_SEED, ConfigError
 from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 
-__all__ = ["EpisodeRecord", "check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
+__all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
 
 logger = logging.getLogger(__name__)
 
@@ -223,11 +223,12 @@ def evaluate_agent(
     config, q_actor, run = _load(agent, device)
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
     constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial")
+    atari = config.atari
     env_kwargs = dict(
         method=config.method, num_envs=1, shaping=False, history_k=config.history_k,
-        reward_clip=False, end_of_life=False, frame_stack=config.frame_stack,
-        frame_skip=config.frame_skip, repeat_action_probability=config.repeat_action_probability,
-        noop_max=config.noop_max, lookahead=lookahead is not False, device=device)
+        reward_clip=False, end_of_life=False, frame_stack=atari.frame_stack,
+        frame_skip=atari.frame_skip, repeat_action_probability=atari.repeat_action_probability,
+        noop_max=atari.noop_max, lookahead=lookahead is not False, device=device)
     records = []
     for test_seed in test_seeds:
         env = make_env(config.game, constraints, seed=int(test_seed), **env_kwargs)

@@ -22,7 +22,7 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from torchrl_fl.automata.drawing import draw_dfa
 from torchrl_fl.errors import TorchrlFLError
@@ -89,6 +89,48 @@ def _grid(panels: int) -> tuple[int, int]:
     return ncols, math.ceil(panels / ncols)
 
 
+def _draw_panel(ax: Any, game: str, name: str, rows: Sequence[SummaryRow],
+                spare: dict[str, tuple[str, str]]) -> None:
+    """One panel: every row of ``game`` monitoring constraint ``name``, with its legend."""
+    from matplotlib.lines import Line2D  # lazy: matplotlib is imported only to draw
+
+    handles: dict[str, Line2D] = {}
+    for row in rows:
+        if row.game != game or name not in row.constraints:
+            continue
+        marker, colour = _style(row.method, spare)
+        # DQN agents are the paper's (filled markers); another recipe's are hollow and named
+        method = row.method if row.algo == "dqn" else f"{row.algo} {row.method}"
+        face = colour if row.algo == "dqn" else "none"
+        label = method if len(row.constraints) == 1 else (
+            f"{method} ({'+'.join(row.constraints)})")
+        x, y = row.reward.mean, row.violations[name].mean
+        ax.errorbar(x, y, xerr=_err(row.reward.ci), yerr=_err(row.violations[name].ci),
+                    fmt=marker, color=colour, markerfacecolor=face, markersize=7,
+                    capsize=3, linewidth=1)
+        if row.enforcer:
+            ax.plot([x], [y], marker="o", markersize=18, markerfacecolor="none",
+                    markeredgecolor=colour, markeredgewidth=1.5, linestyle="none",
+                    gid=ENFORCER_GID)
+        handles.setdefault(label, Line2D([], [], marker=marker, color=colour,
+                                         markerfacecolor=face, linestyle="none",
+                                         label=label))
+    if any(row.enforcer for row in rows if row.game == game and name in row.constraints):
+        handles["circled: with enforcer"] = Line2D(
+            [], [], marker="o", markersize=12, markerfacecolor="none",
+            markeredgecolor="black", linestyle="none", label="circled: with enforcer")
+    ax.legend(handles=list(handles.values()), fontsize="small")
+    ax.set_title(f"{game}: {name}")
+    ax.set_xlabel("reward per episode (raw)")
+    ax.set_ylabel(f"{name} violations per episode")
+    ax.margins(0.15)
+    ax.autoscale_view()
+    low, high = ax.get_ylim()
+    if low < 0 < high:  # violations are counts: show a bar's lower half no further down
+        ax.set_ylim(-0.05 * high, high)
+    ax.grid(True, alpha=0.3)
+
+
 def make_figure(
     rows: Sequence[SummaryRow],
     *,
@@ -125,8 +167,7 @@ def make_figure(
         >>> len(fig.axes[0].containers)
         2
     """
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
+    from matplotlib.figure import Figure  # lazy: matplotlib is imported only to draw
 
     if not rows:
         raise ResultsError("Expected at least one summary row to plot, got none.")
@@ -140,41 +181,7 @@ def make_figure(
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     spare: dict[str, tuple[str, str]] = {}
     for ax, (game, name) in zip(axes, panels, strict=False):
-        handles: dict[str, Line2D] = {}
-        for row in rows:
-            if row.game != game or name not in row.constraints:
-                continue
-            marker, colour = _style(row.method, spare)
-            # DQN agents are the paper's (filled markers); another recipe's are hollow and named
-            method = row.method if row.algo == "dqn" else f"{row.algo} {row.method}"
-            face = colour if row.algo == "dqn" else "none"
-            label = method if len(row.constraints) == 1 else (
-                f"{method} ({'+'.join(row.constraints)})")
-            x, y = row.reward.mean, row.violations[name].mean
-            ax.errorbar(x, y, xerr=_err(row.reward.ci), yerr=_err(row.violations[name].ci),
-                        fmt=marker, color=colour, markerfacecolor=face, markersize=7,
-                        capsize=3, linewidth=1)
-            if row.enforcer:
-                ax.plot([x], [y], marker="o", markersize=18, markerfacecolor="none",
-                        markeredgecolor=colour, markeredgewidth=1.5, linestyle="none",
-                        gid=ENFORCER_GID)
-            handles.setdefault(label, Line2D([], [], marker=marker, color=colour,
-                                             markerfacecolor=face, linestyle="none",
-                                             label=label))
-        if any(row.enforcer for row in rows if row.game == game and name in row.constraints):
-            handles["circled: with enforcer"] = Line2D(
-                [], [], marker="o", markersize=12, markerfacecolor="none",
-                markeredgecolor="black", linestyle="none", label="circled: with enforcer")
-        ax.legend(handles=list(handles.values()), fontsize="small")
-        ax.set_title(f"{game}: {name}")
-        ax.set_xlabel("reward per episode (raw)")
-        ax.set_ylabel(f"{name} violations per episode")
-        ax.margins(0.15)
-        ax.autoscale_view()
-        low, high = ax.get_ylim()
-        if low < 0 < high:  # violations are counts: show a bar's lower half no further down
-            ax.set_ylim(-0.05 * high, high)
-        ax.grid(True, alpha=0.3)
+        _draw_panel(ax, game, name, rows, spare)
     for ax in axes[len(panels):]:
         ax.set_visible(False)
     fig.suptitle("Violations vs reward (95% CI over training seeds)", fontsize="medium")

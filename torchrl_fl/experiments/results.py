@@ -19,11 +19,11 @@ Files: :func:`write_results` writes the whole document (protocol, full
 training configs, package versions, per-episode records and the summary) as
 JSON, and :func:`write_summary_csv` / :func:`write_episodes_csv` write flat
 CSV tables. Every file is written atomically (a temporary file in the same
-folder, fsynced, then :func:`os.replace`: :func:`atomic_write_bytes` and
-:func:`atomic_write_text`, the run folders' own helpers, re-exported here), so a
-crash never leaves a partial file. :class:`ResultsError` (and its
-:class:`CheckpointError`) is what every damaged file raises. No torch import is
-needed here.
+folder, fsynced, then :func:`os.replace`:
+:func:`~torchrl_fl.experiments.io.atomic_write_text`, as every file of a run folder), so
+a crash never leaves a partial file. :class:`ResultsError` (and its
+:class:`~torchrl_fl.experiments.checkpoint.CheckpointError`) is what every damaged
+file raises. No torch import is needed here.
 """
 
 from __future__ import annotations
@@ -42,12 +42,11 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from torchrl_fl.errors import TorchrlFLError
-from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError
+from torchrl_fl.experiments.checkpoint import ResultsError
 from torchrl_fl.experiments.io import atomic_write_text, read_json
 
 __all__ = [
     "SCHEMA",
-    "CheckpointError",
     "EpisodeRecord",
     "MeanCI",
     "Results",
