@@ -1,11 +1,36 @@
-"""Shared pytest configuration."""
+"""Shared pytest configuration, and the marking of the tests that need a game emulator.
+
+A test needs an emulator (``ale-py`` or ``minatar``, the extras ``[atari]``
+and ``[minatar]``) when it makes one of the paper's games. The collection hook
+marks those ``emulator`` (so CI's library job, installed without the game
+extras, runs ``-m "not emulator"``), read from what the test names: its
+parameters (ids and values), and the code of the test function, of its
+fixtures and of the helpers of its own module that it calls, with the
+module-level constants they read. A game is named by its env id (``ALE/...``,
+``MinAtar/...``), by the emulator's module, or by the capability axis value
+of a game stack (``minatar``, ``ale-pixels``, ``ale-ram``). Helpers imported
+from other modules are not read: they take the game as an argument, which the
+test names. :data:`NEEDS_NO_EMULATOR` lists the tests that name the emulators
+to block them, and run without them.
+"""
 
 from __future__ import annotations
 
 import logging
 import os
+import re
+import types
 
 import pytest
+
+#: What names a game a test makes (see the module doc).
+GAME = re.compile(r"MinAtar/|ALE/|minatar|\bale[-_](py|pixels|ram)")
+
+#: The emulators' modules: a test that imports one (or reads an attribute so named) needs it.
+EMULATOR_MODULES = frozenset({"ale_py", "minatar"})
+
+#: Tests (node-id prefixes) that name an emulator only to block it.
+NEEDS_NO_EMULATOR = ("tests/games/test_optional.py::",)
 
 
 def pytest_configure(config):
@@ -14,6 +39,59 @@ def pytest_configure(config):
         "docs: slow documentation tests (tutorials as scripts and notebooks, the Sphinx "
         "build and the headless-browser check); deselect with -m 'not docs'",
     )
+
+
+def _names_a_game(value, module: str, seen: set[int]) -> bool:
+    """Whether ``value`` (a constant, or a function or class of ``module``) names a game."""
+    if id(value) in seen:
+        return False
+    seen.add(id(value))
+    if isinstance(value, str):
+        return bool(GAME.search(value))
+    if isinstance(value, (tuple, list, set, frozenset)):
+        return any(_names_a_game(v, module, seen) for v in value)
+    if isinstance(value, dict):
+        return any(_names_a_game(v, module, seen) for item in value.items() for v in item)
+    if isinstance(value, types.FunctionType) and value.__module__ == module:
+        return _code_names_a_game(value.__code__, value.__globals__, module, seen)
+    if isinstance(value, type) and value.__module__ == module:
+        return any(_names_a_game(v, module, seen) for v in vars(value).values())
+    return False
+
+
+def _code_names_a_game(code: types.CodeType, namespace: dict, module: str, seen: set[int]) -> bool:
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            if _code_names_a_game(const, namespace, module, seen):
+                return True
+        elif _names_a_game(const, module, seen):
+            return True
+    return any(name in EMULATOR_MODULES or _names_a_game(namespace.get(name), module, seen)
+               for name in code.co_names)
+
+
+def needs_emulator(item: pytest.Item) -> bool:
+    """Whether a collected test makes one of the paper's games (see the module doc)."""
+    if item.nodeid.startswith(NEEDS_NO_EMULATOR):
+        return False
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and (GAME.search(callspec.id) or any(
+            _names_a_game(v if isinstance(v, (str, tuple, list, dict)) else repr(v), "", set())
+            for v in callspec.params.values())):
+        return True
+    function = getattr(item, "function", None)
+    if function is not None and _names_a_game(function, function.__module__, set()):
+        return True
+    definitions = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    return any(_names_a_game(d.func, d.func.__module__, set())
+               for defs in definitions.values() for d in defs
+               if d.func.__module__.startswith("tests"))
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if needs_emulator(item):
+            item.add_marker(pytest.mark.emulator)
 
 
 @pytest.fixture

@@ -76,7 +76,7 @@ from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig, che
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.experiments.options import setting
 from torchrl_fl.games import labelings
-from torchrl_fl.games.envs import alphabet_for
+from torchrl_fl.games.envs import alphabet_for, register_envs_for
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -180,7 +180,8 @@ def check_game(game: str) -> None:
 
     Raises:
         ConfigError: If the observations do not fit the network.
-        ValueError: If the game is unknown.
+        ValueError: If the game is unknown, or its emulator is not installed
+            (:class:`~torchrl_fl.games.envs.EmulatorMissingError`, naming the extra).
 
     Example:
         >>> check_game("MinAtar/Breakout-v1")
@@ -189,13 +190,14 @@ def check_game(game: str) -> None:
         ...
         torchrl_fl.experiments.config.ConfigError: game='Breakout-v4' has observations of shape (210, 160, 3), ...
     """  # noqa: E501
-    _alphabet(game)  # registers the ids; a ValueError naming an unknown game
+    _alphabet(game)  # a ValueError naming an unknown game
+    register_envs_for(game)  # its emulator, or an error naming the extra to install
     if not is_atari(game):
         check_observation(game, _observation_shape(game))
 
 
-def _alphabet(game: str):
-    return alphabet_for(game)  # registers the ALE and MinAtar ids; cached per id
+def _alphabet(game: str) -> ActionAlphabet:
+    return alphabet_for(game)  # cached per id
 
 
 def make_constraints(
@@ -342,7 +344,7 @@ def _base_env(
     ram: bool = False,
 ) -> EnvBase:
     """The per-env part of the stack (what must see the gymnasium env itself)."""
-    _alphabet(game)  # registers the ids (also in ParallelEnv workers) and checks the game
+    register_envs_for(game)  # also in ParallelEnv workers; an error names a missing emulator
     if not is_atari(game):
         if num_envs == 1:
             return GymEnv(game, categorical_action_encoding=True, device=device)

@@ -9,6 +9,9 @@ namespace is first made (:func:`register_envs`), and a missing one raises an
 An alphabet is read from the env's own action meanings (:func:`alphabet_for`):
 the ALE's ``get_action_meanings()``, or MinAtar's action map (MinAtar has no
 ``get_action_meanings()``; its action names ``n l u r d f`` are the symbols).
+Those of the paper's six games are kept as data (:data:`ACTION_MEANINGS`,
+checked against the envs by the tests), so their constraints are built
+without an emulator; only making an env needs one.
 
 Example:
     >>> games()[3]
@@ -28,17 +31,21 @@ from torchrl_fl.automata.alphabet import ActionAlphabet
 from torchrl_fl.automata.errors import AlphabetError, AutomataError
 from torchrl_fl.errors import TorchrlFLError
 
-__all__ = ["EMULATORS", "Emulator", "EmulatorMissingError", "alphabet_for", "emulator_for",
-           "games", "register_envs", "require_emulator"]
+__all__ = ["ACTION_MEANINGS", "EMULATORS", "Emulator", "EmulatorMissingError", "alphabet_for",
+           "emulator_for", "games", "register_envs", "register_envs_for", "require_emulator"]
 
-_GAMES = (
-    "ALE/Breakout-v5",
-    "ALE/SpaceInvaders-v5",
-    "ALE/Seaquest-v5",
-    "MinAtar/Breakout-v1",
-    "MinAtar/SpaceInvaders-v1",
-    "MinAtar/Seaquest-v1",
-)
+_MOVES_WITH_FIRE = ("UP", "RIGHT", "LEFT", "DOWN", "UPRIGHT", "UPLEFT", "DOWNRIGHT", "DOWNLEFT")
+#: The action meanings of the paper's games, as their envs give them: the ALE's
+#: ``get_action_meanings()``, MinAtar's action names (its symbols) in action order.
+ACTION_MEANINGS: dict[str, tuple[str, ...]] = {
+    "ALE/Breakout-v5": ("NOOP", "FIRE", "RIGHT", "LEFT"),
+    "ALE/SpaceInvaders-v5": ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"),
+    "ALE/Seaquest-v5": ("NOOP", "FIRE", *_MOVES_WITH_FIRE, *(f"{m}FIRE" for m in _MOVES_WITH_FIRE)),
+    "MinAtar/Breakout-v1": ("n", "l", "r"),
+    "MinAtar/SpaceInvaders-v1": ("n", "l", "r", "f"),
+    "MinAtar/Seaquest-v1": ("n", "l", "u", "r", "d", "f"),
+}
+_GAMES = tuple(ACTION_MEANINGS)
 #: MinAtar's action names (its symbols) and the ALE meanings they stand for.
 _MINATAR_NAMES = {"n": "NOOP", "l": "LEFT", "u": "UP", "r": "RIGHT", "d": "DOWN", "f": "FIRE"}
 
@@ -127,6 +134,32 @@ def require_emulator(namespace: str, needed_by: str | None = None) -> ModuleType
         ) from error
 
 
+def register_envs_for(env_id: str) -> None:
+    """Register what ``env_id`` needs with Gymnasium, before the env is made.
+
+    Args:
+        env_id: A gymnasium id. An ``ALE/...`` or ``MinAtar/...`` id needs its
+            emulator; for another id, every installed emulator is registered
+            (ale-py also registers ids outside its namespace, ``Breakout-v4``).
+
+    Raises:
+        EmulatorMissingError: If the id's emulator is not installed (the message
+            names the id, the package and the extra).
+
+    Example:
+        >>> register_envs_for("MinAtar/Breakout-v1")
+        >>> import gymnasium
+        >>> "MinAtar/Breakout-v1" in gymnasium.registry
+        True
+    """
+    if emulator_for(env_id) is None:
+        register_envs()
+        return
+    namespace = env_id.partition("/")[0]
+    require_emulator(namespace, needed_by=env_id)
+    register_envs(namespace)
+
+
 @functools.cache
 def register_envs(namespace: str | None = None) -> None:
     """Register the env ids of an emulator with Gymnasium (once per process).
@@ -156,16 +189,21 @@ def register_envs(namespace: str | None = None) -> None:
         importlib.import_module("minatar.gym").register_envs()
 
 
+def _alphabet_of_meanings(namespace: str, meanings: tuple[str, ...]) -> ActionAlphabet:
+    if namespace == "ALE":
+        return ActionAlphabet.from_action_meanings(list(meanings))
+    return ActionAlphabet(list(meanings), [_MINATAR_NAMES.get(s, s) for s in meanings])
+
+
 def _alphabet_of_env(env: object) -> ActionAlphabet:
     unwrapped = getattr(env, "unwrapped", env)
     get_action_meanings = getattr(unwrapped, "get_action_meanings", None)
     if callable(get_action_meanings):  # ALE
-        return ActionAlphabet.from_action_meanings(list(get_action_meanings()))
+        return _alphabet_of_meanings("ALE", tuple(get_action_meanings()))
     action_map = getattr(getattr(getattr(unwrapped, "game", None), "env", None), "action_map", None)
     action_set = getattr(unwrapped, "action_set", None)
     if action_map is not None and action_set is not None:  # MinAtar
-        symbols = [action_map[int(a)] for a in action_set]
-        return ActionAlphabet(symbols, [_MINATAR_NAMES.get(s, s) for s in symbols])
+        return _alphabet_of_meanings("MinAtar", tuple(action_map[int(a)] for a in action_set))
     raise AlphabetError(
         f"Cannot read the action meanings of {env!r}: expected an ALE env "
         "(get_action_meanings()) or a MinAtar env (game.env.action_map); for another env, "
@@ -177,12 +215,10 @@ def _alphabet_of_env(env: object) -> ActionAlphabet:
 def _alphabet_of_id(env_id: str) -> ActionAlphabet:
     import gymnasium
 
-    emulator = emulator_for(env_id)
-    if emulator is None:
-        register_envs()
-    else:
-        require_emulator(env_id.partition("/")[0], needed_by=env_id)
-        register_envs(env_id.partition("/")[0])
+    register_envs()  # the installed emulators' ids, for the env the caller makes next
+    if env_id in ACTION_MEANINGS:
+        return _alphabet_of_meanings(env_id.partition("/")[0], ACTION_MEANINGS[env_id])
+    register_envs_for(env_id)
     try:
         env = gymnasium.make(env_id)
     except gymnasium.error.Error as err:
@@ -203,8 +239,10 @@ def alphabet_for(env: str | object) -> ActionAlphabet:
     :meth:`ActionAlphabet.from_action_meanings
     <torchrl_fl.automata.alphabet.ActionAlphabet.from_action_meanings>` (fire
     variants share the move's symbol); MinAtar's action names (``n l u r d
-    f``) are its symbols. Env ids register the ALE and MinAtar envs
-    themselves (:func:`register_envs`), and their alphabets are cached per id.
+    f``) are its symbols. The paper's games are read from
+    :data:`ACTION_MEANINGS`, without an emulator; another id is made (its
+    emulator registered, :func:`register_envs_for`) and read. Every installed
+    emulator's ids are registered, and alphabets are cached per id.
 
     Args:
         env: An env id (one of :func:`games`, or another registered ALE or
@@ -216,8 +254,8 @@ def alphabet_for(env: str | object) -> ActionAlphabet:
     Raises:
         AutomataError: If the id is unknown (the message lists :func:`games`) or
             the env's action meanings cannot be read.
-        EmulatorMissingError: If the id's emulator (``ALE/...``: ale-py,
-            ``MinAtar/...``: minatar) is not installed.
+        EmulatorMissingError: If the id is not one of the paper's games and its
+            emulator (``ALE/...``: ale-py, ``MinAtar/...``: minatar) is not installed.
 
     Example:
         >>> alphabet_for("ALE/Breakout-v5").action_symbols
