@@ -7,8 +7,9 @@ median per side), on the same settings (the ``ppo-minatar`` preset: 16 envs,
 1. masked / unmasked: masked PPO (the
    :class:`~torchrl_fl.modules.ConstraintMask` before the actor in collection
    and in the loss, ``MaskedCategorical``) against the PPO baseline, both
-   through :func:`torchrl_fl.experiments.ppo.train` (target >= 0.95);
-2. recipe / pure PyTorch: ``ppo.train()`` (baseline) against a minimal PPO
+   through :func:`torchrl_fl.experiments.recipes.train` (the one training loop with the
+   PPO learner; target >= 0.95);
+2. recipe / pure PyTorch: ``train()`` (baseline) against a minimal PPO
    loop written here: a gymnasium ``SyncVectorEnv`` of the same 16 MinAtar
    envs stepped directly, the same network
    (:func:`torchrl_fl.modules.minatar_dqn` with ``A + 1`` outputs: logits and
@@ -59,7 +60,8 @@ from torchrl_fl.automata import presets
 from torchrl_fl.experiments import runs
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import make_constraints
-from torchrl_fl.experiments.ppo import make_ppo_agent, train
+from torchrl_fl.experiments.ppo import make_ppo_agent
+from torchrl_fl.experiments.recipes import train
 from torchrl_fl.modules import minatar_dqn
 
 
@@ -108,7 +110,8 @@ class PurePPO:
 
     def update(self) -> None:
         """GAE on the batch, then the clipped-PPO epochs over shuffled minibatches."""
-        config, steps, n, a = self.config, self.steps, self.n, self.num_actions
+        config, ppo = self.config, self.config.ppo
+        steps, n, a = self.steps, self.n, self.num_actions
         with torch.no_grad():
             next_value = self.net(self.obs)[:, -1]
             adv = torch.zeros(steps, n)
@@ -117,26 +120,26 @@ class PurePPO:
                 value_next = next_value if t == steps - 1 else self.b_val[t + 1]
                 live = 1.0 - self.b_done[t]
                 delta = self.b_rew[t] + config.gamma * value_next * live - self.b_val[t]
-                last = delta + config.gamma * config.gae_lambda * live * last
+                last = delta + config.gamma * ppo.gae_lambda * live * last
                 adv[t] = last
             ret = adv + self.b_val
         flat = (self.b_obs.reshape(-1, *self.shape), self.b_act.reshape(-1),
                 self.b_logp.reshape(-1), adv.reshape(-1), ret.reshape(-1))
-        size = steps * n // config.num_minibatches
-        for _ in range(config.ppo_epochs):
+        size = steps * n // ppo.num_minibatches
+        for _ in range(ppo.ppo_epochs):
             order = torch.randperm(steps * n)
-            for i in range(config.num_minibatches):
+            for i in range(ppo.num_minibatches):
                 idx = order[i * size:(i + 1) * size]
                 o, act, old, ad, rt = (x[idx] for x in flat)
                 out = self.net(o)
                 dist = torch.distributions.Categorical(logits=out[:, :a])
                 ad = (ad - ad.mean()) / (ad.std() + 1e-8)
                 ratio = (dist.log_prob(act) - old).exp()
-                clipped = ratio.clamp(1 - config.clip_epsilon, 1 + config.clip_epsilon)
+                clipped = ratio.clamp(1 - ppo.clip_epsilon, 1 + ppo.clip_epsilon)
                 pg = -torch.min(ratio * ad, clipped * ad).mean()
                 value_loss = (out[:, -1] - rt).pow(2).mean()
-                loss = (pg + config.value_coef * value_loss
-                        - config.entropy_coef * dist.entropy().mean())
+                loss = (pg + ppo.value_coef * value_loss
+                        - ppo.entropy_coef * dist.entropy().mean())
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.params, config.max_grad_norm)
@@ -220,15 +223,15 @@ def main() -> None:
         checkpoint_every_frames=10**9, num_threads=args.threads,
         constraints=("no-1d-dithering",))
     print(f"settings: {base.game}, {args.frames} frames per run, {base.num_envs} envs x "
-          f"{base.frames_per_batch // base.num_envs} steps per batch, {base.ppo_epochs} epochs "
-          f"x {base.num_minibatches} minibatches, {args.threads} torch thread(s), steady state "
-          f"after frame {warmup}")
+          f"{base.frames_per_batch // base.num_envs} steps per batch, {base.ppo.ppo_epochs} "
+          f"epochs x {base.ppo.num_minibatches} minibatches, {args.threads} torch thread(s), "
+          f"steady state after frame {warmup}")
 
-    print("1) masked PPO vs the PPO baseline (both ppo.train())")
+    print("1) masked PPO vs the PPO baseline (both train())")
     masked = base.replace(method="masked")
     m_fps, u_fps = side_by_side("masked", lambda: pipeline_fps(masked, warmup),
                                 "baseline", lambda: pipeline_fps(base, warmup), args.reps)
-    print("2) ppo.train() (baseline) vs a minimal pure-PyTorch PPO loop")
+    print("2) train() (baseline) vs a minimal pure-PyTorch PPO loop")
     p_fps, q_fps = side_by_side("recipe", lambda: pipeline_fps(base, warmup),
                                 "pure", lambda: pure_fps(base, warmup), args.reps)
     print("3) collection alone: the pure loop, TorchRL's collector on the bare env, the recipe")
@@ -243,7 +246,7 @@ def main() -> None:
     print(f"{'comparison':<44}{'A fps':>9}{'B fps':>9}{'ratio':>8}{'target':>8}")
     print(f"{'masked PPO / PPO baseline':<44}{m_fps:9.0f}{u_fps:9.0f}"
           f"{m_fps / u_fps:8.2f}{'>=0.95':>8}")
-    print(f"{'ppo.train() / pure PyTorch PPO':<44}{p_fps:9.0f}{q_fps:9.0f}"
+    print(f"{'train() / pure PyTorch PPO':<44}{p_fps:9.0f}{q_fps:9.0f}"
           f"{p_fps / q_fps:8.2f}{'>=1.00':>8}")
     print()
     print(f"CPU ms per batch of {base.frames_per_batch} frames, collection alone, medians:")

@@ -5,7 +5,8 @@ median per side), on the same settings:
 
 1. constrained / unconstrained: ``dfa-onehot`` with the enforcer in training
    (masked exploration, masked targets, shaping, DFA one-hot augmentation)
-   against ``baseline``, both through :func:`torchrl_fl.experiments.dqn.train`
+   against ``baseline``, both through :func:`torchrl_fl.experiments.recipes.train`
+   (the one training loop with the DQN learner)
    (target >= 0.95);
 2. pipeline / pure PyTorch: ``train()`` on the ``minatar`` preset against a
    minimal DQN loop written here: the gymnasium MinAtar env stepped
@@ -35,7 +36,8 @@ from _timing import clocks, fps, recipe_fps, side_by_side
 
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.dqn import epsilon_at, train
+from torchrl_fl.experiments.dqn import epsilon_at
+from torchrl_fl.experiments.recipes import train
 from torchrl_fl.modules import minatar_dqn
 
 
@@ -61,15 +63,16 @@ def pure_fps(config: TrainConfig, warmup: int, tuned: bool = False) -> tuple[flo
     q_target = copy.deepcopy(q)
     opt = torch.optim.Adam(q.parameters(), lr=config.lr, fused=tuned)
     torch.set_flush_denormal(tuned)
-    size = config.buffer_size
+    dqn = config.dqn
+    size = dqn.buffer_size
     b_obs = torch.zeros((size, *obs.shape), dtype=torch.bool)
     b_next = torch.zeros_like(b_obs)
     b_act = torch.zeros(size, dtype=torch.long)
     b_rew = torch.zeros(size)
     b_term = torch.zeros(size, dtype=torch.bool)
-    loss_fn = {"l1": F.l1_loss, "smooth_l1": F.smooth_l1_loss, "l2": F.mse_loss}[config.loss]
-    period = max(1, round(config.target_update_frames / config.train_every))
-    learn_after = max(config.batch_size, config.init_random_frames)
+    loss_fn = {"l1": F.l1_loss, "smooth_l1": F.smooth_l1_loss, "l2": F.mse_loss}[dqn.loss]
+    period = max(1, round(dqn.target_update_frames / dqn.train_every))
+    learn_after = max(dqn.batch_size, dqn.init_random_frames)
     updates, t0 = 0, None
     obs_t = torch.from_numpy(obs)
     for frame in range(config.total_frames):
@@ -88,8 +91,8 @@ def pure_fps(config: TrainConfig, warmup: int, tuned: bool = False) -> tuple[flo
         obs_t = nxt_t
         if terminated or truncated:
             obs_t = torch.from_numpy(env.reset()[0])
-        if frame + 1 >= learn_after and (frame + 1) % config.train_every == 0:
-            idx = torch.randint(0, min(frame + 1, size), (config.batch_size,))
+        if frame + 1 >= learn_after and (frame + 1) % dqn.train_every == 0:
+            idx = torch.randint(0, min(frame + 1, size), (dqn.batch_size,))
             with torch.no_grad():
                 best = q_target(b_next[idx]).max(-1).values
                 target = b_rew[idx] + config.gamma * (~b_term[idx]) * best
@@ -117,8 +120,8 @@ def main() -> None:
     base = TrainConfig.from_preset(
         "minatar", total_frames=args.frames, init_random_frames=4_000,
         log_every_frames=2_000, checkpoint_every_frames=10**9, num_threads=args.threads)
-    print(f"settings: {base.game}, {args.frames} frames per run, batch {base.batch_size}, "
-          f"1 update per {base.train_every} frames, num_envs {base.num_envs}, "
+    print(f"settings: {base.game}, {args.frames} frames per run, batch {base.dqn.batch_size}, "
+          f"1 update per {base.dqn.train_every} frames, num_envs {base.num_envs}, "
           f"{args.threads} torch thread(s), steady state after frame {warmup}")
 
     print("1) dfa-onehot with the enforcer in training vs baseline (both train())")

@@ -156,10 +156,12 @@ def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
     agent = learner.agent
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(32, agent.policy, break_when_any_done=False)
-    reference = ClipPPOLoss(agent.policy, agent.critic, clip_epsilon=config.clip_epsilon,
-                            entropy_coeff=config.entropy_coef, critic_coeff=config.value_coef,
+    ppo_settings = config.ppo
+    reference = ClipPPOLoss(agent.policy, agent.critic, clip_epsilon=ppo_settings.clip_epsilon,
+                            entropy_coeff=ppo_settings.entropy_coef,
+                            critic_coeff=ppo_settings.value_coef,
                             loss_critic_type="l2", normalize_advantage=True)
-    reference.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
+    reference.make_value_estimator(gamma=config.gamma, lmbda=config.ppo.gae_lambda)
     expected = data.clone()
     with torch.no_grad():
         reference.value_estimator(expected)
@@ -178,7 +180,7 @@ def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
     ref_total = ref["loss_objective"] + ref["loss_critic"] + ref["loss_entropy"]
     if method == "lagrangian":
         pred = agent.cost_critic(batch.clone())["cost_value"]
-        cost_loss = config.value_coef * (pred - batch["cost_value_target"]).pow(2).mean()
+        cost_loss = ppo_settings.value_coef * (pred - batch["cost_value_target"]).pow(2).mean()
         assert torch.allclose(out["loss_cost_critic"], cost_loss, atol=1e-6)
         ref_total = ref_total + cost_loss
     grads = torch.autograd.grad(total, learner.params)
@@ -223,7 +225,7 @@ def test_worker_batches_are_on_policy(tmp_path, monkeypatch):
             with seen[0].to_module(actor):
                 first = log_prob()
             expected = data.exclude("state_value", ("next", "state_value"))
-            GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=agents[0].critic)(
+            GAE(gamma=config.gamma, lmbda=config.ppo.gae_lambda, value_network=agents[0].critic)(
                 expected)
             got = data.clone()
             learner.advantages(got)
