@@ -73,7 +73,7 @@ from torchrl.envs import (
 from torchrl.modules import ProbabilisticActor, QValueActor
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 
-from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor
+from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintSet
 from torchrl_fl import capabilities as cap
 from torchrl_fl.automata import Propositions
 from torchrl_fl.modules import masked_actor
@@ -567,11 +567,10 @@ def _draw(rng, seed, steps, envs, max_batch, kinds, actors, stacks, collectors, 
 # ------------------------------------------------------------------- building
 def _monitors(constraints, env_mask: bool, casts=()):
     kw = {"env_mask_key": ENV_MASK_KEY} if env_mask else {}
-    monitors = [ConstraintMonitor(c, **kw) for c in constraints]
-    for m in monitors:
-        for dtype in casts:
-            m.to(getattr(torch, dtype))
-    return monitors
+    monitors = ConstraintSet(constraints, **kw)  # one monitor per constraint, mask declared
+    for dtype in casts:
+        monitors.to(getattr(torch, dtype))
+    return [monitors]
 
 
 def _labeler(s: Scenario) -> Labeler:

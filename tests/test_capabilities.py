@@ -24,7 +24,7 @@ from torchrl.modules import ProbabilisticActor, QValueActor
 from torchrl.modules.distributions import MaskedCategorical
 
 import tests._guarantees as G
-from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintMonitor, TorchrlFLError
+from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintSet, TorchrlFLError
 from torchrl_fl import capabilities as cap
 from torchrl_fl.automata import Propositions
 from torchrl_fl.modules import masked_actor
@@ -54,8 +54,7 @@ def _monitored(base, constraints, labeled: bool, **kw):
     batch = tuple(base.batch_size)
     labeler = [Labeler(["x", "y"], lambda obs: torch.zeros(*batch, 2, dtype=torch.bool))
                ] if labeled else []
-    env = TransformedEnv(base, Compose(*labeler, *(ConstraintMonitor(c, **kw)
-                                                  for c in constraints)))
+    env = TransformedEnv(base, Compose(*labeler, ConstraintSet(constraints, **kw)))
     env.observation_spec  # noqa: B018  (the specs are built: every check before a step runs)
     return env
 

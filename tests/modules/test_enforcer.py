@@ -505,16 +505,16 @@ class NoisyNetwork(nn.Module):
 
 
 def test_real_minatar_rollout_with_monitor_network_and_egreedy():
-    from torchrl.envs import Compose, GymEnv, TransformedEnv
+    from torchrl.envs import GymEnv, TransformedEnv
 
     from torchrl_fl.modules import AugmentationModule, make_q_actor, minatar_dqn
-    from torchrl_fl.transforms import ConstraintMonitor
+    from torchrl_fl.transforms import ConstraintSet
 
     game = "MinAtar/Seaquest-v1"
     constraints = [
         Constraint.from_preset(p, env=game) for p in ("no-2d-dithering", "no-2d-overactuating")
     ]
-    env = TransformedEnv(GymEnv(game), Compose(*[ConstraintMonitor(c) for c in constraints]))
+    env = TransformedEnv(GymEnv(game), ConstraintSet(constraints))
     env.set_seed(0)
     augmentation = AugmentationModule.for_constraints(constraints)
     network = NoisyNetwork(minatar_dqn(10, env.action_spec.space.n, augmentation.out_features))

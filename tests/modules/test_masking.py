@@ -30,6 +30,7 @@ from torchrl_fl import (
     ConstraintEnforcer,
     ConstraintError,
     ConstraintMonitor,
+    ConstraintSet,
     MissingKeyError,
 )
 from torchrl_fl.automata import Propositions
@@ -334,8 +335,7 @@ def test_loss_log_probs_equal_collection_time_under_the_labelled_mask(loss_cls):
 
     def make():
         return TransformedEnv(GymEnv("CartPole-v1", categorical_action_encoding=True),
-                              Compose(Labeler(props, _CartPoleLabels()),
-                                      *[ConstraintMonitor(c) for c in cs]))
+                              Compose(Labeler(props, _CartPoleLabels()), ConstraintSet(cs)))
     env = SerialEnv(2, make)
     env.set_seed(0)
     actor = _actor(4, 2)

@@ -31,7 +31,7 @@ def _stack(kind: str):
         base = SerialEnv(3, make_gym)
         kw = {}
     return TransformedEnv(base, Compose(
-        ConstraintMonitor(a, cost_key=("costs", "a"), **kw),
+        ConstraintMonitor(a, cost_key=("costs", "a"), write_tally=True, **kw),
         ConstraintMonitor(b, count_key=None, **kw),
         ConstraintMonitor(c, state_key="c_state", violation_key="c_violation", **kw),
         ActionHistory(4),

@@ -22,7 +22,7 @@ from torchrl.envs.transforms import ActionMask
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from tests.transforms._helpers import lr_constraint, make_gym, oracle
-from torchrl_fl import ActionHistory, Constraint, ConstraintError, ConstraintMonitor
+from torchrl_fl import ActionHistory, Constraint, ConstraintError, ConstraintMonitor, ConstraintSet
 
 FLAG = ("constraints", "mask_fallback")
 COMBINED = ("constraints", "action_mask")
@@ -162,8 +162,7 @@ def test_collector_random_frames_on_a_batched_env_respect_the_mask():
 def test_two_conflicting_monitors_never_give_an_all_false_mask():
     a = lr_constraint(".* l", name="a", penalty=-1.0)
     b = lr_constraint(".* r", name="b", penalty=-5.0)
-    env = TransformedEnv(make_gym(), Compose(ConstraintMonitor(a), ConstraintMonitor(b),
-                                             ActionMask()))
+    env = TransformedEnv(make_gym(), Compose(ConstraintSet([a, b]), ActionMask()))
     check_env_specs(env)
     td = env.reset()
     # a forbids l, b forbids r: each violates one constraint, l is the least severe
@@ -183,7 +182,7 @@ def test_an_empty_row_of_one_constraint_is_the_joint_rule_too(patterns):
     # end) is where the AND is empty: the joint rule chooses, and the flag says so
     cs = [lr_constraint(p, name=f"c{i}", reset="none", penalty=-1.0 - i)
           for i, p in enumerate(patterns)]
-    env = TransformedEnv(make_gym(), Compose(*(ConstraintMonitor(c) for c in cs)))
+    env = TransformedEnv(make_gym(), ConstraintSet(cs))
     env.set_seed(0)
     torch.manual_seed(0)
     rollout = env.rollout(40, break_when_any_done=False)
@@ -198,7 +197,7 @@ def test_an_empty_row_of_one_constraint_is_the_joint_rule_too(patterns):
 def test_the_flag_is_false_and_the_mask_the_and_when_some_action_is_allowed():
     a = lr_constraint(".* l{2}", name="a")
     b = lr_constraint(".* (r l){2}", name="b")
-    env = TransformedEnv(make_gym(), Compose(ConstraintMonitor(a), ConstraintMonitor(b)))
+    env = TransformedEnv(make_gym(), ConstraintSet([a, b]))
     env.set_seed(0)
     torch.manual_seed(0)
     rollout = env.rollout(200, break_when_any_done=False)
@@ -211,9 +210,9 @@ def test_the_joint_rule_holds_across_seams(nesting):
     a = lr_constraint(".* l l", name="a", penalty=-2.0, reset="none")
     b = lr_constraint(".* r", name="b", penalty=-1.0, reset="none")
     c = lr_constraint(".* r l", name="c", penalty=-3.0, reset="none")
-    inner = functools.partial(monitored_by, [a, b])
+    inner = functools.partial(monitored_by, [a, b], write_tally=True)
     if nesting == "compose":
-        env = TransformedEnv(make_gym(), Compose(*(ConstraintMonitor(x) for x in (a, b, c))))
+        env = TransformedEnv(make_gym(), ConstraintSet([a, b, c]))
     elif nesting == "nested":
         env = TransformedEnv(inner(), ConstraintMonitor(c), auto_unwrap=False)
     else:
@@ -250,28 +249,36 @@ def test_a_monitor_alone_writes_no_tally_unless_asked():
     assert torch.equal(rollout[TALLY], want)
 
 
-@pytest.mark.parametrize("placement", ["nested", "serial-inside"])
-def test_a_monitor_alone_upstream_gives_its_tally_to_the_one_after_it(placement):
+@pytest.mark.parametrize("placement", ["compose", "nested", "serial-inside"])
+def test_a_monitor_upstream_gives_its_tally_to_the_one_after_it_when_declared(placement):
     a = lr_constraint(".* l l", name="a", penalty=-2.0, reset="none")
     b = lr_constraint(".* r", name="b", penalty=-1.0, reset="none")
-    inner = functools.partial(monitored_by, [a])
-    if placement == "nested":  # in this process: the monitor after it asks for it
+    undeclared = functools.partial(monitored_by, [a])
+    inner = functools.partial(monitored_by, [a], write_tally=True)
+    if placement == "compose":
+        build = lambda first: TransformedEnv(  # noqa: E731
+            make_gym(), Compose(first, ConstraintMonitor(b)))
+        refused, env = build(ConstraintMonitor(a)), build(ConstraintMonitor(a, write_tally=True))
+    elif placement == "nested":
+        refused = TransformedEnv(undeclared(), ConstraintMonitor(b), auto_unwrap=False)
         env = TransformedEnv(inner(), ConstraintMonitor(b), auto_unwrap=False)
-    else:  # out of reach in the workers: refused, unless the worker's monitor writes it
-        with pytest.raises(ConstraintError, match="without its tally.*write_tally=True"):
-            TransformedEnv(SerialEnv(2, inner), ConstraintMonitor(b)).reset()
-        def inner():
-            return TransformedEnv(make_gym(), ConstraintMonitor(a, write_tally=True))
-
+    else:
+        refused = TransformedEnv(SerialEnv(2, undeclared), ConstraintMonitor(b))
         env = TransformedEnv(SerialEnv(2, inner), ConstraintMonitor(b))
+    # undeclared: refused when the specs are built, naming the key and both ways out
+    with pytest.raises(ConstraintError, match=(
+            r"ConstraintMonitor\('b'\): the mask 'action_mask' written upstream comes without "
+            r"its tally .*write_tally=True.*ConstraintSet")):
+        refused.reset()
     check_env_specs(env)
     env.set_seed(0)
     torch.manual_seed(0)
     rollout = env.rollout(60, break_when_any_done=False)
     assert check_joint([a, b], rollout) + check_joint([a, b], rollout["next"]) > 0
 
-def monitored_by(constraints):
-    return TransformedEnv(make_gym(), Compose(*(ConstraintMonitor(x) for x in constraints)))
+def monitored_by(constraints, write_tally=False):
+    """A CartPole monitored by ``constraints`` (their tally written with ``write_tally``)."""
+    return TransformedEnv(make_gym(), ConstraintSet(constraints, write_tally=write_tally))
 
 
 # ------------------------------------------------------------- 3. env's mask
@@ -410,8 +417,26 @@ def test_a_cast_monitor_on_minatar_seaquest_reads_noop_as_noop():
 def test_device_moves_follow_the_module():
     monitor = ConstraintMonitor(lr_constraint())
     monitor.to("meta")
-    assert monitor._step_rows.device.type == "meta"
-    assert monitor._reset_rows.device.type == "meta" and monitor._start.device.type == "meta"
+    tables = monitor._tables
+    assert tables.step_rows.device.type == "meta"
+    assert tables.reset_rows.device.type == "meta" and tables.start.device.type == "meta"
+
+
+def test_the_last_written_state_is_in_declared_buffers_that_move_and_keep_their_dtypes():
+    c = lr_constraint(".* l l", penalty=-2.0)
+    env = TransformedEnv(make_gym(), ConstraintMonitor(c, write_tally=True))
+    td = env.step(env.reset().set("action", torch.tensor([1, 0])))
+    monitor = env.transform
+    buffers = dict(monitor.named_buffers())
+    assert torch.equal(buffers["_last_state"], td["next", c.state_key])
+    assert torch.equal(buffers["_last_mask"], td["next", "action_mask"])
+    assert torch.equal(buffers["_last_tally"], td["next", "constraints", "mask_tally"])
+    assert not any(k.startswith("_last") for k in monitor.state_dict())  # not persistent
+    monitor.to(torch.float64)
+    dtypes = {k: v.dtype for k, v in monitor.named_buffers()}
+    assert dtypes["_last_tally"] == torch.float32 and dtypes["_last_state"] == torch.int64
+    monitor.to("meta")
+    assert {v.device.type for _, v in monitor.named_buffers()} == {"meta"}
 
 
 # ---------------------------------------------------------- 5. invalid actions

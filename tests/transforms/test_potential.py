@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, GymEnv, SerialEnv, StepCounter, TransformedEnv
 
-from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor
+from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor, ConstraintSet
 from torchrl_fl.automata import PropositionError, Propositions
 from torchrl_fl.transforms import PotentialShaping
 
@@ -25,7 +25,7 @@ def _one_thread(one_thread):
 def _env(constraints, shaping, seed, max_steps):
     def make():
         base = GymEnv("CartPole-v1", categorical_action_encoding=True)
-        return TransformedEnv(base, Compose(*[ConstraintMonitor(c) for c in constraints]))
+        return TransformedEnv(base, ConstraintSet(constraints))
     env = SerialEnv(3, make)
     transforms = [StepCounter(max_steps=max_steps)]
     if shaping is not None:
