@@ -1,4 +1,8 @@
-"""``.ci/run`` runs both jobs and leaves nothing in temp folders, whether the tests pass or fail."""
+"""``.ci/run`` runs both jobs and leaves nothing in temp folders, whether the tests pass or fail.
+
+The library's job installs no game emulator and checks it with the snippet
+``.ci/run`` keeps in ``NO_EMULATOR``, which is also run here.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -56,17 +61,20 @@ def test_ci_runs_both_jobs_and_removes_its_venvs_and_temp_files(tmp_path, main_r
     assert main.split(" in ")[0].split() == ["pytest"]
     for end in ends:
         assert "tests/automata" in end and "tests/test_guarantees.py" in end
+        assert "tests/games" in end
         assert "tests/test_docs.py" not in end and "tests/experiments" not in end
+        # installed without the game extras: the tests that make a game are deselected
+        assert "-m not emulator " in end
     for run in runs:  # pytest's temp files went in there...
         seen = Path(run.rsplit(" in ", 1)[1])
         assert seen.is_relative_to(temp) and seen != temp
     # Each job installs torch first, then the project, both with its constraints: the pinned
-    # stack (constraints.txt) for the main job, each end of the torchrl/tensordict ranges for
-    # the other.
+    # stack (constraints.txt) for the main job, with the game extras, each end of the
+    # torchrl/tensordict ranges for the other, without them.
     installs = [line.split(" | ") for line in lines if " -c " in line]
     assert [args.split()[-1] for args, _ in installs] == [
-        "torch==2.13.0", ".[dev,docs,ray]", "torch==2.13.0", ".[dev,ray]", "torch==2.13.0",
-        ".[dev,ray]"]
+        "torch==2.13.0", ".[dev,docs,ray,minatar,atari]", "torch==2.13.0", ".[dev,ray]",
+        "torch==2.13.0", ".[dev,ray]"]
     pins = [set(constraints.split()) for _, constraints in installs]
     pinned = {line.strip() for line in (ROOT / "constraints.txt").read_text().splitlines()
               if re.match(r"(torch|torchrl|tensordict)==", line)}
@@ -74,3 +82,22 @@ def test_ci_runs_both_jobs_and_removes_its_venvs_and_temp_files(tmp_path, main_r
     assert pins[2] == pins[3] == {"torch==2.13.0", "torchrl==0.14.0", "tensordict==0.14.2"}
     assert pins[4] == pins[5] == {"torch==2.13.0", "torchrl==0.15.0", "tensordict==0.15.7"}
     assert list(temp.iterdir()) == []  # ...and the venvs and all of it are gone
+
+
+def _no_emulator_snippet() -> str:
+    match = re.search(r"^NO_EMULATOR='(.*?)'$", CI.read_text(), flags=re.S | re.M)
+    assert match, "NO_EMULATOR is not in .ci/run"
+    return match.group(1)
+
+
+@pytest.mark.parametrize("blocked", [True, False])
+def test_the_library_job_refuses_an_install_with_an_emulator(blocked):
+    # With the emulators unimportable (an install without the game extras) the check passes;
+    # with them (this venv has both) it fails and names them.
+    block = 'import sys; sys.modules["ale_py"] = sys.modules["minatar"] = None\n' if blocked else ""
+    proc = subprocess.run([sys.executable, "-c", block + _no_emulator_snippet()],
+                          capture_output=True, text=True, timeout=60)
+    if blocked:
+        assert proc.returncode == 0, proc.stderr
+    else:
+        assert proc.returncode == 1 and "ale_py" in proc.stderr and "minatar" in proc.stderr

@@ -29,10 +29,30 @@ def test_readme_usage_runs_and_the_enforcer_removes_violations(tmp_path) -> None
     assert int(enforced_line.group(1)) == 0
 
 
+def _setup_commands() -> list[str]:
+    """The README's set-up commands: its bash blocks that install the project."""
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), flags=re.S)
+    return [b.strip() for b in blocks if "pip install" in b]
+
+
 def test_readme_commands_match_ci() -> None:
-    text = README.read_text()
     ci = (README.parent / ".ci" / "run").read_text()
     pinned = "pip install -c constraints.txt torch==2.13.0 && pip install -c constraints.txt"
-    assert f"{pinned} -e '.[dev,docs,ray]' && pytest" in text
-    assert f"{pinned} -e '.[dev,docs,ray]' && pytest" in ci
-    assert f"{pinned} -e . && torchrl-fl run" in text
+    run, tests = _setup_commands()  # exactly two: the main job, and the tests
+    # The main job (MinAtar Breakout) needs the minatar extra; the tests, as CI's full job,
+    # every extra, both game emulators included.
+    assert run.endswith(f"{pinned} -e '.[minatar]' && torchrl-fl run")
+    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari]' && pytest")
+    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari]' && pytest" in ci
+
+
+def test_readme_extras_are_the_projects() -> None:
+    import tomllib
+
+    extras = tomllib.loads((README.parent / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    for command in _setup_commands():
+        named = re.search(r"-e '\.\[([a-z,]+)\]'", command).group(1).split(",")
+        assert set(named) <= set(extras), (named, sorted(extras))
+    assert [d.split(">")[0] for d in extras["minatar"]] == ["minatar"]
+    assert [d.split(">")[0] for d in extras["atari"]] == ["ale-py"]
