@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import math
 import pickle
 
 import numpy as np
@@ -9,6 +10,7 @@ import torch
 from torchrl_fl import Constraint, ConstraintError
 from torchrl_fl.automata import ActionAlphabet, AlphabetError
 from torchrl_fl.automata.dfa import DFA
+from torchrl_fl.constraint import no_allowed_rule
 
 # ".* l l" over (l, r): 0 --l--> 1 --l--> 2 (accepting); r goes back to 0.
 LL = DFA(symbols=["l", "r"], transitions=[[1, 0], [2, 0], [2, 0]], start=0, accepting=[2])
@@ -189,3 +191,34 @@ def test_from_regex_passes_its_state_limit_to_the_compiler():
     assert (info.value.limit, info.value.states) == (50, 51)
     c = Constraint.from_regex("late-l", ".* l . . . . . .", ["l", "r"], max_states=200)
     assert c.num_states == 2**7  # the last seven actions: an independent count
+
+
+def _rule_by_hand(count, severity, candidates):
+    """The no-allowed rule in plain Python, for one row."""
+    pool = [a for a in range(len(count)) if candidates[a] and count[a] != math.inf]
+    if not pool:
+        return [False] * len(count)
+    best = min((count[a], severity[a]) for a in pool)
+    return [a in pool and (count[a], severity[a]) == best for a in range(len(count))]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_no_allowed_rule_against_plain_python(seed):
+    gen = torch.Generator().manual_seed(seed)
+    rows, actions = 64, 5
+    count = torch.randint(0, 3, (rows, actions), generator=gen)
+    severity = torch.randint(0, 3, (rows, actions), generator=gen).float() * 2.5
+    candidates = torch.rand(rows, actions, generator=gen) < 0.7
+    got = no_allowed_rule(count, severity, candidates)
+    as_inf = no_allowed_rule(count.float().masked_fill(~candidates, math.inf), severity)
+    everyone = no_allowed_rule(count, severity)
+    for i in range(rows):
+        c, s, m = count[i].tolist(), severity[i].tolist(), candidates[i].tolist()
+        assert got[i].tolist() == _rule_by_hand(c, s, m)
+        assert as_inf[i].tolist() == _rule_by_hand(c, s, m)  # inf marks a non-candidate
+        assert everyone[i].tolist() == _rule_by_hand(c, s, [True] * actions)
+    # ranking by count alone (the enforcer's tabulated ranks)
+    alone = no_allowed_rule(count, None, candidates)
+    for i in range(rows):
+        c, m = count[i].tolist(), candidates[i].tolist()
+        assert alone[i].tolist() == _rule_by_hand(c, [0.0] * actions, m)
