@@ -74,7 +74,6 @@ def make_augmentation(config: TrainConfig, constraints: Sequence[Constraint],
     return AugmentationModule.for_constraints(list(constraints), encoding=kind, **kwargs)
 
 
-
 def make_agent(
     config: TrainConfig, env: EnvBase, constraints: Sequence[Constraint] | None = None
 ) -> Agent:
@@ -91,7 +90,8 @@ def make_agent(
 
     Args:
         config: The run's settings.
-        env: An env from :func:`make_env` (its specs size the network).
+        env: An env from :func:`~torchrl_fl.experiments.envs.make_env` (its specs size the
+            network).
         constraints: The env's constraints; defaults to ``make_constraints(config)``.
 
     Returns:
@@ -99,6 +99,7 @@ def make_agent(
         the Q-network's parameters.
 
     Example:
+        >>> from torchrl_fl.experiments.envs import make_env
         >>> config = TrainConfig(method="dfa-onehot", enforce_train=True)
         >>> cs = make_constraints(config)
         >>> agent = make_agent(config, make_env(config.game, cs, method=config.method), cs)
