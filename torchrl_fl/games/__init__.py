@@ -32,6 +32,7 @@ from __future__ import annotations
 from torchrl_fl._lazy import lazy_attributes
 
 __all__ = [
+    "ACTION_MEANINGS",
     "EMULATORS",
     "LABELINGS",
     "MINATAR_CHANNELS",
@@ -45,13 +46,15 @@ __all__ = [
     "games",
     "minatar_game",
     "register_envs",
+    "register_envs_for",
     "require_emulator",
     "state_conditioned_names",
 ]
 
 _LAZY = {
-    **dict.fromkeys(("EMULATORS", "Emulator", "EmulatorMissingError", "alphabet_for",
-                     "emulator_for", "games", "register_envs", "require_emulator"), ".envs"),
+    **dict.fromkeys(("ACTION_MEANINGS", "EMULATORS", "Emulator", "EmulatorMissingError", "alphabet_for",
+                     "emulator_for", "games", "register_envs", "register_envs_for",
+                     "require_emulator"), ".envs"),
     **dict.fromkeys(("LABELINGS", "Labeling", "state_conditioned_names"), ".labelings"),
     **dict.fromkeys(("MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
                      "minatar_game"), ".labelers"),
