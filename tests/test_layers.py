@@ -145,3 +145,69 @@ def test_loading_the_whole_library_loads_no_application_module():
     assert "torchrl_fl.transforms.monitor" in report["loaded"]  # the lazy names did load
     assert "torchrl_fl.modules.enforcer" in report["loaded"]
     assert [m for m in report["loaded"] if _is_application(m)] == []
+
+
+# ------------------------------------------------------------------ the games part
+GAMES = "torchrl_fl.games"
+
+
+def _is_games(name: str) -> bool:
+    return name == GAMES or name.startswith(GAMES + ".")
+
+
+def module_level_imports(source: str, module: str, *, is_package: bool = False) -> set[str]:
+    """The modules ``source`` imports when it is imported: its top-level import statements.
+
+    Imports inside functions (run on first use) and under ``if TYPE_CHECKING:``
+    are not made at import time, and names in lazy tables are loaded on use;
+    an import in a top-level ``try`` is.
+    """
+    found: set[str] = set()
+    statements = list(ast.parse(source).body)
+    while statements:
+        node = statements.pop()
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = _resolve(node.module or "", node.level, module, is_package)
+            found.add(base)
+            found.update(f"{base}.{alias.name}" for alias in node.names)
+        elif isinstance(node, ast.Try):
+            statements += [*node.body, *node.orelse, *node.finalbody,
+                           *(s for handler in node.handlers for s in handler.body)]
+    return found
+
+
+def core_files() -> list[Path]:
+    """The library without its optional games part (torchrl_fl/games/)."""
+    games = PACKAGE / "games"
+    return [p for p in library_files() if games not in p.parents]
+
+
+def test_the_core_imports_no_game_content_when_imported():
+    assert (PACKAGE / "games" / "__init__.py").exists()
+    assert {"torchrl_fl.automata.presets", "torchrl_fl.transforms.labels"} <= {
+        _module_name(p) for p in core_files()}
+    offenders = {}
+    for path in core_files():
+        name = _module_name(path)
+        found = module_level_imports(path.read_text(), name,
+                                     is_package=path.name == "__init__.py")
+        games = sorted(filter(_is_games, found))
+        if games:
+            offenders[name] = games
+    assert offenders == {}
+
+
+def test_a_planted_module_level_import_of_the_games_is_caught():
+    planted = (
+        "from __future__ import annotations\n"
+        "from typing import TYPE_CHECKING\n"
+        "from ..games import labelers\n"
+        "try:\n    import torchrl_fl.games.envs\nexcept ImportError:\n    pass\n"
+        "if TYPE_CHECKING:\n    from torchrl_fl.games.labelings import Labeling\n"
+        "def f():\n    from torchrl_fl.games import labelings\n"
+    )
+    found = module_level_imports(planted, "torchrl_fl.transforms.labels")
+    assert sorted(filter(_is_games, found)) == [
+        "torchrl_fl.games", "torchrl_fl.games.envs", "torchrl_fl.games.labelers"]
