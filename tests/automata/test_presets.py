@@ -239,11 +239,17 @@ def test_importing_presets_loads_neither_gymnasium_nor_torch() -> None:
         "sys.modules['torchrl_fl'] = parent\n"
         "import torchrl_fl.automata.presets as p\n"
         "p.build('no-2d-dithering', ['u', 'd'])\n"
-        "loaded = ('torch', 'gymnasium', 'ale_py', 'minatar')\n"
+        "p.check_applies('no-1d-dithering', 'CartPole-v1', ['l', 'r'])\n"
+        "p.applicable(['l', 'r']), p.describe('no-1d-dithering', ['l', 'r'])\n"
+        "loaded = ('torch', 'gymnasium', 'ale_py', 'minatar', 'torchrl_fl.games')\n"
+        "print(sorted(m for m in loaded if m in sys.modules))\n"
+        "p.state_conditioned_names(), p.labeling_of('si-no-blind-fire')  # the games' data\n"
         "print(sorted(m for m in loaded if m in sys.modules))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    # The action presets need no game; the state-conditioned ones load the games' data
+    # (torchrl_fl.games.labelings), which imports neither torch nor an emulator.
+    assert out.stdout.split("\n")[:2] == ["[]", "['torchrl_fl.games']"]
 
 
 # ------------------------------------------- state-conditioned presets and their games

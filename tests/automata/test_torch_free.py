@@ -24,6 +24,8 @@ dfa.minimize(); (dfa & ~dfa).is_empty(); dfa.safe_states(); dfa.to_dot()
 product_allowed_table([dfa, dfa], alphabet)
 print(json.dumps({
     "torch": sorted(m for m in sys.modules if m == "torch" or m.startswith("torch.")),
+    "games": sorted(m for m in sys.modules if m.split(".")[0] in ("ale_py", "minatar")
+                    or m.startswith("torchrl_fl.games")),
     "exports": sorted(automata.__all__),
 }))
 """
@@ -45,6 +47,11 @@ def report() -> dict:
 def test_import_does_not_import_torch(report):
     # `import torchrl_fl.automata` runs torchrl_fl/__init__.py first: it must stay lazy too.
     assert report["torch"] == []
+
+
+def test_import_does_not_import_the_games(report):
+    # The games part (and its emulators) is optional: the automata core never needs it.
+    assert report["games"] == []
 
 
 def test_automata_code_does_not_import_torch():
