@@ -7,8 +7,9 @@ extras, runs ``-m "not emulator"``), read from what the test names: its
 parameters (ids and values), and the code of the test function, of its
 fixtures and of the helpers of its own module that it calls, with the
 module-level constants they read. A game is named by its env id (``ALE/...``,
-``MinAtar/...``), by the emulator's module, or by the capability axis value
-of a game stack (``minatar``, ``ale-pixels``, ``ale-ram``). Helpers imported
+``MinAtar/...``) in a string, by an import of the emulator's module, or by
+the capability axis value of a game stack (``minatar``, ``ale-pixels``,
+``ale-ram``) as a parameter or a whole string. Helpers imported
 from other modules are not read: they take the game as an argument, which the
 test names. :data:`NEEDS_NO_EMULATOR` lists the tests that name the emulators
 to block them, and run without them.
@@ -23,8 +24,12 @@ import types
 
 import pytest
 
-#: What names a game a test makes (see the module doc).
-GAME = re.compile(r"MinAtar/|ALE/|minatar|\bale[-_](py|pixels|ram)")
+#: A string that names a game: an env id of the ALE or MinAtar namespace in it...
+GAME_ID = re.compile(r"MinAtar/|ALE/")
+#: ...or one of the capability matrix's game stacks, as the whole string.
+GAME_STACKS = frozenset({"minatar", "ale-pixels", "ale-ram"})
+#: A game stack quoted in the repr of a parameter (a scenario's ``env='minatar'``).
+QUOTED_STACK = re.compile(r"'(minatar|ale-pixels|ale-ram)'")
 
 #: The emulators' modules: a test that imports one (or reads an attribute so named) needs it.
 EMULATOR_MODULES = frozenset({"ale_py", "minatar"})
@@ -47,7 +52,7 @@ def _names_a_game(value, module: str, seen: set[int]) -> bool:
         return False
     seen.add(id(value))
     if isinstance(value, str):
-        return bool(GAME.search(value))
+        return bool(GAME_ID.search(value)) or value in GAME_STACKS
     if isinstance(value, (tuple, list, set, frozenset)):
         return any(_names_a_game(v, module, seen) for v in value)
     if isinstance(value, dict):
@@ -75,8 +80,8 @@ def needs_emulator(item: pytest.Item) -> bool:
     if item.nodeid.startswith(NEEDS_NO_EMULATOR):
         return False
     callspec = getattr(item, "callspec", None)
-    if callspec is not None and (GAME.search(callspec.id) or any(
-            _names_a_game(v if isinstance(v, (str, tuple, list, dict)) else repr(v), "", set())
+    if callspec is not None and (GAME_ID.search(callspec.id) or any(
+            _names_a_game(v, "", set()) or QUOTED_STACK.search(repr(v))
             for v in callspec.params.values())):
         return True
     function = getattr(item, "function", None)
