@@ -32,8 +32,9 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_fl import Constraint, ConstraintMonitor
-from torchrl_fl.automata import presets
-from torchrl_fl.transforms import Labeler, MinAtarLabels
+from torchrl_fl.games import labelings
+from torchrl_fl.games.labelers import MinAtarLabels
+from torchrl_fl.transforms import Labeler
 
 ACTIONS = ["n", "l", "r", "f"]
 PROPS = MinAtarLabels.propositions("space_invaders")
@@ -126,12 +127,12 @@ def main() -> None:
           f"(Constraint.from_preset), ms, best of {repeats}")
     symbols = {"breakout": ["n", "l", "r"], "space_invaders": ACTIONS,
                "seaquest": ["n", "l", "u", "r", "d", "f"], "ale_breakout": ["n", "f", "r", "l"]}
-    for name in presets.state_conditioned_names():
-        game = presets.state_conditioned(name)[0]
+    for name in labelings.state_conditioned_names():
+        game = labelings.state_conditioned(name)[0]
         compile_s, table_s = [], []
         for _ in range(repeats):
             start = time.perf_counter()
-            ldfa = presets.build_state_conditioned(name, symbols[game])
+            ldfa = labelings.build_state_conditioned(name, symbols[game])
             compile_s.append(time.perf_counter() - start)
             start = time.perf_counter()
             Constraint.from_preset(name, alphabet=symbols[game])
