@@ -20,8 +20,9 @@ jobs on a shared machine disturb the ratios as little as possible
 
 Part 2: the monitor's ``_step`` alone on batches of 64 and 4096 envs, in ns per
 env-step (target for state + violation + mask: < 20 ns at 4096). A monitor
-alone writes no tally; the last row shows what writing it costs (every
-monitor after the first in a chain, or ``write_tally=True``).
+alone writes no tally; the last row shows what writing it costs
+(``write_tally=True``, as the first monitor of a ``ConstraintSet``; every
+monitor that joins a mask upstream updates it too).
 
 Run: ``python benchmarks/bench_transforms.py [--quick]``.
 """

@@ -59,24 +59,21 @@ class CombinedMask:
         self.owner = owner
         self.mask_key, self.tally_key, self.flag_key = mask_key, tally_key, flag_key
         self.env_mask_key = env_mask_key
-        self.joins_upstream = False
-        self.writes_tally = False
         self._tally_beside_flag = tally_key[:-1] == flag_key[:-1]
+        self.configure(joins_upstream=False, writes_tally=False)
 
     def configure(self, *, joins_upstream: bool, writes_tally: bool) -> None:
-        """Whether a mask upstream is joined, and whether the tally is written."""
+        """Whether a mask upstream is joined, and whether the tally is written.
+
+        Sets :attr:`joins_upstream`, :attr:`writes_tally`, :attr:`standalone`
+        (the monitor's own mask is the combined mask: nothing to AND it with)
+        and :attr:`reads_tally` (the monitor's rows must hold the tally, to
+        write it or for the joint rule).
+        """
         self.joins_upstream = joins_upstream
         self.writes_tally = writes_tally
-
-    @property
-    def standalone(self) -> bool:
-        """Whether the monitor's own mask is the combined mask (nothing to AND it with)."""
-        return not self.joins_upstream and self.env_mask_key is None
-
-    @property
-    def reads_tally(self) -> bool:
-        """Whether the monitor's rows must hold the tally (to write it, or for the joint rule)."""
-        return self.writes_tally or not self.standalone
+        self.standalone = not joins_upstream and self.env_mask_key is None
+        self.reads_tally = writes_tally or not self.standalone
 
     def write(self, out: TensorDictBase, own: tuple) -> tuple:
         """Write the combined mask, tally and flag into ``out`` (reset output or ``next``).
