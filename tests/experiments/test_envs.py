@@ -198,3 +198,30 @@ def test_atari_stack_steps_frame_skip_emulator_frames(frame_skip, names):
     ale = env.base_env._env.unwrapped.ale
     env.rollout(10, break_when_any_done=False)
     assert ale.getEpisodeFrameNumber() == 10 * frame_skip
+
+
+def test_stacked_monitors_declare_the_tally_on_all_but_the_last():
+    # Three monitors share "action_mask": each but the last writes the tally the next one's
+    # joint rule reads (declared, not configured by the monitors themselves).
+    from torchrl_fl.transforms import ConstraintMonitor
+
+    names = ["no-1d-dithering", "no-1d-overactuating", "breakout-no-moving-away"]
+    env = make_env(MINATAR, make_constraints(MINATAR, names), seed=0, num_envs=2)
+    monitors = [t for t in env.transform if isinstance(t, ConstraintMonitor)]
+    assert [m.constraint.name for m in monitors] == names
+    assert [m.write_tally for m in monitors] == [True, True, False]
+    td = env.rollout(5)
+    assert td["next", "action_mask"].any(-1).all()  # the joint rule: never all False
+    one = make_env(MINATAR, make_constraints(MINATAR, names[:1]))
+    assert [t.write_tally for t in one.transform if isinstance(t, ConstraintMonitor)] == [False]
+
+
+def test_make_env_is_under_100_lines():
+    import inspect
+
+    from torchrl_fl.experiments import envs
+
+    lengths = {name: len(inspect.getsource(f).splitlines())
+               for name, f in inspect.getmembers(envs, inspect.isfunction)
+               if f.__module__ == envs.__name__}
+    assert lengths["make_env"] < 100 and max(lengths.values()) < 100, lengths
