@@ -306,6 +306,16 @@ def test_training_progress_sums_the_runs_frames(tmp_path):
         bar.bar.close()
 
 
+def test_the_command_line_imports_no_torch_matplotlib_tqdm_or_ray():
+    """``torchrl-fl --help`` and a bad argument stay quick: the heavy imports wait for use."""
+    program = ("import sys, torchrl_fl.experiments.cli, torchrl_fl.experiments.results; "
+               "print(sorted({'torch', 'matplotlib', 'tqdm', 'ray'} & set(sys.modules)))")
+    proc = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True,
+                          timeout=120, cwd=os.getcwd())
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
 def test_gymnasium_warnings_are_one_plain_line():
     proc = subprocess.run(
         [sys.executable, "-c", MAIN,

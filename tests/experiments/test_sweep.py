@@ -200,7 +200,7 @@ def test_aggregation_has_every_cell(finished):
 
 
 def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
-    from torchrl_fl.experiments.report import _resumes
+    from torchrl_fl.experiments.report import _resume_count
 
     def curve(updates):
         path = tmp_path / "metrics.csv"
@@ -209,10 +209,10 @@ def test_resumes_are_read_from_the_pause_in_learning(tmp_path):
         return path
 
     # learning starts in the second interval (1250 updates per 5000 frames at train_every 4)
-    assert _resumes(curve([0, 1000, 2250, 3500, 4750]), train_every=4) == 0
-    assert _resumes(curve([0, 1000, 2250, 2250, 3500, 3510, 4760]), train_every=4) == 2
+    assert _resume_count(curve([0, 1000, 2250, 3500, 4750]), train_every=4) == 0
+    assert _resume_count(curve([0, 1000, 2250, 2250, 3500, 3510, 4760]), train_every=4) == 2
     # the same counts are a steady rate at train_every 16 (312 per interval): no pause
-    assert _resumes(curve([0, 300, 612, 924]), train_every=16) == 0
+    assert _resume_count(curve([0, 300, 612, 924]), train_every=16) == 0
 
 
 def test_end_of_training_means_average_the_last_fifth_of_the_curve(tmp_path):

@@ -308,7 +308,7 @@ def _ranking(stats: Mapping[str, MeanCI], digits: int = 2) -> str:
                      for m in sorted(stats, key=lambda m: (stats[m].mean, m)))
 
 
-def _order(stats: Mapping[str, MeanCI], order: Sequence[str]) -> tuple[bool, bool, bool]:
+def _order_checks(stats: Mapping[str, MeanCI], order: Sequence[str]) -> tuple[bool, bool, bool]:
     """(``order[0]`` has the fewest, the means follow ``order``, the methods of ``order`` tie)."""
     v = {m: x.mean for m, x in stats.items()}
     ordered = [v[m] for m in order]
@@ -317,7 +317,7 @@ def _order(stats: Mapping[str, MeanCI], order: Sequence[str]) -> tuple[bool, boo
             all(a == ordered[0] for a in ordered))
 
 
-def _against(base_name: str, base: MeanCI, others: Mapping[str, MeanCI],
+def _against_reference(base_name: str, base: MeanCI, others: Mapping[str, MeanCI],
              better: Callable[[float, float], bool], word: str) -> tuple[dict[str, bool], str]:
     """Which methods beat the reference method on one statistic, and the evidence for it."""
     wins = {m: better(x.mean, base.mean) for m, x in others.items()}
@@ -326,7 +326,7 @@ def _against(base_name: str, base: MeanCI, others: Mapping[str, MeanCI],
         f"{', clear' if _separated(x, base) else ''})" for m, x in others.items())
 
 
-def _short(method: str) -> str:
+def _short_method(method: str) -> str:
     """``dfa-onehot`` -> ``onehot``, ``action-history`` -> ``history``: for compact lines."""
     return method.rsplit("-", 1)[-1]
 
@@ -353,7 +353,7 @@ def shaped_beat_reference(claim: Claim, ctx: ClaimContext,
         others = {m: ctx.get(game, c, m, False) for m in shaped}
         if base is None or not shaped or any(r is None for r in others.values()):
             continue
-        wins, line = _against(ref, getattr(base, stat),
+        wins, line = _against_reference(ref, getattr(base, stat),
                               {m: getattr(r, stat) for m, r in others.items()}, better, p["word"])
         won = [m for m, w in wins.items() if w]
         used.append((game, c))
@@ -383,7 +383,7 @@ def violations_in_order(claim: Claim, ctx: ClaimContext,
         if len(order) < len(claim.params["order"]) or any(r is None for r in got.values()):
             continue
         stats = {m: r.violations_total for m, r in got.items()}
-        lowest, ordered, tie = _order(stats, order)
+        lowest, ordered, tie = _order_checks(stats, order)
         clear = None  # whether the ranking used the training measure, and how clearly
         used.append((game, c))
         line = f"{panel_label(game, c)}, test, fewest first: {_ranking(stats)}"
@@ -391,18 +391,18 @@ def violations_in_order(claim: Claim, ctx: ClaimContext,
         if tie and all(t is not None for t in trained.values()):
             # the greedy test episodes cannot rank: rank on the training episodes
             stats = {m: t[0] for m, t in trained.items()}
-            lowest, ordered, tie = _order(stats, order)
+            lowest, ordered, tie = _order_checks(stats, order)
             clear = _separated(stats[first], stats[last])
             line += ("; all tied, so ranked late in training (violations per training "
                      f"episode), fewest first: {_ranking(stats, 3)}")
         results.append(TIED if tie else "holds" if lowest and ordered else
                        "partly holds" if lowest or ordered else "does not hold")
-        chain = " <= ".join(_short(m) for m in order)
+        chain = " <= ".join(_short_method(m) for m in order)
         found = (f"tied: {', '.join(order)} all at {stats[first].mean:.2f}, no order "
                  "to test" if tie else f"{first} lowest: {'yes' if lowest else 'no'}; order "
                  f"{chain}: {'yes' if ordered else 'no'}")
         if clear is not None and not tie:
-            found += (f"; {_short(first)} and {_short(last)} "
+            found += (f"; {_short_method(first)} and {_short_method(last)} "
                       + ("clear of each other's 95% intervals" if clear
                          else "within each other's 95% intervals"))
         evidence.append(f"{line} ({found})")
@@ -491,16 +491,17 @@ def enforcer_raises_reward(claim: Claim, ctx: ClaimContext,
 # --------------------------------------------------------------------------- the paper's
 
 
-_REF = BASELINE.name
+#: The reference method and the shaped methods in the order the paper ranks them.
+_BASELINE = BASELINE.name
 _ORDER = (DFA_ONEHOT.name, DFA_EMBEDDING.name, ACTION_HISTORY.name)
 
 register_claim(Claim(
     name="shaped-fewer-violations",
-    statement=f"Every shaped method has fewer violations than {_REF} without the enforcer.",
+    statement=f"Every shaped method has fewer violations than {_BASELINE} without the enforcer.",
     rule="Per panel, each shaped method's mean violations per episode (enforcer off) against "
-         f"{_REF}'s; holds where every shaped method is below {_REF}.",
+         f"{_BASELINE}'s; holds where every shaped method is below {_BASELINE}.",
     judge=shaped_beat_reference,
-    params={"reference": _REF, "statistic": "violations_total", "better": "lower",
+    params={"reference": _BASELINE, "statistic": "violations_total", "better": "lower",
             "word": "fewer"}))
 
 register_claim(Claim(
@@ -508,8 +509,8 @@ register_claim(Claim(
     statement=f"{_ORDER[0]} is the most effective at reducing violations, then {_ORDER[1]}, "
               f"then {_ORDER[2]}.",
     rule=f"Per panel (enforcer off): holds where {_ORDER[0]} has the fewest violations of the "
-         f"shaped methods and {' <= '.join(_short(m) for m in _ORDER)}; partly where one of the "
-         f"two is true; ties count as in order. Where {_ORDER[0]}, {_ORDER[1]} and {_ORDER[2]} "
+         f"shaped methods and {' <= '.join(map(_short_method, _ORDER))}; partly where one of "
+         f"the two is true; ties count as in order. Where {_ORDER[0]}, {_ORDER[1]} and {_ORDER[2]} "
          "all tie in the greedy test episodes (typically at zero), the panel is ranked on the "
          f"violations per training episode over the last {END_OF_TRAINING_SHARE:.0%} of training "
          "(epsilon at its floor) instead; a panel tied on both decides nothing.",
@@ -523,18 +524,18 @@ register_claim(Claim(
 
 register_claim(Claim(
     name="breakout-enforced-baseline-best",
-    statement=f"In Breakout, {_REF} plus the enforcer earns the most reward.",
-    rule=f"Per Breakout panel: {_REF} with the enforcer has a higher mean reward than every "
+    statement=f"In Breakout, {_BASELINE} plus the enforcer earns the most reward.",
+    rule=f"Per Breakout panel: {_BASELINE} with the enforcer has a higher mean reward than every "
          "other method, with or without the enforcer.",
-    judge=enforced_reference_best, game="Breakout", params={"reference": _REF}))
+    judge=enforced_reference_best, game="Breakout", params={"reference": _BASELINE}))
 
 register_claim(Claim(
     name="seaquest-constrained-raises-reward",
-    statement=f"In Seaquest, constrained training raises reward over {_REF}.",
+    statement=f"In Seaquest, constrained training raises reward over {_BASELINE}.",
     rule=f"Per Seaquest panel (enforcer off): holds where {_ORDER[0]} and most shaped methods "
-         f"have a higher mean reward than {_REF}; partly where some do.",
+         f"have a higher mean reward than {_BASELINE}; partly where some do.",
     judge=shaped_beat_reference, game="Seaquest",
-    params={"reference": _REF, "statistic": "reward", "better": "higher", "word": "higher",
+    params={"reference": _BASELINE, "statistic": "reward", "better": "higher", "word": "higher",
             "lead": _ORDER[0]}))
 
 register_claim(Claim(

@@ -44,7 +44,7 @@ def compare_studies(studies: Mapping[str, Results | str | Path], *,
     Raises:
         ResultsError: If no (game, constraints) cell is in every study.
     """
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy: matplotlib is imported only to draw
 
     rows = {name: aggregate((r if isinstance(r, Results) else read_results(r)).episodes)
             for name, r in studies.items()}

@@ -29,6 +29,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+from torchrl_fl.experiments.config import ConfigError
 from torchrl_fl.experiments.options import setting
 from torchrl_fl.experiments.ray_backend import LOCAL_RAY, require_ray, routed_token_notice
 
@@ -89,9 +90,8 @@ def ray_collector(
             actors ask for no GPU and run their copy of the policy on the CPU; a learner on
             a GPU is not supported yet).
     """
-    from torchrl_fl.experiments.config import ConfigError
-
     require_ray("collector")
+    # lazy, after require_ray: TorchRL's Ray collector needs the optional ray package
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 

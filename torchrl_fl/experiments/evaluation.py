@@ -40,10 +40,15 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
+from torchrl.modules import EGreedyModule
+from tqdm.auto import tqdm
 
 from torchrl_fl.experiments.config import MAX_SEED, ConfigError
+from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 from torchrl_fl.experiments.options import setting
+from torchrl_fl.experiments.recipes import load_agent
 from torchrl_fl.experiments.results import EpisodeRecord, Results
+from torchrl_fl.modules import ConstraintEnforcer
 
 __all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
 
@@ -55,8 +60,6 @@ _INTERVENTION_KEY = "enforcer_intervention"
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
     """(config, q_actor, run name) from a run folder or a ``(config, q_actor)`` pair."""
     if isinstance(agent, str | os.PathLike):
-        from torchrl_fl.experiments.recipes import load_agent
-
         config, q_actor = load_agent(agent, device=device)
         return config, q_actor, Path(agent).name
     if isinstance(agent, tuple) and len(agent) == 2:
@@ -88,8 +91,6 @@ def check_protocol(test_seeds: Sequence[int], episodes: int, max_steps: int,
         ...
         torchrl_fl.experiments.config.ConfigError: episodes=0 must be a positive int.
     """
-    from torchrl_fl.experiments.envs import check_device
-
     if not test_seeds:
         raise ConfigError("Expected at least one test seed, got none.")
     for seed in test_seeds:
@@ -169,12 +170,8 @@ def _policy(q_actor: TensorDictModuleBase, constraints: Sequence[Any], env: Any,
             enforcer: bool, lookahead: bool | str, eval_epsilon: float) -> TensorDictModuleBase:
     policy = q_actor
     if enforcer:
-        from torchrl_fl.modules import ConstraintEnforcer
-
         policy = ConstraintEnforcer(q_actor, list(constraints), lookahead=lookahead)
     if eval_epsilon > 0:
-        from torchrl.modules import EGreedyModule
-
         mask_key = "action_mask" if enforcer else None
         policy = TensorDictSequential(policy, EGreedyModule(
             env.action_spec, eps_init=eval_epsilon, eps_end=eval_epsilon,
@@ -218,8 +215,6 @@ def evaluate_agent(
         TypeError: If ``agent`` is neither a folder nor a pair.
     """
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
-    from torchrl_fl.experiments.envs import make_constraints, make_env
-
     config, q_actor, run = _load(agent, device)
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
     constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial")
@@ -286,8 +281,6 @@ def evaluate_runs(
         ConfigError: If there are no runs or no enforcer settings, or two runs
             share a folder name.
     """
-    from torchrl_fl.experiments.recipes import load_agent
-
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:
         raise ConfigError("Expected at least one run folder, got none.")
@@ -303,8 +296,6 @@ def evaluate_runs(
     agents = [(d, *load_agent(d, device=device)) for d in run_dirs]
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(run_dirs) * len(enforcer) * len(test_seeds) * episodes,
                    unit="episode", dynamic_ncols=True,
                    desc=f"evaluating {len(run_dirs)} agents")

@@ -43,10 +43,10 @@ __all__ = [
 ]
 
 # ``.<name>.<pid>.<random>.tmp``: the pid of the writer, so a stale one can be told apart.
-_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
+_TEMP_WITH_PID = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
 # ``.<name>.<random>.tmp``, as written before the pid was in the name: stale once this old.
-_LEGACY_TEMP = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")
-_LEGACY_STALE_S = 3600.0
+_TEMP_WITHOUT_PID = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")
+_TEMP_WITHOUT_PID_STALE_S = 3600.0
 
 
 class DestinationError(TorchrlFLError):
@@ -97,15 +97,15 @@ def remove_stale_temp_files(folder: str | os.PathLike, name: str | None = None) 
         return removed
     now = time.time()
     for entry in entries:
-        match = _TEMP.match(entry.name)
+        match = _TEMP_WITH_PID.match(entry.name)
         if match is not None:
             stale = not _pid_alive(int(match["pid"]))
         else:
-            match = _LEGACY_TEMP.match(entry.name)
+            match = _TEMP_WITHOUT_PID.match(entry.name)
             if match is None:
                 continue
             try:
-                stale = now - entry.stat().st_mtime > _LEGACY_STALE_S
+                stale = now - entry.stat().st_mtime > _TEMP_WITHOUT_PID_STALE_S
             except FileNotFoundError:
                 continue
         if (name is None or match["name"] == name) and stale and entry.is_file():
@@ -333,7 +333,7 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
         >>> torch.load(p)["w"]
         tensor([1., 1.])
     """
-    import torch
+    import torch  # lazy: the results and the CLI write files through this module without torch
 
     return atomic_write(path, lambda f: torch.save(obj, f))
 

@@ -42,6 +42,7 @@ import contextlib
 import logging
 import math
 import os
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -163,11 +164,9 @@ def ray_session(address: str | None = None, *, num_cpus: int = 2) -> Iterator[An
             ray.shutdown()
 
 
-def _in_dir(cwd: str, level: int, fn: Callable[[Any], Any], item: Any) -> Any:
+def _run_in_driver_dir(cwd: str, level: int, fn: Callable[[Any], Any], item: Any) -> Any:
     """Run ``fn(item)`` in ``cwd`` (the driver's), logging at ``level``: the body of a task."""
     if not os.path.isdir(cwd):
-        import socket
-
         raise StudyError(f"The sweep's working directory {cwd!r} does not exist on node "
                          f"{socket.gethostname()!r}: expected a filesystem shared by every node "
                          "at the same path.")
@@ -181,7 +180,7 @@ def _in_dir(cwd: str, level: int, fn: Callable[[Any], Any], item: Any) -> Any:
     return fn(item)
 
 
-def _cause(err: BaseException) -> BaseException:
+def _original_error(err: BaseException) -> BaseException:
     """The exception a task raised, out of Ray's wrapper (Ray's own error if there is none)."""
     cause = getattr(err, "cause", None)
     return cause if isinstance(cause, BaseException) else err
@@ -232,7 +231,7 @@ def run_on_ray(
     level = logging.getLogger("torchrl_fl.experiments").getEffectiveLevel()
     cwd = os.getcwd()
     with ray_session(address, num_cpus=num_cpus) as ray:
-        task = ray.remote(_in_dir)
+        task = ray.remote(_run_in_driver_dir)
         options = dict(num_cpus=resources.cpus, num_gpus=resources.gpus,
                        memory=int(resources.memory_gb * 1024**3) or None,
                        max_retries=max_retries, retry_exceptions=False)
@@ -262,7 +261,7 @@ def run_on_ray(
                     try:
                         value, ok = ray.get(ref), True
                     except ray.exceptions.RayError as err:
-                        value, ok = _cause(err), False
+                        value, ok = _original_error(err), False
                         logger.error("%s failed: %s: %s", names[i] if names else i,
                                      type(value).__name__, value)
                     on_result(i, ok, value)

@@ -168,7 +168,7 @@ def end_of_training_table(study: Study,
 # --------------------------------------------------------------------------- report
 
 
-def _measured(c: ClaimVerdict, planned: int) -> str:
+def _measured_text(c: ClaimVerdict, planned: int) -> str:
     if c.expected == 0:
         return "the study has no panel this claim is about"
     what = c.unit
@@ -183,7 +183,7 @@ def _measured(c: ClaimVerdict, planned: int) -> str:
     return text
 
 
-def _resumes(curve: Path, train_every: int) -> int:
+def _resume_count(curve: Path, train_every: int) -> int:
     """How often a run was resumed, read from its learning curve.
 
     A resumed run starts with an empty replay buffer and does not learn until it
@@ -293,7 +293,7 @@ def _time_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> l
     # only a replay buffer's refill pauses learning: the DQN recipe's runs
     curves_of = [(Path(study.results_dir) / d["curve"], run.config.dqn.train_every)
                  for run, d in agents if d.get("curve") and run.config.algo == "dqn"]
-    resumed = sum(_resumes(c, every) > 0 for c, every in curves_of if c.exists())
+    resumed = sum(_resume_count(c, every) > 0 for c, every in curves_of if c.exists())
     if curves_of:
         lines += [_resumed_line(resumed, len(agents), agents[0][0].config), ""]
     return lines
@@ -306,7 +306,7 @@ def _claim_lines(claims: Sequence[ClaimVerdict], planned: int) -> list[str]:
         lines += ["This study judges no claims: its study file lists none.", ""]
     for c in claims:
         lines += [f"**Claim {c.number}.** {_rst_escape(c.claim)}", "",
-                  f"   Verdict: **{c.verdict}** ({_measured(c, planned)}).", "",
+                  f"   Verdict: **{c.verdict}** ({_measured_text(c, planned)}).", "",
                   f"   Rule: {_rst_escape(c.rule)}", ""]
         lines += [f"   - {_rst_escape(e)}" for e in c.evidence]
         lines += [""]

@@ -215,7 +215,7 @@ class MeanCI(NamedTuple):
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> MeanCI:
         """Inverse of :meth:`to_dict`."""
-        return cls(_float(d["mean"]), _float(d["ci95"]), int(d["n"]))
+        return cls(_from_json_float(d["mean"]), _from_json_float(d["ci95"]), int(d["n"]))
 
 
 def mean_ci(values: Iterable[float], confidence: float = 0.95) -> MeanCI:
@@ -530,7 +530,7 @@ def _json_float(x: float) -> float | None:
     return None if math.isnan(x) else x
 
 
-def _float(x: float | None) -> float:
+def _from_json_float(x: float | None) -> float:
     return math.nan if x is None else float(x)
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.claims import CLAIMS
 from torchrl_fl.experiments.config import (
@@ -337,10 +338,10 @@ class Study:
 
 
 #: How :meth:`Study.from_dict` reports a bad key: ``bad(key, message)``.
-_Bad = Callable[[str, str], StudyError]
+_BadKey = Callable[[str, str], StudyError]
 
 
-def _check_keys(data: Any, source: str, bad: _Bad) -> None:
+def _check_keys(data: Any, source: str, bad: _BadKey) -> None:
     """Refuse data that is not a mapping, an unknown key, a missing one or a non-string text."""
     if not isinstance(data, Mapping):
         raise StudyError(f"{source}: expected a JSON object of study keys, got "
@@ -357,7 +358,7 @@ def _check_keys(data: Any, source: str, bad: _Bad) -> None:
             raise bad(key, f"{data[key]!r} must be a string.")
 
 
-def _check_protocol(data: Mapping[str, Any], bad: _Bad) -> dict[str, Any]:
+def _check_protocol(data: Mapping[str, Any], bad: _BadKey) -> dict[str, Any]:
     """The evaluation settings given (episodes, max_steps, eval_epsilon, lookahead), checked."""
     protocol: dict[str, Any] = {}
     for key in ("episodes", "max_steps", "eval_epsilon"):
@@ -377,7 +378,7 @@ def _check_protocol(data: Mapping[str, Any], bad: _Bad) -> dict[str, Any]:
     return protocol
 
 
-def _check_overrides(overrides: Any, preset: str, bad: _Bad) -> dict[str, Any]:
+def _check_overrides(overrides: Any, preset: str, bad: _BadKey) -> dict[str, Any]:
     """Check the TrainConfig overrides: names, the sweep's own fields, types, the whole config."""
     if not isinstance(overrides, Mapping):
         raise bad("overrides", f"{overrides!r} must be a mapping of TrainConfig fields.")
@@ -404,8 +405,6 @@ def _check_overrides(overrides: Any, preset: str, bad: _Bad) -> dict[str, Any]:
 
 
 def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str, tuple[str, ...]]:
-    from torchrl_fl.automata import presets
-
     if not isinstance(games, Mapping) or not games:
         raise bad("games", f"{games!r} must be a non-empty mapping of env id -> constraints.")
     out = {}

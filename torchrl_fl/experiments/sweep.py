@@ -165,10 +165,10 @@ def _same_config(saved: Mapping[str, Any], config: TrainConfig) -> bool:
     return not config_differences(saved, config)
 
 
-_WARNED: set[Path] = set()
+_WARNED_MISMATCHES: set[Path] = set()
 
 
-def _check_agent_doc(path: Path, doc: Any) -> None:
+def _check_agent_file(path: Path, doc: Any) -> None:
     """Raise StudyError (naming ``path`` and the fix) unless ``doc`` has every field read later."""
 
     def damaged(problem: str) -> StudyError:
@@ -198,7 +198,7 @@ def _check_agent_doc(path: Path, doc: Any) -> None:
         raise damaged(str(err).rstrip(".")) from None
 
 
-def _agent_doc(study: Study, run: Run) -> dict[str, Any] | None:
+def _read_agent_file(study: Study, run: Run) -> dict[str, Any] | None:
     """The run's agent file if it is complete and matches the study (else None).
 
     Raises:
@@ -211,25 +211,25 @@ def _agent_doc(study: Study, run: Run) -> dict[str, Any] | None:
     doc = read_json(path, error=StudyError, what="Agent file",
                     fix="delete it to evaluate the run again")
     if isinstance(doc, dict) and doc.get("schema") == AGENT_SCHEMA:
-        _check_agent_doc(path, doc)
+        _check_agent_file(path, doc)
         ok = (_same_config(doc["results"]["runs"][0]["config"], run.config)
               and all(doc["results"]["protocol"].get(k) == v
                       for k, v in study.protocol().items()))
     elif isinstance(doc, dict) and "schema" in doc:
         ok = False  # another layout: written by another version, redone
     else:
-        _check_agent_doc(path, doc)  # raises: not an agent file at all
+        _check_agent_file(path, doc)  # raises: not an agent file at all
         ok = False
     if not ok:
-        if path not in _WARNED:
-            _WARNED.add(path)
+        if path not in _WARNED_MISMATCHES:
+            _WARNED_MISMATCHES.add(path)
             logger.warning("%s does not match the study's config or protocol: it does not "
                            "count, and the sweep redoes it.", path)
         return None
     return doc
 
 
-def _saved(path: Path) -> tuple[int, dict[str, Any]] | None:
+def _checkpoint_progress(path: Path) -> tuple[int, dict[str, Any]] | None:
     """(frames, config) of a checkpoint file, or None if there is none.
 
     Raises:
@@ -256,7 +256,7 @@ def run_status(study: Study, run: Run) -> RunStatus:
         file, ``final.pt`` or ``checkpoint.pt`` cannot be trusted.
     """
     try:
-        doc = _agent_doc(study, run)
+        doc = _read_agent_file(study, run)
     except StudyError as err:
         return RunStatus("damaged", 0, str(err).rstrip("."))
     if doc is not None:
@@ -264,7 +264,7 @@ def run_status(study: Study, run: Run) -> RunStatus:
         return RunStatus("done", int(frames) if isinstance(frames, int) else 0)
     for name in ("final.pt", "checkpoint.pt"):
         try:
-            saved = _saved(run.run_dir / name)
+            saved = _checkpoint_progress(run.run_dir / name)
         except CheckpointError as err:
             return RunStatus("damaged", 0, str(err).rstrip("."))
         if saved is None:
@@ -295,7 +295,7 @@ def _item_name(item: Any) -> str:
     return str(getattr(run, "name", item))
 
 
-def _child_main(fn: Callable[[Any], Any], item: Any, conn: Any) -> None:
+def _worker_main(fn: Callable[[Any], Any], item: Any, conn: Any) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         value = fn(item)
@@ -332,7 +332,7 @@ def _in_processes(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int,
             while queue and len(running) < jobs:
                 i, item = queue.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_child_main, args=(fn, item, send),
+                proc = ctx.Process(target=_worker_main, args=(fn, item, send),
                                    name=f"sweep-{getattr(item, 'name', i)}")
                 proc.start()
                 send.close()
@@ -355,7 +355,7 @@ def _in_processes(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int,
             proc.join()
 
 
-class _LogProgress:
+class _LogMetricsRows:
     """Training callback (picklable) that logs each metrics row of a run."""
 
     def __init__(self, name: str) -> None:
@@ -372,7 +372,7 @@ def _train_task(config: TrainConfig) -> Path:
     from torchrl_fl.experiments import recipes  # lazy: training imports torch
 
     return recipes.train(config, progress=False, resume=True,
-                         callback=_LogProgress(f"{config.method} s{config.seed}"))
+                         callback=_LogMetricsRows(f"{config.method} s{config.seed}"))
 
 
 def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
@@ -403,7 +403,8 @@ def train_parallel(configs: Sequence[TrainConfig], *, jobs: int = 2,
                     c.total_frames, Path(c.output.output_dir) / c.name)
     if jobs == 1:
         return [recipes.train(c, progress=progress, resume=True,
-                              callback=None if progress else _LogProgress(f"{c.method} s{c.seed}"))
+                              callback=None if progress else _LogMetricsRows(
+                                  f"{c.method} s{c.seed}"))
                 for c in configs]
     out: list[Any] = [None] * len(configs)
     errors: list[BaseException] = []
@@ -473,7 +474,7 @@ def _train(run: Run, timing: dict[str, float], timing_path: Path) -> dict[str, f
 
     logger.info("Training %s (%d frames).", run.name, run.config.total_frames)
     wall, cpu = _clocks()
-    recipes.train(run.config, progress=False, resume=True, callback=_LogProgress(run.name))
+    recipes.train(run.config, progress=False, resume=True, callback=_LogMetricsRows(run.name))
     now_wall, now_cpu = _clocks()
     timing = {"train_wall_s": timing["train_wall_s"] + now_wall - wall,
               "train_cpu_s": timing["train_cpu_s"] + now_cpu - cpu,
@@ -646,8 +647,11 @@ _record_sitting = _record_session
 
 def _check_sweep_arguments(study: Study, jobs: Any, backend: str, address: str | None) -> None:
     """Refuse a bad ``jobs``, backend or address before any work (and say how to get Ray)."""
-    check_int("jobs", jobs, low=1)
-    check_choice("backend", backend, BACKENDS, what="a sweep backend")
+    try:
+        check_int("jobs", jobs, low=1)
+        check_choice("backend", backend, BACKENDS, what="a sweep backend")
+    except ConfigError as err:  # a bad argument of the sweep, as the study's own errors
+        raise StudyError(str(err)) from None
     if address is not None and backend != "ray":
         raise StudyError(f"address={address!r} names a Ray cluster; expected backend='ray' "
                          f"with it, got backend={backend!r}.")
@@ -775,11 +779,11 @@ def run_sweep(
         The :class:`SweepSummary`.
 
     Raises:
-        ConfigError: If ``jobs`` is not an int >= 1 or the backend is unknown.
-        StudyError: If a game in ``games`` is not in the study, ``backend="ray"`` without
-            the ``ray`` package (the message says how to install it), an address without
-            the Ray backend, or ``results_dir/sittings.json`` is damaged (nothing is
-            trained then, and the file is left as it is).
+        StudyError: If a game in ``games`` is not in the study, ``jobs`` is not an int
+            >= 1, the backend is unknown, ``backend="ray"`` without the ``ray`` package
+            (the message says how to install it), an address without the Ray backend, or
+            ``results_dir/sittings.json`` is damaged (nothing is trained then, and the
+            file is left as it is).
     """
     _check_sweep_arguments(study, jobs, backend, address)
     runs = study.runs(games=games)
@@ -818,7 +822,7 @@ def run_sweep(
 def _load_agents(study: Study) -> list[tuple[Run, dict[str, Any]]]:
     out = []
     for run in study.runs():
-        doc = _agent_doc(study, run)
+        doc = _read_agent_file(study, run)
         if doc is not None:
             out.append((run, doc))
     return out
