@@ -502,10 +502,7 @@ class ConstraintMonitor(Transform):
                        for slot in self._DTYPES if slot in self._entry_keys}
             elif last is not None:
                 state, old["count"] = last[0], last[1]
-        if state is None:
-            reset = None
-        elif reset is not None:
-            reset = reset.reshape(state.shape)
+        reset = None if state is None else reset.reshape(state.shape)  # None: every row restarts
         values = self._restarted_values(state, reset, old, batch)
         state = values["state"]
         self._write(tensordict_reset, values)
