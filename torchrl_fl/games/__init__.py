@@ -52,9 +52,9 @@ __all__ = [
 ]
 
 _LAZY = {
-    **dict.fromkeys(("ACTION_MEANINGS", "EMULATORS", "Emulator", "EmulatorMissingError", "alphabet_for",
-                     "emulator_for", "games", "register_envs", "register_envs_for",
-                     "require_emulator"), ".envs"),
+    **dict.fromkeys(("ACTION_MEANINGS", "EMULATORS", "Emulator", "EmulatorMissingError",
+                     "alphabet_for", "emulator_for", "games", "register_envs",
+                     "register_envs_for", "require_emulator"), ".envs"),
     **dict.fromkeys(("LABELINGS", "Labeling", "state_conditioned_names"), ".labelings"),
     **dict.fromkeys(("MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
                      "minatar_game"), ".labelers"),
