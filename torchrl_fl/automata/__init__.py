@@ -1,7 +1,9 @@
 """Torch-free automata core: action alphabets, regexes over symbols and DFAs.
 
 Importing this package never imports torch; :func:`node2vec_embedding` (which
-trains in torch) is loaded only when first used.
+trains in torch) is loaded only when first used. Nor does it import the paper's
+games (:mod:`torchrl_fl.games`): :mod:`~torchrl_fl.automata.presets` loads
+their ids, alphabets and state-conditioned presets when first reached.
 
 Example:
     >>> from torchrl_fl.automata import ActionAlphabet, DFA
