@@ -42,13 +42,13 @@ PARTS = (
     ("collection (rollout)", "collectors/_single.py", "rollout"),
     ("  env step + transforms", "envs/common.py", "step_and_maybe_reset"),
     ("    MinAtar game (gymnasium)", "minatar/environment.py", "act"),
-    ("learning (all updates)", "torchrl_fl/experiments/dqn.py", "learn"),
+    ("learning (all updates)", "torchrl_fl/experiments/dqn.py", "_update"),
     ("  replay sample", "replay_buffers/replay_buffers/base.py", "sample"),
     ("  DQN loss forward", "torchrl/objectives/dqn.py", "forward"),
     ("    target value estimate", "objectives/value/advantages.py", "value_estimate"),
     ("  backward", "torch/_tensor.py", "backward"),
     ("  Adam step", "torch/optim/adam.py", "step"),
-    ("replay extend", "torchrl_fl/experiments/dqn.py", "add"),
+    ("replay extend", "torchrl_fl/experiments/dqn.py", "_store"),
 )
 
 

@@ -82,21 +82,9 @@ from torchrl_fl.experiments.options import (
     spelled_as_flags,
 )
 
-__all__ = [
-    "COMMANDS",
-    "Command",
-    "ConstraintsDescribeArgs",
-    "ConstraintsListArgs",
-    "EvaluateArgs",
-    "GlobalArgs",
-    "PlotArgs",
-    "RunArgs",
-    "SweepArgs",
-    "TrainArgs",
-    "UsageError",
-    "build_parser",
-    "main",
-]
+# The argument dataclasses and UsageError are reachable here too (cli.RunArgs), but they
+# belong to, and are exported by, torchrl_fl.experiments.cli.arguments.
+__all__ = ["COMMANDS", "Command", "build_parser", "main"]
 
 #: The shared game and constraint check under its former name, which
 #: tests/experiments/test_state_presets.py still reads.
