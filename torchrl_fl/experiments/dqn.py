@@ -228,6 +228,7 @@ class DQNLearner:
 
         The replay buffer too with ``checkpoint_buffer``.
         """
+        # "credit" is the key checkpoints keep updates_due under
         state = {"updates": self.updates, "credit": self.updates_due,
                  "loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "target_updater": self.target_updater.state_dict()}

@@ -33,7 +33,7 @@ from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ALGOS, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 
-__all__ = ["RECIPES", "load_agent", "recipe_module", "train"]
+__all__ = ["load_agent", "recipe_module", "train"]
 
 #: ``algo`` -> the module holding that recipe's learner, ``train`` and ``greedy_actor``.
 RECIPES: dict[str, str] = {"dqn": "torchrl_fl.experiments.dqn", "ppo": "torchrl_fl.experiments.ppo"}

@@ -47,14 +47,13 @@ from torchrl_fl.experiments.envs import (
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import atomic_write, atomic_write_json
 from torchrl_fl.experiments.options import as_given, setting
-from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.transforms import PotentialShaping
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "RunFolder", "RunSchedule", "check_potential",
-    "check_resumable", "cpu_settings", "env_kwargs", "make_collector", "make_logger", "open_run",
-    "package_versions", "planned_frames", "potential_shaping", "progress_bar", "rng_state",
-    "rounding_note", "set_rng_state", "train_command",
+    "CHECKPOINT_FORMAT", "EnvFactory", "Metrics", "RunSchedule", "check_resumable",
+    "cpu_settings", "env_kwargs", "make_collector", "make_logger", "open_run", "planned_frames",
+    "potential_shaping", "progress_bar", "rng_state", "rounding_note", "set_rng_state",
+    "train_command",
 ]
 
 logger = logging.getLogger(__name__)

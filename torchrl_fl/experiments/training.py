@@ -43,6 +43,7 @@ from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import make_constraints
 from torchrl_fl.experiments.io import atomic_save
 from torchrl_fl.experiments.methods import get_method
+from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.objectives import LagrangeMultiplier
 
 __all__ = ["EpisodeCostMultiplier", "Learner", "LossWindow", "train"]
@@ -171,7 +172,7 @@ def _train(config: TrainConfig, make_learner: Callable, run_dir: Path, state: di
     else:
         env.close()
     if not stopped:
-        save(run_dir / "final.pt", frames, versions=runs.package_versions())
+        save(run_dir / "final.pt", frames, versions=package_versions())
         log.info("Trained %s: %d frames, %d updates.", run_dir, frames, learner.updates)
     return run_dir
 
