@@ -31,14 +31,14 @@ def test_registering_minatar_twice_is_quiet():
     import gymnasium
     import minatar.gym
 
-    from torchrl_fl.automata import presets
+    from torchrl_fl.games import envs
 
     if "MinAtar/Breakout-v1" not in gymnasium.registry:
         minatar.gym.register_envs()  # as a user (or tutorial 05) does first
-    presets._register_envs.cache_clear()
+    envs.register_envs.cache_clear()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        presets._register_envs()
+        envs.register_envs()
     assert not [w for w in caught if "already in registry" in str(w.message)]
 
 
