@@ -19,29 +19,13 @@ is copied every ``target_update_frames / train_every`` updates. A Lagrangian
 method trains on ``r - lambda . cost``, the multiplier stepped after each batch
 (:class:`~torchrl_fl.experiments.training.EpisodeCostMultiplier`).
 
-**CPU settings.** During :func:`train`, torch uses ``num_threads`` threads and
-flushes denormal floats to zero (Adam on CPU is several times faster); both are restored
-afterwards. With ``num_workers >= 1`` collectors run in worker processes
-started with TorchRL's default ``spawn`` method, so scripts calling
-:func:`train` need the usual ``if __name__ == "__main__":`` guard.
-
-**Run folder** (``output_dir/name``): ``config.json``; ``checkpoint.pt``
-(atomic; networks, target network, optimizer, counters, RNG states, the learned
-potential of ``potential="learned"``);
-``final.pt`` (the Q-network's state dict, the config and package versions);
-``metrics.csv`` (one row per ``log_every_frames``: frames, fps, raw episode
-reward, episode length, violations per episode of each constraint, loss,
-epsilon, ...); ``logs/`` (the TorchRL logger's files, appended to on resume).
-
-**Resuming.** ``train(config)`` on a folder with a checkpoint continues from
-it: same weights, optimizer state, target network, frame and update counters,
-RNG states and learned potential (a learned potential trains inside the envs, so
-it needs ``num_workers=0``); ``metrics.csv`` rows past the checkpoint are dropped. The
-replay buffer is saved only with ``checkpoint_buffer=True`` (it can be hundreds
-of MB); otherwise, after resuming, learning waits until the buffer holds
-``init_random_frames`` transitions again, collected with the restored epsilon.
-The envs restart from new episodes (a seed derived from the run seed and the
-frame count). Only the fields in
+**Checkpoints** hold, as the learner's state, the loss (online and target
+networks), the optimizer, the target schedule, the update counters and the
+multiplier. The replay buffer is saved only with ``checkpoint_buffer=True`` (it
+can be hundreds of MB); otherwise, after resuming, learning waits until the
+buffer holds ``init_random_frames`` transitions again, collected with the
+restored epsilon. The run folder, the CPU settings and the rest of resuming are
+the loop's (:mod:`~torchrl_fl.experiments.training`); only the fields in
 :data:`RESUMABLE_FIELDS` may differ from the checkpoint's config.
 """
 
@@ -266,7 +250,7 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
             :func:`torchrl_fl.experiments.training.train` takes them.
 
     Returns:
-        The run folder (see the module docstring for its files).
+        The run folder (its files: :mod:`~torchrl_fl.experiments.training`).
 
     Raises:
         ConfigError: If the config has a learned potential with worker processes,

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -112,7 +112,7 @@ class _StoredValue(TensorDictModuleBase):
         return tensordict
 
 
-class PPOAgent:
+class PPOAgent(NamedTuple):
     """The modules of a PPO run (all share one network).
 
     Attributes:
@@ -125,18 +125,19 @@ class PPOAgent:
             state value and cost values of the same pass, which the loss's critics read.
         critic: Writes ``"state_value"`` (what GAE reads).
         cost_critic: Writes ``"cost_value"`` ``[*B, n]`` (Lagrangian methods), else ``None``.
-        collection_policy: What :func:`train`'s collector runs: ``policy`` that also
-            writes the state value (and cost values) of its pass, so GAE reads the
-            rollout's values instead of running the network on the batch again
-            (``policy`` by default). ``policy`` itself writes no value: TorchRL's GAE
-            with a value network cannot take a rollout with values at the root only.
+        collection_policy: What the training loop's collector runs: ``policy`` that
+            also writes the state value (and cost values) of its pass, so GAE reads the
+            rollout's values instead of running the network on the batch again.
+            ``policy`` itself writes no value: TorchRL's GAE with a value network
+            cannot take a rollout with values at the root only.
     """
 
-    def __init__(self, q_actor, policy, loss_actor, critic, cost_critic,
-                 collection_policy=None) -> None:
-        self.q_actor, self.policy, self.loss_actor = q_actor, policy, loss_actor
-        self.critic, self.cost_critic = critic, cost_critic
-        self.collection_policy = policy if collection_policy is None else collection_policy
+    q_actor: TensorDictModuleBase
+    policy: TensorDictModuleBase
+    loss_actor: ProbabilisticActor
+    critic: TensorDictModuleBase
+    cost_critic: TensorDictModuleBase | None
+    collection_policy: TensorDictModuleBase
 
 
 def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
@@ -343,7 +344,7 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
             :func:`torchrl_fl.experiments.training.train` takes them.
 
     Returns:
-        The run folder, as :func:`torchrl_fl.experiments.dqn.train` writes it.
+        The run folder (its files: :mod:`~torchrl_fl.experiments.training`).
 
     Raises:
         ConfigError: If the config is not a PPO config, uses ``enforce_train`` or a

@@ -12,10 +12,29 @@ learner, writes the ``metrics.csv`` rows and checkpoints on the
 end. The DQN learner (:mod:`~torchrl_fl.experiments.dqn`) and the PPO learner
 (:mod:`~torchrl_fl.experiments.ppo`) are what differs.
 
-A checkpoint (``checkpoint.pt``) holds ``format``, ``config`` (its flat dict),
+**Run folder** (``output_dir/name``): ``config.json``; ``checkpoint.pt``
+(atomic, every ``checkpoint_every_frames`` and at the end); ``final.pt``;
+``metrics.csv`` (one row per ``log_every_frames``: frames, fps, raw episode
+reward, episode length, violations per episode of each constraint, loss,
+Q-value, epsilon, ...); ``logs/`` (the TorchRL logger's files, appended to on
+resume). A checkpoint (``checkpoint.pt``) holds ``format``, ``config`` (its flat dict),
 ``frames``, ``updates``, ``model`` (the greedy actor's state dict), ``learner``
 (the learner's own state), ``rng`` and ``potential`` (a learned potential's
 state, or ``None``); ``final.pt`` holds the first five and the package versions.
+
+**Resuming.** ``train`` on a folder with a checkpoint continues from it: the
+learner's state, the frame and update counters, the RNG states and a learned
+potential (which trains inside the envs, so it needs ``num_workers=0``);
+``metrics.csv`` rows past the checkpoint are dropped, and the envs restart from
+new episodes (:func:`env_seed`). Only the fields in
+:data:`~torchrl_fl.experiments.fields.RESUMABLE_FIELDS` may differ from the
+checkpoint's config.
+
+**CPU settings.** During :func:`train`, torch uses ``num_threads`` threads and
+flushes denormal floats to zero (Adam on CPU is several times faster); both are
+restored afterwards. With ``num_workers >= 1`` collectors run in worker
+processes started with TorchRL's default ``spawn`` method, so scripts that
+train need the usual ``if __name__ == "__main__":`` guard.
 
 The Lagrangian methods are a learner option: an :class:`EpisodeCostMultiplier`
 (one Lagrange multiplier per constraint, stepped on the violations per episode)
