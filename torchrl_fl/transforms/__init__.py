@@ -1,5 +1,4 @@
-"""TorchRL transforms: the constraint monitor (alone or as a ConstraintSet), the action history
-and the augmentation vector.
+"""TorchRL transforms: constraint monitors (one, or a ConstraintSet), history, augmentation.
 
 Example:
     >>> from torchrl_fl.transforms import ActionHistory, AugmentationTransform, ConstraintMonitor
