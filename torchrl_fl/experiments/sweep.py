@@ -88,7 +88,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError, load_checkpoint
-from torchrl_fl.experiments.claims import EndOfTrainingTable, evaluate_claims
+from torchrl_fl.experiments.claims import EndOfTrainingTable, evaluate_claims, row_table
 from torchrl_fl.experiments.config import ConfigError, TrainConfig, check_choice, check_int
 from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
 from torchrl_fl.experiments.io import (
@@ -107,7 +107,6 @@ from torchrl_fl.experiments.report import (
     read_curve,
     read_sessions,
     render_report,
-    row_table,
 )
 from torchrl_fl.experiments.results import (
     MeanCI,
