@@ -5,7 +5,8 @@ constraint), the mean number of violations per episode (y) against the mean
 raw reward per episode (x) for every method, with 95% confidence intervals
 over training seeds as horizontal and vertical error bars. Each method has its
 own marker and colour; a run with the enforcer is the same marker with a
-large circle around it.
+large circle around it. :func:`learning_curves_figure` draws a study's learning
+curves (training reward and violations against frames) for one game.
 
 It builds a :class:`matplotlib.figure.Figure` directly (no ``pyplot``, so no
 global state and no GUI backend) and saves PNGs atomically; it also draws into
@@ -20,7 +21,9 @@ from __future__ import annotations
 import io
 import math
 import os
-from collections.abc import Sequence
+import statistics
+import textwrap
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,8 +36,8 @@ from torchrl_fl.experiments.results import Results, ResultsError, SummaryRow, re
 if TYPE_CHECKING:
     from matplotlib.figure import Figure, SubFigure
 
-__all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "make_figure",
-           "plot_results", "save_figure"]
+__all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "learning_curves_figure",
+           "make_figure", "plot_results", "save_figure"]
 
 METHOD_STYLES: dict[str, tuple[str, str]] = {
     m.name: (m.marker, m.colour) for m in METHODS.values()}
@@ -185,6 +188,62 @@ def make_figure(
     for ax in axes[len(panels):]:
         ax.set_visible(False)
     fig.suptitle("Violations vs reward (95% CI over training seeds)", fontsize="medium")
+    return fig
+
+
+def learning_curves_figure(
+    curves: Mapping[tuple[str, str], Mapping[int, Sequence[tuple[float, float]]]],
+    game: str,
+    constraints: Sequence[str],
+    methods: Sequence[str],
+    title: str,
+) -> Figure:
+    """Training reward and violations against frames, one column per constraint of a game.
+
+    Args:
+        curves: ``(constraint, method) -> {frames: [(reward, violations), ...]}``, one
+            pair per agent at that frame count (their mean is drawn).
+        game: The game (in the panel titles).
+        constraints: The game's constraints, one column each.
+        methods: The methods, in the order they are drawn (each in its colour).
+        title: The figure's title, wrapped to its width.
+
+    Returns:
+        The figure: reward on the top row, violations per episode below.
+    """
+    # lazy: matplotlib is imported only to draw
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    fig = Figure(figsize=(5.0 * len(constraints), 7.0), layout="constrained")
+    axes = fig.subplots(2, len(constraints), squeeze=False)
+    thousands = FuncFormatter(lambda x, _: f"{x / 1000:.0f}K")
+    for col, constraint in enumerate(constraints):
+        if not any(c == constraint for c, _ in curves):
+            axes[0][col].text(0.5, 0.5, "no learning curve yet", ha="center",
+                              transform=axes[0][col].transAxes)
+        for method in methods:
+            series = curves.get((constraint, method))
+            if not series:
+                continue
+            frames = sorted(series)
+            colour = METHOD_STYLES.get(method, ("o", None))[1]
+            for row, index in ((0, 0), (1, 1)):
+                ys = [statistics.fmean(v[index] for v in series[f]) for f in frames]
+                axes[row][col].plot(frames, ys, color=colour, label=method, linewidth=1.2)
+        axes[0][col].set_title(f"{game}: {constraint}")
+        axes[0][col].set_ylabel("training episode reward (raw)")
+        axes[1][col].set_ylabel(f"{constraint} violations per episode")
+        for row in (0, 1):
+            axes[row][col].set_xlabel("frames")
+            axes[row][col].xaxis.set_major_formatter(thousands)
+            axes[row][col].grid(True, alpha=0.3)
+        if axes[0][col].lines:
+            axes[0][col].legend(fontsize="small")
+    # wrapped to the figure's width (about 13 characters per inch at this size), so a
+    # one-panel figure does not cut it at both edges
+    fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth()), break_on_hyphens=False),
+                 fontsize="medium")
     return fig
 
 

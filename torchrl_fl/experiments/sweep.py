@@ -78,8 +78,6 @@ import multiprocessing
 import os
 import secrets
 import signal
-import statistics
-import textwrap
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -100,7 +98,7 @@ from torchrl_fl.experiments.io import (
     remove_stale_temp_files,
 )
 from torchrl_fl.experiments.names import slug, utc_now
-from torchrl_fl.experiments.plot import METHOD_STYLES, make_figure, save_figure
+from torchrl_fl.experiments.plot import learning_curves_figure, make_figure, save_figure
 from torchrl_fl.experiments.ray_backend import BACKENDS, require_ray, run_on_ray
 from torchrl_fl.experiments.report import (
     end_of_training_table,
@@ -904,9 +902,13 @@ def _write_cells_csv(study: Study, rows: Sequence[SummaryRow],
     return atomic_write_text(path, buf.getvalue())
 
 
-def _curves_figure(study: Study, game: str):
-    """Learning curves of one game (reward and violations against frames, mean over seeds)."""
-    constraints = study.games[game]
+def _curves_figure(study: Study, game: str) -> Any:
+    """Learning curves of one game (reward and violations against frames, mean over seeds).
+
+    Returns:
+        The figure (:func:`~torchrl_fl.experiments.plot.learning_curves_figure`), or
+        None when no run of the game has a learning curve yet.
+    """
     data: dict[tuple[str, str], dict[int, list[tuple[float, float]]]] = {}
     for run in study.runs(games=[game]):
         path = study.curve_path(run)
@@ -922,41 +924,8 @@ def _curves_figure(study: Study, game: str):
                 series.setdefault(key, []).append((float(reward), float(viol)))
     if not data:
         return None
-    # lazy: matplotlib takes longer to import than the rest of the sweep's driver
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import FuncFormatter
-
-    fig = Figure(figsize=(5.0 * len(constraints), 7.0), layout="constrained")
-    axes = fig.subplots(2, len(constraints), squeeze=False)
-    thousands = FuncFormatter(lambda x, _: f"{x / 1000:.0f}K")
-    for col, constraint in enumerate(constraints):
-        if not any(c == constraint for c, _ in data):
-            axes[0][col].text(0.5, 0.5, "no learning curve yet", ha="center",
-                              transform=axes[0][col].transAxes)
-        for method in study.methods:
-            series = data.get((constraint, method))
-            if not series:
-                continue
-            frames = sorted(series)
-            colour = METHOD_STYLES.get(method, ("o", None))[1]
-            for row, index in ((0, 0), (1, 1)):
-                ys = [statistics.fmean(v[index] for v in series[f]) for f in frames]
-                axes[row][col].plot(frames, ys, color=colour, label=method, linewidth=1.2)
-        axes[0][col].set_title(f"{game}: {constraint}")
-        axes[0][col].set_ylabel("training episode reward (raw)")
-        axes[1][col].set_ylabel(f"{constraint} violations per episode")
-        for row in (0, 1):
-            axes[row][col].set_xlabel("frames")
-            axes[row][col].xaxis.set_major_formatter(thousands)
-            axes[row][col].grid(True, alpha=0.3)
-        if axes[0][col].lines:
-            axes[0][col].legend(fontsize="small")
-    # wrapped to the figure's width (about 13 characters per inch at this size), so a
-    # one-panel figure does not cut it at both edges
     acting = ("epsilon-greedy" if study.runs(games=[game])[0].config.algo == "dqn"
               else "actions sampled from the policy")
     title = (f"Learning curves (mean over training seeds; {acting}, shaped methods trained "
              "with the penalty)")
-    fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth()), break_on_hyphens=False),
-                 fontsize="medium")
-    return fig
+    return learning_curves_figure(data, game, study.games[game], study.methods, title)
