@@ -35,8 +35,9 @@ from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 
 __all__ = ["load_agent", "recipe_module", "train"]
 
-#: ``algo`` -> the module holding that recipe's learner, ``train`` and ``greedy_actor``.
-RECIPES: dict[str, str] = {"dqn": "torchrl_fl.experiments.dqn", "ppo": "torchrl_fl.experiments.ppo"}
+#: ``algo`` -> the module holding that recipe's learner, ``train`` and ``greedy_actor``: each
+#: name in :data:`~torchrl_fl.experiments.config.ALGOS` is its module's name.
+RECIPES: dict[str, str] = {algo: f"torchrl_fl.experiments.{algo}" for algo in ALGOS}
 
 
 def recipe_module(algo: str) -> ModuleType:
