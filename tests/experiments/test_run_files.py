@@ -344,7 +344,7 @@ def test_sittings_started_in_the_same_second_are_both_kept(copy, monkeypatch):
 
 def _record_many(study: Study, tag: int) -> None:
     for i in range(5):
-        sweep._record_sitting(study, {"id": f"{tag}-{i}", "started": "2026-01-01T00:00:00",
+        sweep._record_session(study, {"id": f"{tag}-{i}", "started": "2026-01-01T00:00:00",
                                       "updated": "2026-01-01T00:00:01", "jobs": 1,
                                       "finished": [], "failed": []})
 

@@ -10,6 +10,7 @@ from torchrl.envs.utils import step_mdp
 from tests.transforms._helpers import breakout_screen_labels
 from torchrl_fl import Constraint
 from torchrl_fl.automata import presets
+from torchrl_fl.experiments.cli.checks import check_game_constraints
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.study import Study, StudyError
@@ -93,11 +94,11 @@ def test_constraints_describe_draws_a_state_conditioned_preset(capsys, tmp_path,
 def test_cli_run_checks_state_conditioned_presets_against_the_game():
     from torchrl_fl.experiments import cli
 
-    cli._check_game_constraints(SI, ["si-no-blind-fire", "no-1d-dithering"])
+    check_game_constraints(SI, ["si-no-blind-fire", "no-1d-dithering"])
     with pytest.raises(cli.UsageError, match="Preset 'si-no-blind-fire' is state-conditioned .*"
                                              "does not apply to 'MinAtar/Breakout-v1': use "
                                              "--game MinAtar/SpaceInvaders-v1 "):
-        cli._check_game_constraints("MinAtar/Breakout-v1", ["si-no-blind-fire"])
+        check_game_constraints("MinAtar/Breakout-v1", ["si-no-blind-fire"])
 
 
 def test_cli_train_with_another_games_preset_names_its_game_and_the_flag(capsys,

@@ -348,13 +348,6 @@ def _check_output(s: OutputSettings) -> None:
         )
 
 
-#: Section attribute of :class:`TrainConfig` -> its dataclass.
-SECTIONS: dict[str, type] = {"dqn": DQNSettings, "ppo": PPOSettings,
-                             "lagrangian": LagrangianSettings, "atari": AtariSettings,
-                             "output": OutputSettings}
-#: Flat setting name -> the section holding it.
-_SECTION_OF: dict[str, str] = {f.name: key for key, cls in SECTIONS.items()
-                               for f in dataclasses.fields(cls)}
 #: The flat settings in the order :meth:`TrainConfig.to_dict` writes them (as files always had).
 _FILE_ORDER: tuple[str, ...] = (
     "algo", "game", "constraints", "method", "preset", "seed", "total_frames",
@@ -614,6 +607,16 @@ class TrainConfig:
                               f"{sorted(_FILE_ORDER)}.")
         kept = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return type(self)(**{**kept, **changes})
+
+
+#: Section attribute of :class:`TrainConfig` -> its dataclass (the fields declared with
+#: :func:`~torchrl_fl.experiments.options.section`).
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(TrainConfig)
+                             if f.default_factory is not dataclasses.MISSING
+                             and dataclasses.is_dataclass(f.default_factory)}
+#: Flat setting name -> the section holding it.
+_SECTION_OF: dict[str, str] = {f.name: key for key, cls in SECTIONS.items()
+                               for f in dataclasses.fields(cls)}
 
 
 # ------------------------------------------------------------------- common checks

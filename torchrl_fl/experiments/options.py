@@ -58,6 +58,7 @@ __all__ = [
     "add_options",
     "as_given",
     "field_docs",
+    "flat_hints",
     "flag_spelling",
     "from_namespace",
     "option",

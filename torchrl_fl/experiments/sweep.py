@@ -638,10 +638,6 @@ def _record_session(study: Study, session: dict[str, Any]) -> None:
         atomic_write_json(path, sessions)
 
 
-#: The former name of :func:`_record_session`, which tests/experiments/test_run_files.py uses.
-_record_sitting = _record_session
-
-
 def _check_sweep_arguments(study: Study, jobs: Any, backend: str, address: str | None) -> None:
     """Refuse a bad ``jobs``, backend or address before any work (and say how to get Ray)."""
     try:

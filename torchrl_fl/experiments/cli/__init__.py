@@ -69,7 +69,6 @@ from torchrl_fl.experiments.cli.arguments import (
     TrainArgs,
     UsageError,
 )
-from torchrl_fl.experiments.cli.checks import check_game_constraints
 from torchrl_fl.experiments.cli.constraints import cmd_constraints_describe, cmd_constraints_list
 from torchrl_fl.experiments.cli.progress import PROG, one_line
 from torchrl_fl.experiments.cli.run import cmd_run, run_args, run_spelling
@@ -85,10 +84,6 @@ from torchrl_fl.experiments.options import (
 # The argument dataclasses and UsageError are reachable here too (cli.RunArgs), but they
 # belong to, and are exported by, torchrl_fl.experiments.cli.arguments.
 __all__ = ["COMMANDS", "Command", "build_parser", "main"]
-
-#: The shared game and constraint check under its former name, which
-#: tests/experiments/test_state_presets.py still reads.
-_check_game_constraints = check_game_constraints
 
 _NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$|^-inf(?:inity)?$",
                               re.IGNORECASE)
