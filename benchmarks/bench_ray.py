@@ -70,7 +70,7 @@ def sweep_seconds(frames: int, backend: str) -> float:
 def agents_per_hour(frames: int, rounds: int) -> dict[str, float]:
     import ray
 
-    from torchrl_fl.experiments.ray_backend import LOCAL_RAY
+    from torchrl_fl.experiments.ray_sweep import LOCAL_RAY
 
     best = {"local": float("inf"), "ray (running)": float("inf"),
             "ray (started per sweep)": float("inf")}
@@ -91,8 +91,8 @@ def collection_fps(workers: int, envs: int, steps: int, batches: int) -> dict[st
 
     from torchrl_fl.experiments.agents import make_agent
     from torchrl_fl.experiments.config import TrainConfig
-    from torchrl_fl.experiments.distributed import ray_collector
     from torchrl_fl.experiments.envs import make_constraints, make_env
+    from torchrl_fl.experiments.ray_collection import ray_collector
 
     config = TrainConfig(game=GAME, method="dfa-onehot", enforce_train=True, num_envs=envs)
     constraints = make_constraints(config)

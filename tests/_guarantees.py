@@ -14,7 +14,7 @@ monitors and labelers outside or inside the workers, ``GymEnv(num_envs=N)``, a
 natively batched toy env, MinAtar Breakout, ALE Breakout on pixels or on RAM)
 and a **collection** (a hand-written loop with random partial resets, TorchRL's
 ``Collector``, ``MultiSyncCollector``, or the Ray collector of
-:mod:`torchrl_fl.experiments.distributed`), after random ``.to(dtype)`` calls.
+:mod:`torchrl_fl.experiments.ray_collection`), after random ``.to(dtype)`` calls.
 
 Every step is checked against an offline replay in plain Python: the labels
 of each step are computed here, from the stored observation the action was
@@ -1278,7 +1278,7 @@ def ray_init() -> None:
     if not ray.is_initialized():
         from pathlib import Path
 
-        from torchrl_fl.experiments.ray_backend import LOCAL_RAY
+        from torchrl_fl.experiments.ray_sweep import LOCAL_RAY
 
         root = str(Path(__file__).resolve().parents[1])
         ray.init(num_cpus=2, **{**LOCAL_RAY, "log_to_driver": False},
@@ -1321,7 +1321,7 @@ def _run_collector(s: Scenario, built: Scenario, result: Result) -> None:
                                  remote_configs={"num_cpus": 1, "num_gpus": 0}, sync=True,
                                  **common)
     else:
-        from torchrl_fl.experiments.distributed import ray_collector
+        from torchrl_fl.experiments.ray_collection import ray_collector
 
         ray_init()
         fns = [functools.partial(build, built, w) for w in range(built.workers)]

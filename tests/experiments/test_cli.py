@@ -16,7 +16,7 @@ import torch
 
 import torchrl_fl
 from torchrl_fl.automata import presets
-from torchrl_fl.experiments import cli, io, options
+from torchrl_fl.experiments import cli, files, flags
 from torchrl_fl.experiments.cli import progress
 from torchrl_fl.experiments.cli import run as run_command
 from torchrl_fl.experiments.cli import train as train_command
@@ -244,14 +244,14 @@ def test_read_only_destination(capsys, tmp_path, trained_run, monkeypatch):
     folder = tmp_path / "read-only"
     folder.mkdir()
     folder.chmod(0o555)
-    real = io.tempfile.mkstemp
+    real = files.tempfile.mkstemp
 
     def mkstemp(*args, dir=None, **kwargs):  # root writes anywhere: refuse as the kernel would
         if folder in (Path(dir), *Path(dir).parents):
             raise PermissionError(13, "Permission denied")
         return real(*args, dir=dir, **kwargs)
 
-    monkeypatch.setattr(io.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(files.tempfile, "mkstemp", mkstemp)
     try:
         rc, _, err = run_main(capsys, "evaluate", trained_run, "-o", folder / "results.json")
         assert rc == 2 and len(err.splitlines()) == 1
@@ -361,9 +361,9 @@ def _squashed(text):
 
 def _setting_docs() -> dict[str, str]:
     """The docstring of every TrainConfig setting by its flat name (sections' fields too)."""
-    docs = {k: v for k, v in options.field_docs(TrainConfig).items() if k not in SECTIONS}
+    docs = {k: v for k, v in flags.field_docs(TrainConfig).items() if k not in SECTIONS}
     for section in SECTIONS.values():
-        docs.update(options.field_docs(section))
+        docs.update(flags.field_docs(section))
     return docs
 
 
@@ -390,11 +390,11 @@ def test_each_train_config_field_is_one_flag_with_its_doc_as_help():
 def test_train_help_lists_the_field_docs(capsys):
     rc, out, _ = run_main(capsys, "train", "--help")
     assert rc == 0
-    docs = {**options.field_docs(TrainConfig), **_setting_docs()}
+    docs = {**flags.field_docs(TrainConfig), **_setting_docs()}
     for name, doc in docs.items():
         if name != "preset":  # --preset is train's own (TrainArgs.preset)
             assert _squashed(doc) in _squashed(out)
-    assert _squashed(options.field_docs(cli.TrainArgs)["preset"]) in _squashed(out)
+    assert _squashed(flags.field_docs(cli.TrainArgs)["preset"]) in _squashed(out)
     # values that differ between presets are shown per preset
     shown = ", ".join(f"{TrainConfig.from_preset(p).total_frames} ({p})" for p in PRESETS)
     assert len(PRESETS) > 1 and _squashed(f"(default: {shown})") in _squashed(out)
@@ -408,7 +408,7 @@ class _WarmupConfig(TrainConfig):
 
 @dataclasses.dataclass
 class _WarmupTrainArgs(cli.TrainArgs):
-    overrides: dict = options.option(default_factory=dict, fields_of=_WarmupConfig,
+    overrides: dict = flags.option(default_factory=dict, fields_of=_WarmupConfig,
                                      skip=("preset",))
     """Fields of the config with a warm-up."""
 

@@ -11,7 +11,7 @@ from torchrl_fl.experiments import cli, runs
 from torchrl_fl.experiments.cli.run import run_spelling
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.evaluation import evaluate_runs
-from torchrl_fl.experiments.options import flag_spelling, setting, spelled_as_flags
+from torchrl_fl.experiments.flags import flag_spelling, setting, spelled_as_flags
 from torchrl_fl.experiments.study import StudyError
 
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
@@ -65,7 +65,7 @@ def test_ray_collector_without_ray_names_collector_not_backend(capsys, tmp_path,
     assert err.startswith("torchrl-fl: error: The Ray collector needs the optional 'ray' package")
     assert err.rstrip().endswith("or use --collector local.") and "backend" not in err
     assert list(tmp_path.iterdir()) == []  # refused before the run folder is written
-    from torchrl_fl.experiments.ray_backend import require_ray
+    from torchrl_fl.experiments.ray_sweep import require_ray
 
     with pytest.raises(StudyError, match=r"or use collector='local'\.$"):
         require_ray("collector")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_fl.experiments import cli, io
+from torchrl_fl.experiments import cli, files
 from torchrl_fl.experiments.config import TrainConfig
 
 pytestmark = pytest.mark.usefixtures("restore_cli_state")
@@ -90,8 +90,8 @@ def test_a_destination_that_cannot_be_created_is_one_line_before_any_work(capsys
 
 def test_check_writable_leaves_no_trace(tmp_path):
     dest = tmp_path / "a" / "b" / "results.json"
-    assert io.check_writable(dest, "-o") == dest
-    assert io.check_writable(tmp_path / "c" / "d", "--output-dir", folder=True) == (
+    assert files.check_writable(dest, "-o") == dest
+    assert files.check_writable(tmp_path / "c" / "d", "--output-dir", folder=True) == (
         tmp_path / "c" / "d")
     assert list(tmp_path.iterdir()) == []  # the folders it made to try are gone again
 
@@ -101,14 +101,14 @@ def test_a_read_only_folder_is_refused(capsys, tmp_path, monkeypatch):
     folder.mkdir()
     (folder / "results.json").write_text("old\n")
     folder.chmod(0o555)
-    real = io.tempfile.mkstemp
+    real = files.tempfile.mkstemp
 
     def mkstemp(*args, dir=None, **kwargs):  # root writes anywhere: refuse as the kernel would
         if Path(dir) == folder:
             raise PermissionError(13, "Permission denied")
         return real(*args, dir=dir, **kwargs)
 
-    monkeypatch.setattr(io.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(files.tempfile, "mkstemp", mkstemp)
     try:
         rc, out, err = run_main(capsys, "plot", folder / "results.json", "-o",
                                 folder / "results.png")
@@ -138,10 +138,10 @@ def _mode(path):
 @pytest.mark.parametrize("mask", [0o022, 0o027, 0o077])
 def test_written_files_get_the_umask_mode(tmp_path, umask, mask):
     umask(mask)
-    path = io.atomic_write_json(tmp_path / "new" / "results.json", {"a": 1})
+    path = files.atomic_write_json(tmp_path / "new" / "results.json", {"a": 1})
     assert _mode(path) == 0o666 & ~mask
     assert _mode(path.parent) == 0o777 & ~mask
-    assert _mode(io.atomic_save({"w": 1}, tmp_path / "x.pt")) == 0o666 & ~mask
+    assert _mode(files.atomic_save({"w": 1}, tmp_path / "x.pt")) == 0o666 & ~mask
 
 
 def test_a_rewritten_file_keeps_its_mode(tmp_path, umask):
@@ -149,7 +149,7 @@ def test_a_rewritten_file_keeps_its_mode(tmp_path, umask):
     path = tmp_path / "results.json"
     path.write_text("old\n")
     path.chmod(0o640)
-    io.atomic_write_text(path, "new\n")
+    files.atomic_write_text(path, "new\n")
     assert path.read_text() == "new\n" and _mode(path) == 0o640
 
 

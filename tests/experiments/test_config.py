@@ -166,7 +166,7 @@ def _other_value(name, value):
 
 def test_every_setting_has_one_flat_name_and_one_home():
     from torchrl_fl.experiments.config import SECTIONS
-    from torchrl_fl.experiments.options import flat_hints
+    from torchrl_fl.experiments.flags import flat_hints
 
     default = TrainConfig(num_workers=1)  # so that collector="ray" is valid too
     names = TrainConfig.setting_names()

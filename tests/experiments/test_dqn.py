@@ -12,7 +12,7 @@ from torchrl_fl.experiments.checkpoint import load_checkpoint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.dqn import _loss, epsilon_at, train
 from torchrl_fl.experiments.envs import make_constraints, make_env
-from torchrl_fl.experiments.io import atomic_save
+from torchrl_fl.experiments.files import atomic_save
 from torchrl_fl.experiments.recipes import load_agent
 
 

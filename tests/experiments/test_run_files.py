@@ -23,7 +23,7 @@ import torch
 
 from torchrl_fl.experiments import cli, dqn, sweep
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
-from torchrl_fl.experiments.io import atomic_save, atomic_write_bytes, remove_stale_temp_files
+from torchrl_fl.experiments.files import atomic_save, atomic_write_bytes, remove_stale_temp_files
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate, format_table
 from torchrl_fl.experiments.study import Study, StudyError, load_study
 from torchrl_fl.experiments.sweep import RunStatus, run_sweep
@@ -150,7 +150,7 @@ def test_train_refuses_a_damaged_checkpoint(copy, capsys):
 
 
 def _write_forever(path: str, ready: str) -> None:
-    from torchrl_fl.experiments.io import atomic_write
+    from torchrl_fl.experiments.files import atomic_write
 
     def write(f):
         f.write(b"x" * 4096)

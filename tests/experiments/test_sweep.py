@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_fl.experiments import cli, dqn, evaluation, fields, sweep
+from torchrl_fl.experiments import cli, config, dqn, evaluation, sweep
 from torchrl_fl.experiments.claims import evaluate_claims
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.methods import PAPER_METHODS
@@ -100,9 +100,10 @@ def test_runs_fill_one_panel_at_a_time():
         study.runs(games=["Pong"])
 
 
-def test_not_learned_fields_follow_dqn():
-    assert dqn.RESUMABLE_FIELDS == fields.NOT_LEARNED | {"total_frames"}
-    assert "total_frames" not in fields.NOT_LEARNED
+def test_not_learned_fields_and_the_resumable_ones():
+    assert config.RESUMABLE_FIELDS == config.NOT_LEARNED | {"total_frames"}
+    assert "total_frames" not in config.NOT_LEARNED
+    assert config.NOT_LEARNED < set(config.TrainConfig.setting_names())
 
 
 BAD = [

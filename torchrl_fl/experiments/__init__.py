@@ -1,15 +1,21 @@
 """The application that reproduces the paper, built on the library.
 
 Everything that serves the paper's experiments lives here and nowhere else:
-training configs and presets (``config``), env stacks (``envs``), the DQN
-and PPO recipes (``dqn``, ``ppo``) and their one entry point (``recipes``,
-whose ``train`` and ``load_agent`` this package exports), the evaluation
-protocol (``evaluation``), statistics and results files (``results``), file
-I/O (``io``, ``checkpoint``), plots (``plot``), the study file (``study``),
-the sweep (``sweep``) and its Ray backend (``ray_backend``), distributed
-collection through TorchRL's ``RayCollector`` (``distributed``), the paper's
-claims (``claims``), the report
-(``report``) and the ``torchrl-fl`` command (``cli``). The library
+
+- training: the config in sections and its presets (``config``), the training
+  methods (``methods``), env stacks (``envs``) and networks (``agents``), the one
+  training loop (``training``) over its learners (``dqn``, ``ppo``), the parts of a
+  run it calls (``runs``), one entry point (``recipes``, whose ``train`` and
+  ``load_agent`` this package exports), distributed collection through TorchRL's
+  ``RayCollector`` (``ray_collection``), checkpoints (``checkpoint``);
+- results: the evaluation protocol (``evaluation``), statistics and results files
+  (``results``), plots (``plot``), two studies side by side (``compare``);
+- studies: the study file (``study``), the sweep (``sweep``) and its Ray backend
+  (``ray_sweep``), the paper's claims (``claims``), the report (``report``);
+- shared: atomic file writes (``files``), game ids as names (``game_ids``),
+  command-line flags generated from dataclasses (``flags``), the capability
+  matrix's recipe axis (``capabilities``), and the ``torchrl-fl`` command
+  (``cli``). The library
 (:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
 :mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`,
 :mod:`torchrl_fl.objectives`) never imports it.
@@ -19,7 +25,7 @@ loaded on first use, so ``import torchrl_fl.experiments.results`` stays light.
 
 Example:
     >>> from torchrl_fl.experiments import METHODS, TrainConfig
-    >>> METHODS[0], TrainConfig.from_preset("paper-atari").loss
+    >>> METHODS[0], TrainConfig.from_preset("paper-atari").dqn.loss
     ('baseline', 'l1')
 """
 

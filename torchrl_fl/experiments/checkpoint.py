@@ -1,6 +1,6 @@
 """The training checkpoint format, and the errors of files that cannot be used.
 
-Checkpoints are written atomically (:func:`torchrl_fl.experiments.io.atomic_save`),
+Checkpoints are written atomically (:func:`torchrl_fl.experiments.files.atomic_save`),
 so a killed run always leaves a loadable ``checkpoint.pt``. Reading is checked:
 :func:`load_checkpoint` refuses a missing, truncated or corrupt checkpoint, or
 one that lacks a field, with a :class:`CheckpointError` that names the file and
@@ -56,7 +56,7 @@ def _damaged(path: Path, problem: str) -> CheckpointError:
 
 
 def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str, Any]:
-    """Load a checkpoint written by :func:`~torchrl_fl.experiments.io.atomic_save`.
+    """Load a checkpoint written by :func:`~torchrl_fl.experiments.files.atomic_save`.
 
     Tensors are mapped to ``device``.
 
@@ -79,7 +79,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: str = "cpu") -> dict[str
 
     Example:
         >>> import tempfile, pathlib, torch
-        >>> from torchrl_fl.experiments.io import atomic_save
+        >>> from torchrl_fl.experiments.files import atomic_save
         >>> p = atomic_save({"frames": 3}, pathlib.Path(tempfile.mkdtemp()) / "c.pt")
         >>> load_checkpoint(p)["frames"]
         3

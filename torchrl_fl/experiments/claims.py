@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.experiments.game_ids import short_game
 from torchrl_fl.experiments.methods import (
     ACTION_HISTORY,
     BASELINE,
@@ -36,7 +37,6 @@ from torchrl_fl.experiments.methods import (
     DFA_ONEHOT,
     get_method,
 )
-from torchrl_fl.experiments.names import short_game
 from torchrl_fl.experiments.results import MeanCI, SummaryRow
 
 if TYPE_CHECKING:

@@ -11,7 +11,7 @@ it is the keyword of :class:`TrainConfig`, :meth:`~TrainConfig.replace` and
 :meth:`~TrainConfig.from_preset`, the key of :meth:`~TrainConfig.to_dict` and of
 study files, and the flag of ``torchrl-fl train`` (``batch_size`` ->
 ``--batch-size``), whose help is the docstring under the field (the CLI is
-generated from the fields: :mod:`torchrl_fl.experiments.options`). Presets give
+generated from the fields: :mod:`torchrl_fl.experiments.flags`). Presets give
 the base values and every setting can be overridden:
 
 - ``"paper-atari"``: the paper's section 5.1 settings, exactly: Atari
@@ -68,21 +68,22 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
+from torchrl_fl.experiments.flags import option, section, setting
+from torchrl_fl.experiments.game_ids import slug
 from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
-from torchrl_fl.experiments.options import option, section, setting
 from torchrl_fl.objectives import MULTIPLIER_METHODS
 
 __all__ = [
-    "ALGOS", "COLLECTORS", "LOSSES", "LOGGERS", "MAX_SEED", "METHODS", "POTENTIAL_CHOICES",
-    "PRESETS", "RESETS", "AtariSettings", "ConfigError", "DQNSettings", "LagrangianSettings",
-    "OutputSettings", "PPOSettings", "TrainConfig", "check_bool", "check_choice", "check_float",
-    "check_int",
+    "ALGOS", "COLLECTORS", "LOGGERS", "LOSSES", "MAX_SEED", "METHODS", "NOT_LEARNED",
+    "POTENTIAL_CHOICES", "PRESETS", "RESETS", "RESUMABLE_FIELDS", "SECTIONS", "AtariSettings",
+    "ConfigError", "DQNSettings", "LagrangianSettings", "OutputSettings", "PPOSettings",
+    "TrainConfig", "check_bool", "check_choice", "check_float", "check_int", "config_differences",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
 METHODS: tuple[str, ...] = method_names()
 #: Where the collector workers run: processes of this machine, or Ray actors
-#: (:mod:`torchrl_fl.experiments.distributed`).
+#: (:mod:`torchrl_fl.experiments.ray_collection`).
 COLLECTORS: tuple[str, ...] = ("local", "ray")
 #: The learners (:mod:`torchrl_fl.experiments.dqn`, :mod:`torchrl_fl.experiments.ppo`).
 ALGOS: tuple[str, ...] = ("dqn", "ppo")
@@ -507,7 +508,7 @@ class TrainConfig:
         """
         if self.output.run_name is not None:
             return self.output.run_name
-        game = re.sub(r"[^A-Za-z0-9_.-]+", "-", self.game)
+        game = slug(self.game)
         constraints = "+".join(self.constraints) or "none"
         method = self.method if self.algo == "dqn" else f"{self.algo}-{self.method}"
         return f"{game}__{method}__{constraints}__s{self.seed}"
@@ -610,7 +611,7 @@ class TrainConfig:
 
 
 #: Section attribute of :class:`TrainConfig` -> its dataclass (the fields declared with
-#: :func:`~torchrl_fl.experiments.options.section`).
+#: :func:`~torchrl_fl.experiments.flags.section`).
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(TrainConfig)
                              if f.default_factory is not dataclasses.MISSING
                              and dataclasses.is_dataclass(f.default_factory)}
@@ -697,6 +698,48 @@ def _check_across_sections(c: TrainConfig) -> None:
             f"frames_per_batch={c.frames_per_batch} must be a multiple of num_envs * "
             f"max(num_workers, 1) = {c.num_envs * workers}."
         )
+
+
+# ------------------------------------------------- what changes what is learned
+
+#: Config fields that do not change what an agent learns: where its files go,
+#: how it is logged and checkpointed, what hardware it ran on.
+NOT_LEARNED: frozenset[str] = frozenset({
+    "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames", "device",
+    "num_workers", "collector", "parallel_envs", "num_threads", "output_dir",
+})
+
+#: Config fields that may change when a run is resumed: :data:`NOT_LEARNED` and the
+#: budget (``total_frames``: a run may be trained on for longer).
+RESUMABLE_FIELDS: frozenset[str] = NOT_LEARNED | {"total_frames"}
+
+
+def config_differences(saved: Mapping[str, Any], config: TrainConfig, *,
+                       ignore: frozenset[str] = NOT_LEARNED) -> list[tuple[str, Any, Any]]:
+    """The fields outside ``ignore`` in which a saved config differs from ``config``.
+
+    A field the saved config lacks (added to :class:`TrainConfig` later) counts
+    as its default.
+
+    Args:
+        saved: A config as :meth:`TrainConfig.to_dict` wrote it (a checkpoint's, an
+            agent file's).
+        config: The config to compare it with.
+        ignore: Fields whose values may differ.
+
+    Returns:
+        ``(field, saved value, value in config)`` per differing field, in field order.
+
+    Example:
+        >>> saved = TrainConfig(lr=1e-3, log_every_frames=10).to_dict()
+        >>> config_differences(saved, TrainConfig(lr=1e-4))
+        [('lr', 0.001, 0.0001)]
+        >>> config_differences(saved, TrainConfig(lr=1e-3), ignore=frozenset())
+        [('log_every_frames', 10, 5000)]
+    """
+    defaults = TrainConfig().to_dict()
+    return [(k, saved.get(k, defaults[k]), v) for k, v in config.to_dict().items()
+            if k not in ignore and saved.get(k, defaults[k]) != v]
 
 
 #: Preset name -> field values (fields left out keep the TrainConfig defaults).

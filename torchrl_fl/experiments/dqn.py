@@ -26,7 +26,7 @@ can be hundreds of MB); otherwise, after resuming, learning waits until the
 buffer holds ``init_random_frames`` transitions again, collected with the
 restored epsilon. The run folder, the CPU settings and the rest of resuming are
 the loop's (:mod:`~torchrl_fl.experiments.training`); only the fields in
-:data:`RESUMABLE_FIELDS` may differ from the checkpoint's config.
+:data:`~torchrl_fl.experiments.config.RESUMABLE_FIELDS` may differ from the checkpoint's config.
 """
 
 from __future__ import annotations
@@ -47,11 +47,10 @@ from torchrl_fl.experiments import training
 from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import is_atari
-from torchrl_fl.experiments.fields import RESUMABLE_FIELDS
-from torchrl_fl.experiments.options import setting
+from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.training import EpisodeCostMultiplier, LossWindow
 
-__all__ = ["RESUMABLE_FIELDS", "DQNLearner", "epsilon_at", "greedy_actor", "train"]
+__all__ = ["DQNLearner", "epsilon_at", "greedy_actor", "train"]
 
 logger = logging.getLogger(__name__)
 
@@ -255,8 +254,9 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
     Raises:
         ConfigError: If the config has a learned potential with worker processes,
             the checkpoint's config differs in a field outside
-            :data:`RESUMABLE_FIELDS`, the device is not available, the game's
-            observations do not fit its network, or the logger is unavailable
+            :data:`~torchrl_fl.experiments.config.RESUMABLE_FIELDS`, the device is not
+            available, the game's observations do not fit its network, or the logger is
+            unavailable
             (all before any file is written).
         ValueError: If the game or a constraint is unknown or does not fit.
 

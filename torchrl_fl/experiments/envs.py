@@ -73,8 +73,8 @@ from torchrl.envs import (
 from torchrl_fl.automata import ActionAlphabet, Propositions, presets
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig, check_choice, check_int
+from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.methods import BASELINE, get_method
-from torchrl_fl.experiments.options import setting
 from torchrl_fl.games import labelings
 from torchrl_fl.games.envs import alphabet_for, register_envs_for
 from torchrl_fl.transforms import (

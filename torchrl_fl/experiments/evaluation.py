@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 
 from torchrl_fl.experiments.config import MAX_SEED, ConfigError
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
-from torchrl_fl.experiments.options import setting
+from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.recipes import load_agent
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 from torchrl_fl.modules import ConstraintEnforcer

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from torchrl_fl.automata.drawing import draw_dfa
 from torchrl_fl.errors import TorchrlFLError
-from torchrl_fl.experiments.io import atomic_write_bytes
+from torchrl_fl.experiments.files import atomic_write_bytes
 from torchrl_fl.experiments.methods import METHODS
 from torchrl_fl.experiments.results import Results, ResultsError, SummaryRow, read_results
 

@@ -349,7 +349,7 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
     Raises:
         ConfigError: If the config is not a PPO config, uses ``enforce_train`` or a
             learned potential with worker processes, the checkpoint's config differs outside
-            :data:`~torchrl_fl.experiments.fields.RESUMABLE_FIELDS`, or the device
+            :data:`~torchrl_fl.experiments.config.RESUMABLE_FIELDS`, or the device
             or logger is not available (all before any file is written).
 
     Example:

@@ -38,8 +38,8 @@ from torchrl_fl.experiments.claims import (
     format_mean,
     row_table,
 )
-from torchrl_fl.experiments.io import read_json
-from torchrl_fl.experiments.names import short_game, utc_now
+from torchrl_fl.experiments.files import read_json, utc_now
+from torchrl_fl.experiments.game_ids import short_game
 from torchrl_fl.experiments.results import SummaryRow, mean_ci
 from torchrl_fl.experiments.study import Run, Study, StudyError
 

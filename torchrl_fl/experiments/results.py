@@ -20,7 +20,7 @@ training configs, package versions, per-episode records and the summary) as
 JSON, and :func:`write_summary_csv` / :func:`write_episodes_csv` write flat
 CSV tables. Every file is written atomically (a temporary file in the same
 folder, fsynced, then :func:`os.replace`:
-:func:`~torchrl_fl.experiments.io.atomic_write_text`, as every file of a run folder), so
+:func:`~torchrl_fl.experiments.files.atomic_write_text`, as every file of a run folder), so
 a crash never leaves a partial file. :class:`ResultsError` (and its
 :class:`~torchrl_fl.experiments.checkpoint.CheckpointError`) is what every damaged
 file raises. No torch import is needed here.
@@ -43,7 +43,7 @@ from typing import Any, NamedTuple
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.checkpoint import ResultsError
-from torchrl_fl.experiments.io import atomic_write_text, read_json
+from torchrl_fl.experiments.files import atomic_write_text, read_json
 
 __all__ = [
     "SCHEMA",

@@ -36,7 +36,12 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from torchrl_fl.experiments.checkpoint import load_checkpoint, verify_checkpoint
-from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.config import (
+    RESUMABLE_FIELDS,
+    ConfigError,
+    TrainConfig,
+    config_differences,
+)
 from torchrl_fl.experiments.envs import (
     check_device,
     check_game,
@@ -44,9 +49,8 @@ from torchrl_fl.experiments.envs import (
     make_constraints,
     make_env,
 )
-from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
-from torchrl_fl.experiments.io import atomic_write, atomic_write_json
-from torchrl_fl.experiments.options import as_given, setting
+from torchrl_fl.experiments.files import atomic_write, atomic_write_json
+from torchrl_fl.experiments.flags import as_given, setting
 from torchrl_fl.transforms import PotentialShaping
 
 __all__ = [
@@ -154,7 +158,7 @@ def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
     ``env`` is closed and ``num_workers`` collectors rebuild it from ``factory``:
     worker processes (``MultiSyncCollector``, batches concatenated along the env
     dim: ``[workers * envs, steps]``) or, with ``collector="ray"``, Ray actors
-    (:func:`~torchrl_fl.experiments.distributed.ray_collector`:
+    (:func:`~torchrl_fl.experiments.ray_collection.ray_collector`:
     ``[workers, envs, steps]``). Either way each iteration is collected after the
     previous one was handed back, so a caller that runs ``update_policy_weights_()``
     before asking for the next batch gets one collected with its latest weights.
@@ -176,8 +180,8 @@ def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
         return Collector(env, policy, track_traj_ids=False, **common)
     env.close()
     fns = [functools.partial(factory, i) for i in range(config.num_workers)]
-    if config.collector == "ray":  # remote collectors as Ray actors (experiments.distributed)
-        from torchrl_fl.experiments.distributed import ray_collector
+    if config.collector == "ray":  # remote collectors as Ray actors (experiments.ray_collection)
+        from torchrl_fl.experiments.ray_collection import ray_collector
 
         return ray_collector(fns, policy, frames_per_batch=config.frames_per_batch,
                              total_frames=config.total_frames, collector_kwargs=dict(
@@ -384,7 +388,7 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
         raise ConfigError(f"{setting('log', 'tensorboard')} needs the tensorboard package (pip "
                           f"install tensorboard); use {setting('log', 'csv')} otherwise.")
     if config.collector == "ray":
-        from torchrl_fl.experiments.ray_backend import require_ray
+        from torchrl_fl.experiments.ray_sweep import require_ray
 
         require_ray("collector")  # says how to install it, before a file is written
     note = rounding_note(config)

@@ -37,9 +37,9 @@ from torchrl_fl.experiments.config import (
     check_float,
     check_int,
 )
-from torchrl_fl.experiments.io import read_json
-from torchrl_fl.experiments.names import short_game, slug
-from torchrl_fl.experiments.options import flat_hints
+from torchrl_fl.experiments.files import read_json
+from torchrl_fl.experiments.flags import flat_hints
+from torchrl_fl.experiments.game_ids import short_game, slug
 
 __all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 

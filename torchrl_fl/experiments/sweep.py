@@ -10,7 +10,7 @@ work that is missing:
 
 1. **train** each run on one of ``jobs`` worker processes (each with one torch
    thread), or as a Ray task on a local Ray or a cluster (``backend="ray"``,
-   :mod:`~torchrl_fl.experiments.ray_backend`), resuming a killed run from its
+   :mod:`~torchrl_fl.experiments.ray_sweep`), resuming a killed run from its
    checkpoint (:func:`~torchrl_fl.experiments.recipes.train`);
 2. **evaluate** each trained agent with and without the enforcer (the paper's
    protocol, :func:`~torchrl_fl.experiments.evaluation.evaluate_runs`) and write
@@ -87,19 +87,26 @@ from typing import Any
 
 from torchrl_fl.experiments.checkpoint import CheckpointError, ResultsError, load_checkpoint
 from torchrl_fl.experiments.claims import EndOfTrainingTable, evaluate_claims, row_table
-from torchrl_fl.experiments.config import ConfigError, TrainConfig, check_choice, check_int
-from torchrl_fl.experiments.fields import RESUMABLE_FIELDS, config_differences
-from torchrl_fl.experiments.io import (
+from torchrl_fl.experiments.config import (
+    RESUMABLE_FIELDS,
+    ConfigError,
+    TrainConfig,
+    check_choice,
+    check_int,
+    config_differences,
+)
+from torchrl_fl.experiments.files import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     check_writable,
     read_json,
     remove_stale_temp_files,
+    utc_now,
 )
-from torchrl_fl.experiments.names import slug, utc_now
+from torchrl_fl.experiments.game_ids import slug
 from torchrl_fl.experiments.plot import learning_curves_figure, make_figure, save_figure
-from torchrl_fl.experiments.ray_backend import BACKENDS, require_ray, run_on_ray
+from torchrl_fl.experiments.ray_sweep import BACKENDS, require_ray, run_on_ray
 from torchrl_fl.experiments.report import (
     end_of_training_table,
     read_curve,
@@ -762,7 +769,7 @@ def run_sweep(
             covers every agent file of the study.
         dry_run: Only report each run's status (nothing is trained or written).
         backend: ``"local"`` (worker processes on this machine) or ``"ray"`` (one Ray
-            task per run, with ``study.resources``; :mod:`~torchrl_fl.experiments.ray_backend`).
+            task per run, with ``study.resources``; :mod:`~torchrl_fl.experiments.ray_sweep`).
             Both give the same guarantees: finished runs skipped, partial ones resumed,
             a run never trained twice at once, aggregation after each finished run.
         address: The Ray cluster to join (``"auto"``, ``"HOST:PORT"``); ``None`` starts a

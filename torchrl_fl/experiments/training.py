@@ -27,7 +27,7 @@ learner's state, the frame and update counters, the RNG states and a learned
 potential (which trains inside the envs, so it needs ``num_workers=0``);
 ``metrics.csv`` rows past the checkpoint are dropped, and the envs restart from
 new episodes (:func:`env_seed`). Only the fields in
-:data:`~torchrl_fl.experiments.fields.RESUMABLE_FIELDS` may differ from the
+:data:`~torchrl_fl.experiments.config.RESUMABLE_FIELDS` may differ from the
 checkpoint's config.
 
 **CPU settings.** During :func:`train`, torch uses ``num_threads`` threads and
@@ -60,7 +60,7 @@ from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments import runs
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import make_constraints
-from torchrl_fl.experiments.io import atomic_save
+from torchrl_fl.experiments.files import atomic_save
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.objectives import LagrangeMultiplier

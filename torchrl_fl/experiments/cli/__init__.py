@@ -3,7 +3,7 @@
 Each subcommand is a dataclass of arguments and one call into the library
 (:data:`COMMANDS`), so everything the CLI does is also a Python API. The
 parser is generated from those dataclasses
-(:mod:`torchrl_fl.experiments.options`): each field is one option, with its
+(:mod:`torchrl_fl.experiments.flags`): each field is one option, with its
 flag from the name, its type and default, and the docstring under it as its
 help; a new field of ``TrainConfig`` is a ``train`` flag with no other edit.
 
@@ -74,7 +74,7 @@ from torchrl_fl.experiments.cli.progress import PROG, one_line
 from torchrl_fl.experiments.cli.run import cmd_run, run_args, run_spelling
 from torchrl_fl.experiments.cli.sweep import cmd_sweep
 from torchrl_fl.experiments.cli.train import cmd_evaluate, cmd_plot, cmd_train
-from torchrl_fl.experiments.options import (
+from torchrl_fl.experiments.flags import (
     add_options,
     flag_spelling,
     from_namespace,

@@ -1,6 +1,6 @@
 """The arguments of every ``torchrl-fl`` command, one dataclass each, and :class:`UsageError`.
 
-Each field is one option of its command (:mod:`torchrl_fl.experiments.options`):
+Each field is one option of its command (:mod:`torchrl_fl.experiments.flags`):
 the flag comes from its name, the argparse type from its type, and the help from
 the docstring under it.
 """
@@ -13,8 +13,8 @@ from typing import Any, Literal
 from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
+from torchrl_fl.experiments.flags import option
 from torchrl_fl.experiments.methods import BASELINE, DFA_ONEHOT
-from torchrl_fl.experiments.options import option
 
 __all__ = [
     "ConstraintsDescribeArgs",

@@ -1,7 +1,7 @@
 """Checks that several ``torchrl-fl`` commands run on their arguments before any work.
 
 Each raises :class:`~torchrl_fl.experiments.cli.arguments.UsageError` (or the
-:class:`~torchrl_fl.experiments.io.DestinationError` of an output path) with the
+:class:`~torchrl_fl.experiments.files.DestinationError` of an output path) with the
 flag in its message, so a bad argument is one line and nothing is trained or written.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments.cli.arguments import UsageError
 from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.io import check_writable
+from torchrl_fl.experiments.files import check_writable
 
 __all__ = [
     "check_destination",
@@ -53,7 +53,7 @@ def check_destination(path: str | os.PathLike, what: str, *, folder: bool = Fals
     """Refuse an output path that cannot be created and written, before any work is done.
 
     Every command's destinations go through this one helper
-    (:func:`~torchrl_fl.experiments.io.check_writable`, which tries the path
+    (:func:`~torchrl_fl.experiments.files.check_writable`, which tries the path
     and leaves no trace).
 
     Args:

@@ -16,7 +16,7 @@ from torchrl_fl.experiments.cli.arguments import (
     UsageError,
 )
 from torchrl_fl.experiments.cli.checks import check_destination, check_game_constraints
-from torchrl_fl.experiments.io import atomic_write_text
+from torchrl_fl.experiments.files import atomic_write_text
 from torchrl_fl.experiments.plot import save_figure
 
 __all__ = ["cmd_constraints_describe", "cmd_constraints_list"]

@@ -31,9 +31,8 @@ from torchrl_fl.experiments.cli.progress import (
     quiet_logger,
 )
 from torchrl_fl.experiments.cli.train import write_outputs
-from torchrl_fl.experiments.config import TrainConfig
-from torchrl_fl.experiments.fields import config_differences
-from torchrl_fl.experiments.options import flag_spelling, from_namespace
+from torchrl_fl.experiments.config import TrainConfig, config_differences
+from torchrl_fl.experiments.flags import flag_spelling, from_namespace
 from torchrl_fl.experiments.results import ResultsError, format_table, read_results
 from torchrl_fl.experiments.sweep import train_parallel
 

@@ -24,7 +24,7 @@ from torchrl_fl.experiments.cli.progress import (
     print_notes,
     quiet_logger,
 )
-from torchrl_fl.experiments.io import read_json
+from torchrl_fl.experiments.files import read_json
 from torchrl_fl.experiments.results import format_table, read_results
 from torchrl_fl.experiments.study import Study, load_study
 from torchrl_fl.experiments.sweep import (

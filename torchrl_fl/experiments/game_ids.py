@@ -1,4 +1,4 @@
-"""Names and times shared by the study, sweep and report modules.
+"""Game ids as file name parts and as short names (in run folders, tables and figures).
 
 Example:
     >>> slug("MinAtar/Breakout-v1"), short_game("MinAtar/Breakout-v1")
@@ -8,9 +8,8 @@ Example:
 from __future__ import annotations
 
 import re
-from datetime import datetime, timezone
 
-__all__ = ["short_game", "slug", "utc_now"]
+__all__ = ["short_game", "slug"]
 
 
 def slug(game: str) -> str:
@@ -32,7 +31,3 @@ def short_game(game: str) -> str:
     """
     return re.sub(r"-v\d+$", "", game.rsplit("/", 1)[-1])
 
-
-def utc_now() -> str:
-    """The current UTC time, ISO 8601 to the second (``2026-01-01T00:00:00+00:00``)."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")

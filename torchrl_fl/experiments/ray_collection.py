@@ -15,7 +15,7 @@ policy's weights (and buffers: epsilon, the enforcer's tables) to every actor
 through TorchRL's ``RayWeightSyncScheme``.
 
 The actors run wherever the Ray cluster has a free CPU: on this machine's Ray
-(started on demand, :data:`~torchrl_fl.experiments.ray_backend.LOCAL_RAY`, with
+(started on demand, :data:`~torchrl_fl.experiments.ray_sweep.LOCAL_RAY`, with
 one CPU per worker), on the cluster named by the ``RAY_ADDRESS`` environment
 variable, or, inside a sweep on the Ray backend, on the cluster the sweep's task
 runs on (the agent's task holds its own CPUs; each collector actor asks for one more).
@@ -30,8 +30,8 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from torchrl_fl.experiments.config import ConfigError
-from torchrl_fl.experiments.options import setting
-from torchrl_fl.experiments.ray_backend import LOCAL_RAY, require_ray, routed_token_notice
+from torchrl_fl.experiments.flags import setting
+from torchrl_fl.experiments.ray_sweep import LOCAL_RAY, require_ray, routed_token_notice
 
 __all__ = ["ray_collector", "ray_init_config"]
 
@@ -46,7 +46,7 @@ def ray_init_config(num_cpus: int) -> dict[str, Any]:
 
     Returns:
         ``ray.init`` keyword arguments: the cluster at ``$RAY_ADDRESS`` when it is
-        set, else a small local Ray (:data:`~torchrl_fl.experiments.ray_backend.LOCAL_RAY`).
+        set, else a small local Ray (:data:`~torchrl_fl.experiments.ray_sweep.LOCAL_RAY`).
     """
     address = os.environ.get("RAY_ADDRESS")
     if address:

@@ -1,4 +1,4 @@
-"""File I/O of the application: atomic writes and checked JSON reads.
+"""The application's files: atomic writes, checked JSON reads, their timestamps.
 
 Every file the application writes goes through :func:`atomic_write`: a
 temporary file in the destination folder (named ``.<name>.<pid>.<random>.tmp``
@@ -12,7 +12,8 @@ mode of the file it replaces, else ``0o666`` less the umask (not the ``0o600``
 of a temporary file). :func:`read_json` turns a missing, unreadable or invalid
 file into the caller's error class; :func:`check_writable` tries a destination
 before any work, so a path that cannot be created or written is refused in one
-line rather than after the work it would have kept.
+line rather than after the work it would have kept. :func:`utc_now` is the
+timestamp written into files (sessions, reports).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import stat
 import tempfile
 import time
 from collections.abc import Callable, Mapping
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, Any
 
@@ -40,6 +42,7 @@ __all__ = [
     "check_writable",
     "read_json",
     "remove_stale_temp_files",
+    "utc_now",
 ]
 
 # ``.<name>.<pid>.<random>.tmp``: the pid of the writer, so a stale one can be told apart.
@@ -226,7 +229,7 @@ def check_writable(path: str | os.PathLike, what: str = "Output path", *,
         >>> check_writable("/proc/runs", "--output-dir", folder=True)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_fl.experiments.io.DestinationError: --output-dir '/proc/runs': cannot create ...
+        torchrl_fl.experiments.files.DestinationError: --output-dir '/proc/runs': cannot create ...
     """
     kind = "folder" if folder else "file"
     if not str(path).strip():
@@ -403,3 +406,8 @@ def read_json(
         raise error(f"{what} {str(path)!r} cannot be read ({err.strerror or err}){then}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise error(f"{what} {str(path)!r} is not valid JSON ({err}){then}") from None
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second (``2026-01-01T00:00:00+00:00``)."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")

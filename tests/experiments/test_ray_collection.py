@@ -16,8 +16,8 @@ from torchrl.modules import EGreedyModule
 
 from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
-from torchrl_fl.experiments.distributed import ray_collector
 from torchrl_fl.experiments.envs import make_constraints, make_env
+from torchrl_fl.experiments.ray_collection import ray_collector
 
 GAME = "MinAtar/Breakout-v1"
 WORKERS, ENVS, STEPS = 2, 2, 24
@@ -27,7 +27,7 @@ KWARGS = dict(track_traj_ids=False, auto_register_policy_transforms=False, env_d
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    from torchrl_fl.experiments.ray_backend import LOCAL_RAY
+    from torchrl_fl.experiments.ray_sweep import LOCAL_RAY
 
     if ray.is_initialized():
         ray.shutdown()

@@ -46,7 +46,7 @@ import socket
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from torchrl_fl.experiments.options import setting
+from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.study import Resources, StudyError
 
 __all__ = ["BACKENDS", "LOCAL_RAY", "ray_session", "require_ray", "routed_token_notice",
@@ -105,7 +105,7 @@ def require_ray(needed_by: str = "backend") -> Any:
         needed_by: The setting whose value ``"ray"`` asks for Ray (``"backend"`` of a
             sweep, ``"collector"`` of a run): the message offers its ``"local"`` value
             instead, spelled as its user gives it
-            (:func:`~torchrl_fl.experiments.options.setting`).
+            (:func:`~torchrl_fl.experiments.flags.setting`).
 
     Returns:
         The imported ``ray`` package.

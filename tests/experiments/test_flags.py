@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 import pytest
 
-from torchrl_fl.experiments.options import add_options, field_docs, from_namespace, option
+from torchrl_fl.experiments.flags import add_options, field_docs, from_namespace, option
 
 
 @dataclasses.dataclass

@@ -49,7 +49,7 @@ def study_dict(base: Path, **changes) -> dict:
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A local Ray of 2 CPUs for the module (the sweeps find it initialised and use it)."""
-    from torchrl_fl.experiments.ray_backend import LOCAL_RAY
+    from torchrl_fl.experiments.ray_sweep import LOCAL_RAY
 
     if ray.is_initialized():
         ray.shutdown()
@@ -229,7 +229,7 @@ def _assigned(_: object) -> dict:
 
 
 def test_tasks_get_the_study_resources(ray_cluster):
-    from torchrl_fl.experiments.ray_backend import run_on_ray
+    from torchrl_fl.experiments.ray_sweep import run_on_ray
 
     got = []
     run_on_ray(_assigned, [0, 1], lambda i, ok, value: got.append((i, ok, value)),
@@ -247,7 +247,7 @@ def _interval(_: object) -> tuple[float, float]:
 
 def test_tasks_with_actors_leave_cpus_for_them(ray_cluster):
     """With 1 CPU per task and 1 per task's actors, a 2-CPU Ray runs one task at a time."""
-    from torchrl_fl.experiments.ray_backend import run_on_ray
+    from torchrl_fl.experiments.ray_sweep import run_on_ray
 
     spans = {}
     run_on_ray(_interval, [0, 1, 2], lambda i, ok, value: spans.update({i: value}),
@@ -268,7 +268,7 @@ def _fails(item: int) -> int:
 
 
 def test_a_failing_task_is_reported_with_its_own_error(ray_cluster):
-    from torchrl_fl.experiments.ray_backend import run_on_ray
+    from torchrl_fl.experiments.ray_sweep import run_on_ray
 
     got = {}
     run_on_ray(_fails, [0, 1, 2], lambda i, ok, value: got.update({i: (ok, value)}))
@@ -374,9 +374,9 @@ def test_cli_address_needs_the_ray_backend(tmp_path, capsys):
 def test_ray_token_notice_is_routed_and_other_records_pass():
     import logging
 
-    from torchrl_fl.experiments import ray_backend
+    from torchrl_fl.experiments import ray_sweep
 
-    auth = logging.getLogger(ray_backend._AUTH_LOGGER)
+    auth = logging.getLogger(ray_sweep._AUTH_LOGGER)
     seen: list[str] = []
 
     class Keep(logging.Handler):
@@ -384,7 +384,7 @@ def test_ray_token_notice_is_routed_and_other_records_pass():
             seen.append(f"{record.name} {record.levelname} {record.getMessage()}")
 
     keep = Keep()
-    ours = logging.getLogger("torchrl_fl.experiments.ray_backend")
+    ours = logging.getLogger("torchrl_fl.experiments.ray_sweep")
     auth.addHandler(keep)
     ours.addHandler(keep)
     level = ours.level
@@ -393,7 +393,7 @@ def test_ray_token_notice_is_routed_and_other_records_pass():
               "to opt out.")
     problem = "Token authentication is enabled but no token was found."
     try:
-        with ray_backend.routed_token_notice():
+        with ray_sweep.routed_token_notice():
             auth.warning(notice)
             auth.warning(problem)
             auth.error(notice)
@@ -402,14 +402,14 @@ def test_ray_token_notice_is_routed_and_other_records_pass():
         auth.removeHandler(keep)
         ours.removeHandler(keep)
         ours.setLevel(level)
-    assert seen == [f"torchrl_fl.experiments.ray_backend INFO Ray: {notice}",
-                    f"{ray_backend._AUTH_LOGGER} WARNING {problem}",
-                    f"{ray_backend._AUTH_LOGGER} ERROR {notice}",
-                    f"{ray_backend._AUTH_LOGGER} WARNING {notice}"]
+    assert seen == [f"torchrl_fl.experiments.ray_sweep INFO Ray: {notice}",
+                    f"{ray_sweep._AUTH_LOGGER} WARNING {problem}",
+                    f"{ray_sweep._AUTH_LOGGER} ERROR {notice}",
+                    f"{ray_sweep._AUTH_LOGGER} WARNING {notice}"]
 
 
 def test_a_local_ray_starts_without_the_token_notice():
-    program = ("from torchrl_fl.experiments.ray_backend import ray_session\n"
+    program = ("from torchrl_fl.experiments.ray_sweep import ray_session\n"
                "with ray_session(num_cpus=1) as ray:\n"
                "    print(ray.is_initialized())\n")
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_MODE")}
