@@ -19,7 +19,7 @@ from torchrl_fl.experiments.claims import (
     evaluate_claims,
     register_claim,
 )
-from torchrl_fl.experiments.methods import METHODS
+from torchrl_fl.experiments.methods import REGISTRY
 from torchrl_fl.experiments.report import render_report
 from torchrl_fl.experiments.results import EpisodeRecord, aggregate
 from torchrl_fl.experiments.study import Study, StudyError, load_study
@@ -118,7 +118,7 @@ def test_generic_code_names_no_method_and_no_game():
     package = ROOT / "torchrl_fl" / "experiments"
     for path in sorted(package.rglob("*.py")):
         if path.name != "methods.py":
-            assert not _literals(path) & set(METHODS), path.name
+            assert not _literals(path) & set(REGISTRY), path.name
     games = re.compile(r"Breakout|Seaquest|SpaceInvaders|Space Invaders")
     for name in ("report.py", "sweep.py", "study.py"):
         assert not [s for s in _literals(package / name) if games.search(s)
@@ -127,7 +127,7 @@ def test_generic_code_names_no_method_and_no_game():
     for judge in {c.judge for c in CLAIMS.values()}:
         source = ast.get_source_segment(Path(claims_module.__file__).read_text(),
                                         _function_node(judge.__name__))
-        assert not games.search(source) and not any(f'"{m}"' in source for m in METHODS)
+        assert not games.search(source) and not any(f'"{m}"' in source for m in REGISTRY)
 
 
 def _function_node(name: str) -> ast.FunctionDef:

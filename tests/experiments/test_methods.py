@@ -8,7 +8,7 @@ from torchrl_fl.experiments import config, plot
 from torchrl_fl.experiments.methods import (
     AUGMENTATIONS,
     BASELINE,
-    METHODS,
+    REGISTRY,
     Method,
     UnknownMethodError,
     get_method,
@@ -19,17 +19,17 @@ from torchrl_fl.experiments.methods import (
 def test_the_paper_methods_in_order():
     assert method_names() == ("baseline", "no-augmentation", "action-history", "dfa-onehot",
                               "dfa-embedding", "masked", "lagrangian")
-    paper = [m for m in METHODS.values() if not (m.mask or m.lagrangian)]
+    paper = [m for m in REGISTRY.values() if not (m.mask or m.lagrangian)]
     assert [m.name for m in paper if not m.shaping] == [BASELINE.name]
     assert [m.augmentation for m in paper] == [None, None, *AUGMENTATIONS]
     assert all(set(m.algos) == {"dqn", "ppo"} for m in paper)
-    assert [(m.name, m.shaping, m.algos) for m in METHODS.values() if m.mask or m.lagrangian] == [
+    assert [(m.name, m.shaping, m.algos) for m in REGISTRY.values() if m.mask or m.lagrangian] == [
         ("masked", False, ("dqn", "ppo")), ("lagrangian", False, ("dqn", "ppo"))]
 
 
 def test_config_reads_the_registry():
     assert config.METHODS == method_names()
-    for m in METHODS.values():
+    for m in REGISTRY.values():
         assert config.TrainConfig(method=m.name, algo=m.algos[0]).shaping is m.shaping
     with pytest.raises(config.ConfigError, match="needs at least one constraint"):
         config.TrainConfig(method="no-augmentation", constraints=())
@@ -37,9 +37,9 @@ def test_config_reads_the_registry():
 
 
 def test_plots_draw_each_method_as_declared():
-    assert plot.METHOD_STYLES == {m.name: (m.marker, m.colour) for m in METHODS.values()}
-    assert len({m.marker for m in METHODS.values()}) == len(METHODS)
-    assert len({m.colour for m in METHODS.values()}) == len(METHODS)
+    assert plot.METHOD_STYLES == {m.name: (m.marker, m.colour) for m in REGISTRY.values()}
+    assert len({m.marker for m in REGISTRY.values()}) == len(REGISTRY)
+    assert len({m.colour for m in REGISTRY.values()}) == len(REGISTRY)
 
 
 def test_a_method_is_checked_and_looked_up():

@@ -4,13 +4,13 @@ A :class:`Method` says whether training adds the constraints' penalty to the
 reward (*shaping*), what the network is given besides the observation
 (*augmentation*), whether actions are masked in training (*mask*), whether the
 cost is constrained by a learned Lagrange multiplier (*lagrangian*), which
-recipes can train it (*algos*), and how figures draw it. :data:`METHODS` holds
+recipes can train it (*algos*), and how figures draw it. :data:`REGISTRY` holds
 the paper's five (section 4 and 5.2), then masked training and the Lagrangian,
 in the order tables and figures list them; the config, the envs, the recipes,
 the plots and the claims read them from here.
 
 Example:
-    >>> [m.name for m in METHODS.values() if m.shaping and m.augmentation is None]
+    >>> [m.name for m in REGISTRY.values() if m.shaping and m.augmentation is None]
     ['no-augmentation']
     >>> get_method("dfa-onehot").augmentation
     'one-hot'
@@ -24,7 +24,7 @@ from torchrl_fl.errors import TorchrlFLError
 
 __all__ = [
     "ACTION_HISTORY", "AUGMENTATIONS", "BASELINE", "DFA_EMBEDDING", "DFA_ONEHOT", "LAGRANGIAN",
-    "MASKED", "METHODS", "NO_AUGMENTATION", "PAPER_METHODS", "Method", "UnknownMethodError",
+    "MASKED", "REGISTRY", "NO_AUGMENTATION", "PAPER_METHODS", "Method", "UnknownMethodError",
     "get_method", "method_names",
 ]
 
@@ -34,7 +34,7 @@ AUGMENTATIONS: tuple[str, ...] = ("history", "one-hot", "embedding")
 
 
 class UnknownMethodError(TorchrlFLError, KeyError):
-    """A method name that is not in :data:`METHODS` (also a :class:`KeyError`)."""
+    """A method name that is not in :data:`REGISTRY` (also a :class:`KeyError`)."""
 
     __str__ = BaseException.__str__  # the message as written (KeyError would quote it)
 
@@ -97,8 +97,9 @@ LAGRANGIAN = Method(name="lagrangian", summary="no shaping, violations per episo
                     shaping=False, augmentation=None, marker="*", colour="#8c564b",
                     lagrangian=True)
 
-#: Every method by name, in the order tables and figures list them.
-METHODS: dict[str, Method] = {m.name: m for m in (
+#: Every method by name, in the order tables and figures list them (their names alone are
+#: :data:`torchrl_fl.experiments.config.METHODS`).
+REGISTRY: dict[str, Method] = {m.name: m for m in (
     BASELINE, NO_AUGMENTATION, ACTION_HISTORY, DFA_ONEHOT, DFA_EMBEDDING, MASKED, LAGRANGIAN)}
 
 #: The paper's five methods (sections 4 and 5.2), the matrix of its study.
@@ -107,13 +108,13 @@ PAPER_METHODS: tuple[str, ...] = tuple(
 
 
 def method_names() -> tuple[str, ...]:
-    """The names of :data:`METHODS`, in order.
+    """The names of :data:`REGISTRY`, in order.
 
     Example:
         >>> method_names()[0]
         'baseline'
     """
-    return tuple(METHODS)
+    return tuple(REGISTRY)
 
 
 def get_method(name: str) -> Method:
@@ -127,7 +128,7 @@ def get_method(name: str) -> Method:
         False
     """
     try:
-        return METHODS[name]
+        return REGISTRY[name]
     except KeyError:
         raise UnknownMethodError(
             f"Unknown method {name!r}; expected one of {method_names()}.") from None

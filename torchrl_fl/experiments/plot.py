@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 from torchrl_fl.automata.drawing import draw_dfa
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.files import atomic_write_bytes
-from torchrl_fl.experiments.methods import METHODS
+from torchrl_fl.experiments.methods import REGISTRY
 from torchrl_fl.experiments.results import Results, ResultsError, SummaryRow, read_results
 
 if TYPE_CHECKING:
@@ -40,7 +40,7 @@ __all__ = ["ENFORCER_GID", "METHOD_STYLES", "draw_dfa", "figure_size", "learning
            "make_figure", "plot_results", "save_figure"]
 
 METHOD_STYLES: dict[str, tuple[str, str]] = {
-    m.name: (m.marker, m.colour) for m in METHODS.values()}
+    m.name: (m.marker, m.colour) for m in REGISTRY.values()}
 """Marker and colour of each training method; other methods cycle through spares."""
 
 _SPARE_STYLES = (("P", "#9467bd"), ("*", "#8c564b"), ("h", "#e377c2"), ("<", "#17becf"))
