@@ -57,7 +57,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper
 
 from torchrl_fl.automata import presets
-from torchrl_fl.experiments import runs
+from torchrl_fl.experiments import training
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import make_constraints
 from torchrl_fl.experiments.ppo import make_ppo_agent
@@ -187,7 +187,7 @@ def collection_ms(config: TrainConfig, batches: int) -> dict[str, float]:
     torch.set_flush_denormal(True)
     pure = PurePPO(config)
     constraints = make_constraints(config)
-    factory = runs.EnvFactory(config, constraints, config.seed)
+    factory = training.EnvFactory(config, constraints, config.seed)
     env = factory()
     agent = make_ppo_agent(config, env, constraints)
     bare = GymWrapper(gym.vector.SyncVectorEnv(
@@ -198,7 +198,7 @@ def collection_ms(config: TrainConfig, batches: int) -> dict[str, float]:
         "torchrl": Collector(bare, agent.policy, frames_per_batch=config.frames_per_batch,
                              total_frames=-1, track_traj_ids=False,
                              auto_register_policy_transforms=False),
-        "recipe": runs.make_collector(config, factory, env, agent.collection_policy),
+        "recipe": training.make_collector(config, factory, env, agent.collection_policy),
     }
     out = {"pure": _ms_per_batch(pure.collect, batches)}
     for name, collector in collectors.items():

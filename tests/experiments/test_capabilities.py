@@ -24,7 +24,7 @@ from torchrl_fl import TorchrlFLError
 from torchrl_fl import capabilities as library
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments import capabilities as app
-from torchrl_fl.experiments import recipes, runs
+from torchrl_fl.experiments import recipes, training
 from torchrl_fl.experiments.agents import make_agent
 from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import make_constraints
@@ -107,7 +107,7 @@ def test_a_game_outside_minatar_and_the_ale_is_refused_before_any_frame(tmp_path
     rule = app.support(**app.cell_of(config))
     assert isinstance(rule, library.Refused)
     with pytest.raises(TorchrlFLError) as err:
-        runs.open_run(config, resume=False)
+        training.open_run(config, resume=False)
     assert rule.error in str(err.value) and not out.exists()
     with pytest.raises(app.CapabilityError, match="MinAtar and ALE games"):
         app.check_config(config)
@@ -115,7 +115,7 @@ def test_a_game_outside_minatar_and_the_ale_is_refused_before_any_frame(tmp_path
     config = TrainConfig(game="Breakout-v4", output_dir=str(out), **SMALL)
     assert app.support(**app.cell_of(config)) == rule
     with pytest.raises(ConfigError, match="gets the MinAtar network, which expects"):
-        runs.open_run(config, resume=False)
+        training.open_run(config, resume=False)
     assert not out.exists()
 
 
@@ -176,7 +176,7 @@ def test_exact_cells_build_and_step_as_the_replay_says(cell):
     assert app.support(kind, actor, stack, "collector", recipe) == library.Exact()
     torch.manual_seed(0)
     constraints = make_constraints(config)
-    env = runs.EnvFactory(config, constraints, seed=3)()
+    env = training.EnvFactory(config, constraints, seed=3)()
     try:
         if config.algo == "dqn":
             policy = make_agent(config, env, constraints).policy

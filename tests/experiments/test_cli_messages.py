@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from torchrl_fl.experiments import cli, runs
+from torchrl_fl.experiments import cli, training
 from torchrl_fl.experiments.cli.run import run_spelling
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.evaluation import evaluate_runs
@@ -44,7 +44,7 @@ def test_a_resume_conflict_names_no_resume(capsys, tmp_path):
     (run_dir,) = tmp_path.iterdir()
     saved = json.loads((run_dir / "config.json").read_text())
     with pytest.raises(ConfigError, match="pass resume=False to start over"):
-        runs.check_resumable(saved, TrainConfig.from_dict({**saved, "lr": 0.01}))
+        training.check_resumable(saved, TrainConfig.from_dict({**saved, "lr": 0.01}))
 
 
 def test_run_names_resume_as_another_output_dir():

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from torchrl_fl.experiments import cli, runs
+from torchrl_fl.experiments import cli, training
 from torchrl_fl.experiments.cli.progress import TrainingProgress
 from torchrl_fl.experiments.config import TrainConfig
 
@@ -25,8 +25,8 @@ def run_main(capsys, *argv):
 def test_bars_count_the_frames_that_will_run(tmp_path):
     config = TrainConfig(total_frames=1, frames_per_batch=16, num_envs=1,
                          output_dir=str(tmp_path))
-    assert runs.planned_frames(config) == 16
-    bar = runs.progress_bar(config, 0)
+    assert training.planned_frames(config) == 16
+    bar = training.progress_bar(config, 0)
     try:
         assert bar.total == 16
     finally:
@@ -36,7 +36,7 @@ def test_bars_count_the_frames_that_will_run(tmp_path):
         assert progress.bar.total == 32 and progress.totals == [16, 16]
     finally:
         progress.bar.close()
-    assert runs.rounding_note(config.replace(total_frames=32)) is None
+    assert training.rounding_note(config.replace(total_frames=32)) is None
 
 
 def test_train_rounds_up_with_one_note_and_a_bar_to_the_frames_it_trains(capsys, tmp_path):

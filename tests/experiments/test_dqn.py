@@ -210,7 +210,7 @@ def test_atomic_save_keeps_the_old_file_on_error(tmp_path):
 
 def test_worker_processes_follow_the_trained_policy(tmp_path):
     """With collector processes, weights *and* epsilon reach the workers."""
-    from torchrl_fl.experiments.runs import EnvFactory, make_collector
+    from torchrl_fl.experiments.training import EnvFactory, make_collector
 
     config = tiny(tmp_path, num_workers=1, frames_per_batch=32)
     cs = make_constraints(config)
@@ -292,17 +292,17 @@ def test_load_agent_refuses_a_device_that_is_not_here(tmp_path):
 
 def _recorded_potentials(monkeypatch) -> list:
     """The PotentialShaping transform of each training env the recipe builds, in order."""
-    from torchrl_fl.experiments import runs
+    from torchrl_fl.experiments import training
     from torchrl_fl.transforms import PotentialShaping
 
-    built, make = [], runs.EnvFactory.__call__
+    built, make = [], training.EnvFactory.__call__
 
     def recording(self, worker=0):
         env = make(self, worker)
         built.extend(t for t in env.transform if isinstance(t, PotentialShaping))
         return env
 
-    monkeypatch.setattr(runs.EnvFactory, "__call__", recording)
+    monkeypatch.setattr(training.EnvFactory, "__call__", recording)
     return built
 
 

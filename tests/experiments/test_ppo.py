@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_fl.experiments import cli, ppo, recipes, runs
+from torchrl_fl.experiments import cli, ppo, recipes, training
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.evaluation import evaluate_runs
@@ -88,7 +88,7 @@ def test_load_agent_is_the_argmax_of_the_policy_logits(tmp_path):
     assert loaded_config == config
     cs = make_constraints(config)
     env = make_env(config.game, cs, seed=0,
-                   **{**runs.env_kwargs(config, training=False), "num_envs": 1})
+                   **{**training.env_kwargs(config, training=False), "num_envs": 1})
     agent = ppo.make_ppo_agent(config, env, cs)
     agent.q_actor.load_state_dict(torch.load(run / "final.pt", weights_only=True)["model"])
     td = env.rollout(20, break_when_any_done=False)
@@ -133,7 +133,7 @@ def test_bad_ppo_settings_are_clear_errors(tmp_path):
 def test_the_mask_is_stored_in_the_rollout_with_the_action(tmp_path):
     config = _config(tmp_path, method="masked")
     cs = make_constraints(config)
-    env = runs.EnvFactory(config, cs, 0)()
+    env = training.EnvFactory(config, cs, 0)()
     agent = ppo.make_ppo_agent(config, env, cs)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(50, agent.policy, break_when_any_done=False)
@@ -151,7 +151,7 @@ def test_the_one_pass_loss_equals_the_standard_two_pass_loss(tmp_path, method):
 
     config = _config(tmp_path, method=method)
     cs = make_constraints(config)
-    env = runs.EnvFactory(config, cs, 0)()
+    env = training.EnvFactory(config, cs, 0)()
     learner = ppo.PPOLearner(config, env, cs)
     agent = learner.agent
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
@@ -249,7 +249,7 @@ def test_masked_ppo_with_a_state_conditioned_constraint_samples_and_updates_unde
     config = _config(tmp_path, method="masked", game="MinAtar/SpaceInvaders-v1",
                      constraints=("si-no-blind-fire",))
     cs = make_constraints(config)
-    env = runs.EnvFactory(config, cs, 0)()
+    env = training.EnvFactory(config, cs, 0)()
     learner = ppo.PPOLearner(config, env, cs)
     agent = learner.agent
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):

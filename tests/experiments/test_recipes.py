@@ -49,7 +49,7 @@ def test_masked_dqn_is_the_enforcer_in_training():
 
 
 def test_both_recipes_add_the_potential_in_training_only():
-    from torchrl_fl.experiments import runs
+    from torchrl_fl.experiments import training
     from torchrl_fl.experiments.envs import make_constraints, make_env
     from torchrl_fl.transforms import PotentialShaping
 
@@ -57,8 +57,8 @@ def test_both_recipes_add_the_potential_in_training_only():
         config = TrainConfig(algo=algo, potential="distance", penalty=-4.0, num_envs=2,
                              frames_per_batch=8)
         cs = make_constraints(config)
-        for training, expected in ((True, 1), (False, 0)):
-            env = make_env(config.game, cs, **runs.env_kwargs(config, training=training))
+        for in_training, expected in ((True, 1), (False, 0)):
+            env = make_env(config.game, cs, **training.env_kwargs(config, training=in_training))
             found = [t for t in env.transform if isinstance(t, PotentialShaping)]
             assert len(found) == expected
             if found:

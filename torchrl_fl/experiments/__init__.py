@@ -4,8 +4,8 @@ Everything that serves the paper's experiments lives here and nowhere else:
 
 - training: the config in sections and its presets (``config``), the training
   methods (``methods``), env stacks (``envs``) and networks (``agents``), the one
-  training loop (``training``) over its learners (``dqn``, ``ppo``), the parts of a
-  run it calls (``runs``), one entry point (``recipes``, whose ``train`` and
+  training loop and the parts of a run (``training``) over its learners (``dqn``,
+  ``ppo``), one entry point (``recipes``, whose ``train`` and
   ``load_agent`` this package exports), distributed collection through TorchRL's
   ``RayCollector`` (``ray_collection``), checkpoints (``checkpoint``);
 - results: the evaluation protocol (``evaluation``), statistics and results files

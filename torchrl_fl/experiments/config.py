@@ -543,9 +543,13 @@ class TrainConfig:
             >>> TrainConfig().to_dict()["constraints"]
             ['no-1d-dithering']
         """
-        out = {name: self.value(name) for name in _FILE_ORDER}
-        out["constraints"] = list(self.constraints)
-        return out
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key in SECTIONS:
+            section_ = values.pop(key)
+            values.update({f.name: getattr(section_, f.name)
+                           for f in dataclasses.fields(section_)})
+        values["constraints"] = list(self.constraints)
+        return {name: values[name] for name in _FILE_ORDER}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:

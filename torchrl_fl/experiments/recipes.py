@@ -28,7 +28,7 @@ from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_fl.experiments import runs
+from torchrl_fl.experiments import training
 from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ALGOS, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
@@ -105,11 +105,11 @@ def load_agent(
     final, ckpt = run_dir / "final.pt", run_dir / "checkpoint.pt"
     if not final.exists() and not ckpt.exists():
         raise CheckpointError(f"{run_dir} has no final.pt or checkpoint.pt: expected a run "
-                              f"folder written by {runs.train_command()}.")
+                              f"folder written by {training.train_command()}.")
     saved = load_checkpoint(final if final.exists() else ckpt, device=device)
     config = TrainConfig.from_dict(saved["config"])
     constraints = make_constraints(config)
-    env = make_env(config.game, constraints, **{**runs.env_kwargs(config, training=False),
+    env = make_env(config.game, constraints, **{**training.env_kwargs(config, training=False),
                                                 "num_envs": 1})
     try:
         actor = recipe_module(config.algo).greedy_actor(

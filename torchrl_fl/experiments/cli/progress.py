@@ -34,7 +34,7 @@ class TrainingProgress:
     def __init__(self, configs: Sequence[Any], interval: float = 1.0) -> None:
         from tqdm.auto import tqdm  # lazy: a tenth of a second, for the commands that train
 
-        from torchrl_fl.experiments.runs import planned_frames  # lazy: runs imports torch
+        from torchrl_fl.experiments.training import planned_frames  # lazy: training imports torch
 
         self.paths = [Path(c.output.output_dir) / c.name / "metrics.csv" for c in configs]
         self.totals = [planned_frames(c) for c in configs]  # whole batches, as the runs train
@@ -82,10 +82,10 @@ def last_frames(metrics_csv: Path) -> int:
 def print_notes(configs: Sequence[Any]) -> None:
     """Say once, before a bar hides the runs' own log lines, what the runs will do unasked.
 
-    Each run logs its note (:func:`~torchrl_fl.experiments.runs.rounding_note`) at INFO,
+    Each run logs its note (:func:`~torchrl_fl.experiments.training.rounding_note`) at INFO,
     which the bar's quiet logger holds back; the same note for many runs is one line here.
     """
-    from torchrl_fl.experiments.runs import rounding_note  # lazy: runs imports torch
+    from torchrl_fl.experiments.training import rounding_note  # lazy: training imports torch
 
     notes = dict.fromkeys(note for note in map(rounding_note, configs) if note is not None)
     for note in notes:
