@@ -7,7 +7,9 @@ every call of a function of the package that receives the followed object (a
 argument. Prints for each scenario: the stops (such calls), the files they are
 in, and the returns (a stop in a file that was visited before and left since).
 Fewer files and fewer returns mean the parameter can be followed by reading
-fewer places, each once::
+fewer places, each once. Each scenario is counted twice: every stop, and the
+stops outside the config module itself (its constructor, checks, properties and
+conversions are reading the config, not following it)::
 
     python benchmarks/trace_config.py            # this checkout
     PYTHONPATH=path/to/other python benchmarks/trace_config.py   # another one
@@ -104,6 +106,8 @@ def main(argv=None) -> None:
         for name, fn in scenarios.items():
             stops = trace(fn)
             out[name] = summary(stops)
+            out[f"{name}, outside config.py"] = summary(
+                [s for s in stops if s[0] != os.path.join("experiments", "config.py")])
             if args.list:
                 print(f"# {name}")
                 for file, function in stops:
@@ -111,9 +115,9 @@ def main(argv=None) -> None:
     if args.json:
         print(json.dumps(out))
         return
-    print(f"{'followed':<22}{'stops':>7}{'files':>7}{'returns':>9}{'functions':>11}")
+    print(f"{'followed':<42}{'stops':>7}{'files':>7}{'returns':>9}{'functions':>11}")
     for name, row in out.items():
-        print(f"{name:<22}{row['stops']:>7}{row['files']:>7}{row['returns']:>9}"
+        print(f"{name:<42}{row['stops']:>7}{row['files']:>7}{row['returns']:>9}"
               f"{row['functions']:>11}")
 
 

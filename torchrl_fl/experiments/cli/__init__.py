@@ -183,7 +183,7 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
     if verbose < 2:  # the ALE prints a banner on stderr when it first loads
         try:
             import ale_py  # lazy: only to quiet it, and the ALE is not needed by every command
-        except ImportError:  # pragma: no cover - ale-py is a dependency
+        except ImportError:  # the [atari] extra is not installed: no banner to quiet
             pass
         else:
             ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Warning)
