@@ -36,6 +36,19 @@ def _resolve(name: str, level: int, module: str, is_package: bool) -> str:
     return ".".join([*base, name] if name else base)
 
 
+def _statement_imports(node: ast.AST, module: str, is_package: bool) -> set[str]:
+    """The modules an ``import`` or ``from ... import`` statement names (none for others).
+
+    ``from a import b`` counts as both ``a`` and ``a.b`` (``b`` may be a module).
+    """
+    if isinstance(node, ast.Import):
+        return {alias.name for alias in node.names}
+    if isinstance(node, ast.ImportFrom):
+        base = _resolve(node.module or "", node.level, module, is_package)
+        return {base} | {f"{base}.{alias.name}" for alias in node.names}
+    return set()
+
+
 def imported_modules(source: str, module: str, *, is_package: bool = False) -> set[str]:
     """Every module ``source`` imports, anywhere in it, as absolute names.
 
@@ -43,12 +56,8 @@ def imported_modules(source: str, module: str, *, is_package: bool = False) -> s
     """
     found: set[str] = set()
     for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = _resolve(node.module or "", node.level, module, is_package)
-            found.add(base)
-            found.update(f"{base}.{alias.name}" for alias in node.names)
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            found |= _statement_imports(node, module, is_package)
         elif isinstance(node, ast.Assign) and any(
             isinstance(t, ast.Name) and t.id == "_LAZY" for t in node.targets
         ) and isinstance(node.value, ast.Dict):
@@ -166,13 +175,8 @@ def module_level_imports(source: str, module: str, *, is_package: bool = False) 
     statements = list(ast.parse(source).body)
     while statements:
         node = statements.pop()
-        if isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = _resolve(node.module or "", node.level, module, is_package)
-            found.add(base)
-            found.update(f"{base}.{alias.name}" for alias in node.names)
-        elif isinstance(node, ast.Try):
+        found |= _statement_imports(node, module, is_package)
+        if isinstance(node, ast.Try):
             statements += [*node.body, *node.orelse, *node.finalbody,
                            *(s for handler in node.handlers for s in handler.body)]
     return found
