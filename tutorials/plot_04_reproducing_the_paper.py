@@ -113,7 +113,7 @@ paper = TrainConfig.from_preset("paper-atari")
 for name in ("game", "loss", "lr", "gamma", "buffer_size", "batch_size", "train_every",
              "target_update_frames", "eps_start", "eps_end", "eps_frames", "frame_stack",
              "penalty", "total_frames"):
-    print(f"{name:>22} = {getattr(paper, name)!r}")
+    print(f"{name:>22} = {paper.value(name)!r}")  # a setting by its flat name
 
 ######################################################################
 # Ten million Atari steps per agent is a GPU job. One cell of the original
