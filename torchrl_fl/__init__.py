@@ -33,6 +33,7 @@ __all__ = [
     "PotentialShaping",
     "TorchrlFLError",
     "__version__",
+    "no_allowed_rule",
 ]
 
 
@@ -49,6 +50,7 @@ _LAZY = {
     "ConstraintSet": ".transforms",
     "Labeler": ".transforms",
     "MissingKeyError": ".constraint",
+    "no_allowed_rule": ".constraint",
     "PartialResetActionMask": ".transforms",
     "PotentialShaping": ".transforms",
     "TorchrlFLError": ".errors",

@@ -15,8 +15,9 @@ Everything that serves the paper's experiments lives here and nowhere else:
 - shared: atomic file writes (``files``), game ids as names (``game_ids``),
   command-line flags generated from dataclasses (``flags``), the capability
   matrix's recipe axis (``capabilities``), and the ``torchrl-fl`` command
-  (``cli``). The library
-(:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
+  (``cli``).
+
+The library (:mod:`torchrl_fl.automata`, :mod:`torchrl_fl.constraint`,
 :mod:`torchrl_fl.transforms`, :mod:`torchrl_fl.modules`,
 :mod:`torchrl_fl.objectives`) never imports it.
 
