@@ -193,9 +193,9 @@ def evaluate_agent(
     """Evaluate one trained agent with the paper's protocol.
 
     Args:
-        agent: A run folder written by :func:`~torchrl_fl.experiments.dqn.train`,
+        agent: A run folder written by :func:`~torchrl_fl.experiments.recipes.train`,
             or a ``(config, q_actor)`` pair (``q_actor`` the greedy Q-value
-            actor, as :func:`~torchrl_fl.experiments.dqn.load_agent` returns).
+            actor, as :func:`~torchrl_fl.experiments.recipes.load_agent` returns).
         test_seeds: Seeds of the evaluation env.
         episodes: Episodes per test seed.
         enforcer: Wrap the greedy actor in a

@@ -203,7 +203,7 @@ def train(
         The run folder.
 
     Raises:
-        ConfigError: If :func:`~torchrl_fl.experiments.open_run` refuses the
+        ConfigError: If :func:`open_run` refuses the
             config (all before any file is written).
     """
     run = open_run(config, resume=resume)  # checks everything before touching a file
@@ -261,7 +261,7 @@ def _collect(config: TrainConfig, learner: Learner, factory: EnvFactory, env: En
              callback: Callable[[dict[str, float]], Any] | None) -> tuple[int, bool]:
     """Collect and learn to ``total_frames`` (or a stop); the frames reached and whether stopped."""
     metrics = Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
-                           make_logger(config, run_dir), frames)
+                      make_logger(config, run_dir), frames)
     if frames == 0 and metrics.logger is not None:
         metrics.logger.log_hparams(config.to_dict())
     count_keys = [c.count_key for c in constraints]
