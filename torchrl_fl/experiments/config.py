@@ -353,7 +353,7 @@ def _check_output(s: OutputSettings) -> None:
 _FILE_ORDER: tuple[str, ...] = (
     "algo", "game", "constraints", "method", "preset", "seed", "total_frames",
     "frames_per_batch", "num_envs", "parallel_envs", "num_workers", "collector", "device",
-    "num_threads", "lr", "gamma", "loss", "double_dqn", "max_grad_norm", "batch_size",
+    "num_threads", "compile", "lr", "gamma", "loss", "double_dqn", "max_grad_norm", "batch_size",
     "buffer_size", "init_random_frames", "train_every", "target_update_frames", "eps_start",
     "eps_end", "eps_frames", "ppo_epochs", "num_minibatches", "clip_epsilon", "gae_lambda",
     "entropy_coef", "value_coef", "anneal_lr", "penalty", "reset", "history_k",
@@ -427,6 +427,10 @@ class TrainConfig:
     num_threads: int = 1
     """torch.set_num_threads during training (0 keeps torch's default); 1 is fastest for MinAtar-
     sized networks."""
+    compile: bool = False
+    """Compile the collection policy and the learner's update with torch.compile (as TorchRL's
+    reference recipes do behind their compile option); the first batches wait for the compiler,
+    and the CPU needs a C++ compiler."""
     lr: float = 2.5e-4
     """Adam learning rate."""
     gamma: float = 0.99
@@ -673,7 +677,7 @@ def _check_common(c: TrainConfig) -> None:
     check_float("penalty", c.penalty, high=0.0)  # a violation is never rewarded
     check_float("gamma", c.gamma, low=0.0, high=1.0)
     check_float("max_grad_norm", c.max_grad_norm, low=0.0, low_open=True, none=True)
-    for name in ("enforce_train", "lookahead", "parallel_envs"):
+    for name in ("enforce_train", "lookahead", "parallel_envs", "compile"):
         check_bool(name, getattr(c, name))
 
 
@@ -710,7 +714,7 @@ def _check_across_sections(c: TrainConfig) -> None:
 #: how it is logged and checkpointed, what hardware it ran on.
 NOT_LEARNED: frozenset[str] = frozenset({
     "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames", "device",
-    "num_workers", "collector", "parallel_envs", "num_threads", "output_dir",
+    "num_workers", "collector", "parallel_envs", "num_threads", "compile", "output_dir",
 })
 
 #: Config fields that may change when a run is resumed: :data:`NOT_LEARNED` and the
