@@ -24,12 +24,24 @@ alone writes no tally; the last row shows what writing it costs
 (``write_tally=True``, as the first monitor of a ``ConstraintSet``; every
 monitor that joins a mask upstream updates it too).
 
-Run: ``python benchmarks/bench_transforms.py [--quick]``.
+Part 3: a natively batched toy env made of torch ops only (4 actions, 1% of
+the envs done per step, reset in place through ``step_and_maybe_reset``'s
+partial resets), at B in {1, 64, 256, 1024, 4096}: us per env-step of the same
+collector-like loop for the env alone, + ``StepCounter``, + one
+``ConstraintMonitor`` (``.*(l r){2}``, penalty, mask on), + three constraints as
+a ``ConstraintSet`` and as three monitors stacked by hand (``write_tally=True``
+on the first), with the ratio of each to + StepCounter (targets: one monitor
+>= 0.9 and three >= 0.8 at B >= 256; batch 1 (part 1) >= 0.78).
+
+Run: ``python benchmarks/bench_transforms.py [--quick] [--part 1 2 3]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import gc
+import statistics
+import sys
 
 import torch
 from _timing import clock, clock_name, micro_args
@@ -39,6 +51,7 @@ from torchrl.envs import Compose, EnvBase, GymEnv, StepCounter, Transform, Trans
 from torchrl.envs.transforms import ActionMask
 
 from torchrl_fl import ActionHistory, Constraint, ConstraintMonitor
+from torchrl_fl.transforms import ConstraintSet
 
 
 class KeysOnly(Transform):
@@ -170,15 +183,116 @@ def bench_step(n: int, c: Constraint, one_hot: bool, iters: int, **kwargs) -> fl
     return (clock() - start) / iters / n * 1e9
 
 
+class ToyBatchEnv(EnvBase):
+    """A natively batched env of torch ops only: 4 actions, each env done with probability 1%.
+
+    The observation is a running sum of the actions; ``_reset`` restarts only
+    the rows its ``_reset`` entry names, as a vectorized env with partial
+    resets does.
+    """
+
+    def __init__(self, n: int, num_actions: int = 4, done_prob: float = 0.01, seed: int = 0):
+        super().__init__(batch_size=torch.Size([n]))
+        self.done_prob = done_prob
+        self.action_spec = Categorical(num_actions, shape=(n,))
+        self.observation_spec = Composite(observation=Unbounded((n, 4)), shape=(n,))
+        self.reward_spec = Unbounded((n, 1))
+        self._generator = torch.Generator().manual_seed(seed)
+        self._obs = torch.zeros(n, 4)
+
+    def _reset(self, tensordict=None):
+        n = self.batch_size[0]
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        obs = torch.zeros(n, 4)
+        if reset is not None:
+            obs = torch.where(reset.view(n, 1), obs, self._obs)
+        self._obs = obs
+        done = torch.zeros(n, 1, dtype=torch.bool)
+        return TensorDict({"observation": obs, "done": done, "terminated": done.clone(),
+                           "truncated": done.clone()}, self.batch_size)
+
+    def _step(self, tensordict):
+        obs = self._obs + tensordict.get("action").unsqueeze(-1).float()
+        self._obs = obs
+        done = torch.rand(self.batch_size[0], 1, generator=self._generator) < self.done_prob
+        return TensorDict({"observation": obs, "reward": obs[:, :1], "done": done,
+                           "terminated": done.clone(), "truncated": torch.zeros_like(done)},
+                          self.batch_size)
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def batched_configs(n: int) -> dict[str, EnvBase]:
+    symbols = ["n", "f", "r", "l"]
+    dither = Constraint.from_regex("no-dithering", ".* (l r){2}", symbols, penalty=-1.0)
+    overact = Constraint.from_regex("no-overactuating", ".* (l{4} | r{4})", symbols,
+                                    penalty=-1.0)
+    fire = Constraint.from_regex("no-fire-spam", ".* f{3}", symbols, penalty=-1.0,
+                                 reset="none")
+    three = [dither, overact, fire]
+    return {
+        "env alone": ToyBatchEnv(n),
+        "env + StepCounter": TransformedEnv(ToyBatchEnv(n), StepCounter(max_steps=10**9)),
+        "env + monitor": TransformedEnv(ToyBatchEnv(n), ConstraintMonitor(dither)),
+        "env + ConstraintSet(3)": TransformedEnv(ToyBatchEnv(n), ConstraintSet(three)),
+        "env + 3 monitors by hand": TransformedEnv(ToyBatchEnv(n), Compose(
+            ConstraintMonitor(three[0], write_tally=True),
+            *(ConstraintMonitor(c) for c in three[1:]))),
+    }
+
+
+def bench_batched(sizes: tuple[int, ...], repeats: int) -> None:
+    kind = clock_name()
+    print(f"\nTorch-batched toy env (4 actions, 1% done per step, step_and_maybe_reset), "
+          f"us per env-step, median of {repeats}, {kind} time; ratio = StepCounter's / this")
+    names = list(batched_configs(1))
+    print(f"  {'B':>5s} " + " ".join(f"{name:>24s}" for name in names))
+    for n in sizes:
+        envs = batched_configs(n)
+        steps = max(20, min(400, 100_000 // n))
+        times: dict[str, list[float]] = {name: [] for name in envs}
+        for env in envs.values():
+            loop(env, steps // 4)
+        for _ in range(repeats):
+            for name, env in envs.items():
+                gc.collect()
+                start = clock()
+                loop(env, steps)
+                times[name].append((clock() - start) / steps / n)
+        med = {name: statistics.median(t) for name, t in times.items()}
+        ref = med["env + StepCounter"]
+        print(f"  {n:5d} " + " ".join(f"{med[name] * 1e6:10.3f} ({ref / med[name]:5.2f}x)"
+                                      .rjust(24) for name in names))
+    print("  targets at B >= 256: env + monitor >= 0.90x, three constraints >= 0.80x "
+          "(batch 1, part 1: monitor >= 0.78x)")
+
+
 def main() -> None:
+    chooser = argparse.ArgumentParser(add_help=False)
+    chooser.add_argument("--part", type=int, nargs="+", choices=(1, 2, 3), default=[1, 2, 3],
+                         help="the parts to run (default: all)")
+    chosen, sys.argv[1:] = chooser.parse_known_args()
     args = micro_args(__doc__, "fewer steps and repeats")
     steps, repeats = (200, 5) if args.quick else (300, 25)
     step_repeats = 5 if args.quick else 15
+    if 3 in chosen.part:
+        bench_batched((1, 64, 256, 1024, 4096), 3 if args.quick else 7)
+    if 1 in chosen.part:
+        bench_part_1(steps, repeats)
+    if 2 in chosen.part:
+        bench_part_2(step_repeats)
+
+
+def bench_part_1(steps: int, repeats: int) -> None:
     cartpole = Constraint.from_regex("no-lll", ".* l{3}", ["l", "r"], penalty=-1.0)
     bench_batch1("CartPole-v1", cartpole, steps, repeats)
     minatar = Constraint.from_preset("no-1d-dithering", env="MinAtar/Breakout-v1", penalty=-1.0)
     bench_batch1("MinAtar/Breakout-v1", minatar, steps, repeats)
 
+
+def bench_part_2(step_repeats: int) -> None:
+    minatar = Constraint.from_preset("no-1d-dithering", env="MinAtar/Breakout-v1", penalty=-1.0)
     seaquest = Constraint.from_preset("no-2d-dithering", env="ALE/Seaquest-v5")
     plain = Constraint(minatar.name, minatar.dfa, minatar.alphabet)
     print(f"\nConstraintMonitor._step alone, ns per env-step (best of {step_repeats})")
