@@ -225,3 +225,41 @@ def test_make_env_is_under_100_lines():
                for name, f in inspect.getmembers(envs, inspect.isfunction)
                if f.__module__ == envs.__name__}
     assert lengths["make_env"] < 100 and max(lengths.values()) < 100, lengths
+
+
+@pytest.mark.parametrize("reset", ["full", "partial", "none"])
+@pytest.mark.parametrize("method", ["baseline", "action-history"])
+def test_batched_minatar_stack_steps_like_the_gymnasium_vector_stack(reset, method):
+    # make_env batches MinAtar envs with MinAtarEnv; the same transforms over TorchRL's
+    # GymWrapper around gymnasium's SyncVectorEnv (autoreset disabled) must give the same
+    # data at every step, across resets (full mode: the monitor's done resets the game).
+    import functools
+
+    import gymnasium
+    from torchrl.envs import GymWrapper, TransformedEnv
+
+    from torchrl_fl.games.minatar_env import MinAtarEnv
+
+    seed, num_envs = int(torch.randint(0, 2**20, ())), 4
+    cs = make_constraints(MINATAR, [DITHER, "no-1d-overactuating"], penalty=-10.0, reset=reset)
+    ours = make_env(MINATAR, cs, method=method, seed=seed, num_envs=num_envs, history_k=3)
+    assert isinstance(ours.base_env, MinAtarEnv)
+    vector = gymnasium.vector.SyncVectorEnv(
+        [functools.partial(gymnasium.make, MINATAR)] * num_envs,
+        autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
+    theirs = TransformedEnv(GymWrapper(vector, categorical_action_encoding=True, device="cpu"),
+                            ours.transform.clone())
+    theirs.set_seed(seed)
+    assert ours.full_observation_spec == theirs.full_observation_spec
+    gen = torch.Generator().manual_seed(seed)
+    td_ours, td_theirs = ours.reset(), theirs.reset()
+    violations = 0
+    for _ in range(300):
+        action = torch.randint(0, 3, (num_envs,), generator=gen)
+        td_ours["action"], td_theirs["action"] = action, action.clone()
+        out_ours, td_ours = ours.step_and_maybe_reset(td_ours)
+        out_theirs, td_theirs = theirs.step_and_maybe_reset(td_theirs)
+        assert (out_ours == out_theirs).all()
+        assert (td_ours == td_theirs).all()
+        violations += int(out_ours["next", "constraints", DITHER, "violation"].sum())
+    assert violations > 0

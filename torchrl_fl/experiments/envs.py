@@ -9,10 +9,14 @@
 ``GymEnv`` (categorical actions, so replay buffers store action indices) and,
 for Atari, random no-op starts and ``EndOfLifeTransform``. Several envs
 (``num_envs > 1``) are batched by ``ParallelEnv`` (``parallel=True``), else by
-``SerialEnv`` for Atari and, for MinAtar, by one ``GymWrapper`` around a
-gymnasium ``SyncVectorEnv`` with autoreset disabled (TorchRL resets each env
-itself, so a monitor's ``full``-mode done works), which steps MinAtar envs
-1.4x (8 envs) to 2.7x (16 envs) faster than ``SerialEnv``. Everything else is applied once to the
+``SerialEnv`` for Atari and, for MinAtar, by one
+:class:`~torchrl_fl.games.minatar_env.MinAtarEnv`, which steps the MinAtar
+games itself and converts the batch to torch once per step (TorchRL resets
+each game that ended through ``"_reset"``, so a monitor's ``full``-mode done
+works). It gives the same data as TorchRL's ``GymWrapper`` around gymnasium's
+``SyncVectorEnv`` with autoreset disabled (the stack used for another id with
+MinAtar-shaped observations), without the gymnasium and wrapper layers.
+Everything else is applied once to the
 whole batch, which keeps the per-step cost of the transforms independent of
 the number of envs:
 
@@ -77,6 +81,7 @@ from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.games import labelings
 from torchrl_fl.games.envs import alphabet_for, register_envs_for
+from torchrl_fl.games.minatar_env import MinAtarEnv
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -348,6 +353,8 @@ def _base_env(
     if not is_atari(game):
         if num_envs == 1:
             return GymEnv(game, categorical_action_encoding=True, device=device)
+        if MinAtarEnv.supports(game):
+            return MinAtarEnv(game, num_envs, device=device)
         vector = gymnasium.vector.SyncVectorEnv(
             [functools.partial(gymnasium.make, game)] * num_envs,
             autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)

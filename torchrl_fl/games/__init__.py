@@ -9,6 +9,8 @@ emulator:
   registration of the ALE and MinAtar envs (each emulator imported when first
   needed: ``pip install torchrl_fl[atari]`` for ``ale-py``,
   ``torchrl_fl[minatar]`` for ``minatar``) and their action alphabets;
+- :mod:`~torchrl_fl.games.minatar_env`: :class:`~torchrl_fl.games.minatar_env.MinAtarEnv`,
+  a batch of MinAtar games as one TorchRL env (imports torch and TorchRL);
 - :mod:`~torchrl_fl.games.labelings`: the state-conditioned presets and the
   :class:`~torchrl_fl.games.labelings.Labeling` each reads;
 - :mod:`~torchrl_fl.games.labelers`: the labeling functions of those
@@ -40,6 +42,7 @@ __all__ = [
     "Emulator",
     "EmulatorMissingError",
     "Labeling",
+    "MinAtarEnv",
     "MinAtarLabels",
     "alphabet_for",
     "emulator_for",
@@ -55,6 +58,7 @@ _LAZY = {
     **dict.fromkeys(("ACTION_MEANINGS", "EMULATORS", "Emulator", "EmulatorMissingError",
                      "alphabet_for", "emulator_for", "games", "register_envs",
                      "register_envs_for", "require_emulator"), ".envs"),
+    "MinAtarEnv": ".minatar_env",
     **dict.fromkeys(("LABELINGS", "Labeling", "state_conditioned_names"), ".labelings"),
     **dict.fromkeys(("MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
                      "minatar_game"), ".labelers"),
