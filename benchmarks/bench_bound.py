@@ -49,7 +49,9 @@ both on the preset's game, every setting read from
    DQN, past two batches for PPO) and the pure-PyTorch loops' fps
    (``bench_training.pure_fps`` with ``train()``'s CPU settings,
    ``bench_ppo.pure_fps`` over ``PurePPO``) are printed as fractions of the bound,
-   the recipe and its pure loop interleaved (medians of ``--reps`` runs).
+   the recipe and its pure loop interleaved (medians of ``--reps`` runs). A
+   second table splits each one's CPU microseconds per frame into the matrix
+   work (at the measured rates) and the rest (``1 / fps`` minus it).
 
 **Not in the bound:** stepping the env, Python, TorchRL's env, transform,
 collector, replay-buffer and loss layers, the constraint monitors, sampling
@@ -463,6 +465,13 @@ def main() -> None:
         r, p = measured[name]
         print(f"{name:<19}{flops / 1e6:12.3f}{flops / seconds / 1e9:9.2f}{limit:11,.0f}"
               f"{r:12,.0f}{r / limit:9.3f}{p:10,.0f}{p / limit:9.3f}")
+    print("CPU us per frame: the matrix work at the measured rates, and the rest (env, Python, "
+          "TorchRL, elementwise work, optimizer)")
+    print(f"{'recipe':<19}{'matrix':>9}{'train() rest':>14}{'pure rest':>11}")
+    for name, (_, seconds) in bounds.items():
+        r, p = measured[name]
+        print(f"{name:<19}{seconds * 1e6:9.1f}{(1 / r - seconds) * 1e6:14.1f}"
+              f"{(1 / p - seconds) * 1e6:11.1f}")
 
 
 if __name__ == "__main__":
