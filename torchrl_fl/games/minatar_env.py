@@ -114,8 +114,10 @@ class MinAtarEnv(EnvBase):
         done = Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device)
         self.done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(),
                                    shape=(n,))
-        self._states = [g.state() for g in self._games]
-        self._false = torch.zeros((n, 1), dtype=torch.bool, device=self.device)
+        # The batch's last observations, rewards and dones, filled in place by each step.
+        self._obs = np.stack([g.state() for g in self._games])
+        self._rewards = np.zeros(n, dtype=np.float32)
+        self._dones = np.zeros(n, dtype=bool)
 
     @staticmethod
     def supports(game: str) -> bool:
@@ -134,7 +136,8 @@ class MinAtarEnv(EnvBase):
         return len(self._games)
 
     def _observation(self) -> torch.Tensor:
-        return torch.from_numpy(np.stack(self._states)).to(self.device)
+        """A copy of the batch's observations (the buffer is refilled by the next step)."""
+        return torch.from_numpy(self._obs.copy()).to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").reshape(-1).tolist()
@@ -143,21 +146,17 @@ class MinAtarEnv(EnvBase):
             bad = next(a for a in actions if not 0 <= a < num_actions)
             raise TorchrlFLError(f"Action {bad} is outside {self.game!r}'s actions: expected "
                                  f"0 to {num_actions - 1}.")
-        rewards, dones = [], []
-        states, action_set = self._states, self._action_set
+        obs, rewards, dones, action_set = self._obs, self._rewards, self._dones, self._action_set
         for i, (game, action) in enumerate(zip(self._games, actions, strict=True)):
-            reward, done = game.act(action_set[action])
-            rewards.append(reward)
-            dones.append(done)
-            states[i] = game.state()
-        done = torch.tensor(dones, dtype=torch.bool, device=self.device).unsqueeze(-1)
+            rewards[i], dones[i] = game.act(action_set[action])
+            obs[i] = game.state()
+        done = torch.from_numpy(dones.copy()).to(self.device).unsqueeze(-1)
         return TensorDict({
             "observation": self._observation(),
-            "reward": torch.tensor(rewards, dtype=torch.float32,
-                                   device=self.device).unsqueeze(-1),
+            "reward": torch.from_numpy(rewards.copy()).to(self.device).unsqueeze(-1),
             "done": done,
             "terminated": done.clone(),
-            "truncated": self._false.clone(),
+            "truncated": torch.zeros_like(done),
         }, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -166,12 +165,13 @@ class MinAtarEnv(EnvBase):
                  else reset.reshape(-1).nonzero().squeeze(-1).tolist())
         for i in which:
             self._games[i].reset()
-            self._states[i] = self._games[i].state()
+            self._obs[i] = self._games[i].state()
+        false = torch.zeros((self.num_envs, 1), dtype=torch.bool, device=self.device)
         return TensorDict({
             "observation": self._observation(),
-            "done": self._false.clone(),
-            "terminated": self._false.clone(),
-            "truncated": self._false.clone(),
+            "done": false,
+            "terminated": false.clone(),
+            "truncated": false.clone(),
         }, batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -180,4 +180,4 @@ class MinAtarEnv(EnvBase):
             if seed is not None:
                 game.seed(seed + i)
             game.reset()
-            self._states[i] = game.state()
+            self._obs[i] = game.state()
