@@ -13,6 +13,11 @@ The labeling step is reported separately: ``Labeler`` with a trivial
 function (the transform's own cost) and with :class:`MinAtarLabels` on Space
 Invaders observations ``bool [B, 10, 10, 6]``.
 
+Then every labeler the package ships on its own input at B = 4096 (MinAtar
+Breakout, Space Invaders and Seaquest frames, ALE Breakout's RAM), in ns per
+env-step, with its ratio to the action-only monitor's step there (target: at
+most 1.0).
+
 Part 2: compile time of each state-conditioned preset (``compile_guarded``)
 and of the constraint's tables (``Constraint.from_preset``), best of a few.
 
@@ -33,7 +38,7 @@ from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_fl import Constraint, ConstraintMonitor
 from torchrl_fl.games import labelings
-from torchrl_fl.games.labelers import MinAtarLabels
+from torchrl_fl.games.labelers import MINATAR_CHANNELS, AtariBreakoutRAMLabels, MinAtarLabels
 from torchrl_fl.transforms import Labeler
 
 ACTIONS = ["n", "l", "r", "f"]
@@ -88,10 +93,10 @@ def bench_monitor(n: int, c: Constraint, iters: int) -> float:
     return (clock() - start) / iters / n * 1e9
 
 
-def bench_labeler(n: int, fn, iters: int) -> float:
+def bench_labeler(n: int, fn, iters: int, props=PROPS, obs: torch.Tensor | None = None) -> float:
     """ns per env-step of ``Labeler._call`` on a batch of observations."""
-    labeler = Labeler(PROPS, fn)
-    obs = torch.rand(n, 10, 10, 6) < 0.1
+    labeler = Labeler(props, fn)
+    obs = torch.rand(n, 10, 10, 6) < 0.1 if obs is None else obs
     tds = [TensorDict({"observation": obs}, [n]) for _ in range(iters)]
     for td in tds[:10]:
         labeler._call(td.clone(False))
@@ -122,6 +127,23 @@ def main() -> None:
                     for _ in range(repeats))
         print(f"  {n:6d} {t_plain:12.1f} {t_lab:12.1f} {(t_lab - t_plain) / t_plain:10.2f} "
               f"{t_id:12.1f} {t_min:17.1f} {t_min / t_plain:12.2f}")
+
+    n = 4096
+    t_plain = min(bench_monitor(n, plain, iters[n]) for _ in range(repeats))
+    print(f"\nEvery shipped labeler (Labeler._call) at B={n}, ns per env-step (best of {repeats}); "
+          f"the action-only monitor's step: {t_plain:.1f}")
+    gen = torch.Generator().manual_seed(0)
+    inputs = {f"MinAtarLabels({game!r})": (
+        MinAtarLabels(game), MinAtarLabels.propositions(game),
+        torch.rand(n, 10, 10, len(channels), generator=gen) < 0.1)
+        for game, channels in MINATAR_CHANNELS.items()}
+    inputs["AtariBreakoutRAMLabels()"] = (
+        AtariBreakoutRAMLabels(), MinAtarLabels.propositions("breakout"),
+        torch.randint(0, 256, (n, 128), generator=gen, dtype=torch.uint8))
+    print(f"  {'labeler':34s} {'ns/env':>8s} {'/monitor':>9s}")
+    for name, (fn, props, obs) in inputs.items():
+        t = min(bench_labeler(n, fn, iters[n], props, obs) for _ in range(repeats))
+        print(f"  {name:34s} {t:8.1f} {t / t_plain:9.2f}")
 
     print("\nState-conditioned presets: compile (compile_guarded) and tables "
           f"(Constraint.from_preset), ms, best of {repeats}")

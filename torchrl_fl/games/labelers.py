@@ -61,18 +61,62 @@ def _observation_text(shape: Sequence[int], dtype: torch.dtype) -> str:
     return text
 
 
-def _column(plane: torch.Tensor) -> torch.Tensor:
-    """The column ``[*B]`` of the first True cell of a ``[*B, 10, 10]`` plane (-1 if none)."""
-    cols = plane.any(-2)  # [*B, 10]
-    index = cols.to(torch.uint8).argmax(-1)
-    return torch.where(cols.any(-1), index, -1)
+def _frame_bytes(obs: torch.Tensor) -> torch.Tensor:
+    """The frames ``[*B, 10, 10, C]`` as bytes ``uint8 [N, 100 * C]`` (0/1), word-aligned.
+
+    A bool frame is viewed as it is (copied only when it is not contiguous or not
+    8-byte aligned); another dtype is compared with 0 first.
+    """
+    flags = obs if obs.dtype == torch.bool else obs != 0
+    if not flags.is_contiguous() or flags.storage_offset() % 8:
+        flags = flags.clone(memory_format=torch.contiguous_format)
+    return flags.view(torch.uint8).reshape(-1, flags.shape[-3:].numel())
 
 
-def _row(plane: torch.Tensor) -> torch.Tensor:
-    """The row ``[*B]`` of the first True cell (-1 if none)."""
-    rows = plane.any(-1)
-    index = rows.to(torch.uint8).argmax(-1)
-    return torch.where(rows.any(-1), index, -1)
+def _lane_sums(data: torch.Tensor, rows: int, width: int) -> torch.Tensor:
+    """Per byte lane, the sum over ``rows`` consecutive rows of ``width`` bytes.
+
+    ``data`` is ``uint8 [N, rows * width]`` of 0/1 bytes (a stride of a
+    multiple of 8 bytes between its first dims); the result is ``uint8 [N,
+    width]``, byte ``j`` the number of rows whose byte ``j`` is 1. The rows are
+    summed as machine words, several bytes at once: every lane's sum is at
+    most ``rows`` < 256, so no lane carries into the next.
+    """
+    n = data.shape[0]
+    for pair in (1, 2):  # sum rows two at a time where one row is no whole number of words
+        if rows % pair == 0 and (pair * width) % 8 == 0:
+            words = _sum_rows(data.view(torch.int64).view(n, rows // pair, pair * width // 8))
+            lanes = words.view(torch.uint8).view(n, pair, width)
+            return lanes[:, 0] if pair == 1 else lanes[:, 0] + lanes[:, 1]
+    for size, dtype in ((4, torch.int32), (2, torch.int16)):
+        if width % size == 0:
+            return _sum_rows(data.view(dtype).view(n, rows, width // size)).view(torch.uint8)
+    return _sum_rows(data.view(n, rows, width))
+
+
+def _sum_rows(words: torch.Tensor) -> torch.Tensor:
+    """``words.sum(1)`` in ``words``' dtype; a few rows by additions, faster than a reduction."""
+    if words.shape[1] > 4:
+        return words.sum(1, dtype=words.dtype)
+    total = words[:, 0].clone()
+    for i in range(1, words.shape[1]):
+        total += words[:, i]
+    return total
+
+
+#: ``10 - j`` for column ``j``: the largest weight among a row's True cells marks the first.
+_FIRST_WEIGHTS = torch.arange(10, 0, -1, dtype=torch.uint8)
+
+
+def _first(flags: torch.Tensor) -> torch.Tensor:
+    """The index ``[N]`` of the first nonzero of ``flags`` (0/1 uint8 ``[N, 10]``), -1 if none.
+
+    As the largest of ``flags * (10 - j)``: one product and one max, which, unlike
+    ``argmax``, are fast on a strided view (a channel of a frame's row).
+    """
+    weights = _FIRST_WEIGHTS if flags.device.type == "cpu" else _FIRST_WEIGHTS.to(flags.device)
+    top = (flags.view(torch.uint8) * weights).amax(-1).long()
+    return torch.where(top == 0, -1, 10 - top)
 
 
 class MinAtarLabels(torch.nn.Module):
@@ -154,28 +198,42 @@ state-conditioned preset with its labeler and envs).
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:  # noqa: D102
         self.check_input((observation.shape, observation.dtype))
-        obs = observation if observation.dtype == torch.bool else observation != 0
+        batch = observation.shape[:-3]
+        frames = _frame_bytes(observation)  # [N, 100 * C]: row, column, channel
+        n, channels = frames.shape[0], observation.shape[-1]
+        row = 10 * channels  # bytes per row
         ch = MINATAR_CHANNELS[self.game]
         if self.game == "breakout":
-            paddle = _column(obs[..., 9:10, :, ch["paddle"]])
-            ball = obs[..., ch["ball"]]
-            ball_col, ball_row = _column(ball), _row(ball)
+            paddle = _first(frames[:, 9 * row :].view(n, 10, channels)[..., ch["paddle"]])
+            high = _lane_sums(frames[:, : 6 * row], 6, row).view(n, 10, channels)
+            low = _lane_sums(frames[:, 6 * row :], 4, row).view(n, 10, channels)
+            ball_high, ball_low = high[..., ch["ball"]] != 0, low[..., ch["ball"]] != 0
+            ball_col = _first(ball_high | ball_low)  # the first column holding the ball
             seen = ball_col >= 0
-            out = [seen & (ball_col < paddle), seen & (ball_col > paddle), ball_row >= 6]
+            # the ball's first row is in rows 6-9: none in rows 0-5, one in rows 6-9
+            low_row = ball_low.any(-1) & ~ball_high.any(-1)
+            out = [seen & (ball_col < paddle), seen & (ball_col > paddle), low_row]
         elif self.game == "space_invaders":
-            cannon = _column(obs[..., 9:10, :, ch["cannon"]])  # [*B]
-            cols = torch.arange(10, device=obs.device)
-            here = cols == cannon.unsqueeze(-1)  # [*B, 10]
-            near = (cols - cannon.unsqueeze(-1)).abs() <= 1
-            aliens = obs[..., ch["alien"]].any(-2)  # [*B, 10] columns with an alien
-            bullets = obs[..., 6:9, :, ch["enemy_bullet"]].any(-2)
-            out = [(aliens & here).any(-1), (bullets & near).any(-1), (bullets & here).any(-1)]
+            cannon = _first(frames[:, 9 * row :].view(n, 10, channels)[..., ch["cannon"]])
+            aliens = _lane_sums(frames, 10, row).view(n, 10, channels)[..., ch["alien"]] != 0
+            bullets = _lane_sums(frames[:, 6 * row : 9 * row], 3, row).view(
+                -1, 10, channels)[..., ch["enemy_bullet"]] != 0
+            # per column -1..9 (-1: no cannon; no column there, its right neighbour is 0)
+            padded = torch.nn.functional.pad(bullets, (2, 1))  # columns -2..10
+            near = padded[:, :-2] | padded[:, 1:-1] | padded[:, 2:]  # within one column of -1..9
+            table = torch.stack([torch.nn.functional.pad(aliens, (1, 0)), near,
+                                 padded[:, 1:-1]], 1)  # [N, 3, 11]: columns -1..9
+            index = (cannon + 1).view(n, 1, 1).expand(n, 3, 1)
+            return table.gather(-1, index).view(*batch, 3)
         else:
-            sub_row = _row(obs[..., ch["sub_front"]])
-            divers = obs[..., 9, :, ch["diver_guage"]].sum(-1)
-            oxygen = obs[..., 9, :, ch["oxygen_guage"]].sum(-1)
-            out = [sub_row == 1, divers == 0, divers >= 6, oxygen <= 2]
-        return torch.stack(out, -1)
+            sub = frames[:, : 2 * row].view(n, 2, 10, channels)[..., ch["sub_front"]].any(
+                -1).view(torch.bool)
+            gauges = frames[:, 9 * row :].view(n, 10, channels)
+            divers = gauges[..., ch["diver_guage"]].sum(-1, dtype=torch.int32)
+            oxygen = gauges[..., ch["oxygen_guage"]].sum(-1, dtype=torch.int32)
+            # the sub's first row is row 1: none in row 0, one in row 1
+            out = [sub[:, 1] & ~sub[:, 0], divers == 0, divers >= 6, oxygen <= 2]
+        return torch.stack(out, -1).view(*batch, len(out))
 
     def extra_repr(self) -> str:  # noqa: D102
         return f"game={self.game!r}"
@@ -234,13 +292,22 @@ obs_type='ram')).
                 "'ALE/Breakout-v5', or GymEnv(..., obs_type='ram'))."
             )
 
+    def __init__(self) -> None:
+        super().__init__()
+        self._addresses = torch.tensor([self.PADDLE_X, self.BALL_X, self.BALL_Y])
+
     def forward(self, ram: torch.Tensor) -> torch.Tensor:  # noqa: D102
         self.check_input((ram.shape, ram.dtype))
-        ram = ram.long()
-        paddle = ram[..., self.PADDLE_X] - 47
+        addresses = self._addresses
+        if addresses.device != ram.device:
+            addresses = self._addresses = addresses.to(ram.device)
+        # only the three bytes read, widened: [*B, 3] (paddle x, ball x, ball y)
+        read = ram.index_select(-1, addresses).long()
+        paddle, ball_x, ball_y = read.unbind(-1)
+        paddle = paddle - 47
         # In pixel edges: the paddle spans [paddle, paddle + 16), the ball [x, x + 2), centre x + 1.
-        centre = ram[..., self.BALL_X] - 49 + 1
-        top = ram[..., self.BALL_Y] + 9
+        centre = ball_x - 49 + 1
+        top = ball_y + 9
         return torch.stack([centre < paddle, centre > paddle + 16, top >= 150], -1)
 
 
