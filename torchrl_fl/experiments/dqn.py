@@ -160,6 +160,8 @@ class DQNLearner:
         # Updates earned by the transitions stored (one per train_every), not yet run.
         self.updates, self.updates_due, self.learning = 0, 0.0, False
         self.losses = LossWindow()
+        #: One gradient step on a minibatch (compiled with ``config.compile``).
+        self.step = torch.compile(self.gradient_step) if config.compile else self.gradient_step
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the batch, step the multiplier, and run the updates earned so far."""
@@ -186,17 +188,35 @@ class DQNLearner:
         batches = self.buffer.sample(n * size)
         if self.costs is not None:  # a Lagrangian method: r - lambda . cost
             batches = self.costs.price(batches)
-        for i in range(n):
-            loss = self.loss(batches[i * size:(i + 1) * size])["loss"]
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.config.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
-            self.optimizer.step()
+        for batch in batches.split(size):
+            self.losses.add(self.step(batch))
+            # The target schedule counts in Python, outside the compiled step: compiled, its
+            # counter would be a constant of the graph, recompiled at every value.
             self.target_updater.step()
-            self.losses.add(loss)
         self.updates += n
         self.updates_due -= n
+
+    def gradient_step(self, batch: TensorDictBase) -> torch.Tensor:
+        """One update of the online network on a minibatch: loss, gradients, optimizer step.
+
+        The gradient norm is clipped to ``max_grad_norm`` when it is set. The target
+        network is not touched (the caller steps :attr:`target_updater`). With
+        ``config.compile`` the learner calls it through ``torch.compile``
+        (:attr:`step`), as TorchRL's reference DQN compiles its update.
+
+        Args:
+            batch: ``batch_size`` transitions with the loss's keys (:attr:`stored`).
+
+        Returns:
+            The loss, detached.
+        """
+        loss = self.loss(batch)["loss"]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
+        self.optimizer.step()
+        return loss.detach()
 
     def explore(self, frames: int) -> None:
         """Set epsilon for the next batch (:func:`epsilon_at`)."""
