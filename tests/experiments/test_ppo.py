@@ -270,3 +270,80 @@ def test_masked_ppo_with_a_state_conditioned_constraint_samples_and_updates_unde
                               atol=1e-6)
     out = learner.loss(flat.clone())
     assert out["kl_approx"].abs().item() < 1e-6
+
+
+def test_checkpoints_keep_the_functional_losss_names_and_load_either_way(tmp_path):
+    """The loss runs on the modules; its state is named as TorchRL's functional loss names it."""
+    from torchrl.objectives import ClipPPOLoss
+
+    config = _config(tmp_path, method="baseline")
+    cs = make_constraints(config)
+    env = training.EnvFactory(config, cs, 0)()
+    learner = ppo.PPOLearner(config, env, cs)
+    functional = ClipPPOLoss(ppo.make_ppo_agent(config, env, cs).loss_actor,
+                             ppo._StoredValue("state_value"))
+    assert list(learner.state_dict()["loss"]) == list(functional.state_dict())
+    names = [k for k in functional.state_dict() if k.startswith("actor_network")]
+    assert names and all(k.startswith("actor_network_params.") for k in names)
+    # a state written by the functional loss loads into the learner, value for value
+    with torch.no_grad():
+        for p in functional.parameters():
+            p.copy_(torch.randn_like(p))
+    state = learner.state_dict()
+    state["loss"].update(functional.state_dict())
+    fresh = ppo.PPOLearner(config, env, cs)
+    fresh.load_state_dict(state)
+    for p, q in zip(fresh.params, functional.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert torch.equal(fresh.state_dict()["loss"][names[0]], functional.state_dict()[names[0]])
+
+
+@pytest.mark.parametrize("method", ["baseline", "masked"])
+def test_learn_is_the_loop_over_indexed_minibatches_of_a_functional_loss(tmp_path, method):
+    """Slices of one shuffled copy per epoch and the non-functional loss change no value.
+
+    The reference is the plain loop: per epoch one permutation, each minibatch the batch
+    indexed with its slice of it, TorchRL's ClipPPOLoss with its default (functional)
+    parameters, Adam and gradient clipping, on a copy of the learner's state.
+    """
+    from torchrl.objectives import ClipPPOLoss
+
+    config = _config(tmp_path, method=method, ppo_epochs=2, num_minibatches=4)
+    cs = make_constraints(config)
+    env = training.EnvFactory(config, cs, 0)()
+    learner = ppo.PPOLearner(config, env, cs)
+    reference = ppo.PPOLearner(config, env, cs)
+    reference.load_state_dict(learner.state_dict())
+    start = [p.detach().clone() for p in learner.params]
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(32, learner.policy, break_when_any_done=False)
+    settings = config.ppo
+    loss = ClipPPOLoss(reference.agent.loss_actor, ppo._StoredValue("state_value"),
+                       clip_epsilon=settings.clip_epsilon, entropy_coeff=settings.entropy_coef,
+                       critic_coeff=settings.value_coef, loss_critic_type="l2",
+                       normalize_advantage=True)
+    frames = 128
+    torch.manual_seed(7)
+    learner.learn(data.clone(), frames)
+
+    batch = data.clone()
+    reference.advantages(batch)
+    flat = batch.reshape(-1)
+    for group in reference.optimizer.param_groups:
+        group["lr"] = config.lr * (1.0 - frames / config.total_frames)
+    size = flat.numel() // settings.num_minibatches
+    torch.manual_seed(7)
+    for _ in range(settings.ppo_epochs):
+        order = torch.randperm(flat.numel())
+        for i in range(settings.num_minibatches):
+            out = loss(flat[order[i * size:(i + 1) * size]])
+            total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+            reference.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if config.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(reference.params, config.max_grad_norm)
+            reference.optimizer.step()
+    assert learner.updates == settings.ppo_epochs * settings.num_minibatches
+    assert any((p - s).abs().max() > 1e-4 for p, s in zip(learner.params, start, strict=True))
+    for p, r in zip(learner.params, reference.params, strict=True):
+        assert torch.allclose(p, r, atol=1e-6)

@@ -27,10 +27,26 @@ them after each batch's updates and before the next batch is collected, so every
 batch is on-policy: its stored log-probabilities and values are those of the
 learner's current weights (a learned potential trains inside the envs, so it needs
 ``num_workers=0``). GAE is
-computed on the whole batch, then ``ppo_epochs`` passes over it in
-``num_minibatches`` shuffled minibatches, each a gradient step (advantages
+computed on the whole batch (TorchRL's vectorized GAE), then ``ppo_epochs`` passes
+over it in ``num_minibatches`` shuffled minibatches, each a gradient step (advantages
 normalized per minibatch, gradient norm clipped to ``max_grad_norm``); with
-``anneal_lr`` the learning rate decays linearly to 0 over ``total_frames``.
+``anneal_lr`` the learning rate decays linearly to 0 over ``total_frames``. Each
+epoch gathers the batch once in a fresh random order and its minibatches are
+consecutive slices of it (views, not copies): the same rows as indexing the batch
+with each slice of the permutation.
+
+**Compiling.** With ``config.compile`` the update's loss, its backward pass and the
+gradient clipping run through ``torch.compile`` (compiled on the first minibatch;
+the optimizer's fused Adam step stays eager: it is one kernel already, and a
+compiled step would recompile for every annealed learning rate). The compiled
+update computes the same values as the eager one within float tolerance; TorchRL's
+loss, when compiled, also draws a sample for its entropy fallback, so the random
+stream (and the minibatch order of later epochs) differs from an eager run's.
+
+**The loss** is TorchRL's ``ClipPPOLoss`` (or PPO-Lagrangian) on the modules
+themselves (``functional=False``: no parameter swap per minibatch); checkpoints keep
+the functional loss's keys (``actor_network_params.*``), so checkpoints of either
+kind load.
 
 **Evaluation** loads the greedy actor (the argmax of the logits, the mode of
 the policy) as a Q-value actor over the logits, so the evaluation protocol and
@@ -144,7 +160,7 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     """The actor, critics and greedy actor of a PPO run.
 
     Args:
-        config: The run's settings (``method``, ``lookahead``, ``device`` and the
+        config: The run's settings (``method``, ``lookahead``, ``device``, ``compile`` and the
             augmentation's settings are read).
         env: An env from :func:`~torchrl_fl.experiments.envs.make_env` (its specs
             size the network).
@@ -168,11 +184,15 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
     common = TensorDictSequential(*modules).to(config.device)
     dist_in = {"logits": "logits", **({"mask": MASK_KEY} if method.mask else {})}
     dist = MaskedCategorical if method.mask else torch.distributions.Categorical
+    # Compiled, TorchRL's loss also evaluates its sampled-entropy fallback, whose extra sample
+    # dimension MaskedCategorical's cross-entropy log-probability cannot take (its
+    # Categorical log-probability can; the two agree within float rounding).
+    dist_kwargs = {"use_cross_entropy": False} if method.mask and config.compile else {}
     actor = ProbabilisticActor(
         TensorDictSequential(common, selected_out_keys=["logits"]), in_keys=dist_in, spec=spec,
-        return_log_prob=True, distribution_class=dist)
+        return_log_prob=True, distribution_class=dist, distribution_kwargs=dist_kwargs)
     loss_actor = ProbabilisticActor(common, in_keys=dist_in, spec=spec, return_log_prob=True,
-                                    distribution_class=dist)
+                                    distribution_class=dist, distribution_kwargs=dist_kwargs)
 
     def masked(a):
         return masked_actor(a, list(constraints), lookahead=config.lookahead,
@@ -204,7 +224,7 @@ class PPOLearner:
         ppo = self.settings
         common = dict(clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coef,
                       critic_coeff=ppo.value_coef, loss_critic_type="l2",
-                      normalize_advantage=True)
+                      normalize_advantage=True, functional=False)
         #: The Lagrangian methods' multiplier (``None`` for the others).
         self.costs = EpisodeCostMultiplier.for_method(config, constraints)
         self.multiplier = None if self.costs is None else self.costs.multiplier
@@ -221,7 +241,8 @@ class PPOLearner:
         # GAE on the values stored in the rollout (the collection actor's pass, the same weights:
         # no update runs between collection and GAE) and the next observations' values.
         self.critic = self.agent.critic
-        self.gae = GAE(gamma=config.gamma, lmbda=ppo.gae_lambda, value_network=None)
+        self.gae = GAE(gamma=config.gamma, lmbda=ppo.gae_lambda, value_network=None,
+                       vectorized=True)
         if is_atari(config.game):
             self.loss.set_keys(done="end-of-life", terminated="end-of-life")
             self.gae.set_keys(done="end-of-life", terminated="end-of-life")
@@ -239,6 +260,8 @@ class PPOLearner:
         self.updates, self.losses = 0, LossWindow()
         self.keys = ["loss_objective", "loss_critic", "loss_entropy"] + (
             ["loss_cost_critic"] if self.multiplier is not None else [])
+        #: The loss, its gradient and the clipping of one minibatch (compiled with ``compile``).
+        self.backward = torch.compile(self._backward) if config.compile else self._backward
 
     @torch.no_grad()
     def advantages(self, data: TensorDictBase) -> None:
@@ -276,7 +299,7 @@ class PPOLearner:
         value = data.get(key)
         next_value = torch.empty_like(value)
         next_value.narrow(t, 0, steps - 1).copy_(value.narrow(t, 1, steps - 1))
-        next_value[fresh] = self.critic(nxt[fresh].select(*in_keys)).get(key)
+        next_value[fresh] = self.critic(nxt.select(*in_keys)[fresh]).get(key)
         nxt.set(key, next_value)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
@@ -290,18 +313,28 @@ class PPOLearner:
         flat = data.reshape(-1).select(*self.minibatch_keys, strict=False)
         size = flat.numel() // ppo.num_minibatches
         for _ in range(ppo.ppo_epochs):
-            order = torch.randperm(flat.numel(), device=flat.device)
+            shuffled = flat[torch.randperm(flat.numel(), device=flat.device)]
             for i in range(ppo.num_minibatches):
-                out = self.loss(flat[order[i * size:(i + 1) * size]])
-                loss = sum(out[k] for k in self.keys)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.params, config.max_grad_norm)
-                self.optimizer.step()
-                self.losses.add(loss)
-                self.updates += 1
+                self.step(shuffled[i * size:(i + 1) * size])
         return {} if self.costs is None else self.costs.update(data)
+
+    def step(self, batch: TensorDictBase) -> torch.Tensor:
+        """One gradient step on a minibatch; returns its (detached) total loss."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss = self.backward(batch)
+        self.optimizer.step()
+        self.losses.add(loss)
+        self.updates += 1
+        return loss
+
+    def _backward(self, batch: TensorDictBase) -> torch.Tensor:
+        """The minibatch's total loss (detached), its gradients written and norm-clipped."""
+        out = self.loss(batch)
+        loss = sum(out[k] for k in self.keys)
+        loss.backward()
+        if self.config.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
+        return loss.detach()
 
     def explore(self, frames: int) -> None:
         """Nothing: the policy explores by sampling."""
@@ -311,14 +344,20 @@ class PPOLearner:
         return {"loss": self.losses.mean(), "epsilon": math.nan}
 
     def state_dict(self) -> dict[str, Any]:
-        """The counter, the loss's and optimizer's states and the multiplier's (or ``None``)."""
-        return {"updates": self.updates, "loss": self.loss.state_dict(),
+        """The counter, the loss's and optimizer's states and the multiplier's (or ``None``).
+
+        The loss's entries are named as a functional TorchRL loss names them
+        (``actor_network_params.*``), the names checkpoints have always had.
+        """
+        loss = {_renamed(k, _MODULE, _PARAMS): v for k, v in self.loss.state_dict().items()}
+        return {"updates": self.updates, "loss": loss,
                 "optimizer": self.optimizer.state_dict(),
                 "multiplier": None if self.costs is None else self.costs.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s state."""
-        self.loss.load_state_dict(state["loss"])
+        self.loss.load_state_dict(
+            {_renamed(k, _PARAMS, _MODULE): v for k, v in state["loss"].items()})
         self.optimizer.load_state_dict(state["optimizer"])
         if self.costs is not None:
             self.costs.load_state_dict(state["multiplier"])
@@ -327,6 +366,14 @@ class PPOLearner:
 
 def _is_next(key) -> bool:
     return isinstance(key, tuple) and key[0] == "next"
+
+
+#: The actor's entries in the loss's state: a functional loss's names, the module's names.
+_PARAMS, _MODULE = "actor_network_params.", "actor_network."
+
+
+def _renamed(key: str, old: str, new: str) -> str:
+    return new + key[len(old):] if key.startswith(old) else key
 
 
 def greedy_actor(config: TrainConfig, env: EnvBase,

@@ -32,7 +32,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
-from torchrl.objectives.value.functional import generalized_advantage_estimate
+from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.objectives.updates import MULTIPLIER_METHODS
@@ -173,6 +173,9 @@ class PPOLagrangianLoss(ClipPPOLoss):
     - ``"advantage"``: ``A_r - sum_i lambda_i * A_c,i``, with ``lambda`` read
       from ``multiplier`` (no gradient).
 
+    Both GAEs are TorchRL's vectorized ones (one pass over the rollout, no loop
+    over time).
+
     The output adds ``"loss_cost_critic"`` (the cost critic's squared error,
     times ``critic_coeff``, 1 if None) and ``"lagrange_multiplier"``. The cost
     critic runs on the tensordict the reward critic runs on, after the actor,
@@ -221,7 +224,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
                 f"{multiplier.num_constraints} constraint(s): expected one key per constraint."
             )
         super().__init__(actor_network, critic_network, **kwargs)
-        self.make_value_estimator(gamma=gamma, lmbda=lmbda)
+        self.make_value_estimator(gamma=gamma, lmbda=lmbda, vectorized=True)
         self.cost_critic = cost_critic
         self.multiplier = multiplier
         self.cost_keys = cost_keys
@@ -229,7 +232,8 @@ class PPOLagrangianLoss(ClipPPOLoss):
         self.cost_gamma, self.cost_lmbda = float(gamma), float(lmbda)
         self._cost_coeff = 1.0 if kwargs.get("critic_coeff") is None else kwargs["critic_coeff"]
         self.reward_gae = (None if value_network is None
-                           else GAE(gamma=gamma, lmbda=lmbda, value_network=value_network))
+                           else GAE(gamma=gamma, lmbda=lmbda, value_network=value_network,
+                                    vectorized=True))
         self.cost_value_network = cost_critic if cost_value_network is None else cost_value_network
         self._cost_loss: torch.Tensor | None = None
 
@@ -277,7 +281,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
         n = costs.shape[-1]
         done = tensordict.get(("next", keys.done)).reshape(*tensordict.shape, 1).expand_as(costs)
         terminated = tensordict.get(("next", keys.terminated)).reshape(*tensordict.shape, 1)
-        cost_adv, cost_target = generalized_advantage_estimate(
+        cost_adv, cost_target = vec_generalized_advantage_estimate(
             self.cost_gamma, self.cost_lmbda, value.reshape(costs.shape),
             next_value.reshape(costs.shape), costs, done=done,
             terminated=terminated.expand_as(costs))
