@@ -41,10 +41,13 @@ the optimizer's fused Adam step stays eager: it is one kernel already, and a
 compiled step would recompile for every annealed learning rate). The compiled
 update computes the same values as the eager one within float tolerance; TorchRL's
 loss, when compiled, also draws a sample for its entropy fallback, so the random
-stream (and the minibatch order of later epochs) differs from an eager run's.
+stream (and the minibatch order of later epochs) differs from an eager run's. On a
+CPU the update's time is its convolution and matrix products, which compiling does
+not speed up: ``benchmarks/bench_ppo.py --compile`` measures it.
 
 **The loss** is TorchRL's ``ClipPPOLoss`` (or PPO-Lagrangian) on the modules
-themselves (``functional=False``: no parameter swap per minibatch); checkpoints keep
+themselves (``functional=False``: no parameter swap per minibatch; and no explained
+variance, which the recipe does not log); checkpoints keep
 the functional loss's keys (``actor_network_params.*``), so checkpoints of either
 kind load.
 
@@ -224,7 +227,8 @@ class PPOLearner:
         ppo = self.settings
         common = dict(clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coef,
                       critic_coeff=ppo.value_coef, loss_critic_type="l2",
-                      normalize_advantage=True, functional=False)
+                      normalize_advantage=True, functional=False,
+                      log_explained_variance=False)
         #: The Lagrangian methods' multiplier (``None`` for the others).
         self.costs = EpisodeCostMultiplier.for_method(config, constraints)
         self.multiplier = None if self.costs is None else self.costs.multiplier
