@@ -1,6 +1,6 @@
 """Frames per second of the full DQN training loop, measured side by side.
 
-Two ratios, each from runs interleaved in this one process (A B A B ...,
+Ratios, each from runs interleaved in this one process (A B A B ...,
 median per side), on the same settings:
 
 1. constrained / unconstrained: ``dfa-onehot`` with the enforcer in training
@@ -12,7 +12,12 @@ median per side), on the same settings:
    minimal DQN loop written here: the gymnasium MinAtar env stepped
    directly, one env, tensors in preallocated arrays, the same network
    (:func:`torchrl_fl.modules.minatar_dqn`), the same batch size, loss,
-   optimizer, target period and update ratio (target >= 1.0).
+   optimizer, target period and update ratio (target >= 1.0);
+3. the same against the pure loop given ``train()``'s two CPU settings (fused
+   Adam, denormals flushed) (target >= 1.0);
+4. with ``--compile``: ``train()`` with ``compile=True`` (the DQN update through
+   ``torch.compile``) against the tuned pure loop, and against the eager
+   ``train()``.
 
 Throughput is measured after ``init_random_frames`` (when learning runs),
 between two metrics rows, so start-up costs are left out of both sides. It is
@@ -20,7 +25,11 @@ frames per second of this process's CPU time (``time.process_time``; both
 sides run in one process with one torch thread), which other load on a shared
 machine barely moves; wall-clock fps are printed next to it.
 
-Run: ``python benchmarks/bench_training.py [--frames N] [--reps R]``.
+The compiled runs compile at their first update (when learning starts, at
+``init_random_frames``), before the measured window, so the compile time is left
+out of their fps.
+
+Run: ``python benchmarks/bench_training.py [--frames N] [--reps R] [--compile]``.
 """
 
 from __future__ import annotations
@@ -114,6 +123,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=24_000, help="frames per run")
     parser.add_argument("--reps", type=int, default=3, help="runs per side")
     parser.add_argument("--threads", type=int, default=1, help="torch threads, both sides")
+    parser.add_argument("--compile", action="store_true",
+                        help="also compare train() with compile=True (the compiled DQN update)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warmup = 8_000
@@ -137,6 +148,15 @@ def main() -> None:
     p2_fps, f_fps = side_by_side("pipeline", lambda: pipeline_fps(base, warmup),
                                  "pure+tuned", lambda: pure_fps(base, warmup, True), args.reps)
 
+    if args.compile:
+        print("4) train() with compile=True vs the tuned pure loop, and vs the eager train()")
+        compiled = base.replace(compile=True)
+        k_fps, f2_fps = side_by_side("compiled", lambda: pipeline_fps(compiled, warmup),
+                                     "pure+tuned", lambda: pure_fps(base, warmup, True),
+                                     args.reps)
+        k2_fps, e_fps = side_by_side("compiled", lambda: pipeline_fps(compiled, warmup),
+                                     "eager", lambda: pipeline_fps(base, warmup), args.reps)
+
     print()
     print("CPU-time frames per second, medians:")
     print(f"{'comparison':<44}{'A fps':>9}{'B fps':>9}{'ratio':>8}{'target':>8}")
@@ -146,7 +166,12 @@ def main() -> None:
     print(f"{label:<44}{p_fps:9.0f}"
           f"{q_fps:9.0f}{p_fps / q_fps:8.2f}{'>=1.00':>8}")
     print(f"{'pipeline / pure PyTorch with the same tuning':<44}{p2_fps:9.0f}{f_fps:9.0f}"
-          f"{p2_fps / f_fps:8.2f}{'':>8}")
+          f"{p2_fps / f_fps:8.2f}{'>=1.00':>8}")
+    if args.compile:
+        print(f"{'compiled pipeline / pure, same tuning':<44}{k_fps:9.0f}{f2_fps:9.0f}"
+              f"{k_fps / f2_fps:8.2f}{'>=1.00':>8}")
+        print(f"{'compiled pipeline / eager pipeline':<44}{k2_fps:9.0f}{e_fps:9.0f}"
+              f"{k2_fps / e_fps:8.2f}{'':>8}")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,14 @@ is copied every ``target_update_frames / train_every`` updates. A Lagrangian
 method trains on ``r - lambda . cost``, the multiplier stepped after each batch
 (:class:`~torchrl_fl.experiments.training.EpisodeCostMultiplier`).
 
+**Compiling.** With ``compile=True`` each minibatch's gradient step (the loss's forward
+and backward and the optimizer step, :meth:`DQNLearner.gradient_step`) runs through
+``torch.compile``, as in TorchRL's reference DQN; the target schedule stays in Python
+(its counter would otherwise be compiled into the graph). The first update waits for
+the compiler (tens of seconds on a CPU, which needs a C++ compiler); from the same
+state the compiled and eager steps give the same losses and parameters within float
+rounding (``tests/experiments/test_dqn_compile.py``).
+
 **Checkpoints** hold, as the learner's state, the loss (online and target
 networks), the optimizer, the target schedule, the update counters and the
 multiplier. The replay buffer is saved only with ``checkpoint_buffer=True`` (it
