@@ -270,7 +270,7 @@ def _collect(config: TrainConfig, learner: Learner, factory: EnvFactory, env: En
     try:
         for data in collector:
             frames += data.numel()
-            metrics.add_batch(data.reshape(-1), count_keys)
+            metrics.add_batch(data, count_keys)
             scalars = learner.learn(data, frames)
             if metrics.logger is not None:
                 for name, value in scalars.items():
@@ -479,6 +479,11 @@ def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
     previous one was handed back, so a caller that runs ``update_policy_weights_()``
     before asking for the next batch gets one collected with its latest weights.
 
+    With ``config.compile`` each collector compiles the policy with ``torch.compile``
+    (TorchRL's ``compile_policy``), with Inductor's ``fallback_random`` so that its
+    random draws (epsilon-greedy, sampling) are eager torch's: from the same state
+    and RNG seed it collects the same actions as the eager policy.
+
     Args:
         config: The run's settings (``frames_per_batch``, ``total_frames``,
             ``num_workers``, ``collector``, ``device``, ``num_threads``).
@@ -491,7 +496,8 @@ def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
     """
     common = dict(frames_per_batch=config.frames_per_batch, total_frames=-1,
                   env_device="cpu", policy_device=config.device,
-                  storing_device=config.device, auto_register_policy_transforms=False)
+                  storing_device=config.device, auto_register_policy_transforms=False,
+                  compile_policy=_compile_options(config))
     if config.num_workers == 0:
         return Collector(env, policy, track_traj_ids=False, **common)
     env.close()
@@ -503,9 +509,18 @@ def make_collector(config: TrainConfig, factory: EnvFactory, env, policy):
                              total_frames=config.total_frames, collector_kwargs=dict(
                                  env_device="cpu", policy_device=config.device,
                                  storing_device=config.device, track_traj_ids=False,
-                                 auto_register_policy_transforms=False))
+                                 auto_register_policy_transforms=False,
+                                 compile_policy=_compile_options(config)))
     return MultiSyncCollector(fns, policy, cat_results=0, num_threads=config.num_threads or None,
                               **common)
+
+
+def _compile_options(config: TrainConfig) -> dict[str, Any] | None:
+    """The collectors' ``compile_policy``: ``torch.compile`` options, ``None`` when eager."""
+    if not config.compile:
+        return None
+    # Inductor draws random numbers its own way unless it falls back to torch's.
+    return {"options": {"fallback_random": True}}
 
 
 def rng_state() -> dict[str, Any]:
@@ -605,7 +620,11 @@ class Metrics:
         self.q_sum, self.q_count = 0.0, 0
 
     def add_batch(self, data: TensorDictBase, count_keys: list) -> None:
-        """Add a collected batch: Q-values if any, and the episodes that ended in it."""
+        """Add a collected batch: Q-values if any, and the episodes that ended in it.
+
+        ``data`` has any batch shape (``[envs, steps]`` from the collector): only
+        the entries read are flattened, never the whole batch.
+        """
         done = data.get(("next", "done")).reshape(-1)
         q = data.get("chosen_action_value", None)
         if q is not None:
