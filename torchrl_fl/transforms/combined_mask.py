@@ -109,6 +109,16 @@ class CombinedMask:
             if flag.device.type != "cpu" or bool(flag.any()):
                 count, severity = tally.unbind(-2)
                 mask = torch.where(flag, no_allowed_rule(count, severity), mask)
+        return self.write_combined(out, mask, tally, flag)
+
+    def write_combined(self, out: TensorDictBase, mask: torch.Tensor, tally: torch.Tensor | None,
+                       flag: torch.Tensor) -> tuple:
+        """Write a combined ``mask``, ``tally`` (if written) and ``flag`` into ``out``, as they are.
+
+        Returns:
+            The written ``(mask, tally, flag)`` (``tally`` is ``None`` when not
+            written).
+        """
         _set(out, self.mask_key, mask)
         if not self.writes_tally:
             tally = None

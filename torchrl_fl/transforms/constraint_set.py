@@ -2,7 +2,9 @@
 
 A :class:`~torchrl_fl.transforms.ConstraintMonitor` per constraint, composed so
 that their combined mask (and its joint rule where the AND is empty) is declared
-once: the first monitor writes the tally that the ones after it join.
+once: the first monitor writes the tally that the ones after it join. Their
+steps and resets run in one pass (:class:`~torchrl_fl.transforms.set_pass.SetPass`)
+where it applies.
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+from tensordict import TensorDictBase
 from torchrl.envs.transforms import Compose
 
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.transforms.monitor import ConstraintMonitor
+from torchrl_fl.transforms.set_pass import SetPass
 
 __all__ = ["ConstraintSet"]
 
@@ -30,7 +34,12 @@ class ConstraintSet(Compose):
     combined mask and, where the AND is empty, applies the joint rule (fewest
     violating constraints, then least severe, among the actions an env's own
     mask allows). The result is the same as stacking the monitors by hand with
-    ``write_tally=True`` on the first, and costs the same. A monitor stacked
+    ``write_tally=True`` on the first. Where the constraints are action-only
+    and the mask joins neither an env's own mask nor a mask written upstream,
+    the set steps and resets its monitors in one pass
+    (:class:`~torchrl_fl.transforms.set_pass.SetPass`: one AND, one tally sum,
+    one joint rule, and at a reset the start states' mask computed once),
+    writing the same entries; otherwise it runs them one by one. A monitor stacked
     after another over the same mask without that declaration refuses when the
     specs are built.
 
@@ -90,6 +99,48 @@ class ConstraintSet(Compose):
             for i, c in enumerate(constraints)
         ]
         super().__init__(*monitors)
+        self._pass: SetPass | None | bool = False  # False: not built for the current specs
+
+    def _one_pass(self) -> SetPass | None:
+        """The set's one pass (built once the monitors are configured), or ``None``."""
+        if self._pass is False:
+            monitors = self.monitors
+            for m in monitors:
+                if m._format is None:
+                    m._ensure_configured()
+            self._pass = SetPass.build(monitors)
+        return self._pass
+
+    def _step(self, tensordict: TensorDictBase,
+              next_tensordict: TensorDictBase) -> TensorDictBase:
+        one = self._one_pass()
+        if one is None:
+            return super()._step(tensordict, next_tensordict)
+        return one.step(tensordict, next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase,
+               tensordict_reset: TensorDictBase) -> TensorDictBase:
+        one = self._one_pass()
+        if one is None:
+            return super()._reset(tensordict, tensordict_reset)
+        return one.restart(tensordict, tensordict_reset)
+
+    def _reset_on_native_autoreset(self, tensordict: TensorDictBase,
+                                   tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._reset(tensordict, tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Any) -> Any:  # noqa: D102
+        self._pass = False  # the monitors read the specs again
+        return super().transform_observation_spec(observation_spec)
+
+    def set_container(self, container: Any) -> None:  # noqa: D102
+        super().set_container(container)
+        self._pass = False
+
+    def _apply(self, fn: Any, recurse: bool = True) -> ConstraintSet:
+        out = super()._apply(fn, recurse)
+        self._pass = False  # the monitors may have moved their tables
+        return out
 
     def _rebuild_up_to(self, final_transform: Any) -> tuple[Any, Any]:
         # TorchRL's Compose (0.14) rebuilds the parent of its first transform, when it is

@@ -299,8 +299,16 @@ class ConstraintMonitor(Transform):
             fields = ["mask" if self._mask.standalone else "raw", "fallback"]
             if self._mask.reads_tally:
                 fields.append("tally")
-        self._tables.pack(fields, with_penalty=self._tables.has_penalty,
-                          squeeze_penalty=not self._reward_has_dim)
+        tables = self._tables
+        tables.pack(fields, with_penalty=tables.has_penalty,
+                    squeeze_penalty=not self._reward_has_dim)
+        # A standalone mask of an action-only constraint is, where the env resets, the
+        # start state's row: kept once, so that a reset gathers nothing.
+        self._start_fields = None
+        if self._mask is not None and self._mask.standalone and not self._label_keys:
+            got = tables.reset_rows.gather(tables.start.view(1))
+            self._start_fields = tuple(
+                field[0] for field in tables.reset_rows.unpack(got, tables.reset_reader))
 
     def _apply(self, fn: Any, recurse: bool = True) -> ConstraintMonitor:
         # The tables and the last-written buffers keep their dtypes: a dtype cast
@@ -507,7 +515,11 @@ class ConstraintMonitor(Transform):
         state = values["state"]
         self._write(tensordict_reset, values)
         combined = None
-        if self._mask is not None:
+        previous = None if reset is None or last is None else last[2]
+        if self._start_fields is not None and (previous is not None or reset is None):
+            combined = self._mask.write(tensordict_reset,
+                                        self._start_mask(batch, reset, previous))
+        elif self._mask is not None:
             tables = self._tables
             if self._label_keys:
                 own = self._mask_fields(tensordict_reset, state, "reset output")
@@ -515,11 +527,28 @@ class ConstraintMonitor(Transform):
                 own = tables.reset_rows.unpack(tables.reset_rows.gather(state),
                                                tables.reset_reader)
             combined = self._mask.write(tensordict_reset, own)
-            if reset is not None and last is not None and last[2] is not None:
+            if previous is not None:
                 # the input never holds the mask (not a state entry): the last written one
-                combined = self._mask.keep_rows(tensordict_reset, reset, combined, last[2])
+                combined = self._mask.keep_rows(tensordict_reset, reset, combined, previous)
         self._remember(state, values.get("count"), combined)
         return tensordict_reset
+
+    def _start_mask(self, batch: torch.Size, reset: torch.Tensor | None,
+                    previous: tuple | None) -> tuple:
+        """The standalone ``(mask, fallback, tally)`` after a reset, without a gather.
+
+        The start state's fields where the env resets (every row when ``reset`` is
+        None), elsewhere the ``(mask, tally, flag)`` written last (``previous``).
+        """
+        start = self._start_fields
+        if reset is None:
+            return tuple(f.expand(*batch, *f.shape).clone() for f in start)
+        rows = reset.unsqueeze(-1)
+        mask = torch.where(rows, start[0], previous[0])
+        flag = torch.where(rows, start[1], previous[2])
+        if len(start) == 2:
+            return mask, flag
+        return mask, flag, torch.where(rows.unsqueeze(-1), start[2], previous[1])
 
     def _restarted_values(self, state: torch.Tensor | None, reset: torch.Tensor | None,
                           old: dict, batch: torch.Size) -> dict[str, torch.Tensor]:

@@ -139,6 +139,25 @@ class MonitorTables:
             self.reset_rows.to(device)
             self.reset_reader = self.reset_rows.reader(*own)
 
+    def rows(self, step_fields: list[str], reset_fields: list[str], *,
+             squeeze_penalty: bool) -> tuple[PackedRows, tuple, PackedRows | None, tuple]:
+        """Step and reset rows with the given fields, on the tables' device, and their readers.
+
+        As :meth:`pack` builds :attr:`step_rows` and :attr:`reset_rows`, for a
+        caller that reads other fields (a :class:`~torchrl_fl.transforms.ConstraintSet`
+        reads every constraint's raw row, fallback and tally); the reset rows are
+        ``None`` when ``reset_fields`` is empty. Only an action-only constraint's
+        step rows hold mask fields (see :attr:`step_has_mask`).
+        """
+        device = self.device
+        step = PackedRows(**{f: self._step_fields[f] for f in step_fields}).to(device)
+        step_reader = step.reader(*step_fields,
+                                  squeeze=("penalty",) if squeeze_penalty else ())
+        if not reset_fields:
+            return step, step_reader, None, ()
+        reset = PackedRows(**{f: self._reset_fields[f] for f in reset_fields}).to(device)
+        return step, step_reader, reset, reset.reader(*reset_fields)
+
     def to(self, device: Any) -> MonitorTables:
         """Move every table to ``device`` (in place); returns ``self``."""
         self.start = self.start.to(device)
