@@ -33,7 +33,7 @@ a ``ConstraintSet`` and as three monitors stacked by hand (``write_tally=True``
 on the first), with the ratio of each to + StepCounter (targets: one monitor
 >= 0.9 and three >= 0.8 at B >= 256; batch 1 (part 1) >= 0.78).
 
-Run: ``python benchmarks/bench_transforms.py [--quick] [--part 1 2 3]``.
+Run: ``python benchmarks/bench_transforms.py [--quick] [--part 1 2 3] [--sizes 256 1024]``.
 """
 
 from __future__ import annotations
@@ -272,12 +272,14 @@ def main() -> None:
     chooser = argparse.ArgumentParser(add_help=False)
     chooser.add_argument("--part", type=int, nargs="+", choices=(1, 2, 3), default=[1, 2, 3],
                          help="the parts to run (default: all)")
+    chooser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 256, 1024, 4096],
+                         help="part 3's batch sizes (default: 1 64 256 1024 4096)")
     chosen, sys.argv[1:] = chooser.parse_known_args()
     args = micro_args(__doc__, "fewer steps and repeats")
     steps, repeats = (200, 5) if args.quick else (300, 25)
     step_repeats = 5 if args.quick else 15
     if 3 in chosen.part:
-        bench_batched((1, 64, 256, 1024, 4096), 3 if args.quick else 7)
+        bench_batched(tuple(chosen.sizes), 3 if args.quick else 7)
     if 1 in chosen.part:
         bench_part_1(steps, repeats)
     if 2 in chosen.part:
