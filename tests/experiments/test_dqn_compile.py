@@ -37,7 +37,7 @@ def test_compiled_updates_match_eager_updates():
         learner._store(data)
         learners.append(learner)
     eager, compiled = learners
-    assert compiled.step is not compiled.gradient_step  # the compiled callable
+    assert compiled.loss_of is not compiled._loss_of  # the compiled callable
     start = _params(eager)
     for name, value in _params(compiled).items():
         torch.testing.assert_close(value, start[name], rtol=0, atol=0)
@@ -47,14 +47,14 @@ def test_compiled_updates_match_eager_updates():
         torch.manual_seed(5)  # the same minibatches
         learner.updates_due = 6.0
         seen = []
-        original = learner.step
+        original = learner.gradient_step
 
         def record(batch, step=original, seen=seen):
             loss = step(batch)
             seen.append(float(loss))
             return loss
 
-        learner.step = record
+        learner.gradient_step = record
         learner._update()
         losses[learner] = seen
         assert learner.updates == 6

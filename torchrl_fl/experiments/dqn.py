@@ -19,10 +19,10 @@ is copied every ``target_update_frames / train_every`` updates. A Lagrangian
 method trains on ``r - lambda . cost``, the multiplier stepped after each batch
 (:class:`~torchrl_fl.experiments.training.EpisodeCostMultiplier`).
 
-**Compiling.** With ``compile=True`` each minibatch's gradient step (the loss's forward
-and backward and the optimizer step, :meth:`DQNLearner.gradient_step`) runs through
-``torch.compile``, as in TorchRL's reference DQN; the target schedule stays in Python
-(its counter would otherwise be compiled into the graph). The first update waits for
+**Compiling.** With ``compile=True`` the ``DQNLoss`` forward of each minibatch, and with
+it its backward, runs through ``torch.compile`` (:meth:`DQNLearner.gradient_step`); the
+optimizer step and the target schedule stay eager (the schedule's counter would
+otherwise be compiled into the graph, recompiled at every value). The first update waits for
 the compiler (tens of seconds on a CPU, which needs a C++ compiler); from the same
 state the compiled and eager steps give the same losses and parameters within float
 rounding (``tests/experiments/test_dqn_compile.py``).
@@ -168,8 +168,9 @@ class DQNLearner:
         # Updates earned by the transitions stored (one per train_every), not yet run.
         self.updates, self.updates_due, self.learning = 0, 0.0, False
         self.losses = LossWindow()
-        #: One gradient step on a minibatch (compiled with ``config.compile``).
-        self.step = torch.compile(self.gradient_step) if config.compile else self.gradient_step
+        #: The loss of a minibatch: its forward, and so its backward, compiled with
+        #: ``config.compile`` (:meth:`gradient_step`).
+        self.loss_of = torch.compile(self._loss_of) if config.compile else self._loss_of
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the batch, step the multiplier, and run the updates earned so far."""
@@ -197,20 +198,25 @@ class DQNLearner:
         if self.costs is not None:  # a Lagrangian method: r - lambda . cost
             batches = self.costs.price(batches)
         for batch in batches.split(size):
-            self.losses.add(self.step(batch))
-            # The target schedule counts in Python, outside the compiled step: compiled, its
+            self.losses.add(self.gradient_step(batch))
+            # The target schedule counts in Python, outside the compiled loss: compiled, its
             # counter would be a constant of the graph, recompiled at every value.
             self.target_updater.step()
         self.updates += n
         self.updates_due -= n
+
+    def _loss_of(self, batch: TensorDictBase) -> torch.Tensor:
+        return self.loss(batch)["loss"]
 
     def gradient_step(self, batch: TensorDictBase) -> torch.Tensor:
         """One update of the online network on a minibatch: loss, gradients, optimizer step.
 
         The gradient norm is clipped to ``max_grad_norm`` when it is set. The target
         network is not touched (the caller steps :attr:`target_updater`). With
-        ``config.compile`` the learner calls it through ``torch.compile``
-        (:attr:`step`), as TorchRL's reference DQN compiles its update.
+        ``config.compile`` the loss comes from :attr:`loss_of`, the ``DQNLoss`` forward
+        through ``torch.compile``: its backward is compiled with it, while zeroing the
+        gradients, clipping them and the (fused) optimizer step run eagerly, which was
+        faster on a CPU than compiling them too (each is a graph break).
 
         Args:
             batch: ``batch_size`` transitions with the loss's keys (:attr:`stored`).
@@ -218,7 +224,7 @@ class DQNLearner:
         Returns:
             The loss, detached.
         """
-        loss = self.loss(batch)["loss"]
+        loss = self.loss_of(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.max_grad_norm is not None:
