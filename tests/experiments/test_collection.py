@@ -33,7 +33,8 @@ def _collected_actions(config: TrainConfig, batches: int) -> torch.Tensor:
     torch.manual_seed(1)  # the same exploration draws
     collector = training.make_collector(config, factory, env, learner.policy)
     try:
-        return torch.stack([data["action"].clone() for _, data in zip(range(batches), collector)])
+        batch = iter(collector)
+        return torch.stack([next(batch)["action"].clone() for _ in range(batches)])
     finally:
         collector.shutdown()
 
