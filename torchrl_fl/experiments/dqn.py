@@ -48,6 +48,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from torchrl_fl.constraint import Constraint
@@ -101,9 +102,11 @@ class _ParamsView(TensorDictModuleBase):
 
     The loss's online pass, on the sampled transitions (a tensordict with a
     ``"next"`` entry), reads only the Q-values and gathers them at the stored
-    action, so it runs the Q-actor alone: the masked argmax would be computed and
-    thrown away. Every pass on next states (``step_mdp``'s output, no ``"next"``:
-    the target, and double DQN's online argmax) runs the enforcer.
+    action, so it runs only what writes the Q-values: the masked argmax would be
+    computed and thrown away, and so would a ``QValueActor``'s own argmax (its
+    ``QValueModule``), skipped when the Q-actor is one. Every pass on next states
+    (``step_mdp``'s output, no ``"next"``: the target, and double DQN's online
+    argmax) runs the enforcer.
     """
 
     def __init__(self, enforcer: TensorDictModuleBase) -> None:
@@ -111,10 +114,14 @@ class _ParamsView(TensorDictModuleBase):
         self.q_actor = enforcer.q_actor
         self.in_keys, self.out_keys = list(enforcer.in_keys), list(enforcer.out_keys)
         object.__setattr__(self, "_enforcer", enforcer)  # not a submodule
+        values = self.q_actor  # what writes the Q-values: a QValueActor's first module
+        if isinstance(values, QValueActor) and enforcer.action_value_key in values[0].out_keys:
+            values = values[0]
+        object.__setattr__(self, "_values", values)  # a part of q_actor, not a submodule
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if "next" in tensordict.keys():  # the online pass on transitions: Q-values only
-            return self.q_actor(tensordict)
+            return self._values(tensordict)
         return self._enforcer(tensordict)
 
 
