@@ -31,7 +31,10 @@ collector-like loop for the env alone, + ``StepCounter``, + one
 ``ConstraintMonitor`` (``.*(l r){2}``, penalty, mask on), + three constraints as
 a ``ConstraintSet`` and as three monitors stacked by hand (``write_tally=True``
 on the first), with the ratio of each to + StepCounter (targets: one monitor
->= 0.9 and three >= 0.8 at B >= 256; batch 1 (part 1) >= 0.78).
+>= 0.9 and three >= 0.8 at B >= 256; batch 1 (part 1) >= 0.78). The last two
+rows write zeros at the same entries as one monitor and as the three (no DFA,
+no mask computed): what TorchRL's step, ``step_mdp`` and partial-reset
+``where`` cost to carry those entries, the floor under the monitors' rows.
 
 Run: ``python benchmarks/bench_transforms.py [--quick] [--part 1 2 3] [--sizes 256 1024]``.
 """
@@ -223,6 +226,49 @@ class ToyBatchEnv(EnvBase):
         return seed
 
 
+class EntriesOnly(Transform):
+    """Writes zeros at the entries a monitor stack writes: TorchRL's cost of carrying them.
+
+    The state and count entries are declared in the state spec too, as the
+    monitors declare them, so a batched reset carries them the same way.
+    """
+
+    def __init__(self, names: list[str], num_actions: int, tally: bool):
+        super().__init__()
+        self.entries: dict[tuple, tuple] = {}
+        for name in names:
+            self.entries[("constraints", name, "state")] = ((), torch.int64, True)
+            self.entries[("constraints", name, "violation")] = ((1,), torch.bool, False)
+            self.entries[("constraints", name, "episode_violations")] = ((1,), torch.int64, True)
+        self.entries[("action_mask",)] = ((num_actions,), torch.bool, False)
+        self.entries[("constraints", "mask_fallback")] = ((1,), torch.bool, False)
+        if tally:
+            self.entries[("constraints", "mask_tally")] = ((2, num_actions), torch.float32, False)
+
+    def _write(self, out):
+        for key, (shape, dtype, _) in self.entries.items():
+            out.set(key, torch.zeros(*out.batch_size, *shape, dtype=dtype))
+        return out
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._write(tensordict_reset)
+
+    def _step(self, tensordict, next_tensordict):
+        return self._write(next_tensordict)
+
+    def transform_observation_spec(self, spec):
+        for key, (shape, dtype, _) in self.entries.items():
+            spec[key] = Unbounded(shape=(*spec.shape, *shape), dtype=dtype)
+        return spec
+
+    def transform_input_spec(self, input_spec):
+        for key, (shape, dtype, carried) in self.entries.items():
+            if carried:
+                input_spec[("full_state_spec", *key)] = Unbounded(
+                    shape=(*input_spec.shape, *shape), dtype=dtype)
+        return input_spec
+
+
 def batched_configs(n: int) -> dict[str, EnvBase]:
     symbols = ["n", "f", "r", "l"]
     dither = Constraint.from_regex("no-dithering", ".* (l r){2}", symbols, penalty=-1.0)
@@ -239,6 +285,10 @@ def batched_configs(n: int) -> dict[str, EnvBase]:
         "env + 3 monitors by hand": TransformedEnv(ToyBatchEnv(n), Compose(
             ConstraintMonitor(three[0], write_tally=True),
             *(ConstraintMonitor(c) for c in three[1:]))),
+        "entries of 1 (zeros)": TransformedEnv(ToyBatchEnv(n), EntriesOnly(
+            [dither.name], 4, tally=False)),
+        "entries of 3 (zeros)": TransformedEnv(ToyBatchEnv(n), EntriesOnly(
+            [c.name for c in three], 4, tally=True)),
     }
 
 
@@ -247,7 +297,7 @@ def bench_batched(sizes: tuple[int, ...], repeats: int) -> None:
     print(f"\nTorch-batched toy env (4 actions, 1% done per step, step_and_maybe_reset), "
           f"us per env-step, median of {repeats}, {kind} time; ratio = StepCounter's / this")
     names = list(batched_configs(1))
-    print(f"  {'B':>5s} " + " ".join(f"{name:>24s}" for name in names))
+    print(f"  {'B':>5s} " + " ".join(f"{name[:24]:>24s}" for name in names))
     for n in sizes:
         envs = batched_configs(n)
         steps = max(20, min(400, 100_000 // n))
