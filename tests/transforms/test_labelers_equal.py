@@ -13,7 +13,12 @@ import random
 import pytest
 import torch
 
-from torchrl_fl.games.labelers import MINATAR_CHANNELS, AtariBreakoutRAMLabels, MinAtarLabels
+from torchrl_fl.games.labelers import (
+    MINATAR_CHANNELS,
+    WIDE_BATCH,
+    AtariBreakoutRAMLabels,
+    MinAtarLabels,
+)
 
 GAMES = list(MINATAR_CHANNELS)
 
@@ -73,20 +78,25 @@ def random_frames(rng: random.Random, game: str, n: int) -> torch.Tensor:
 
 
 def check(labeler, game, frames: torch.Tensor, expected: torch.Tensor) -> None:
-    got = labeler(frames)
-    assert got.dtype == torch.bool and got.shape == expected.shape
-    if not torch.equal(got, expected):
-        bad = (got != expected).any(-1).nonzero()[0].tolist()
-        raise AssertionError(f"{game} {bad}: got {got[tuple(bad)].tolist()}, "
-                             f"expected {expected[tuple(bad)].tolist()}")
+    """The labels of ``frames`` equal ``expected``; MinAtar's by both of its readings."""
+    readings = [labeler]
+    if isinstance(labeler, MinAtarLabels):
+        readings.append(labeler._wide)  # what a batch of WIDE_BATCH frames or more goes through
+    for read in readings:
+        got = read(frames)
+        assert got.dtype == torch.bool and got.shape == expected.shape
+        if not torch.equal(got, expected):
+            bad = (got != expected).any(-1).nonzero()[0].tolist()
+            raise AssertionError(f"{game} {read} {bad}: got {got[tuple(bad)].tolist()}, "
+                                 f"expected {expected[tuple(bad)].tolist()}")
 
 
 @pytest.mark.parametrize("game", GAMES)
 def test_minatar_labels_equal_reference(game):
     rng = random.Random(f"labels-{game}")
     labeler = MinAtarLabels(game)
-    for _ in range(6):
-        n = rng.choice([1, 7, 64, 300])
+    for i in range(6):
+        n = WIDE_BATCH + 3 if i == 0 else rng.choice([1, 7, 64, 300])
         frames = random_frames(rng, game, n)
         expected = torch.tensor([reference(game, f.tolist()) for f in frames])
         check(labeler, game, frames, expected)

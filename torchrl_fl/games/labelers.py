@@ -104,19 +104,44 @@ def _sum_rows(words: torch.Tensor) -> torch.Tensor:
     return total
 
 
+def _column(plane: torch.Tensor) -> torch.Tensor:
+    """The column ``[*B]`` of the first True cell of a ``[*B, 10, 10]`` plane (-1 if none)."""
+    cols = plane.any(-2)  # [*B, 10]
+    index = cols.to(torch.uint8).argmax(-1)
+    return torch.where(cols.any(-1), index, -1)
+
+
+def _row(plane: torch.Tensor) -> torch.Tensor:
+    """The row ``[*B]`` of the first True cell (-1 if none)."""
+    rows = plane.any(-1)
+    index = rows.to(torch.uint8).argmax(-1)
+    return torch.where(rows.any(-1), index, -1)
+
+
+#: From this many frames on, :class:`MinAtarLabels` reads a batch by word sums
+#: (:func:`_lane_sums`), which touch each byte once; below it, the few direct
+#: reductions of each channel cost less than the word sums' extra operations.
+WIDE_BATCH = 1024
+
 #: ``10 - j`` for column ``j``: the largest weight among a row's True cells marks the first.
 _FIRST_WEIGHTS = torch.arange(10, 0, -1, dtype=torch.uint8)
+#: The first column from that largest weight ``w``: ``10 - w``, and -1 for ``w = 0`` (none).
+_FIRST_COLUMN = torch.tensor([-1, *range(9, -1, -1)])
 
 
 def _first(flags: torch.Tensor) -> torch.Tensor:
     """The index ``[N]`` of the first nonzero of ``flags`` (0/1 uint8 ``[N, 10]``), -1 if none.
 
-    As the largest of ``flags * (10 - j)``: one product and one max, which, unlike
-    ``argmax``, are fast on a strided view (a channel of a frame's row).
+    From the largest of ``flags * (10 - j)``: one product, one max and one
+    lookup, which, unlike ``argmax``, are fast on a strided view (a channel of a
+    frame's row).
     """
-    weights = _FIRST_WEIGHTS if flags.device.type == "cpu" else _FIRST_WEIGHTS.to(flags.device)
-    top = (flags.view(torch.uint8) * weights).amax(-1).long()
-    return torch.where(top == 0, -1, 10 - top)
+    device = flags.device
+    weights, columns = _FIRST_WEIGHTS, _FIRST_COLUMN
+    if device.type != "cpu":
+        weights, columns = weights.to(device), columns.to(device)
+    top = (flags.view(torch.uint8) * weights).amax(-1)
+    return columns.index_select(0, top.view(-1).long()).view(top.shape)
 
 
 class MinAtarLabels(torch.nn.Module):
@@ -198,6 +223,33 @@ state-conditioned preset with its labeler and envs).
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:  # noqa: D102
         self.check_input((observation.shape, observation.dtype))
+        if observation.shape[:-3].numel() >= WIDE_BATCH:
+            return self._wide(observation)
+        obs = observation if observation.dtype == torch.bool else observation != 0
+        ch = MINATAR_CHANNELS[self.game]
+        if self.game == "breakout":
+            paddle = _column(obs[..., 9:10, :, ch["paddle"]])
+            ball = obs[..., ch["ball"]]
+            ball_col, ball_row = _column(ball), _row(ball)
+            seen = ball_col >= 0
+            out = [seen & (ball_col < paddle), seen & (ball_col > paddle), ball_row >= 6]
+        elif self.game == "space_invaders":
+            cannon = _column(obs[..., 9:10, :, ch["cannon"]])  # [*B]
+            cols = torch.arange(10, device=obs.device)
+            here = cols == cannon.unsqueeze(-1)  # [*B, 10]
+            near = (cols - cannon.unsqueeze(-1)).abs() <= 1
+            aliens = obs[..., ch["alien"]].any(-2)  # [*B, 10] columns with an alien
+            bullets = obs[..., 6:9, :, ch["enemy_bullet"]].any(-2)
+            out = [(aliens & here).any(-1), (bullets & near).any(-1), (bullets & here).any(-1)]
+        else:
+            sub_row = _row(obs[..., ch["sub_front"]])
+            divers = obs[..., 9, :, ch["diver_guage"]].sum(-1)
+            oxygen = obs[..., 9, :, ch["oxygen_guage"]].sum(-1)
+            out = [sub_row == 1, divers == 0, divers >= 6, oxygen <= 2]
+        return torch.stack(out, -1)
+
+    def _wide(self, observation: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` for a wide batch: the frames read by word sums, the same labels."""
         batch = observation.shape[:-3]
         frames = _frame_bytes(observation)  # [N, 100 * C]: row, column, channel
         n, channels = frames.shape[0], observation.shape[-1]
