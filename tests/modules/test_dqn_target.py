@@ -14,7 +14,7 @@ from torchrl.objectives import DQNLoss
 
 from torchrl_fl.automata import ActionAlphabet
 from torchrl_fl.constraint import Constraint
-from torchrl_fl.experiments.dqn import _ParamsView
+from torchrl_fl.experiments.dqn import _ParamsView, _QValueView
 from torchrl_fl.modules import ConstraintEnforcer
 
 GAMMA = 0.9
@@ -165,3 +165,46 @@ def test_target_of_a_state_conditioned_constraint_reads_the_next_labels(double_d
     loss = _loss(ConstraintEnforcer(_q_actor(spec), [c]), double_dqn=double_dqn)
     target, _ = _target_from_loss(loss, batch)
     torch.testing.assert_close(target, expected)
+
+
+@pytest.mark.parametrize("space", ["one-hot", "categorical"])
+@pytest.mark.parametrize("double_dqn", [False, True])
+def test_plain_actor_view_gives_the_actors_loss_gradients_and_names(space, double_dqn):
+    """The loss through ``_QValueView`` equals the loss on the ``QValueActor`` itself."""
+    spec = OneHot(3) if space == "one-hot" else Categorical(3)
+    gen = torch.Generator().manual_seed(7)
+    for trial in range(5):  # random transitions and networks
+        n = 16
+        actions = torch.randint(0, 3, (n,), generator=gen)
+        done = torch.rand(n, 1, generator=gen) < 0.3
+        batch = TensorDict({
+            "observation": torch.randn(n, 3, generator=gen),
+            "action": nn.functional.one_hot(actions, 3) if space == "one-hot" else actions,
+            "next": {"observation": torch.randn(n, 3, generator=gen),
+                     "reward": torch.randn(n, 1, generator=gen), "done": done.clone(),
+                     "terminated": done},
+        }, [n])
+        actor = _q_actor(spec)
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.copy_(torch.randn(p.shape, generator=gen))
+        viewed = _loss(_QValueView(actor), double_dqn=double_dqn, action_space=spec)
+        plain = _loss(actor, double_dqn=double_dqn)
+        assert list(viewed.state_dict()) == list(plain.state_dict())
+        with torch.no_grad():  # a target network that differs from the online one
+            for p in viewed.target_value_network_params.values(True, True):
+                p.add_(1.0)
+            for p in plain.target_value_network_params.values(True, True):
+                p.add_(1.0)
+        grads = []
+        for loss in (viewed, plain):
+            out = batch.clone()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                value = loss(out)["loss"]
+            (grad,) = torch.autograd.grad(value, [loss.value_network_params["module", "0",
+                                                                            "module", "weight"]])
+            grads.append((value, out["td_error"], grad))
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b)
+        assert grads[0][2].abs().sum() > 0, trial

@@ -125,9 +125,35 @@ class _ParamsView(TensorDictModuleBase):
         return self._enforcer(tensordict)
 
 
+class _QValueView(TensorDictModuleBase):
+    """A plain ``QValueActor`` as the loss sees it: its parameters, under their own names.
+
+    The loss's online pass on transitions (a tensordict with a ``"next"`` entry)
+    reads only the Q-values, so it runs only the actor's first module (what writes
+    them), not the argmax of its ``QValueModule``; every pass on next states (the
+    target, and double DQN's online argmax) runs the whole actor. The actor's module
+    list is registered as ``module``, as the actor registers it, so the parameters
+    keep their names in the loss's state dict (checkpoints are the same as with the
+    actor itself).
+    """
+
+    def __init__(self, actor: QValueActor) -> None:
+        super().__init__()
+        self.module = actor.module
+        self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+        object.__setattr__(self, "_actor", actor)  # not a submodule: its modules are
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if "next" in tensordict.keys():  # the online pass on transitions: Q-values only
+            return self.module[0](tensordict)
+        return self._actor(tensordict)
+
+
 def _loss(config: TrainConfig, value_network: TensorDictModuleBase, action_spec):
     if isinstance(getattr(value_network, "q_actor", None), TensorDictModuleBase):
         value_network = _ParamsView(value_network)
+    elif type(value_network) is QValueActor:
+        value_network = _QValueView(value_network)
     loss = DQNLoss(value_network, loss_function=config.dqn.loss, delay_value=True,
                    double_dqn=config.dqn.double_dqn, action_space=action_spec)
     if is_atari(config.game):
