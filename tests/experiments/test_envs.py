@@ -200,20 +200,25 @@ def test_atari_stack_steps_frame_skip_emulator_frames(frame_skip, names):
     assert ale.getEpisodeFrameNumber() == 10 * frame_skip
 
 
-def test_stacked_monitors_declare_the_tally_on_all_but_the_last():
-    # Three monitors share "action_mask": each but the last writes the tally the next one's
-    # joint rule reads (declared, not configured by the monitors themselves).
-    from torchrl_fl.transforms import ConstraintMonitor
+def test_several_constraints_are_monitored_by_one_constraint_set():
+    # Three constraints share "action_mask": one ConstraintSet monitors them (its first
+    # monitor writes the tally the others' joint rule reads); one constraint, one monitor.
+    from torchrl_fl.transforms import ConstraintMonitor, ConstraintSet
 
     names = ["no-1d-dithering", "no-1d-overactuating", "breakout-no-moving-away"]
     env = make_env(MINATAR, make_constraints(MINATAR, names), seed=0, num_envs=2)
-    monitors = [t for t in env.transform if isinstance(t, ConstraintMonitor)]
-    assert [m.constraint.name for m in monitors] == names
-    assert [m.write_tally for m in monitors] == [True, True, False]
+    sets = [t for t in env.transform if isinstance(t, ConstraintSet)]
+    assert len(sets) == 1
+    assert not any(isinstance(t, ConstraintMonitor) for t in env.transform)
+    assert [m.constraint.name for m in sets[0].monitors] == names
+    assert [m.write_tally for m in sets[0].monitors] == [True, False, False]
     td = env.rollout(5)
     assert td["next", "action_mask"].any(-1).all()  # the joint rule: never all False
+    for name in names:
+        assert td["next", "constraints", name, "violation"].shape == (2, 5, 1)
     one = make_env(MINATAR, make_constraints(MINATAR, names[:1]))
     assert [t.write_tally for t in one.transform if isinstance(t, ConstraintMonitor)] == [False]
+    assert not any(isinstance(t, ConstraintSet) for t in one.transform)
 
 
 def test_make_env_is_under_100_lines():

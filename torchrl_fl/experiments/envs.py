@@ -34,10 +34,10 @@ the number of envs:
 4. The ``Labeler`` that the constraints' state-conditioned presets name
    (:func:`torchrl_fl.games.labelings.labeling_for` the game: exactly one
    labeler per game, reading the entry it names), if any constraint reads labels.
-5. One ``ConstraintMonitor`` per constraint: DFA states, violations, the
-   per-episode violation count, the ``"action_mask"`` (ANDed over the
-   monitors: each but the last writes its tally, ``write_tally=True``, for
-   the next one's joint rule); the penalty is added to the (clipped) reward
+5. A ``ConstraintMonitor`` for one constraint, a ``ConstraintSet`` (one pass
+   over all of them) for several: DFA states, violations, the per-episode
+   violation count, the ``"action_mask"`` (ANDed over the constraints, with
+   the joint rule where the AND is empty); the penalty is added to the (clipped) reward
    only when ``shaping=True``, so a violation costs the full penalty, as in
    the paper.
 6. ``ActionHistory(k)`` for the ``action-history`` method.
@@ -85,6 +85,7 @@ from torchrl_fl.games.minatar_env import MinAtarEnv
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
+    ConstraintSet,
     PotentialShaping,
     make_labeler,
 )
@@ -503,16 +504,19 @@ def _observation_transforms(game: str, frame_stack: int) -> list[Transform]:
 
 
 def _monitors(constraints: Sequence[Constraint], *, shaping: bool,
-              lookahead: bool) -> list[ConstraintMonitor]:
-    """One monitor per constraint, sharing ``"action_mask"``.
+              lookahead: bool) -> list[Transform]:
+    """The monitors of the constraints, sharing ``"action_mask"``.
 
-    Every monitor but the last writes its tally (``write_tally=True``), which
-    the next one needs to combine the masks by the joint rule.
+    One constraint gets one :class:`~torchrl_fl.transforms.ConstraintMonitor`;
+    several get one :class:`~torchrl_fl.transforms.ConstraintSet`, which steps
+    them in one pass and combines their masks by the joint rule.
     """
-    last = len(constraints) - 1
-    return [ConstraintMonitor(c if shaping else _without_penalty(c), lookahead=lookahead,
-                              write_tally=i < last)
-            for i, c in enumerate(constraints)]
+    constraints = [c if shaping else _without_penalty(c) for c in constraints]
+    if not constraints:
+        return []
+    if len(constraints) == 1:
+        return [ConstraintMonitor(constraints[0], lookahead=lookahead)]
+    return [ConstraintSet(constraints, lookahead=lookahead)]
 
 
 def _stacked(base: EnvBase, transforms: Sequence[Transform]) -> TransformedEnv:
