@@ -360,6 +360,22 @@ class ConstraintMonitor(Transform):
             for slot, key in self._entry_keys.items()
         }
 
+    def _write_entries(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase,
+                       state: torch.Tensor, violation: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Write a step's state and violation, and the count and cost where declared.
+
+        Returns:
+            The entries written, by name (``"state"``, ``"violation"``, ``"count"``, ``"cost"``).
+        """
+        values = {"state": state, "violation": violation}
+        if "count" in self._entry_keys:
+            count = _get(tensordict, self._entry_keys["count"])
+            values["count"] = violation.long() if count is None else count + violation
+        if "cost" in self._entry_keys:
+            values["cost"] = violation.float()
+        self._write(next_tensordict, values)
+        return values
+
     def _write(self, td: TensorDictBase, values: dict[str, torch.Tensor]) -> None:
         group = {}
         for slot, value in values.items():
@@ -672,13 +688,7 @@ class ConstraintMonitor(Transform):
             raise self._out_of_range(tensordict, state, next_tensordict) from None
         fields = rows.unpack(got, tables.step_reader)
         state, violation = fields[0], fields[1]
-        values = {"state": state, "violation": violation}
-        if "count" in self._entry_keys:
-            count = _get(tensordict, self._entry_keys["count"])
-            values["count"] = violation.long() if count is None else count + violation
-        if "cost" in self._entry_keys:
-            values["cost"] = violation.float()
-        self._write(next_tensordict, values)
+        values = self._write_entries(tensordict, next_tensordict, state, violation)
         if tables.has_penalty:
             reward = _get(next_tensordict, self._reward_t)
             penalty = fields[-1]

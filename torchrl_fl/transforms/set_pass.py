@@ -120,13 +120,7 @@ class SetPass:
                 raise m._out_of_range(tensordict, state) from None
             fields = rows.unpack(got, reader)
             state, violation = fields[0], fields[1]
-            values = {"state": state, "violation": violation}
-            if "count" in m._entry_keys:
-                count = _get(tensordict, m._entry_keys["count"])
-                values["count"] = violation.long() if count is None else count + violation
-            if "cost" in m._entry_keys:
-                values["cost"] = violation.float()
-            m._write(next_tensordict, values)
+            values = m._write_entries(tensordict, next_tensordict, state, violation)
             if tables.has_penalty:
                 if reward is None:
                     reward = _get(next_tensordict, m._reward_t)
