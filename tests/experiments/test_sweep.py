@@ -61,6 +61,24 @@ def copy_of(finished, tmp_path) -> Path:
 # --------------------------------------------------------------------------- the matrix
 
 
+def test_the_longer_breakout_cell_differs_from_the_minatar_study_only_in_its_budget():
+    long, base = (json.loads((ROOT / "studies" / f"{name}.json").read_text())
+                  for name in ("minatar-long", "minatar"))
+    study = load_study(ROOT / "studies" / "minatar-long.json")
+    assert dict(study.games) == {"MinAtar/Breakout-v1": ("no-1d-overactuating",)}
+    assert study.methods == ("dfa-onehot",) and study.train_seeds == (0, 1, 2)
+    changed = {k for k in long["overrides"] if long["overrides"][k] != base["overrides"].get(k)}
+    assert changed == {"total_frames", "checkpoint_every_frames", "log_every_frames"}
+    assert long["overrides"]["total_frames"] == 3 * base["overrides"]["total_frames"]
+    assert set(long["overrides"]) == set(base["overrides"])
+    for key in ("preset", "test_seeds", "episodes", "max_steps", "lookahead"):
+        assert long[key] == base[key], key
+    # every run of the study has its committed agent file, trained to the study's budget
+    for run in study.runs():
+        agent = json.loads((ROOT / study.agent_path(run)).read_text())  # relative to the root
+        assert agent["timing"]["train_frames"] == long["overrides"]["total_frames"]
+
+
 def test_minatar_study_matrix():
     study = load_study(ROOT / "studies" / "minatar.json")
     assert dict(study.games) == {
