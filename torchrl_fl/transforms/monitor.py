@@ -516,20 +516,8 @@ class ConstraintMonitor(Transform):
         reset = _get(tensordict, ("_reset",))
         if reset is not None and bool(reset.all()):
             reset = None
-        last = self._last_written(batch)
-        old: dict[str, torch.Tensor | None] = {}
-        state = None
-        if reset is not None:
-            state = _get(tensordict, self._entry_keys["state"])
-            if state is not None:
-                old = {slot: _get(tensordict, self._entry_keys[slot])
-                       for slot in self._DTYPES if slot in self._entry_keys}
-            elif last is not None:
-                state, old["count"] = last[0], last[1]
-        reset = None if state is None else reset.reshape(state.shape)  # None: every row restarts
-        values = self._restarted_values(state, reset, old, batch)
+        values, reset, last = self._restart_entries(tensordict, tensordict_reset, reset, batch)
         state = values["state"]
-        self._write(tensordict_reset, values)
         combined = None
         previous = None if reset is None or last is None else last[2]
         if self._start_fields is not None and (previous is not None or reset is None):
@@ -548,6 +536,31 @@ class ConstraintMonitor(Transform):
                 combined = self._mask.keep_rows(tensordict_reset, reset, combined, previous)
         self._remember(state, values.get("count"), combined)
         return tensordict_reset
+
+    def _restart_entries(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase,
+                         reset: torch.Tensor | None, batch: torch.Size) -> tuple:
+        """Write the state, violation, count and cost after a reset (``reset``: its rows).
+
+        Returns:
+            ``(values, rows, last)``: the entries written, by name; the restarting
+            rows in the state's shape (``None`` when every row restarts: no
+            ``reset``, or no state to keep); what the monitor wrote last (``None``
+            before its first write).
+        """
+        last = self._last_written(batch)
+        old: dict[str, torch.Tensor | None] = {}
+        state = None
+        if reset is not None:
+            state = _get(tensordict, self._entry_keys["state"])
+            if state is not None:
+                old = {slot: _get(tensordict, self._entry_keys[slot])
+                       for slot in self._DTYPES if slot in self._entry_keys}
+            elif last is not None:
+                state, old["count"] = last[0], last[1]
+        rows = None if state is None else reset.reshape(state.shape)
+        values = self._restarted_values(state, rows, old, batch)
+        self._write(tensordict_reset, values)
+        return values, rows, last
 
     def _start_mask(self, batch: torch.Size, reset: torch.Tensor | None,
                     previous: tuple | None) -> tuple:

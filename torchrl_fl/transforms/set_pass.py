@@ -153,20 +153,8 @@ class SetPass:
             reset = None
         states, known = [], reset is not None
         for m in self.monitors:
-            last = m._last_written(batch)
-            old: dict = {}
-            state = None
-            if reset is not None:
-                state = _get(tensordict, m._entry_keys["state"])
-                if state is not None:
-                    old = {slot: _get(tensordict, m._entry_keys[slot])
-                           for slot in m._DTYPES if slot in m._entry_keys}
-                elif last is not None:
-                    state, old["count"] = last[0], last[1]
-            rows = None if state is None else reset.reshape(state.shape)
-            known = known and state is not None
-            values = m._restarted_values(state, rows, old, batch)
-            m._write(tensordict_reset, values)
+            values, rows, _ = m._restart_entries(tensordict, tensordict_reset, reset, batch)
+            known = known and rows is not None
             m._remember(values["state"], values.get("count"), None)
             states.append((values["state"], rows))
         if not self.masked:
