@@ -42,8 +42,8 @@ def test_readme_commands_match_ci() -> None:
     # The main job (MinAtar Breakout) needs the minatar extra; the tests, as CI's full job,
     # every extra, both game emulators included.
     assert run.endswith(f"{pinned} -e '.[minatar]' && torchrl-fl run")
-    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari]' && pytest")
-    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari]' && pytest" in ci
+    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco]' && pytest")
+    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco]' && pytest" in ci
 
 
 def test_readme_extras_are_the_projects() -> None:
