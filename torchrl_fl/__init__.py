@@ -20,6 +20,8 @@ except _metadata.PackageNotFoundError:  # pragma: no cover - run from a source t
 
 __all__ = [
     "ActionHistory",
+    "ActionPartition",
+    "ActionProjection",
     "AugmentationTransform",
     "Constraint",
     "ConstraintEnforcer",
@@ -41,6 +43,8 @@ __all__ = [
 # (pure Python + numpy) does not pull in torch through this package.
 _LAZY = {
     "ActionHistory": ".transforms",
+    "ActionPartition": ".automata",
+    "ActionProjection": ".transforms",
     "AugmentationTransform": ".transforms",
     "Constraint": ".constraint",
     "ConstraintEnforcer": ".modules",
