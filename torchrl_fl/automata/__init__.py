@@ -28,12 +28,14 @@ from .errors import (
     UnknownSymbolError,
 )
 from .labeled import LabeledDFA, product_game, winning_mask
+from .partition import ActionPartition
 from .propositions import PropositionError, Propositions, UnknownPropositionError
 from .regex import compile_guarded, compile_regex
 
 __all__ = [
     "DFA",
     "ActionAlphabet",
+    "ActionPartition",
     "AlphabetError",
     "AutomataError",
     "LabeledDFA",
