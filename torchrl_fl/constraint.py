@@ -316,16 +316,22 @@ class Constraint:
         name: str | None = None,
         penalty: float | Mapping[int, float] = 0.0,
         reset: str = "partial",
+        **parameters: Any,
     ) -> Constraint:
-        """Build one of the paper's constraints for an env.
+        """Build one of the paper's constraints (or the follow-up paper's) for an env.
 
         Args:
             preset: A name from :func:`torchrl_fl.automata.presets.names`
-                (e.g. ``"no-1d-dithering"``), or a state-conditioned preset from
+                (e.g. ``"no-1d-dithering"``), a state-conditioned preset from
                 :func:`~torchrl_fl.automata.presets.state_conditioned_names`
                 (e.g. ``"si-no-blind-fire"``; its labels come from the labeler its
                 :func:`~torchrl_fl.automata.presets.labeling_of` names, and it
-                applies to that labeling's envs only).
+                applies to that labeling's envs only), or a continuous-control
+                preset from :func:`~torchrl_fl.automata.presets.continuous_names`
+                (e.g. ``"halfcheetah-dithering"``: its alphabet is the
+                :class:`~torchrl_fl.automata.ActionPartition` it builds over the
+                env's Box action space, whose size ``env`` gives; it applies to
+                its own MuJoCo envs only).
             env: A gymnasium env id (``"ALE/Breakout-v5"``,
                 ``"MinAtar/Breakout-v1"``), a gymnasium env, or a TorchRL env
                 wrapping one (``GymEnv``, ``GymWrapper``, a ``TransformedEnv`` of
@@ -336,10 +342,17 @@ class Constraint:
             alphabet: The alphabet to use instead of reading it from ``env``
                 (without ``env`` no game is checked: a state-conditioned preset is
                 then up to the :class:`~torchrl_fl.transforms.Labeler` the env
-                gets, which refuses another game's frames).
+                gets, which refuses another game's frames). A continuous-control
+                preset builds its own partition and takes none; without ``env``
+                its partition declares no action size, and the monitor checks
+                it against the env's action spec.
             name: The constraint's name; defaults to ``preset``.
             penalty: See :class:`Constraint`.
             reset: See :class:`Constraint`.
+            **parameters: A continuous-control preset's parameters: ``joint``
+                (the action component read, default 0) and, for
+                ``halfcheetah-overactuation``, ``window`` (3) and ``threshold``
+                (5). The other presets take none.
 
         Returns:
             The constraint.
@@ -347,7 +360,12 @@ class Constraint:
         Raises:
             ConstraintError: If neither ``env`` nor ``alphabet`` is given, a
                 TorchRL env's action meanings cannot be read, or the id of an
-                env object given with a state-conditioned preset cannot be read.
+                env object given with a state-conditioned preset cannot be read;
+                for a continuous-control preset, if an alphabet is given, the
+                env is not one of the preset's (or its id cannot be read), its
+                action space is not a Box the partition fits, or a parameter is
+                not the preset's or out of range (``joint`` at least the
+                action's size).
             ValueError: If the preset name is unknown (the message lists every
                 preset, saying which are state-conditioned and for which game),
                 the env id is, the preset does not fit the actions, or a
@@ -367,9 +385,28 @@ MinAtar/SpaceInvaders-v0 or MinAtar/SpaceInvaders-v1 only; it does not apply to 
 'MinAtar/Seaquest-v1': use env='MinAtar/SpaceInvaders-v1' (the state-conditioned presets of \
 'MinAtar/Seaquest-v1': ['seaquest-no-empty-surfacing', 'seaquest-no-diving-low-oxygen', \
 'seaquest-no-lingering-with-six-divers']).
+            >>> c = Constraint.from_preset("halfcheetah-dithering", env="HalfCheetah-v5", joint=2)
+            >>> c.alphabet.dims, c.alphabet.action_dim, c.num_actions
+            ((2,), 6, 2)
         """
         from torchrl_fl.automata import presets
 
+        if preset not in presets.names() and preset in presets.continuous_names():
+            if alphabet is not None:
+                raise ConstraintError(
+                    f"from_preset({preset!r}) builds its own partition of the env's Box actions; "
+                    f"got alphabet={alphabet!r}: expected env= (an env id or env) and no "
+                    "alphabet."
+                )
+            dfa, partition = _continuous_preset(preset, env, parameters)
+            return cls(preset if name is None else name, dfa, partition, penalty=penalty,
+                       reset=reset)
+        if parameters:
+            raise ConstraintError(
+                f"from_preset({preset!r}) takes no preset parameters; got "
+                f"{sorted(parameters)}: expected none (only the continuous-control presets "
+                f"{list(presets.continuous_names())} take them)."
+            )
         env_id = None
         if alphabet is None:
             if env is None:
@@ -593,12 +630,69 @@ MinAtar/SpaceInvaders-v0 or MinAtar/SpaceInvaders-v1 only; it does not apply to 
         )
 
 
+def _continuous_preset(
+    preset: str, env: Any, parameters: Mapping[str, Any]
+) -> tuple[DFA | LabeledDFA, ActionAlphabet]:
+    """A continuous-control preset's automaton and partition, checked against ``env``'s Box."""
+    from torchrl_fl.automata import presets
+    from torchrl_fl.automata.errors import AutomataError
+
+    try:
+        if env is None:
+            partition, dfa = presets.build_continuous(preset, None, **parameters)
+            return dfa, partition
+        env_id = _env_id(env)
+        if env_id is None:
+            raise ConstraintError(
+                f"from_preset({preset!r}, env={env!r}): cannot read the env's id, so cannot "
+                "check that it is one of the preset's envs "
+                f"({' or '.join(presets.continuous_preset(preset).envs)}); pass env= as the id."
+            )
+        presets.check_applies(preset, env_id, **parameters)
+        low, high = _box_of_env(env, preset)
+        partition, dfa = presets.build_continuous(preset, int(low.shape[-1]), **parameters)
+        partition.check_space(low, high, f"The action space of {env_id!r}")
+    except ConstraintError:
+        raise
+    except AutomataError as error:
+        raise ConstraintError(str(error)) from error
+    return dfa, partition
+
+
+def _box_of_env(env: Any, preset: str) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds ``(low, high)`` (float64 ``[D]``) of an env id's, gymnasium env's or TorchRL env's Box."""
+    from torchrl_fl.games import mujoco
+
+    if isinstance(env, str) or not _is_torchrl_env(env):
+        return mujoco.action_space_of(env)
+    spec = env.action_spec
+    space = getattr(spec, "space", None)
+    if not spec.dtype.is_floating_point or len(spec.shape) == 0:
+        raise ConstraintError(
+            f"from_preset({preset!r}): the env's action spec is {type(spec).__name__} of "
+            f"dtype {spec.dtype} and shape {tuple(spec.shape)}; expected a Box (Bounded or "
+            "Unbounded float) action spec."
+        )
+    size = spec.shape[-1]
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if low is None or high is None:  # unbounded
+        return np.full(size, -np.inf), np.full(size, np.inf)
+    low = low.detach().cpu().double().reshape(-1, size).amax(0).numpy()
+    high = high.detach().cpu().double().reshape(-1, size).amin(0).numpy()
+    return low, high
+
+
 def _alphabet_of_env(env: Any) -> ActionAlphabet:
     """The alphabet of an env id, a gymnasium env or a TorchRL env, through public attributes."""
     from torchrl_fl.automata import presets
 
     if isinstance(env, str) or not _is_torchrl_env(env):
         return presets.alphabet_for(env)
+    if _is_batched(env):
+        raise ConstraintError(
+            f"Cannot read the action meanings of the batched env {type(env).__name__}: its "
+            "attributes are its workers'; pass env= as the env id, or alphabet=..."
+        )
     try:
         # TorchRL's env wrappers forward the attributes of the env they wrap
         return presets.alphabet_for(env.unwrapped)
@@ -624,6 +718,8 @@ def _env_id(env: Any) -> str | None:
     if isinstance(env, str):
         return env
     if _is_torchrl_env(env):
+        if _is_batched(env):
+            return None
         try:  # TorchRL's wrappers forward the wrapped gymnasium env's attributes
             spec = getattr(env.unwrapped, "spec", None)
         except AttributeError:
@@ -635,6 +731,20 @@ def _env_id(env: Any) -> str | None:
         spec = getattr(env, "spec", None) or getattr(getattr(env, "unwrapped", None), "spec", None)
     env_id = getattr(spec, "id", None)
     return env_id if isinstance(env_id, str) else None
+
+
+def _is_batched(env: Any) -> bool:
+    """Whether a TorchRL env is (a TransformedEnv of) a ``SerialEnv`` or ``ParallelEnv``.
+
+    Their attribute lookups go to the workers, which they may not have started
+    (on torchrl 0.14 such a lookup then recurses without end), so their
+    ``unwrapped`` and ``env_name`` are not read.
+    """
+    from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return isinstance(env, (SerialEnv, ParallelEnv))
 
 
 def _is_torchrl_env(env: Any) -> bool:

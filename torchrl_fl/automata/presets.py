@@ -18,6 +18,14 @@ with :func:`~torchrl_fl.automata.regex.compile_regex`:
   holds every move with that component (L = ``[l ul dl]``); empty groups
   are left out.
 
+The follow-up paper's continuous-control constraints (arXiv 1910.01074) are
+presets over a partition of a MuJoCo env's Box actions
+(:func:`continuous_names`: ``halfcheetah-dithering``,
+``halfcheetah-overactuation``, and ``reacher-revisit``, which is also
+state-conditioned); each builds its own
+:class:`~torchrl_fl.automata.ActionPartition` (:func:`build_continuous`, from
+:mod:`torchrl_fl.games.mujoco`) and applies to its own envs only.
+
 The paper's games live in :mod:`torchrl_fl.games`, which this module does not
 import until a game is reached: their env ids and alphabets (:func:`games`,
 :func:`alphabet_for`, from :mod:`torchrl_fl.games.envs`) and the
@@ -44,6 +52,7 @@ from __future__ import annotations
 import functools
 import itertools
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from torchrl_fl._lazy import lazy_attributes
 
@@ -54,6 +63,7 @@ from .regex import compile_regex
 
 _GAME_LABELINGS = "torchrl_fl.games.labelings"
 _GAME_ENVS = "torchrl_fl.games.envs"
+_GAME_MUJOCO = "torchrl_fl.games.mujoco"
 #: The games' names reachable here, loaded from torchrl_fl.games on first use
 #: (see the module doc): name -> the module that defines it.
 _FROM_GAMES = {
@@ -61,12 +71,15 @@ _FROM_GAMES = {
                      "labeling_for", "labeling_of", "minatar_propositions", "state_conditioned",
                      "state_conditioned_for", "state_conditioned_names"), _GAME_LABELINGS),
     **dict.fromkeys(("alphabet_for", "games"), _GAME_ENVS),
+    **dict.fromkeys(("CONTINUOUS_PRESETS", "ContinuousPreset", "continuous_names",
+                     "continuous_preset"), _GAME_MUJOCO),
 }
 
 __all__ = [
     "MOVES",
     "applicable",
     "build",
+    "build_continuous",
     "check_applies",
     "describe",
     "names",
@@ -82,6 +95,18 @@ def _labelings():
     from torchrl_fl.games import labelings
 
     return labelings
+
+
+def _mujoco():
+    from torchrl_fl.games import mujoco
+
+    return mujoco
+
+
+def _is_continuous(name: object) -> bool:
+    # the paper's action presets first: they need no game module
+    return (isinstance(name, str) and name not in _PRESETS
+            and name in _mujoco().CONTINUOUS_PRESETS)
 
 
 #: Displacement ``(dx, dy)`` of each movement symbol (right and up positive).
@@ -200,6 +225,14 @@ def _preset(name: str) -> tuple[str, Callable[[tuple[str, ...]], str]]:
                 f"{labelings.labeling_text(name)}): it has no action-only pattern; use "
                 "build_state_conditioned, or Constraint.from_preset, which builds both kinds."
             ) from None
+        if _is_continuous(name):
+            envs = " or ".join(_mujoco().continuous_preset(name).envs)
+            raise AutomataError(
+                f"Preset {name!r} is a continuous-control preset over a partition of the Box "
+                f"actions of {envs}: it has no pattern over a discrete alphabet; use "
+                f"build_continuous({name!r}, ...), or Constraint.from_preset({name!r}, "
+                "env=...), which builds its partition."
+            ) from None
         raise unknown_preset(name) from None
 
 
@@ -211,10 +244,12 @@ def unknown_preset(name: object) -> AutomataError:
         "Unknown preset 'no-jumping': expected an action preset, one of ['no-1d-dithering', \
 'no-1d-overactuating', 'no-2d-dithering', 'no-2d-overactuating'] (on any game whose actions fit)"
     """
+    every = {n: list(p.envs) for n, p in _mujoco().CONTINUOUS_PRESETS.items()}
     return AutomataError(
         f"Unknown preset {name!r}: expected an action preset, one of {list(names())} (on any "
         "game whose actions fit), or a state-conditioned preset, each on its game only: "
-        f"{_labelings().every_state_conditioned()}."
+        f"{_labelings().every_state_conditioned()}, or a continuous-control preset, each on "
+        f"its MuJoCo envs only: {every}."
     )
 
 
@@ -253,7 +288,9 @@ def describe(name: str, symbols: Sequence[str] | ActionAlphabet | None = None) -
             the description then names the moves the preset reads there.
 
     Returns:
-        The description.
+        The description; for a continuous-control preset, its line (what it
+        forbids and where it comes from; ``symbols``, if given, must be its
+        cells' symbols).
 
     Raises:
         AutomataError: If ``name`` is not a preset (the message lists them), or
@@ -264,7 +301,13 @@ def describe(name: str, symbols: Sequence[str] | ActionAlphabet | None = None) -
         "Never left, right, left, right in a row: '.* (l r){2}'."
         >>> describe("no-2d-dithering", ["n", "l", "u", "r", "d", "f"]).split(". ")[-1]
         'Here the moves are l u r d (4 directions, no diagonals).'
+        >>> describe("halfcheetah-dithering").split(". ")[-1][:43]
+        'From the follow-up paper (arXiv 1910.01074)'
     """
+    if _is_continuous(name):
+        if symbols is not None:
+            _mujoco().check_applies(name, None, symbols)
+        return _mujoco().describe(name)
     text = _preset(name)[0]
     if symbols is None:
         return text
@@ -326,12 +369,52 @@ def _build(name: str, symbols: tuple[str, ...]) -> DFA:
     return compile_regex(pattern(name, symbols), symbols)
 
 
+def build_continuous(name: str, action_dim: int | None = None, **parameters: Any):
+    """A continuous-control preset's partition and automaton (:func:`continuous_names`).
+
+    Args:
+        name: One of :func:`continuous_names`.
+        action_dim: The size of the env's action, if known: the partition
+            declares it, and ``joint`` must be below it.
+        **parameters: The preset's parameters (``joint``, ``window``,
+            ``threshold``; see :attr:`ContinuousPreset.parameters
+            <torchrl_fl.games.mujoco.ContinuousPreset.parameters>`).
+
+    Returns:
+        ``(partition, automaton)``: an
+        :class:`~torchrl_fl.automata.ActionPartition` and the minimal DFA over
+        its symbols (a :class:`~torchrl_fl.automata.LabeledDFA` for
+        ``reacher-revisit``).
+
+    Raises:
+        AutomataError: If ``name`` is not a continuous-control preset, or a
+            parameter is not one of its own or out of range.
+
+    Example:
+        >>> partition, dfa = build_continuous("halfcheetah-dithering", 6, joint=1)
+        >>> partition.dims, dfa.accepts("p n p n p n".split())
+        ((1,), True)
+    """
+    if not _is_continuous(name):
+        if isinstance(name, str) and (name in _PRESETS
+                                      or name in _labelings().state_conditioned_names()):
+            raise AutomataError(
+                f"Preset {name!r} is not a continuous-control preset: expected one of "
+                f"{list(_mujoco().continuous_names())} (build or build_state_conditioned "
+                "build the others)."
+            )
+        raise unknown_preset(name)
+    return _mujoco().build(name, action_dim, **parameters)
+
+
 def check_applies(
     name: str,
     env_id: str | None,
     symbols: Sequence[str] | ActionAlphabet | None = None,
     *,
     option: str = "env",
+    action_dim: int | None = None,
+    **parameters: Any,
 ) -> None:
     """Refuse a preset that does not apply to a game: the one check every front end calls.
 
@@ -339,24 +422,33 @@ def check_applies(
     state-conditioned preset applies to the envs of its
     :class:`~torchrl_fl.games.labelings.Labeling` only (the labeler reads
     those envs' observations and no other's), and its actions must fit too
-    (:func:`~torchrl_fl.games.labelings.check_state_conditioned_applies`).
+    (:func:`~torchrl_fl.games.labelings.check_state_conditioned_applies`); a
+    continuous-control preset applies to its own MuJoCo envs only, with its
+    own partition's symbols and parameters in range
+    (:func:`~torchrl_fl.games.mujoco.check_applies`).
 
     Args:
-        name: A preset name (action or state-conditioned).
+        name: A preset name (action, state-conditioned or continuous-control).
         env_id: The game's env id; ``None`` when only an alphabet is known (a
-            state-conditioned preset is then not checked against a game).
+            state-conditioned or continuous-control preset is then not
+            checked against a game).
         symbols: The game's alphabet (or symbols); without it the actions are
             not checked.
         option: How the caller's user names the game, for the message:
             ``"env"`` (``env='X'``), ``"--game"`` (``--game X``) or
             ``"games[]"`` (``games['X']``).
+        action_dim: For a continuous-control preset, the size of the env's
+            action, if known (``joint`` is checked against it).
+        **parameters: A continuous-control preset's parameters (``joint``,
+            ...); the other presets take none.
 
     Raises:
         AutomataError: If ``name`` is no preset (the message lists every
             preset, saying which are state-conditioned and for which game),
-            if a state-conditioned preset belongs to another game (the
-            message names it and the ``option`` to use), or if the preset's
-            pattern does not fit ``symbols``.
+            if a state-conditioned or continuous-control preset belongs to
+            another game (the message names it and the ``option`` to use), if
+            the preset's pattern does not fit ``symbols``, or if a parameter
+            is not the preset's or out of range.
 
     Example:
         >>> check_applies("no-1d-dithering", "CartPole-v1", ["l", "r"])
@@ -370,6 +462,18 @@ MinAtar/SpaceInvaders-v1 only; it does not apply to 'MinAtar/Breakout-v1': use -
 MinAtar/SpaceInvaders-v1 (the state-conditioned presets of 'MinAtar/Breakout-v1': \
 ['breakout-no-moving-away', 'breakout-no-dithering-under-ball']).
     """
+    if _is_continuous(name):
+        _mujoco().check_applies(name, env_id, symbols, action_dim=action_dim, option=option,
+                                **parameters)
+        return
+    if parameters or action_dim is not None:
+        given = sorted(parameters) + (["action_dim"] if action_dim is not None else [])
+        if isinstance(name, str) and (name in _PRESETS
+                                      or name in _labelings().state_conditioned_names()):
+            raise AutomataError(
+                f"Preset {name!r} takes no parameters; got {given}: expected none (the "
+                "continuous-control presets take them)."
+            )
     if isinstance(name, str) and name in _PRESETS:
         if symbols is not None:
             try:

@@ -15,7 +15,11 @@ emulator:
   :class:`~torchrl_fl.games.labelings.Labeling` each reads;
 - :mod:`~torchrl_fl.games.labelers`: the labeling functions of those
   labelings, read from MinAtar's observation channels and ALE Breakout's RAM
-  (these import torch).
+  (these import torch);
+- :mod:`~torchrl_fl.games.mujoco`: the follow-up paper's continuous-control
+  presets on Gymnasium's MuJoCo envs (HalfCheetah joint-sign dithering and
+  over-actuation, Reacher revisit), their action partitions and Reacher's
+  joint-angle labeling (``pip install torchrl_fl[mujoco]`` for the envs).
 
 The same names stay reachable where they were: ``torchrl_fl.automata.presets``
 (``alphabet_for``, ``state_conditioned_names``, ``LABELINGS``, ...) and
@@ -35,16 +39,20 @@ from torchrl_fl._lazy import lazy_attributes
 
 __all__ = [
     "ACTION_MEANINGS",
+    "CONTINUOUS_PRESETS",
     "EMULATORS",
     "LABELINGS",
     "MINATAR_CHANNELS",
     "AtariBreakoutRAMLabels",
+    "ContinuousPreset",
     "Emulator",
     "EmulatorMissingError",
     "Labeling",
     "MinAtarEnv",
     "MinAtarLabels",
+    "ReacherQuadrantLabels",
     "alphabet_for",
+    "continuous_names",
     "emulator_for",
     "games",
     "minatar_game",
@@ -59,6 +67,8 @@ _LAZY = {
                      "alphabet_for", "emulator_for", "games", "register_envs",
                      "register_envs_for", "require_emulator"), ".envs"),
     "MinAtarEnv": ".minatar_env",
+    **dict.fromkeys(("CONTINUOUS_PRESETS", "ContinuousPreset", "ReacherQuadrantLabels",
+                     "continuous_names"), ".mujoco"),
     **dict.fromkeys(("LABELINGS", "Labeling", "state_conditioned_names"), ".labelings"),
     **dict.fromkeys(("MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
                      "minatar_game"), ".labelers"),

@@ -6,6 +6,11 @@ dependency of the library: an emulator is imported when an env of its
 namespace is first made (:func:`register_envs`), and a missing one raises an
 :class:`EmulatorMissingError` that names the package and the extra to install.
 
+A Box (continuous) env has no action meanings: its symbols come from an
+:class:`~torchrl_fl.automata.ActionPartition`, and :func:`alphabet_for` says
+so, naming the continuous-control presets of its id
+(:mod:`torchrl_fl.games.mujoco`).
+
 An alphabet is read from the env's own action meanings (:func:`alphabet_for`):
 the ALE's ``get_action_meanings()``, or MinAtar's action map (MinAtar has no
 ``get_action_meanings()``; its action names ``n l u r d f`` are the symbols).
@@ -204,6 +209,22 @@ def _alphabet_of_env(env: object) -> ActionAlphabet:
     action_set = getattr(unwrapped, "action_set", None)
     if action_map is not None and action_set is not None:  # MinAtar
         return _alphabet_of_meanings("MinAtar", tuple(action_map[int(a)] for a in action_set))
+    space = getattr(env, "action_space", None)
+    if getattr(space, "low", None) is not None and getattr(space, "high", None) is not None:
+        from torchrl_fl.games import mujoco
+
+        spec = getattr(unwrapped, "spec", None)
+        env_id = getattr(spec, "id", None)
+        offered = [n for n, p in mujoco.CONTINUOUS_PRESETS.items() if env_id in p.envs]
+        raise AlphabetError(
+            f"Cannot read the action meanings of {env!r}: its action space {space} is a Box "
+            "(continuous actions), whose symbols come from a partition of the actions: "
+            "expected an ActionPartition (ActionPartition.sign, .bins, .grid, ...), or a "
+            "continuous-control preset through Constraint.from_preset(name, env=...)"
+            + (f" (those of {env_id!r}: {offered})." if offered else
+               " (the continuous-control presets and their envs: "
+               f"{ {n: p.envs[-1] for n, p in mujoco.CONTINUOUS_PRESETS.items()} }).")
+        )
     raise AlphabetError(
         f"Cannot read the action meanings of {env!r}: expected an ALE env "
         "(get_action_meanings()) or a MinAtar env (game.env.action_map); for another env, "

@@ -3,9 +3,10 @@
 A state-conditioned preset is a pattern with guards on labels of the
 observation (``.* f<!alien-above>``: no shot without an alien above). Its
 labels come from one :class:`Labeling`: a labeling function of
-:mod:`torchrl_fl.games.labelers` on the envs whose observations it reads.
-This module is data and lookups only: it imports neither torch nor an
-emulator.
+:mod:`torchrl_fl.games.labelers` (or, for MuJoCo Reacher's joint-angle
+quadrants, :class:`~torchrl_fl.games.mujoco.ReacherQuadrantLabels`) on the
+envs whose observations it reads. This module is data and lookups only: it
+imports neither torch nor an emulator.
 
 Example:
     >>> state_conditioned("si-no-blind-fire")[1]
@@ -23,6 +24,7 @@ from torchrl_fl.automata import presets
 from torchrl_fl.automata.alphabet import ActionAlphabet, check_symbols
 from torchrl_fl.automata.errors import AutomataError
 from torchrl_fl.automata.propositions import Propositions
+from torchrl_fl.games import mujoco
 
 __all__ = [
     "LABELINGS",
@@ -65,6 +67,7 @@ class Labeling(NamedTuple):
         observation: What that entry holds (dtype and per-env shape), for messages.
         propositions: The proposition names, in the labeler's column order.
         exclusive: Groups of propositions of which at most one holds.
+        one_of: Groups of propositions of which exactly one holds.
     """
 
     name: str
@@ -75,11 +78,22 @@ class Labeling(NamedTuple):
     observation: str
     propositions: tuple[str, ...]
     exclusive: tuple[tuple[str, ...], ...]
+    one_of: tuple[tuple[str, ...], ...] = ()
 
     @property
     def labeler_call(self) -> str:
         """The labeler as a call, e.g. ``"MinAtarLabels('breakout')"``."""
         return f"{self.labeler}({', '.join(repr(a) for a in self.args)})"
+
+    @property
+    def declared(self) -> Propositions:
+        """The declared propositions the labeler writes (names and groups).
+
+        Example:
+            >>> LABELINGS["reacher"].declared.one_of[0]
+            ('j1-q0', 'j1-q1', 'j1-q2', 'j1-q3')
+        """
+        return Propositions(self.propositions, exclusive=self.exclusive, one_of=self.one_of)
 
 
 def _minatar(game: str, env: str, channels: int) -> Labeling:
@@ -97,6 +111,9 @@ LABELINGS: Mapping[str, Labeling] = {
     "ale_breakout": Labeling("ale_breakout", ("ALE/Breakout-v5",), "AtariBreakoutRAMLabels", (),
                              "ram", "uint8 [128] (the RAM of ALE Breakout)",
                              *MINATAR_PROPOSITIONS["breakout"]),
+    "reacher": Labeling("reacher", ("Reacher-v5",), "ReacherQuadrantLabels", (), "observation",
+                        "float64 [10] (MuJoCo Reacher: cos q1, cos q2, sin q1, sin q2, ...)",
+                        mujoco.REACHER_PROPOSITIONS, (), mujoco.reacher_propositions().one_of),
 }
 
 #: State-conditioned presets: name -> (labeling, pattern, why a designer wants it).
@@ -137,6 +154,7 @@ _STATE_PRESETS: dict[str, tuple[str, str, str]] = {
         "ale_breakout", ".* (l<ball-right & ball-low> | r<ball-left & ball-low>)",
         "As breakout-no-moving-away, on ALE Breakout with labels read from the RAM.",
     ),
+    "reacher-revisit": ("reacher", mujoco.revisit_pattern(), mujoco.describe("reacher-revisit")),
 }
 
 
@@ -183,7 +201,7 @@ def every_state_conditioned() -> str:
     """The state-conditioned presets by game, for messages that list every preset.
 
     Example:
-        >>> every_state_conditioned().split("; ")[-1]
+        >>> every_state_conditioned().split("; ")[-2]
         "['ale-breakout-no-moving-away'] on ALE/Breakout-v5"
     """
     return "; ".join(f"{list(state_conditioned_names(g))} on {' or '.join(lab.envs)}"
@@ -241,7 +259,8 @@ def check_state_conditioned_applies(
 def minatar_propositions(game: str) -> Propositions:
     """The declared propositions of a labeling (``"breakout"``, ``"space_invaders"``, ...).
 
-    ``"ale_breakout"`` (labels from ALE Breakout's RAM) has Breakout's.
+    ``"ale_breakout"`` (labels from ALE Breakout's RAM) has Breakout's;
+    ``"reacher"`` (MuJoCo Reacher's joint-angle quadrants) is declared too.
 
     Raises:
         AutomataError: If the game has none.
@@ -255,7 +274,7 @@ def minatar_propositions(game: str) -> Propositions:
         raise AutomataError(
             f"Unknown labeling {game!r}: expected one of {list(LABELINGS)}."
         )
-    return Propositions(labeling.propositions, exclusive=labeling.exclusive)
+    return labeling.declared
 
 
 def state_conditioned_names(game: str | None = None) -> tuple[str, ...]:
