@@ -22,9 +22,12 @@ def test_the_paper_methods_in_order():
     paper = [m for m in REGISTRY.values() if not (m.mask or m.lagrangian)]
     assert [m.name for m in paper if not m.shaping] == [BASELINE.name]
     assert [m.augmentation for m in paper] == [None, None, *AUGMENTATIONS]
-    assert all(set(m.algos) == {"dqn", "ppo"} for m in paper)
+    # SAC (Box actions only) trains every method but the action history
+    assert {m.name: set(m.algos) for m in paper} == {
+        m.name: {"dqn", "ppo"} | ({"sac"} if m.augmentation != "history" else set())
+        for m in paper}
     assert [(m.name, m.shaping, m.algos) for m in REGISTRY.values() if m.mask or m.lagrangian] == [
-        ("masked", False, ("dqn", "ppo")), ("lagrangian", False, ("dqn", "ppo"))]
+        ("masked", False, ("dqn", "ppo", "sac")), ("lagrangian", False, ("dqn", "ppo", "sac"))]
 
 
 def test_config_reads_the_registry():

@@ -22,10 +22,11 @@ def test_train_dispatches_on_algo(monkeypatch, algo, tmp_path):
 
 
 def test_bad_algo_is_a_config_error():
-    with pytest.raises(ConfigError, match=r"algo='sac' is not a training recipe.*'dqn', 'ppo'"):
-        TrainConfig(algo="sac")
-    with pytest.raises(TorchrlFLError, match="algo='sac'"):
-        recipes.recipe_module("sac")
+    with pytest.raises(ConfigError, match=r"algo='td3' is not a training recipe.*'dqn', 'ppo', "
+                       r"'sac'"):
+        TrainConfig(algo="td3")
+    with pytest.raises(TorchrlFLError, match="algo='td3'"):
+        recipes.recipe_module("td3")
 
 
 def test_run_names_keep_dqn_and_prefix_other_recipes():

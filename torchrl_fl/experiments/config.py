@@ -44,6 +44,24 @@ the base values and every setting can be overridden:
 - ``"ppo-minatar"``: PPO on MinAtar Breakout for a CPU: 16 envs, 64 steps each
   per batch, 4 epochs of 4 minibatches, clip 0.2, Adam 5e-4 annealed, the rest
   as ``"ppo-atari"``, and the MinAtar penalty of -10.
+- ``"ppo-mujoco"``: PPO with a ``TanhNormal`` actor on HalfCheetah-v5 (any
+  Gymnasium MuJoCo id fits) with the standard MuJoCo settings of Schulman et al.
+  (2017) as CleanRL's ``ppo_continuous_action`` uses them: 2048 steps per batch,
+  10 epochs of minibatches of 64, clip 0.2, no entropy bonus, value 0.5, Adam
+  3e-4 annealed to 0, gradient norm 0.5, GAE 0.95, gamma 0.99, separate 64x64
+  tanh actor and critic MLPs, 1M frames. They fit 2 CPUs as they are (the update
+  of a batch costs about as much as collecting it); the one change is that the
+  2048 steps come from 8 envs stepped together (256 steps each, collection twice
+  as fast as one env's 2048) instead of one env. Observations are normalized with
+  fixed statistics of a random rollout (:mod:`~torchrl_fl.experiments.continuous`),
+  the reward is the env's own; constraint ``halfcheetah-dithering`` (joint 0's
+  torque sign) with a penalty of -10 per violation.
+- ``"sac-mujoco"``: SAC (TorchRL's ``SACLoss``, twin critics, learned
+  temperature) on HalfCheetah-v5 with the settings of Haarnoja et al. (2018):
+  256x256 ReLU MLPs, Adam 3e-4, batch 256, a replay memory of 1M, one update per
+  frame after 10K random frames, soft target updates at 0.005, 1M frames; one env,
+  16 frames per collector iteration (then 16 updates). On 2 CPUs its update, not
+  the env, sets the pace (``benchmarks/bench_ppo_mujoco.py`` measures both recipes).
 
 Frames are agent steps of the TorchRL env, summed over parallel envs (for
 Atari, each is ``frame_skip`` emulator frames: the paper's "steps").
@@ -77,6 +95,7 @@ __all__ = [
     "ALGOS", "COLLECTORS", "LOGGERS", "LOSSES", "MAX_SEED", "METHODS", "NOT_LEARNED",
     "POTENTIAL_CHOICES", "PRESETS", "RESETS", "RESUMABLE_FIELDS", "SECTIONS", "AtariSettings",
     "ConfigError", "DQNSettings", "LagrangianSettings", "OutputSettings", "PPOSettings",
+    "SACSettings",
     "TrainConfig", "check_bool", "check_choice", "check_float", "check_int", "config_differences",
 ]
 
@@ -85,8 +104,9 @@ METHODS: tuple[str, ...] = method_names()
 #: Where the collector workers run: processes of this machine, or Ray actors
 #: (:mod:`torchrl_fl.experiments.ray_collection`).
 COLLECTORS: tuple[str, ...] = ("local", "ray")
-#: The learners (:mod:`torchrl_fl.experiments.dqn`, :mod:`torchrl_fl.experiments.ppo`).
-ALGOS: tuple[str, ...] = ("dqn", "ppo")
+#: The learners (:mod:`torchrl_fl.experiments.dqn`, :mod:`torchrl_fl.experiments.ppo`,
+#: :mod:`torchrl_fl.experiments.sac`; SAC trains MuJoCo games only).
+ALGOS: tuple[str, ...] = ("dqn", "ppo", "sac")
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
 LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
 #: Loggers: TorchRL's ``CSVLogger``, ``TensorboardLogger`` (needs tensorboard), or none.
@@ -182,7 +202,12 @@ def _constraint_names() -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class DQNSettings:
-    """The DQN learner's settings (``config.dqn``): loss, replay, exploration, target."""
+    """The DQN learner's settings (``config.dqn``): loss, replay, exploration, target.
+
+    Its replay settings (``batch_size``, ``buffer_size``, ``init_random_frames``,
+    ``train_every``, ``checkpoint_buffer``) are SAC's too: both are off-policy learners
+    on a replay buffer.
+    """
 
     loss: str = option("smooth_l1", choices=LOSSES)
     """DQNLoss distance: l1 (mean absolute error, the paper), smooth_l1 (Huber) or l2."""
@@ -236,6 +261,22 @@ class PPOSettings:
 
     def __post_init__(self) -> None:
         _check_ppo(self)
+
+
+@dataclass(frozen=True)
+class SACSettings:
+    """The SAC learner's own settings (``config.sac``); its replay settings are ``config.dqn``'s."""
+
+    tau: float = 0.005
+    """SAC only: the rate of the target critics' soft (Polyak) update after each gradient step."""
+    alpha_init: float = 1.0
+    """SAC only: the initial entropy temperature, learned towards the target entropy -D (D the
+    action dimensions)."""
+    hidden_size: int = 256
+    """SAC only: the width of the actor's and critics' two hidden ReLU layers."""
+
+    def __post_init__(self) -> None:
+        _check_sac(self)
 
 
 @dataclass(frozen=True)
@@ -323,6 +364,12 @@ def _check_ppo(s: PPOSettings) -> None:
     check_bool("anneal_lr", s.anneal_lr)
 
 
+def _check_sac(s: SACSettings) -> None:
+    check_float("tau", s.tau, low=0.0, high=1.0, low_open=True)
+    check_float("alpha_init", s.alpha_init, low=0.0, low_open=True)
+    check_int("hidden_size", s.hidden_size, low=1)
+
+
 def _check_lagrangian(s: LagrangianSettings) -> None:
     check_choice("lagrange_method", s.lagrange_method, MULTIPLIER_METHODS,
                  what="a multiplier update")
@@ -356,7 +403,7 @@ _FILE_ORDER: tuple[str, ...] = (
     "num_threads", "compile", "lr", "gamma", "loss", "double_dqn", "max_grad_norm", "batch_size",
     "buffer_size", "init_random_frames", "train_every", "target_update_frames", "eps_start",
     "eps_end", "eps_frames", "ppo_epochs", "num_minibatches", "clip_epsilon", "gae_lambda",
-    "entropy_coef", "value_coef", "anneal_lr", "penalty", "reset", "history_k",
+    "entropy_coef", "value_coef", "anneal_lr", "tau", "alpha_init", "hidden_size", "penalty", "reset", "history_k",
     "embedding_dim", "enforce_train", "lookahead", "potential", "cost_budget",
     "lagrange_method", "lagrange_lr", "lagrange_kp", "lagrange_kd", "frame_stack",
     "frame_skip", "repeat_action_probability", "noop_max", "reward_clip", "output_dir",
@@ -391,10 +438,12 @@ class TrainConfig:
     """
 
     algo: str = option("dqn", choices=ALGOS)
-    """Training recipe: dqn (torchrl_fl.experiments.dqn) or ppo (torchrl_fl.experiments.ppo)."""
+    """Training recipe: dqn (torchrl_fl.experiments.dqn), ppo (torchrl_fl.experiments.ppo) or sac
+    (torchrl_fl.experiments.sac, MuJoCo games only)."""
     game: str = "MinAtar/Breakout-v1"
-    """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``) or an Atari game
-    (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network)."""
+    """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``), an Atari game
+    (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network) or a
+    Gymnasium MuJoCo game with Box actions (``HalfCheetah-v5``; PPO or SAC)."""
     constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names)
     """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
     method."""
@@ -461,6 +510,8 @@ class TrainConfig:
     """The DQN learner's settings."""
     ppo: PPOSettings = section(PPOSettings)
     """The PPO learner's settings."""
+    sac: SACSettings = section(SACSettings)
+    """The SAC learner's settings."""
     lagrangian: LagrangianSettings = section(LagrangianSettings)
     """The Lagrange multiplier's settings."""
     atari: AtariSettings = section(AtariSettings)
@@ -689,6 +740,7 @@ def _check_across_sections(c: TrainConfig) -> None:
             f"method={c.method!r} (enforce_train={c.enforce_train}) needs at least one "
             "constraint; got constraints=()."
         )
+    _check_action_space(c)
     if c.algo == "ppo" and c.frames_per_batch % c.ppo.num_minibatches:
         raise ConfigError(
             f"frames_per_batch={c.frames_per_batch} must be a multiple of "
@@ -706,6 +758,29 @@ def _check_across_sections(c: TrainConfig) -> None:
             f"frames_per_batch={c.frames_per_batch} must be a multiple of num_envs * "
             f"max(num_workers, 1) = {c.num_envs * workers}."
         )
+
+
+def _check_action_space(c: TrainConfig) -> None:
+    """Refuse a recipe that does not act in the game's action space (DQN on Box actions, ...)."""
+    from torchrl_fl.experiments.mujoco import is_box_game
+
+    box = is_box_game(c.game)
+    if box and c.algo == "dqn":
+        raise ConfigError(
+            f"algo='dqn' picks among discrete actions, but {setting('game', c.game)} has Box "
+            "(continuous) actions: use algo='ppo' (a TanhNormal actor) or algo='sac', e.g. "
+            "the presets 'ppo-mujoco' or 'sac-mujoco'.")
+    if not box and c.algo == "sac":
+        raise ConfigError(
+            f"algo='sac' trains Gymnasium MuJoCo games (Box actions), but "
+            f"{setting('game', c.game)} is not one: use algo='dqn' or 'ppo' for a discrete game.")
+    if box and c.enforce_train:
+        raise ConfigError(
+            f"enforce_train=True is the DQN recipes' masked training; on {c.game!r} (Box "
+            "actions) use method='masked', which projects each action onto the allowed cells.")
+    if box and c.atari.reward_clip:
+        raise ConfigError(f"{setting('reward_clip', True)} clips Atari rewards; {c.game!r} "
+                          "trains on its own reward: set reward_clip=False.")
 
 
 # ------------------------------------------------- what changes what is learned
@@ -817,6 +892,50 @@ PRESETS: dict[str, dict[str, Any]] = {
         "penalty": -10.0,
         "checkpoint_every_frames": 100_000,
         "log_every_frames": 10_240,
+    },
+    "ppo-mujoco": {
+        "algo": "ppo",
+        "game": "HalfCheetah-v5",
+        "constraints": ("halfcheetah-dithering",),
+        "total_frames": 1_000_000,
+        "lr": 3e-4,
+        "anneal_lr": True,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "num_envs": 8,
+        "frames_per_batch": 2048,
+        "ppo_epochs": 10,
+        "num_minibatches": 32,
+        "clip_epsilon": 0.2,
+        "entropy_coef": 0.0,
+        "value_coef": 0.5,
+        "max_grad_norm": 0.5,
+        "reward_clip": False,
+        "penalty": -10.0,
+        "checkpoint_every_frames": 102_400,
+        "log_every_frames": 20_480,
+    },
+    "sac-mujoco": {
+        "algo": "sac",
+        "game": "HalfCheetah-v5",
+        "constraints": ("halfcheetah-dithering",),
+        "total_frames": 1_000_000,
+        "lr": 3e-4,
+        "gamma": 0.99,
+        "batch_size": 256,
+        "buffer_size": 1_000_000,
+        "init_random_frames": 10_000,
+        "train_every": 1,
+        "num_envs": 1,
+        "frames_per_batch": 16,
+        "tau": 0.005,
+        "alpha_init": 1.0,
+        "hidden_size": 256,
+        "max_grad_norm": None,
+        "reward_clip": False,
+        "penalty": -10.0,
+        "checkpoint_every_frames": 100_000,
+        "log_every_frames": 10_000,
     },
     "minatar": {
         "game": "MinAtar/Breakout-v1",

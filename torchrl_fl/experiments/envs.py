@@ -58,6 +58,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs import (
     CatFrames,
     Compose,
+    DoubleToFloat,
     EndOfLifeTransform,
     EnvBase,
     EnvCreator,
@@ -82,6 +83,13 @@ from torchrl_fl.experiments.methods import BASELINE, get_method
 from torchrl_fl.games import labelings
 from torchrl_fl.games.envs import alphabet_for, register_envs_for
 from torchrl_fl.games.minatar_env import MinAtarEnv
+from torchrl_fl.experiments.mujoco import (
+    box_base_env,
+    check_box_constraints,
+    check_box_game,
+    is_box_game,
+    make_box_constraints,
+)
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -177,7 +185,8 @@ def check_observation(game: str, shape: Sequence[int]) -> None:
 def check_game(game: str) -> None:
     """Check that ``game`` is known and that the network for it can read its observations.
 
-    ``ALE/...`` ids get the Nature DQN network on 84x84 frames; every other id
+    ``ALE/...`` ids get the Nature DQN network on 84x84 frames; Gymnasium MuJoCo ids
+    (Box actions, :mod:`~torchrl_fl.experiments.mujoco`) get MLPs; every other id
     gets the MinAtar network, which needs ``[10, 10, C]`` observations (an
     Atari id outside the ``ALE/`` namespace, such as ``Breakout-v4``, does not fit).
 
@@ -196,6 +205,9 @@ def check_game(game: str) -> None:
         ...
         torchrl_fl.experiments.config.ConfigError: game='Breakout-v4' has observations of shape (210, 160, 3), ...
     """  # noqa: E501
+    if is_box_game(game):  # a Gymnasium MuJoCo id: the continuous recipes' MLPs read it
+        check_box_game(game)
+        return
     _alphabet(game)  # a ValueError naming an unknown game
     register_envs_for(game)  # its emulator, or an error naming the extra to install
     if not is_atari(game):
@@ -251,6 +263,8 @@ def make_constraints(
     if repeated:
         raise ConfigError(f"Constraint {repeated[0]!r} is named more than once in {list(names)}: "
                           "expected distinct preset names.")
+    if is_box_game(game):  # presets over a partition of the action box
+        return make_box_constraints(game, names, penalty=penalty, reset=reset)
     alphabet = _alphabet(game)
     for name in names:
         presets.check_applies(name, game, alphabet, option="game")
@@ -394,12 +408,13 @@ def make_env(
     potential: str = "none",
     potential_scale: float = -1.0,
     gamma: float = 0.99,
+    project: bool = False,
     device: str = "cpu",
 ) -> TransformedEnv:
     """The training or evaluation env of a game, constraints monitored (see the module doc).
 
     Args:
-        game: A MinAtar (``"MinAtar/Breakout-v1"``) or ALE (``"ALE/Breakout-v5"``) id.
+        game: A MinAtar, ALE or Gymnasium MuJoCo id (``"HalfCheetah-v5"``: Box actions).
         constraints: The constraints to monitor (any penalty they carry is
             applied only with ``shaping=True``).
         method: One of :data:`~torchrl_fl.experiments.config.METHODS`; only
@@ -408,8 +423,7 @@ def make_env(
             leaves them unseeded.
         num_envs: Envs stepped together; ``> 1`` batches them.
         parallel: Batch with ``ParallelEnv`` (subprocesses) rather than ``SerialEnv``.
-        shaping: Add each constraint's penalty to the reward on violations.
-            Evaluation uses ``False``, so the reward is the raw game reward.
+        shaping: Add each constraint's penalty to the reward (evaluation: ``False``, raw).
         history_k: Length of the action history (``"action-history"`` only).
         reward_clip: Clip the game reward to its sign before the penalty is added.
         end_of_life: Atari only: write ``"end-of-life"`` (a lost life), for
@@ -424,6 +438,8 @@ def make_env(
             (``"none"``: no dense shaping).
         potential_scale: The potential's scale (negative; the recipes pass the penalty).
         gamma: The learner's discount, for the potential's ``gamma * Phi(q')``.
+        project: MuJoCo games only: an :class:`~torchrl_fl.ActionProjection` outermost
+            executes the nearest allowed action (the root keeps the policy's own).
         device: Device of the env's tensors.
 
     Returns:
@@ -441,7 +457,12 @@ def make_env(
         >>> td["next", "constraints", "no-1d-dithering", "violation"].shape
         torch.Size([3, 1])
     """
-    alphabet = _check_stack(game, constraints, method, num_envs=num_envs, history_k=history_k,
+    if is_box_game(game):
+        return _box_env(game, constraints, method=method, seed=seed, num_envs=num_envs,
+                        shaping=shaping, lookahead=lookahead, potential=potential, gamma=gamma,
+                        potential_scale=potential_scale, project=project, device=device)
+    alphabet = _check_stack(game, constraints, method, project, num_envs=num_envs,
+                            history_k=history_k,
                             frame_stack=frame_stack, frame_skip=frame_skip)
     labeling = _labeling(game, constraints)
     create = functools.partial(
@@ -468,10 +489,53 @@ def make_env(
     return env
 
 
-def _check_stack(game: str, constraints: Sequence[Constraint], method: str,
+def _box_env(game: str, constraints: Sequence[Constraint], *, method: str, seed: int | None,
+             num_envs: int, shaping: bool, lookahead: bool, potential: str,
+             potential_scale: float, gamma: float, project: bool,
+             device: str) -> TransformedEnv:
+    """A MuJoCo game's stack (:mod:`~torchrl_fl.experiments.mujoco`).
+
+    Float observations, the raw reward summed, the labeler and the monitors, the
+    potential, ``StepCounter``, and the projection outermost.
+    """
+    check_choice("method", method, METHODS, what="a method")
+    check_int("num_envs", num_envs, low=1)
+    check_box_constraints(game, constraints)
+    if get_method(method).augmentation == "history":
+        raise ConfigError(f"{setting('method', method)} feeds the last actions to the network, "
+                          f"but {game!r} has Box actions: use 'dfa-onehot' or 'dfa-embedding' "
+                          "(the DFA states) on a MuJoCo game.")
+    if project and not constraints:
+        raise ConfigError(f"{setting('project', True)} needs at least one constraint to "
+                          "project onto; got none.")
+    labeling = _labeling(game, constraints)
+    transforms: list[Transform] = [DoubleToFloat(),
+                                   RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
+    if labeling is not None:
+        transforms.append(make_labeler(labeling))
+    transforms += _monitors(constraints, shaping=shaping, lookahead=lookahead)
+    if potential != "none":
+        transforms.append(PotentialShaping(constraints, potential, gamma=gamma,
+                                           scale=potential_scale))
+    transforms.append(StepCounter())
+    if project:
+        from torchrl_fl.transforms import ActionProjection
+
+        transforms.append(ActionProjection(list(constraints), lookahead=lookahead))
+    env = TransformedEnv(box_base_env(game, num_envs=num_envs, device=device),
+                         Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _check_stack(game: str, constraints: Sequence[Constraint], method: str, project: bool,
                  **sizes: int) -> ActionAlphabet:
     """The game's alphabet, once the method, the sizes and the constraints' actions are checked."""
     check_choice("method", method, METHODS, what="a method")
+    if project:
+        raise ConfigError(f"{setting('project', True)} projects Box actions, but {game!r} has "
+                          "discrete actions: enforce them with the ConstraintEnforcer.")
     for name, value in sizes.items():
         check_int(name, value, low=1)
     alphabet = _alphabet(game)

@@ -11,6 +11,15 @@ the raw return, the number of violations of each constraint, the number of
 steps at which the enforcer changed the greedy action, the length, and whether
 the episode was cut by the step cap.
 
+**Continuous actions** (a MuJoCo game, PPO or SAC): the greedy policy is the
+``TanhNormal`` actor's deterministic sample (``tanh`` of the Normal's mean,
+scaled to the action box), and "with the enforcer" means the evaluation env
+projects each action onto the nearest allowed one
+(:class:`~torchrl_fl.ActionProjection` outermost); the interventions counted
+are the steps at which the projection moved the action
+(``("constraints", "projected")``). ``eval_epsilon`` is a discrete-action
+setting and is refused there.
+
 **Policy.** Greedy on the trained Q-values by default. ``eval_epsilon > 0``
 takes a uniformly random action with that probability at each step (among the
 allowed actions when the enforcer is on), as some DQN evaluations do; the
@@ -46,6 +55,7 @@ from tqdm.auto import tqdm
 from torchrl_fl.experiments.config import MAX_SEED, ConfigError
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 from torchrl_fl.experiments.flags import setting
+from torchrl_fl.experiments.mujoco import is_box_game
 from torchrl_fl.experiments.recipes import load_agent
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 from torchrl_fl.modules import ConstraintEnforcer
@@ -55,6 +65,8 @@ __all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
 logger = logging.getLogger(__name__)
 
 _INTERVENTION_KEY = "enforcer_intervention"
+#: Where the projection of Box actions flags that it moved the action (in ``next``).
+_PROJECTED_KEY = ("next", "constraints", "projected")
 
 
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
@@ -123,7 +135,8 @@ def run_episodes(
         env: A TorchRL env with a :class:`~torchrl_fl.ConstraintMonitor` per
             constraint (batch size ``[]``).
         policy: Writes ``"action"`` (and ``"enforcer_intervention"`` if it is
-            an enforcer).
+            an enforcer; an env projecting Box actions writes
+            ``("constraints", "projected")`` instead, counted the same way).
         constraints: The monitored constraints (for their violation keys).
         episodes: Number of episodes.
         max_steps: Step cap per episode.
@@ -155,6 +168,8 @@ def run_episodes(
                         f"ConstraintMonitor for constraint {c.name!r}.")
                 violations[c.name] += int(flag.any())
             flag = td.get(_INTERVENTION_KEY, None)
+            if flag is None:
+                flag = td.get(_PROJECTED_KEY, None)
             if flag is not None:
                 interventions += int(flag.any())
             if bool(nxt.get("done").any()):
@@ -167,7 +182,10 @@ def run_episodes(
 
 
 def _policy(q_actor: TensorDictModuleBase, constraints: Sequence[Any], env: Any, *,
-            enforcer: bool, lookahead: bool | str, eval_epsilon: float) -> TensorDictModuleBase:
+            enforcer: bool, lookahead: bool | str, eval_epsilon: float,
+            box: bool = False) -> TensorDictModuleBase:
+    if box:  # the env projects (make_env(project=True)); the actor is the greedy TanhNormal
+        return q_actor
     policy = q_actor
     if enforcer:
         policy = ConstraintEnforcer(q_actor, list(constraints), lookahead=lookahead)
@@ -216,6 +234,14 @@ def evaluate_agent(
     """
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)
     config, q_actor, run = _load(agent, device)
+    box = is_box_game(config.game)
+    if box and eval_epsilon > 0:
+        raise ConfigError(f"{setting('eval_epsilon', eval_epsilon)} takes random discrete "
+                          f"actions, but {config.game!r} has Box actions: evaluate it greedily "
+                          "(eval_epsilon=0).")
+    if box and lookahead == "per-constraint":
+        raise ConfigError(f"{setting('lookahead', lookahead)} is the discrete enforcer's rule; "
+                          f"the projection of {config.game!r}'s Box actions takes True or False.")
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
     constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial")
     atari = config.atari
@@ -224,12 +250,14 @@ def evaluate_agent(
         reward_clip=False, end_of_life=False, frame_stack=atari.frame_stack,
         frame_skip=atari.frame_skip, repeat_action_probability=atari.repeat_action_probability,
         noop_max=atari.noop_max, lookahead=lookahead is not False, device=device)
+    if box:
+        env_kwargs["project"] = bool(enforcer) and bool(constraints)
     records = []
     for test_seed in test_seeds:
         env = make_env(config.game, constraints, seed=int(test_seed), **env_kwargs)
         try:
             policy = _policy(q_actor, constraints, env, enforcer=enforcer,
-                             lookahead=lookahead, eval_epsilon=eval_epsilon)
+                             lookahead=lookahead, eval_epsilon=eval_epsilon, box=box)
             mode = ExplorationType.RANDOM if eval_epsilon > 0 else ExplorationType.DETERMINISTIC
             with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
                 torch.manual_seed(int(test_seed))

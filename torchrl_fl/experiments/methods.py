@@ -50,12 +50,13 @@ class Method:
         augmentation: ``None`` (the observation only) or one of :data:`AUGMENTATIONS`.
         marker: Matplotlib marker in figures.
         colour: Matplotlib colour in figures.
-        mask: Training samples only allowed actions (the constraint mask: masked
-            PPO; for DQN, the enforcer in training, as ``enforce_train=True``).
+        mask: Training takes only allowed actions (the constraint mask: masked
+            PPO; for DQN, the enforcer in training, as ``enforce_train=True``; on Box
+            actions, PPO and SAC, the env projects each action onto the allowed cells).
         lagrangian: Training constrains each constraint's violations per episode
             to the config's ``cost_budget`` with a learned Lagrange multiplier
             (PPO-Lagrangian; for DQN, the reward minus the multiplier times the cost).
-        algos: The recipes that can train it (``"dqn"``, ``"ppo"``).
+        algos: The recipes that can train it (``"dqn"``, ``"ppo"``, ``"sac"``).
 
     Raises:
         TorchrlFLError: If ``augmentation`` is not ``None`` or one of :data:`AUGMENTATIONS`.
@@ -69,7 +70,7 @@ class Method:
     colour: str
     mask: bool = False
     lagrangian: bool = False
-    algos: tuple[str, ...] = ("dqn", "ppo")
+    algos: tuple[str, ...] = ("dqn", "ppo", "sac")
 
     def __post_init__(self) -> None:
         if self.augmentation is not None and self.augmentation not in AUGMENTATIONS:
@@ -82,7 +83,8 @@ BASELINE = Method(name="baseline", summary="no shaping, no augmentation", shapin
 NO_AUGMENTATION = Method(name="no-augmentation", summary="shaping only", shaping=True,
                          augmentation=None, marker="^", colour="#1f77b4")
 ACTION_HISTORY = Method(name="action-history", summary="shaping, the last actions as input",
-                        shaping=True, augmentation="history", marker="D", colour="#ff7f0e")
+                        shaping=True, augmentation="history", marker="D", colour="#ff7f0e",
+                        algos=("dqn", "ppo"))
 DFA_ONEHOT = Method(name="dfa-onehot", summary="shaping, the DFA states one-hot as input",
                     shaping=True, augmentation="one-hot", marker="X", colour="#2ca02c")
 DFA_EMBEDDING = Method(name="dfa-embedding",

@@ -76,6 +76,11 @@ from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments import training
 from torchrl_fl.experiments.agents import make_augmentation, network_for
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
+from torchrl_fl.experiments.continuous import (
+    fit_observation_stats,
+    is_box_action,
+    make_box_ppo_agent,
+)
 from torchrl_fl.experiments.envs import is_atari
 from torchrl_fl.experiments.methods import get_method
 from torchrl_fl.experiments.training import EpisodeCostMultiplier, LossWindow
@@ -170,8 +175,11 @@ def make_ppo_agent(config: TrainConfig, env, constraints) -> PPOAgent:
         constraints: The env's constraints.
 
     Returns:
-        A :class:`PPOAgent`.
+        A :class:`PPOAgent` (on Box actions, a MuJoCo game, the ``TanhNormal`` agent of
+        :func:`~torchrl_fl.experiments.continuous.make_box_ppo_agent`).
     """
+    if is_box_action(env):
+        return make_box_ppo_agent(config, env, constraints)
     method = get_method(config.method)
     spec = env.full_action_spec_unbatched["action"]
     num_actions = int(spec.space.n)
@@ -225,10 +233,18 @@ class PPOLearner:
         self.agent = make_ppo_agent(config, env, constraints)
         self.q_actor, self.policy = self.agent.q_actor, self.agent.collection_policy
         ppo = self.settings
+        #: Box actions (a MuJoCo game): the TanhNormal agent, observation statistics set.
+        self.box = is_box_action(env)
+        if self.box:  # the networks' observation statistics, from a random rollout
+            fit_observation_stats(env, [self.agent.loss_actor])
         common = dict(clip_epsilon=ppo.clip_epsilon, entropy_coeff=ppo.entropy_coef,
                       critic_coeff=ppo.value_coef, loss_critic_type="l2",
                       normalize_advantage=True, functional=False,
                       log_explained_variance=False)
+        # A TanhNormal has no closed-form entropy: TorchRL's loss estimates it from a sample,
+        # which costs a pass; with no bonus asked for, it is not computed.
+        entropy = not (self.box and ppo.entropy_coef == 0)
+        common["entropy_bonus"] = entropy
         #: The Lagrangian methods' multiplier (``None`` for the others).
         self.costs = EpisodeCostMultiplier.for_method(config, constraints)
         self.multiplier = None if self.costs is None else self.costs.multiplier
@@ -262,7 +278,7 @@ class PPOLearner:
         fused = torch.device(config.device).type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=fused)
         self.updates, self.losses = 0, LossWindow()
-        self.keys = ["loss_objective", "loss_critic", "loss_entropy"] + (
+        self.keys = ["loss_objective", "loss_critic"] + (["loss_entropy"] if entropy else []) + (
             ["loss_cost_critic"] if self.multiplier is not None else [])
         #: The loss, its gradient and the clipping of one minibatch (compiled with ``compile``).
         self.backward = torch.compile(self._backward) if config.compile else self._backward
@@ -382,7 +398,10 @@ def _renamed(key: str, old: str, new: str) -> str:
 
 def greedy_actor(config: TrainConfig, env: EnvBase,
                  constraints: list[Constraint]) -> TensorDictModuleBase:
-    """The greedy actor of a PPO run's network: a Q-value actor over the logits."""
+    """The greedy actor of a PPO run's network: a Q-value actor over the logits.
+
+    On Box actions (a MuJoCo game), the ``TanhNormal`` actor's deterministic sample.
+    """
     return make_ppo_agent(config, env, constraints).q_actor
 
 

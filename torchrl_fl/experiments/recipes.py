@@ -3,8 +3,8 @@
 The sweep, the CLI and evaluation go through these two, so a study or a command
 line picks the algorithm with the ``algo`` field of
 :class:`~torchrl_fl.experiments.config.TrainConfig` (``"dqn"``, the default,
-or ``"ppo"``) and nothing else changes: every recipe runs the one training
-loop (:func:`torchrl_fl.experiments.training.train`) with its learner, takes
+``"ppo"``, or ``"sac"`` for MuJoCo games) and nothing else changes: every recipe
+runs the one training loop (:func:`torchrl_fl.experiments.training.train`) with its learner, takes
 the same keyword arguments (``progress``, ``resume``, ``callback``) and
 returns the run folder, whose files follow the same layout (``config.json``,
 ``checkpoint.pt``, ``final.pt``, ``metrics.csv``, ``logs/``).
@@ -13,10 +13,10 @@ returns the run folder, whose files follow the same layout (``config.json``,
 Example:
     >>> recipe_module("dqn").__name__
     'torchrl_fl.experiments.dqn'
-    >>> recipe_module("sac")  # doctest: +ELLIPSIS
+    >>> recipe_module("td3")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    torchrl_fl.experiments.config.ConfigError: algo='sac' is not a training recipe; ...
+    torchrl_fl.experiments.config.ConfigError: algo='td3' is not a training recipe; ...
 """
 
 from __future__ import annotations

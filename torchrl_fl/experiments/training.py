@@ -96,6 +96,7 @@ from torchrl_fl.experiments.envs import (
 from torchrl_fl.experiments.files import atomic_save, atomic_write, atomic_write_json
 from torchrl_fl.experiments.flags import as_given, setting
 from torchrl_fl.experiments.methods import get_method
+from torchrl_fl.experiments.mujoco import is_box_game
 from torchrl_fl.experiments.results import package_versions
 from torchrl_fl.objectives import LagrangeMultiplier
 from torchrl_fl.transforms import PotentialShaping
@@ -386,9 +387,12 @@ def env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
     """The keyword arguments of :func:`~torchrl_fl.experiments.envs.make_env` for ``config``.
 
     Training envs shape, clip rewards, end episodes at a lost life (Atari) and add
-    the configured potential; evaluation envs do none of these.
+    the configured potential; evaluation envs do none of these. On a MuJoCo game
+    (Box actions) a ``mask`` method's training env projects each action onto the
+    allowed cells (:class:`~torchrl_fl.ActionProjection`).
     """
     atari = config.atari
+    project = training and get_method(config.method).mask and is_box_game(config.game)
     return dict(
         method=config.method, num_envs=config.num_envs, parallel=config.parallel_envs,
         shaping=config.shaping if training else False, history_k=config.history_k,
@@ -396,7 +400,7 @@ def env_kwargs(config: TrainConfig, *, training: bool) -> dict[str, Any]:
         frame_stack=atari.frame_stack, frame_skip=atari.frame_skip,
         repeat_action_probability=atari.repeat_action_probability, noop_max=atari.noop_max,
         lookahead=config.lookahead, potential=config.potential if training else "none",
-        potential_scale=config.penalty or -1.0, gamma=config.gamma,
+        potential_scale=config.penalty or -1.0, gamma=config.gamma, project=project,
     )
 
 
