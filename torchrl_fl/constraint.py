@@ -660,7 +660,7 @@ def _continuous_preset(
 
 
 def _box_of_env(env: Any, preset: str) -> tuple[np.ndarray, np.ndarray]:
-    """The bounds ``(low, high)`` (float64 ``[D]``) of an env id's, gymnasium env's or TorchRL env's Box."""
+    """The bounds ``(low, high)``, float64 ``[D]``, of an env's (or env id's) Box action space."""
     from torchrl_fl.games import mujoco
 
     if isinstance(env, str) or not _is_torchrl_env(env):

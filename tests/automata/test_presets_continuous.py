@@ -41,7 +41,7 @@ def _revisits(cells: list[int]) -> bool:
 
 
 def _level(a: float) -> int:
-    """The level of a torque: bins of ``a`` cut at -0.8 ... 0.8, a threshold value in the upper bin."""
+    """A torque's level: ``a``'s bin, cut at -0.8 ... 0.8, a threshold value in the upper bin."""
     if a >= 0:
         return sum(1 for e in EDGES if a >= e)
     return sum(1 for e in EDGES if a < -e)
