@@ -97,10 +97,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.data import Categorical, Composite, OneHot, TensorSpec
+from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 
 from torchrl_fl import _fast
-from torchrl_fl.automata import AlphabetError, product_allowed_table
+from torchrl_fl.automata import (
+    ActionAlphabet,
+    ActionPartition,
+    AlphabetError,
+    product_allowed_table,
+)
 from torchrl_fl.automata.dfa import MAX_PRODUCT_STATES
 from torchrl_fl.automata.labeled import product_game
 from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError, no_allowed_rule
@@ -163,7 +168,29 @@ def _as_constraints(constraints: Constraint | Sequence[Constraint]) -> tuple[Con
     return tuple(constraints)
 
 
-def _action_spec(q_actor: TensorDictModuleBase, action_key: NestedKey, spec, num_actions: int):
+def refuse_box_actions(alphabet: ActionAlphabet, spec: TensorSpec | None, who: str) -> None:
+    """Refuse constraints over an :class:`~torchrl_fl.automata.ActionPartition` on Box actions.
+
+    A mask over a partition's cells cannot choose or restrict a continuous
+    action: the Box-action enforcer is the projection.
+
+    Raises:
+        ConstraintError: If ``alphabet`` is a partition and ``spec`` is a float
+            ``Bounded``/``Unbounded`` spec; the message points to ``ActionProjection``.
+    """
+    is_box = isinstance(spec, (Bounded, Unbounded)) and spec.dtype.is_floating_point
+    if isinstance(alphabet, ActionPartition) and is_box:
+        raise ConstraintError(
+            f"{who}: the constraints are over an ActionPartition of {alphabet.num_cells} cells "
+            f"and the action spec is a continuous {type(spec).__name__} of shape "
+            f"{tuple(spec.shape)}; a mask over cells cannot choose a continuous action. "
+            "Expected a discrete action spec here; for Box actions use "
+            "ActionProjection(constraints) outermost on the env (exact for any actor)."
+        )
+
+
+def _action_spec(q_actor: TensorDictModuleBase, action_key: NestedKey, spec, num_actions: int,
+                 alphabet: ActionAlphabet):
     if spec is None:
         actor_spec = getattr(q_actor, "spec", None)
         if isinstance(actor_spec, Composite):
@@ -174,6 +201,7 @@ def _action_spec(q_actor: TensorDictModuleBase, action_key: NestedKey, spec, num
         logger.debug("ConstraintEnforcer: no action spec given or found; using %s.", spec)
     if isinstance(spec, Composite):
         spec = spec[action_key]
+    refuse_box_actions(alphabet, spec, "ConstraintEnforcer")
     if type(spec) is OneHot:
         action_space = "one-hot"
     elif type(spec) is Categorical:
@@ -375,7 +403,8 @@ class ConstraintEnforcer(TensorDictModuleBase):
             )
         alphabet = constraints[0].alphabet
         num_actions = alphabet.num_actions
-        action_spec, action_space = _action_spec(q_actor, action_key, spec, num_actions)
+        action_spec, action_space = _action_spec(q_actor, action_key, spec, num_actions,
+                                                 alphabet)
         super().__init__()
         self.q_actor = q_actor
         self._constraints = constraints

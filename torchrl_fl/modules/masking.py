@@ -35,11 +35,12 @@ from tensordict.nn import (
     TensorDictModuleBase,
 )
 from tensordict.utils import NestedKey
-from torchrl.data import Categorical
+from torchrl.data import Categorical, Composite
 from torchrl.modules.distributions import MaskedCategorical, MaskedOneHotCategorical
 
+from torchrl_fl.automata import ActionPartition
 from torchrl_fl.constraint import Constraint, ConstraintError, MissingKeyError
-from torchrl_fl.modules.enforcer import ConstraintEnforcer, _as_constraints
+from torchrl_fl.modules.enforcer import ConstraintEnforcer, _as_constraints, refuse_box_actions
 
 __all__ = ["MASK_DISTRIBUTIONS", "ConstraintMask", "masked_actor"]
 
@@ -251,6 +252,20 @@ def masked_actor(
         raise ConstraintError(f"The actor's last module is {type(head).__name__}, expected a "
                               "ProbabilisticTensorDictModule.")
     dist = head.distribution_class
+    alphabet = mask.constraints[0].alphabet
+    spec = getattr(actor, "spec", None)
+    if isinstance(spec, Composite):
+        spec = spec.get(head.out_keys[0], None) if head.out_keys else None
+    refuse_box_actions(alphabet, spec, "masked_actor")
+    if isinstance(alphabet, ActionPartition) and not (
+            isinstance(dist, type) and issubclass(dist, MASK_DISTRIBUTIONS)):
+        raise ConstraintError(
+            f"masked_actor: the constraints are over an ActionPartition of "
+            f"{alphabet.num_cells} cells and the actor samples from "
+            f"{getattr(dist, '__name__', dist)!r}, a distribution that takes no mask over "
+            "cells; expected a masked categorical over the cells. For Box actions use "
+            "ActionProjection(constraints) outermost on the env (exact for any actor)."
+        )
     if not (isinstance(dist, type) and issubclass(dist, MASK_DISTRIBUTIONS)):
         raise ConstraintError(
             f"The actor's distribution {getattr(dist, '__name__', dist)!r} cannot take a mask: "

@@ -1,4 +1,4 @@
-"""TorchRL transforms: constraint monitors (one, or a ConstraintSet), history, augmentation.
+"""TorchRL transforms: constraint monitors (one, or a ConstraintSet), history, encoders, projection.
 
 Example:
     >>> from torchrl_fl.transforms import ActionHistory, AugmentationTransform, ConstraintMonitor
@@ -21,6 +21,7 @@ from .potential import POTENTIALS, PotentialShaping
 __all__ = [
     "POTENTIALS",
     "ActionHistory",
+    "ActionProjection",
     "AtariBreakoutRAMLabels",
     "AugmentationTransform",
     "ConstraintMonitor",
@@ -33,6 +34,9 @@ __all__ = [
 ]
 
 # The paper's labeling functions live with the games (torchrl_fl.games.labelers), which
-# importing this package does not import: they are loaded on first use.
-__getattr__, __dir__ = lazy_attributes(globals(), dict.fromkeys(
-    ("AtariBreakoutRAMLabels", "MinAtarLabels"), "torchrl_fl.games.labelers"))
+# importing this package does not import: they are loaded on first use. So is the
+# projection, which builds on torchrl_fl.modules (whose enforcer imports this package).
+__getattr__, __dir__ = lazy_attributes(globals(), {
+    **dict.fromkeys(("AtariBreakoutRAMLabels", "MinAtarLabels"), "torchrl_fl.games.labelers"),
+    "ActionProjection": "torchrl_fl.transforms.projection",
+})
