@@ -20,7 +20,9 @@ the env's Box action space:
   are the quadrants of its two joint angles (:class:`ReacherQuadrantLabels`),
   16 cells in all, and the prohibited words are cell ``a``, then a cell ``b !=
   a``, then ``a`` again at consecutive steps. The action is not read: its
-  partition has one cell, ``any``.
+  partition has one cell, ``any``, so the preset is monitored and shaped
+  (penalty, cost) but gives an enforcer nothing to choose: every action is
+  the allowed cell.
 
 Each preset applies to its own envs only (:attr:`ContinuousPreset.envs`) and
 takes its parameters by keyword (:attr:`ContinuousPreset.parameters`, e.g.
