@@ -59,6 +59,8 @@ from torchrl_fl._lazy import lazy_attributes
 from .alphabet import ActionAlphabet, check_symbols
 from .dfa import DFA
 from .errors import AlphabetError, AutomataError
+from .labeled import LabeledDFA
+from .partition import ActionPartition
 from .regex import compile_regex
 
 _GAME_LABELINGS = "torchrl_fl.games.labelings"
@@ -369,7 +371,9 @@ def _build(name: str, symbols: tuple[str, ...]) -> DFA:
     return compile_regex(pattern(name, symbols), symbols)
 
 
-def build_continuous(name: str, action_dim: int | None = None, **parameters: Any):
+def build_continuous(
+    name: str, action_dim: int | None = None, **parameters: Any
+) -> tuple[ActionPartition, DFA | LabeledDFA]:
     """A continuous-control preset's partition and automaton (:func:`continuous_names`).
 
     Args:
