@@ -17,16 +17,23 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict.nn import TensorDictModule
-from torchrl.data import Binary, Categorical
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl.data import Binary, Bounded, Categorical
 from torchrl.envs import Compose, Transform, TransformedEnv
-from torchrl.modules import ProbabilisticActor, QValueActor
+from torchrl.modules import ProbabilisticActor, QValueActor, TanhNormal
 from torchrl.modules.distributions import MaskedCategorical
 
 import tests._guarantees as G
-from torchrl_fl import Constraint, ConstraintEnforcer, ConstraintSet, TorchrlFLError
+from torchrl_fl import (
+    ActionProjection,
+    Constraint,
+    ConstraintEnforcer,
+    ConstraintMonitor,
+    ConstraintSet,
+    TorchrlFLError,
+)
 from torchrl_fl import capabilities as cap
-from torchrl_fl.automata import Propositions
+from torchrl_fl.automata import ActionPartition, Propositions
 from torchrl_fl.modules import masked_actor
 from torchrl_fl.transforms import Labeler
 
@@ -35,13 +42,21 @@ INSTEAD = ("use ", "expected", "pass ", "build ", "batch ")  # a message says wh
 
 
 def _constraint(kind: str, symbols, reset="partial") -> list[Constraint]:
+    """Constraints of ``kind`` over ``symbols`` (a list of symbols, or an ActionPartition)."""
     props = Propositions(["x", "y"])
     base = kind.split("+")[0]
     guarded = {"action-only": [False], "state-conditioned": [True], "mixed": [True, False]}
+    alphabet = symbols if isinstance(symbols, ActionPartition) else list(symbols)
+    symbols = list(alphabet.action_symbols) if isinstance(symbols, ActionPartition) else symbols
     return [Constraint.from_regex(f"c{i}", f".* {symbols[0]}<x> {symbols[-1]}" if g else
-                                  f".* {symbols[-1]} {symbols[-1]}", list(symbols), reset=reset,
+                                  f".* {symbols[-1]} {symbols[-1]}", alphabet, reset=reset,
                                   propositions=props if g else None)
             for i, g in enumerate(guarded[base])]
+
+
+#: Box actions: the sign of a 2-d action's first component.
+SIGN = ActionPartition.sign(0)
+BOX = Bounded(-1.0, 1.0, shape=(2,))
 
 
 def _game(stack: str):
@@ -122,6 +137,38 @@ def _per_constraint_lookahead(cell):
         masked_actor(actor, constraints, lookahead="per-constraint")
 
 
+def _discrete_chooser_on_box_actions(cell):
+    constraints = _constraint(cell["kind"], SIGN)
+    if cell["actor"] == "enforcer":
+        q_actor = QValueActor(torch.nn.Linear(2, 2), in_keys=["observation"],
+                              action_space="categorical")
+        ConstraintEnforcer(q_actor, constraints, spec=BOX)
+    else:
+        net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(2, 4), NormalParamExtractor()),
+                               ["observation"], ["loc", "scale"])
+        actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+                                   spec=BOX if cell["kind"].startswith("action") else None)
+        masked_actor(actor, constraints)
+
+
+def _partition_on_a_game(cell):
+    base, _ = _game(cell["stack"])
+    try:
+        constraints = _constraint(cell["kind"], SIGN)
+        labeled = not cell["kind"].startswith("action-only")
+        batch = tuple(base.batch_size)
+        labeler = [Labeler(["x", "y"], lambda obs: torch.zeros(*batch, 2, dtype=torch.bool))
+                   ] if labeled else []
+        env = TransformedEnv(base, Compose(*labeler, *[ConstraintMonitor(c) for c in constraints]))
+        env.observation_spec  # noqa: B018
+    finally:
+        base.close()
+
+
+def _per_constraint_projection(cell):
+    ActionProjection(_constraint(cell["kind"], SIGN), lookahead="per-constraint")
+
+
 #: How to build each enforced rule's cells (keyed by the rule's error fragment), and the
 #: axes the build reads (one build per distinct value of those, over the rule's region).
 BUILDERS = {
@@ -131,6 +178,11 @@ BUILDERS = {
                                                     ("kind", "actor")),
     "cannot be read for the rows a GymEnv(num_envs=...) resets itself": (
         _env_mask_on_a_vector_env, ("kind",)),
+    "a mask over cells cannot choose a continuous action": (
+        _discrete_chooser_on_box_actions, ("kind", "actor")),
+    "is an ActionPartition of a Box action space": (_partition_on_a_game, ("stack",)),
+    "ActionProjection: lookahead='per-constraint' has no safety game": (
+        _per_constraint_projection, ("kind", "actor")),
 }
 
 
@@ -160,7 +212,8 @@ def _id(case):
 def test_every_refused_cell_refuses_when_built(case):
     rule, cell = case
     answer = cap.support(**cell, reset=rule.resets[0] if rule.resets else "partial",
-                         lookahead=rule.lookaheads[0] if rule.lookaheads else True)
+                         lookahead=rule.lookaheads[0] if rule.lookaheads else True,
+                         action=rule.actions[0] if rule.actions else "discrete")
     assert answer == rule.refused
     with pytest.raises(TorchrlFLError) as err:
         BUILDERS[rule.refused.error][0](cell)
@@ -181,16 +234,33 @@ def test_every_cell_that_is_not_exact_is_refused():
 
 
 def test_support_answers_every_cell():
-    counts = {"exact": 0, "refused": 0}
-    for kind, actor, stack, collector, reset, look in itertools.product(
-            *cap.AXES.values(), cap.RESETS, (True, False, "per-constraint")):
-        answer = cap.support(kind, actor, stack, collector, reset=reset, lookahead=look)
+    counts = {(a, k): 0 for a in cap.ACTION_SPACES for k in ("exact", "refused")}
+    for kind, actor, stack, collector, reset, look, action in itertools.product(
+            *cap.AXES.values(), cap.RESETS, (True, False, "per-constraint"), cap.ACTION_SPACES):
+        answer = cap.support(kind, actor, stack, collector, reset=reset, lookahead=look,
+                             action=action)
         cell = {"kind": kind, "actor": actor, "stack": stack, "collector": collector}
         covering = [r for r in cap.RULES
-                    if r.covers(cell, reset, cap._lookahead_name(look))]
+                    if r.covers(cell, reset, cap._lookahead_name(look), action)]
         assert answer == (covering[0].refused if covering else cap.Exact())
-        counts["exact" if covering == [] else "refused"] += 1
-    assert counts["exact"] > counts["refused"] > 0
+        counts[action, "exact" if covering == [] else "refused"] += 1
+    assert counts["discrete", "exact"] > counts["discrete", "refused"] > 0
+    # on Box actions half the actors (the enforcer, masked_actor) and the games are refused
+    assert counts["box", "exact"] > 0 and counts["box", "refused"] > counts["discrete", "refused"]
+
+
+def test_box_actions_refuse_the_discrete_choosers_and_take_any_actor_under_the_projection():
+    for actor in ("enforcer", "masked"):
+        answer = cap.support("action-only", actor, "single", "loop", action="box")
+        assert isinstance(answer, cap.Refused) and "ActionProjection" in answer.message
+        assert cap.support("action-only", actor, "single", "loop") == cap.Exact()
+    for kind, actor, stack in itertools.product(cap.KINDS, ("random", "none"),
+                                                ("single", "serial", "parallel", "batched")):
+        assert cap.support(kind, actor, stack, "collector", action="box") == cap.Exact()
+    assert isinstance(cap.support("action-only", "none", "minatar", "loop", action="box"),
+                      cap.Refused)
+    with pytest.raises(TorchrlFLError, match=r"Invalid action 'continuous'.*'box'"):
+        cap.support("action-only", "none", "single", "loop", action="continuous")
 
 
 def test_invalid_values_are_errors_that_list_the_axis():

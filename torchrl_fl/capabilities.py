@@ -1,6 +1,7 @@
 """The capability matrix: which combinations of the library's parts are exact, which refused.
 
-A combination is a cell of four axes:
+A combination is a cell of four axes, for discrete actions or for Box actions
+(:data:`ACTION_SPACES`, the ``action`` argument of :func:`support`):
 
 - :data:`KINDS`, the constraint kind: action-only, state-conditioned (guards
   on labels, read by a :class:`~torchrl_fl.transforms.Labeler`), or both mixed
@@ -20,8 +21,18 @@ A combination is a cell of four axes:
   resets included), TorchRL's ``Collector``, its ``MultiSyncCollector``, or
   its ``RayCollector``.
 
+On Box actions the constraints are over an
+:class:`~torchrl_fl.automata.ActionPartition` (their "actions" are its cells):
+the monitors, ``ConstraintSet`` and labels work as on discrete actions, and
+:class:`~torchrl_fl.transforms.ActionProjection` outermost enforces exactly
+whatever chooses the actions (``random``: ``env.rand_action``; ``none``: any
+policy, deterministic or stochastic); the enforcer and ``masked_actor``, which
+choose among discrete actions, are refused there.
+
 A cell is :class:`Exact` (every step obeys the Semantics page, which the
-property harness of the tests checks against a plain-Python replay) or
+property harness of the tests checks against a plain-Python replay; on Box
+actions, tests/transforms/test_projection.py and test_box_monitor.py replay
+the partition and the DFAs in plain Python) or
 :class:`Refused` (the library raises a :class:`~torchrl_fl.TorchrlFLError`
 when the stack is built, before any step, with a message that says what to do
 instead). The matrix is data: the axes and :data:`RULES`, the refused regions;
@@ -35,6 +46,10 @@ Example:
     Exact()
     >>> support("action-only", "random", "vector", "loop", reset="full").error
     "reset='full' cannot end single episodes"
+    >>> support("mixed", "none", "parallel", "multisync", action="box")
+    Exact()
+    >>> support("action-only", "enforcer", "single", "loop", action="box").error
+    'a mask over cells cannot choose a continuous action'
 """
 
 from __future__ import annotations
@@ -43,6 +58,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 
 __all__ = [
+    "ACTION_SPACES",
     "ACTORS",
     "AXES",
     "COLLECTORS",
@@ -83,6 +99,10 @@ AXES: dict[str, tuple[str, ...]] = {
 }
 #: Reset modes and lookahead settings, which some rules also depend on.
 RESETS: tuple[str, ...] = ("full", "partial", "none")
+#: The action spaces, which some rules also depend on: discrete (``OneHot``/``Categorical``
+#: actions, an ``ActionAlphabet``) or Box (``Bounded``/``Unbounded`` float actions read
+#: through an ``ActionPartition``).
+ACTION_SPACES: tuple[str, ...] = ("discrete", "box")
 LOOKAHEADS: tuple[str, ...] = ("product", "per-constraint", "one-step")
 
 #: What each value of each axis means (the docs' legend).
@@ -91,7 +111,9 @@ VALUES: dict[str, str] = {
     "state-conditioned": "every constraint has guards on labels (a Labeler before the "
                          "monitors)",
     "mixed": "action-only and state-conditioned constraints in one set",
-    "+env-mask": "the env writes its own action mask (ConstraintMonitor(env_mask_key=...))",
+    "+env-mask": "the env writes its own action mask (ConstraintMonitor(env_mask_key=...)); "
+                 "on Box actions a mask over the partition's cells, which ActionProjection "
+                 "reads at action_mask_key=... (or in the monitors' mask at mask_key=...)",
     "random": "env.rand_action under ActionMask() outermost (PartialResetActionMask where "
               "the masks come from inside a batched env's workers); in a collector, its "
               "init_random_frames (RayCollector's own argument, which it hands its remote "
@@ -100,7 +122,13 @@ VALUES: dict[str, str] = {
     "enforcer": "ConstraintEnforcer over a Q-value actor",
     "masked": "masked_actor over a ProbabilisticActor (MaskedCategorical, "
               "MaskedOneHotCategorical)",
-    "none": "a policy that ignores the masks: the monitors count and flag",
+    "none": "a policy that ignores the masks: the monitors count and flag; on Box actions "
+            "any policy (deterministic, Gaussian, TanhNormal), exact under ActionProjection "
+            "outermost",
+    "discrete": "discrete actions (OneHot or Categorical), constraints over an ActionAlphabet",
+    "box": "Box actions (Bounded or Unbounded floats), constraints over an ActionPartition; "
+           "the random actor is env.rand_action under ActionProjection outermost (which "
+           "projects every action the env receives)",
     "single": "one env",
     "serial": "SerialEnv, monitors and labelers outside or inside the workers",
     "parallel": "ParallelEnv, monitors and labelers outside or inside the workers",
@@ -145,20 +173,24 @@ class Rule:
     """A refused region: the cells whose values are all in the rule's sets.
 
     An empty set stands for every value of its axis. ``axes`` maps an axis name
-    to the values the rule covers; ``resets`` and ``lookaheads`` restrict it to
-    constraints with one of those reset modes or to that lookahead.
+    to the values the rule covers; ``resets``, ``lookaheads`` and ``actions``
+    restrict it to constraints with one of those reset modes, to that
+    lookahead, or to those action spaces (:data:`ACTION_SPACES`).
     """
 
     refused: Refused
     axes: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
     resets: tuple[str, ...] = ()
     lookaheads: tuple[str, ...] = ()
+    actions: tuple[str, ...] = ()
 
-    def covers(self, cell: Mapping[str, str], reset: str, lookahead: str) -> bool:
-        """Whether the rule refuses ``cell`` (a value per axis) with ``reset`` and ``lookahead``."""
+    def covers(self, cell: Mapping[str, str], reset: str, lookahead: str,
+               action: str = "discrete") -> bool:
+        """Whether the rule refuses ``cell`` (a value per axis) with these qualifiers."""
         return (all(cell[axis] in values for axis, values in self.axes.items() if values)
                 and (not self.resets or reset in self.resets)
-                and (not self.lookaheads or lookahead in self.lookaheads))
+                and (not self.lookaheads or lookahead in self.lookaheads)
+                and (not self.actions or action in self.actions))
 
 
 _ENV_MASK = tuple(k for k in KINDS if k.endswith("+env-mask"))
@@ -184,6 +216,22 @@ RULES: tuple[Rule, ...] = (
                  "batch the env with SerialEnv/ParallelEnv instead.",
                  error="cannot be read for the rows a GymEnv(num_envs=...) resets itself"),
          axes={"kind": _ENV_MASK, "stack": ("vector",)}),
+    Rule(Refused("The ConstraintEnforcer and masked_actor choose among discrete actions, and a "
+                 "mask over a partition's cells cannot choose or restrict a continuous "
+                 "action: on Box actions use ActionProjection(constraints) outermost on the "
+                 "env, which projects the action of any actor (the random and none cells).",
+                 error="a mask over cells cannot choose a continuous action"),
+         axes={"actor": ("enforcer", "masked")}, actions=("box",)),
+    Rule(Refused("MinAtar and ALE games have discrete actions: build their constraints over an "
+                 "ActionAlphabet (their presets do); an ActionPartition is for Box actions.",
+                 error="is an ActionPartition of a Box action space"),
+         axes={"stack": _GAMES}, actions=("box",)),
+    Rule(Refused("ActionProjection's lookahead='per-constraint' has no safety game for "
+                 "state-conditioned constraints: use lookahead=True (the game on the product) "
+                 "or False (one step).",
+                 error="ActionProjection: lookahead='per-constraint' has no safety game"),
+         axes={"kind": _LABELED, "actor": ("random", "none")},
+         lookaheads=("per-constraint",), actions=("box",)),
 )
 
 
@@ -211,6 +259,7 @@ def support(
     reset: str = "partial",
     lookahead: bool | str = True,
     rules: Sequence[Rule] = RULES,
+    action: str = "discrete",
 ) -> Exact | Refused:
     """The matrix's answer for one cell.
 
@@ -223,6 +272,8 @@ def support(
         lookahead: The enforcer's or mask's ``lookahead`` (``True``, ``False``,
             ``"per-constraint"``).
         rules: The refused regions (an application passes its own, extended).
+        action: The action space, one of :data:`ACTION_SPACES`: ``"discrete"``
+            or ``"box"`` (the constraints over an ActionPartition).
 
     Returns:
         :class:`Refused` of the first rule that covers the cell, else :class:`Exact`.
@@ -243,8 +294,9 @@ def support(
     _check("reset", reset, RESETS)
     look = _lookahead_name(lookahead)
     _check("lookahead", look, LOOKAHEADS)
+    _check("action", action, ACTION_SPACES)
     for rule in rules:
-        if rule.covers(cell, reset, look):
+        if rule.covers(cell, reset, look, action):
             return rule.refused
     return Exact()
 
@@ -276,7 +328,7 @@ def rules_table(rules: Sequence[Rule] = RULES,
     """The refused regions as a reStructuredText list-table (the Semantics page's).
 
     One row per rule: the values of each axis it covers (``any`` for all), the
-    reset modes and lookaheads it is limited to, and its answer: *refused*
+    reset modes, lookaheads and action spaces it is limited to, and its answer: *refused*
     (the code raises), *not offered* (no setting of an application asks for
     it) or *not exact, not refused yet*. Every cell no row covers is exact.
 
@@ -293,6 +345,8 @@ def rules_table(rules: Sequence[Rule] = RULES,
             also.append("reset " + ", ".join(f"``{r}``" for r in rule.resets))
         if rule.lookaheads:
             also.append("lookahead " + ", ".join(f"``{v}``" for v in rule.lookaheads))
+        if rule.actions:
+            also.append("action space " + ", ".join(f"``{v}``" for v in rule.actions))
         answer = ("not exact, not refused yet: " if not rule.refused.enforced else
                   "not offered (no setting asks for it): " if rule.refused.error is None
                   else "refused: ")

@@ -20,6 +20,7 @@ import pytest
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torchrl.collectors import Collector
+from torchrl.data import Binary
 from torchrl.envs import (
     Compose,
     DoubleToFloat,
@@ -28,6 +29,7 @@ from torchrl.envs import (
     SerialEnv,
     TransformedEnv,
 )
+from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
@@ -691,3 +693,102 @@ def test_randomized_zero_violations_whenever_a_cell_is_allowed(seed):
                     states[row] = tuple(c.dfa.start for c in constraints)
             td = root
     assert guarded > 0
+
+
+class _EnvCellMask(Transform):
+    """An env's own mask over the cells at ``"env_mask"``: random, seeded, a row never empty."""
+
+    def __init__(self, num_cells: int, seed: int = 0) -> None:
+        super().__init__(in_keys=[], out_keys=["env_mask"])
+        self.num_cells = num_cells
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _call(self, next_tensordict):
+        shape = (*next_tensordict.batch_size, self.num_cells)
+        mask = torch.rand(shape, generator=self.generator) < 0.6
+        mask[..., 0] |= ~mask.any(-1)
+        return next_tensordict.set("env_mask", mask)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        shape = (*observation_spec.shape, self.num_cells)
+        observation_spec["env_mask"] = Binary(n=self.num_cells, shape=shape, dtype=torch.bool)
+        return observation_spec
+
+
+@pytest.mark.parametrize("where", ["projection", "monitors"])
+def test_an_envs_own_mask_over_the_cells(where):
+    partition = signs([0, 1])
+    c = dithering(partition, 0)
+    game = BruteForceGame([c])
+    if where == "projection":
+        transforms = [ConstraintMonitor(c, mask_key=None),
+                      ActionProjection(c, action_mask_key="env_mask")]
+    else:
+        mask_key = ("constraints", "action_mask")
+        transforms = [ConstraintSet([c], env_mask_key="env_mask", mask_key=mask_key),
+                      ActionProjection(c, mask_key=mask_key)]
+    env = TransformedEnv(BoxEnv(action_dim=2, batch_size=(5,), done_prob=0.1),
+                         Compose(_EnvCellMask(partition.num_cells), *transforms))
+    gen = torch.Generator().manual_seed(12)
+    oracle = Oracle([c], partition.action_symbols)
+    checked = 0
+    for policy in _policies(env, gen):
+        states = [(c.dfa.start,)] * 5
+        td = env.reset()
+        for _ in range(40):
+            env_mask = td["env_mask"].clone()
+            td, root = env.step_and_maybe_reset(policy(td))
+            nxt = td["next"]
+            for row in range(5):
+                both = [a and e for a, e in zip(game.allowed(states[row], {}),
+                                                env_mask[row].tolist(), strict=True)]
+                cell = plain_cell(nxt[EXECUTED][row].tolist(), partition.thresholds)
+                states[row], flags = oracle.step(states[row], cell, ())
+                if any(both):
+                    checked += 1
+                    assert both[cell] and not any(flags)
+                if nxt["done"][row]:
+                    states[row] = (c.dfa.start,)
+            td = root
+    assert checked > 100
+
+
+def _shielded_box_env(seed: int):
+    partition = signs([0, 1])
+    return box_stack([dithering(partition, 0)], batch=(3,), action_dim=2, seed=seed)
+
+
+def test_in_the_workers_of_a_multisync_collector():
+    from torchrl.collectors import MultiSyncCollector
+
+    c = dithering(signs([0, 1]), 0)
+    makers = [functools.partial(_shielded_box_env, seed) for seed in (0, 1)]
+    actor = tanh_actor(2, 2, _shielded_box_env(0).action_spec, seed=13)
+    collector = MultiSyncCollector(makers, actor, frames_per_batch=60, total_frames=180)
+    moved = 0
+    try:
+        for batch in collector:
+            assert not batch.get(("next", *c.violation_key)).any()
+            moved += int(batch.get(("next", *PROJECTED)).sum())
+            flag = batch.get(("next", *PROJECTED)).squeeze(-1)
+            assert torch.equal(batch["action"][~flag], batch.get(("next", *EXECUTED))[~flag])
+    finally:
+        collector.shutdown()
+    assert moved > 0
+
+
+def test_around_a_gymnasium_vector_env():
+    partition = signs([0], action_dim=1)
+    c = dithering(partition, 0, times=1)
+    base = GymEnv("Pendulum-v1", num_envs=3)  # truncates at 200 steps: the rows auto-reset
+    env = TransformedEnv(base, Compose(DoubleToFloat(), ConstraintMonitor(c),
+                                       ActionProjection(c)))
+    try:
+        gen = torch.Generator().manual_seed(14)
+        violations, projected = run_and_replay(env, [c], _policies(env, gen)[0], 205)
+        assert violations == 0 and projected > 0
+    finally:
+        env.close()

@@ -262,9 +262,10 @@ def masked_actor(
         raise ConstraintError(
             f"masked_actor: the constraints are over an ActionPartition of "
             f"{alphabet.num_cells} cells and the actor samples from "
-            f"{getattr(dist, '__name__', dist)!r}, a distribution that takes no mask over "
-            "cells; expected a masked categorical over the cells. For Box actions use "
-            "ActionProjection(constraints) outermost on the env (exact for any actor)."
+            f"{getattr(dist, '__name__', dist)!r}, which takes no mask: a mask over cells "
+            "cannot choose a continuous action. Expected a masked categorical over the "
+            "cells; for Box actions use ActionProjection(constraints) outermost on the env "
+            "(exact for any actor)."
         )
     if not (isinstance(dist, type) and issubclass(dist, MASK_DISTRIBUTIONS)):
         raise ConstraintError(

@@ -231,7 +231,8 @@ class ActionProjection(Transform):
     :class:`~torchrl_fl.modules.ConstraintMask` over ``constraints``: the same
     product-lookahead safety game, labels and no-allowed rule as the discrete
     enforcer, read from the DFA states ``("constraints", name, "state")`` (and
-    the labels) at the root; with ``mask_key``, the mask the monitors wrote
+    the labels) at the root, ANDed with an env's own mask over the cells at
+    ``action_mask_key`` if given; with ``mask_key``, the mask the monitors wrote
     there (e.g. a :class:`~torchrl_fl.ConstraintSet`'s combined mask over cells).
     Where no cell is allowed, the no-allowed rule's cells are the mask (never
     empty), and the flag at ``no_allowed_key`` says so.
@@ -263,6 +264,9 @@ class ActionProjection(Transform):
             constraints (as for :class:`~torchrl_fl.modules.ConstraintMask`).
         no_allowed_key: Where the no-allowed flag is written (``None``: not
             written; ignored with ``mask_key``).
+        action_mask_key: An env's own mask over the cells (bool ``[*B, C]``) to
+            AND with, as for ``ConstraintMask`` (``None``: none; ignored with
+            ``mask_key``, where the monitors' mask already holds it).
         check_states: Check that the DFA states are in range (one host read per
             step; as for ``ConstraintMask``).
 
@@ -301,6 +305,7 @@ class ActionProjection(Transform):
         projected_key: NestedKey = ("constraints", "projected"),
         labels_key: NestedKey = "labels",
         no_allowed_key: NestedKey | None = ("constraints", "projection_no_allowed"),
+        action_mask_key: NestedKey | None = None,
         check_states: bool = True,
     ) -> None:
         if isinstance(constraints, Constraint):
@@ -312,10 +317,18 @@ class ActionProjection(Transform):
                 f"them, got {constraints!r}."
             )
         partition = _partition_of(constraints)
+        conditioned = [c.name for c in constraints if c.is_state_conditioned]
+        if conditioned and lookahead == "per-constraint":
+            raise ConstraintError(
+                "ActionProjection: lookahead='per-constraint' has no safety game for the "
+                f"state-conditioned constraints {conditioned}; expected lookahead=True (the "
+                "game on the product) or False (one step)."
+            )
         mask = None
         if mask_key is None:
             mask = ConstraintMask(constraints, lookahead=lookahead, labels_key=labels_key,
-                                  check_states=check_states, no_allowed_key=None)
+                                  check_states=check_states, no_allowed_key=None,
+                                  action_mask_key=action_mask_key)
         super().__init__(in_keys=[], out_keys=[])
         self.constraints = tuple(constraints)
         self.partition = partition
@@ -327,6 +340,8 @@ class ActionProjection(Transform):
                                else unravel_key(no_allowed_key))
         self.lookahead = lookahead
         self.mask = mask
+        self.action_mask_key = (None if action_mask_key is None or mask_key is not None
+                                else unravel_key(action_mask_key))
         self.state_keys = [] if mask is None else list(mask.state_keys)
         self.label_keys = [] if mask is None else list(mask.label_keys)
         self._spec: Bounded | Unbounded | None = None
@@ -395,15 +410,16 @@ class ActionProjection(Transform):
                 "which the env does not declare; expected a Labeler of these propositions "
                 "before the monitors."
             )
-        if self.mask_key is not None:
-            spec = observation_spec.get(self.mask_key, None)
+        for name, key in (("mask_key", self.mask_key), ("action_mask_key", self.action_mask_key)):
+            if key is None:
+                continue
+            spec = observation_spec.get(key, None)
             cells = self.partition.num_cells
             if spec is None or spec.shape[-1] != cells or spec.dtype != torch.bool:
                 got = "nothing" if spec is None else f"{spec.dtype} {tuple(spec.shape)}"
                 raise ConstraintError(
-                    f"{self.who}: mask_key={self.mask_key!r} holds {got}; expected a bool mask "
-                    f"over the partition's {cells} cells written by the monitors (declared: "
-                    f"{declared})."
+                    f"{self.who}: {name}={key!r} holds {got}; expected a bool mask over the "
+                    f"partition's {cells} cells (declared: {declared})."
                 )
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -470,11 +486,15 @@ class ActionProjection(Transform):
                 )
             states.append(state.reshape(num))
         stacked = torch.stack(states, -1)
+        env_mask = None
+        if self.action_mask_key is not None:
+            env_mask = self.mask.enforcer.read_action_mask(tensordict, num,
+                                                           self.partition.num_cells)
         minterm = None
         if self.label_keys:
             minterm = self.mask.enforcer.read_minterm(tensordict, stacked.shape[:1],
                                                       stacked.device)
-        return self.mask.masks(stacked, None, minterm)
+        return self.mask.masks(stacked, env_mask, minterm)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._ensure_configured()
