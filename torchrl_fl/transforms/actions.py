@@ -1,9 +1,11 @@
-"""Reading an env's discrete actions as indices, and refusing the ones that are no action.
+"""Reading an env's actions as indices, and refusing the ones that are no action.
 
-:class:`ActionFormat` is built once from the env's action spec by
-:func:`read_action_format`; the transforms that read actions
-(:class:`~torchrl_fl.ConstraintMonitor`, :class:`~torchrl_fl.ActionHistory`)
-decode through it on the hot path.
+:class:`ActionFormat` (discrete actions) or :class:`BoxCellFormat` (Box actions
+read through an :class:`~torchrl_fl.automata.ActionPartition`) is built once
+from the env's action spec by :func:`read_action_format`; the transforms that
+read actions (:class:`~torchrl_fl.ConstraintMonitor`,
+:class:`~torchrl_fl.ActionHistory`) decode through it on the hot path. Both
+have the same methods (``indices``, ``rows``, ``checked``, ``explain``).
 """
 
 from __future__ import annotations
@@ -12,12 +14,13 @@ from typing import Any
 
 import torch
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import Binary, Categorical, OneHot
+from torchrl.data import Binary, Bounded, Categorical, OneHot, Unbounded
 from torchrl.data.tensor_specs import MultiCategorical, MultiOneHot
 
+from torchrl_fl.automata import ActionPartition, AlphabetError
 from torchrl_fl.constraint import ConstraintError
 
-__all__ = ["ActionFormat", "read_action_format"]
+__all__ = ["ActionFormat", "BoxCellFormat", "read_action_format"]
 
 
 class ActionFormat:
@@ -188,10 +191,200 @@ class ActionFormat:
         )
 
 
+#: Float dtypes whose actions are compared with thresholds in their own dtype;
+#: the others (``float16``, ``bfloat16``) are read in float64, which holds them exactly.
+_NATIVE = (torch.float32, torch.float64)
+
+
+def _round_up(thresholds: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Each float64 threshold as the smallest value of ``dtype`` not below it.
+
+    For an action ``x`` of ``dtype``, ``x >= t`` holds exactly when
+    ``x >= _round_up(t)``, so comparing in the action's dtype reads the
+    threshold as the exact float64 value it is.
+    """
+    cast = thresholds.to(dtype)
+    below = cast.double() < thresholds
+    return torch.where(below, torch.nextafter(cast, torch.full_like(cast, torch.inf)), cast)
+
+
+class BoxCellFormat:
+    """How to turn a Box action ``[*B, D]`` into the cells ``[*B]`` of a partition.
+
+    The counterpart of :class:`ActionFormat` for continuous actions, with the
+    same methods. A grid's cell is read per read dimension as the number of its
+    thresholds at or below the action's value (``torch.bucketize(...,
+    right=True)``: a value equal to a threshold is in the upper bin), combined
+    by the partition's strides; the thresholds are compared in the action's
+    own dtype, rounded up to it, which reads each as its exact float64 value.
+    A partition given by a function calls it. An action holding a NaN or an
+    infinite value (or a function's cell outside ``[0, C)``) raises a
+    :class:`~torchrl_fl.constraint.ConstraintError` naming the value and the
+    env: :meth:`indices` checks with one reduction, :meth:`rows` and
+    :meth:`checked` let a gather refuse on the CPU (:meth:`explain` names it).
+
+    Args:
+        partition: The partition of the env's action space.
+        device: Where the thresholds live (the env's device).
+        who: The transform's description, for error messages.
+
+    Example:
+        >>> from torchrl_fl.automata import ActionPartition
+        >>> fmt = BoxCellFormat(ActionPartition.grid({0: [0.0], 1: [-0.5, 0.5]},
+        ...                                          [f"c{i}" for i in range(6)]))
+        >>> fmt.indices(torch.tensor([[-1.0, 0.5], [0.0, -0.5], [0.3, 0.0]]))
+        tensor([2, 4, 4])
+        >>> try:
+        ...     fmt.indices(torch.tensor([[0.0, 0.0], [float("nan"), 1.0]]))
+        ... except ConstraintError as error:
+        ...     print(error)
+        action: invalid action [nan, 1.0] in env (1,): value nan at component 0; expected \
+finite floats (no NaN or infinite value).
+    """
+
+    one_hot = False
+
+    def __init__(self, partition: ActionPartition, *, device: Any = None,
+                 who: str = "action") -> None:
+        self.partition = partition
+        self.num_actions = partition.num_cells
+        self.who = who
+        self.function = partition.function
+        dims = list(partition.dims)
+        self._dim = dims[0] if len(dims) == 1 else None
+        self._dims = torch.tensor(dims, dtype=torch.int64, device=device)
+        width = max(partition.bin_counts, default=1) - 1
+        # thresholds [n, width], padded with +inf (never at or below a finite value)
+        table = torch.full((len(dims), max(width, 1)), torch.inf, dtype=torch.float64)
+        for i, d in enumerate(dims):
+            values = partition.thresholds[d]
+            table[i, : len(values)] = torch.tensor(values, dtype=torch.float64)
+        self._table = table.to(device)
+        self._bounds = {dtype: _round_up(self._table, dtype) for dtype in _NATIVE}
+        if self._dim is not None:
+            count = len(partition.thresholds[self._dim])
+            self._bounds = {k: v[0, :count].contiguous() for k, v in self._bounds.items()}
+        self._strides = torch.tensor(partition.strides, dtype=torch.int64, device=device)
+        self._arange = torch.arange(self.num_actions, device=device)
+        self._zero = torch.zeros((), dtype=torch.int64, device=device)
+
+    def _cells(self, action: torch.Tensor) -> torch.Tensor:
+        """The cells ``[*B]``, unchecked: a NaN reads as some cell, a function's as it says."""
+        if self.function is not None:
+            return self._function_cells(action)
+        if action.dtype not in _NATIVE:
+            action = action.double()
+        bounds = self._bounds[action.dtype]
+        if self._dim is not None:
+            return torch.bucketize(action[..., self._dim].contiguous(), bounds, right=True)
+        if not len(self._strides):
+            return torch.zeros(action.shape[:-1], dtype=torch.int64, device=action.device)
+        read = action.index_select(-1, self._dims).unsqueeze(-1)
+        return (read >= bounds).sum(-1) @ self._strides
+
+    def _function_cells(self, action: torch.Tensor) -> torch.Tensor:
+        cells = self.function(action)
+        if (
+            not isinstance(cells, torch.Tensor)
+            or cells.shape != action.shape[:-1]
+            or cells.dtype.is_floating_point
+            or cells.dtype == torch.bool
+        ):
+            got = (f"{cells.dtype} of shape {tuple(cells.shape)}"
+                   if isinstance(cells, torch.Tensor) else type(cells).__name__)
+            raise ConstraintError(
+                f"{self.who}: the partition's cell function {self.function!r} returned {got}; "
+                f"expected an integer tensor of shape {tuple(action.shape[:-1])}."
+            )
+        return cells if cells.dtype == torch.int64 else cells.long()
+
+    def _bad(self, action: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """Where an action is no action: a NaN or infinite value, or a cell out of range."""
+        bad = ~torch.isfinite(action).all(-1)
+        if self.function is not None:
+            bad = bad | (cells < 0) | (cells >= self.num_actions)
+        return bad
+
+    def indices(self, action: torch.Tensor) -> torch.Tensor:
+        """Return the cells ``[*B]`` (int64) of the actions ``[*B, D]``.
+
+        Raises:
+            ConstraintError: If an action holds a NaN or infinite value, or a
+                cell function returns a cell outside ``[0, C)``.
+        """
+        cells = self._cells(action)
+        bad = self._bad(action, cells)
+        if bool(bad.any()):
+            raise self._invalid(action, cells, bad)
+        return cells
+
+    def rows(self, action: torch.Tensor, offset: torch.Tensor, stride: int) -> torch.Tensor:
+        """``cell * stride + offset``, where an invalid action gives a row outside the table.
+
+        For a table of ``C * stride`` rows indexed cell-major (and ``0 <= offset
+        < stride``), an action that is no action gets the row ``C * stride``,
+        so the gather itself refuses it on the CPU; on other devices the
+        actions are checked first, as by :meth:`indices`.
+
+        Args:
+            action: The actions ``[*B, D]``.
+            offset: The offset of each row ``[*B]`` (int64), e.g. the DFA state.
+            stride: The rows per cell.
+
+        Returns:
+            The row indices ``[*B]``.
+        """
+        if offset.device.type != "cpu":
+            return torch.add(offset, self.indices(action), alpha=stride)
+        cells = self._cells(action)
+        rows = torch.add(offset, cells, alpha=stride)
+        return rows.masked_fill_(self._bad(action, cells), self.num_actions * stride)
+
+    def checked(self, action: torch.Tensor) -> torch.Tensor:
+        """The cells ``[*B]``, as :meth:`indices`, checked by a gather on the CPU.
+
+        Raises:
+            ConstraintError: If an action is no action (see :meth:`indices`).
+        """
+        if self._arange.device.type != "cpu":
+            return self.indices(action)
+        index = self.rows(action, self._zero, 1)
+        try:
+            return self._arange.index_select(0, index.reshape(-1)).view(index.shape)
+        except IndexError:
+            raise self.explain(action) from None
+
+    def explain(self, action: torch.Tensor) -> ConstraintError | None:
+        """The error that names the first invalid action, or ``None`` if all are valid."""
+        try:
+            self.indices(action)
+        except ConstraintError as error:
+            return error
+        return None
+
+    def _invalid(self, action: torch.Tensor, cells: torch.Tensor,
+                 bad: torch.Tensor) -> ConstraintError:
+        where = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
+        row = action[where]
+        nonfinite = ~torch.isfinite(row)
+        if bool(nonfinite.any()):
+            component = int(nonfinite.nonzero()[0, 0])
+            return ConstraintError(
+                f"{self.who}: invalid action {row.tolist()!r} in env {where}: value "
+                f"{row[component].item()!r} at component {component}; expected finite floats "
+                "(no NaN or infinite value)."
+            )
+        return ConstraintError(
+            f"{self.who}: the partition's cell function {self.function!r} returned cell "
+            f"{int(cells[where])} for the action {row.tolist()!r} in env {where}; expected a "
+            f"cell in [0, {self.num_actions})."
+        )
+
+
 def read_action_format(
     env: Any, action_key: NestedKey, num_actions: int | None, who: str,
-    wrap_negative: bool = False,
-) -> ActionFormat:
+    wrap_negative: bool = False, *, partition: ActionPartition | None = None,
+) -> ActionFormat | BoxCellFormat:
     """Check ``env``'s action spec at ``action_key`` and describe its encoding.
 
     Args:
@@ -201,13 +394,21 @@ def read_action_format(
             accept any).
         who: The transform's description, for error messages.
         wrap_negative: See :class:`ActionFormat` (categorical actions only).
+        partition: The partition of a Box action space into cells (the
+            alphabet of a constraint over continuous actions); ``None`` for a
+            discrete action space.
 
     Returns:
-        The :class:`ActionFormat` of the env's actions.
+        The :class:`ActionFormat` of the env's discrete actions, or the
+        :class:`BoxCellFormat` of its Box actions under ``partition``.
 
     Raises:
-        ConstraintError: If the action key is missing, the action space is not a
-            single discrete space, or its size is not ``num_actions``.
+        ConstraintError: If the action key is missing; without ``partition``,
+            if the action space is not a single discrete space or its size is
+            not ``num_actions``; with it, if the action space is not a float
+            Box ``[*B, D]`` (``Bounded`` or ``Unbounded``) or the partition
+            does not fit its size and bounds (a threshold outside them, a read
+            dimension beyond ``D``).
     """
     full_action_spec = env.full_action_spec
     keys = list(full_action_spec.keys(True, True))
@@ -217,6 +418,22 @@ def read_action_format(
             f"expected one of {keys}. Pass action_key=... to the transform."
         )
     spec = full_action_spec[action_key]
+    box = isinstance(spec, (Bounded, Unbounded)) and spec.dtype.is_floating_point
+    if partition is not None:
+        if wrap_negative:
+            raise ConstraintError(
+                f"{who}: wrap_negative_actions applies to categorical actions; the constraint's "
+                "alphabet is an ActionPartition of a Box action space. Drop it."
+            )
+        return _box_format(env, spec, action_key, partition, box, who)
+    if box:
+        raise ConstraintError(
+            f"{who}: the action spec at {action_key!r} must be a single discrete space "
+            "(OneHot or Categorical) for a discrete alphabet; got a continuous Box "
+            f"({type(spec).__name__} of shape {tuple(spec.shape)}). For Box actions, give "
+            "the constraint an ActionPartition of the Box as its alphabet (e.g. "
+            "ActionPartition.sign(0)), and ActionHistory(partition=...)."
+        )
     if isinstance(spec, (MultiOneHot, MultiCategorical, Binary)) or not isinstance(
         spec, (OneHot, Categorical)
     ):
@@ -236,3 +453,36 @@ def read_action_format(
     squeeze = len(spec.shape) == batch_ndim + 1 and spec.shape[-1] == 1
     return ActionFormat(n, one_hot=False, squeeze=squeeze, device=env.device, who=who,
                         wrap_negative=wrap_negative)
+
+
+def _box_format(env: Any, spec: Any, action_key: NestedKey, partition: ActionPartition,
+                box: bool, who: str) -> BoxCellFormat:
+    """The :class:`BoxCellFormat` of a Box spec, once the partition is checked against it."""
+    if not box:
+        raise ConstraintError(
+            f"{who}: the constraint's alphabet is an ActionPartition of a Box action space, "
+            f"but the action spec at {action_key!r} is {type(spec).__name__} "
+            f"(dtype {spec.dtype}); expected a float Bounded or Unbounded spec of shape "
+            "[*B, D]. Give a discrete action space an ActionAlphabet."
+        )
+    batch_ndim = len(env.batch_size)
+    if len(spec.shape) != batch_ndim + 1:
+        raise ConstraintError(
+            f"{who}: the Box action spec at {action_key!r} has shape {tuple(spec.shape)} for "
+            f"the env's batch {tuple(env.batch_size)}; expected [*batch, D], one action "
+            "vector per env."
+        )
+    if partition.has_geometry:
+        low, high = spec.space.low, spec.space.high
+        where = f"{who}: the action spec at {action_key!r}"
+        try:
+            partition.check_space(low.detach().cpu().double().numpy(),
+                                  high.detach().cpu().double().numpy(), where)
+        except AlphabetError as error:
+            raise ConstraintError(str(error)) from None
+    elif partition.action_dim is not None and spec.shape[-1] != partition.action_dim:
+        raise ConstraintError(
+            f"{who}: the Box action spec at {action_key!r} has {spec.shape[-1]} components; "
+            f"expected action_dim={partition.action_dim}, the partition's declared size."
+        )
+    return BoxCellFormat(partition, device=env.device, who=who)

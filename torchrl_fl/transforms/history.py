@@ -1,4 +1,8 @@
-"""The last k actions as an int observation (the paper's action-history augmentation)."""
+"""The last k actions as an int observation (the paper's action-history augmentation).
+
+Discrete actions are kept as their indices; Box actions as the cells of an
+:class:`~torchrl_fl.automata.ActionPartition`.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
+from torchrl_fl.automata import ActionPartition
 from torchrl_fl.constraint import ConstraintError
-from torchrl_fl.transforms.actions import ActionFormat, read_action_format
+from torchrl_fl.transforms.actions import ActionFormat, BoxCellFormat, read_action_format
 
 __all__ = ["ActionHistory"]
 
@@ -22,22 +27,29 @@ class ActionHistory(Transform):
     The history is int64 ``[*B, k]`` (slot ``k - 1`` is the latest action),
     declared in the observation and state specs and reset per env like
     ``StepCounter``. :class:`~torchrl_fl.modules.encoders.ActionHistoryEncoder`
-    turns it into the paper's one-hot features.
+    turns it into the paper's one-hot features. On a Box action space, give
+    the ``partition`` whose cells the history keeps (a constraint's alphabet).
 
     Args:
         k: Number of actions kept (paper: 10).
-        num_actions: Number of discrete actions; ``None`` reads it from the
-            env's action spec, otherwise it must match it.
+        num_actions: Number of discrete actions (or of the partition's
+            cells); ``None`` reads it from the env's action spec (or the
+            partition), otherwise it must match it.
         action_key: Where the action is (one-hot or categorical).
         out_key: Where the history is written.
         wrap_negative_actions: Read a categorical action ``i`` in ``[-A, 0)`` as
             ``i + A`` (as :class:`~torchrl_fl.ConstraintMonitor` does); by
             default an action outside the env's actions is an error.
+        partition: For a Box action space, the partition whose cell indices
+            the history keeps; ``None`` for a discrete action space.
 
     Raises:
-        ConstraintError: If ``k`` is not a positive int; when the specs are
-            built, if the env's action space is not discrete or has another size;
-            at a step, if an action is not one of the env's actions.
+        ConstraintError: If ``k`` is not a positive int, ``partition`` is not
+            an :class:`~torchrl_fl.automata.ActionPartition` or disagrees with
+            ``num_actions``; when the specs are built, if the env's action space
+            is not discrete (or, with ``partition``, not a Box the partition
+            fits) or has another size; at a step, if an action is not one of
+            the env's actions (a NaN or infinite Box action).
 
     Example:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -61,6 +73,7 @@ class ActionHistory(Transform):
         action_key: NestedKey = "action",
         out_key: NestedKey = "action_history",
         wrap_negative_actions: bool = False,
+        partition: ActionPartition | None = None,
     ) -> None:
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ConstraintError(f"k must be a positive int, got {k!r}.")
@@ -70,17 +83,29 @@ class ActionHistory(Transform):
             raise ConstraintError(
                 f"num_actions must be a positive int or None, got {num_actions!r}."
             )
+        if partition is not None:
+            if not isinstance(partition, ActionPartition):
+                raise ConstraintError(
+                    f"partition must be an ActionPartition or None, got {partition!r}."
+                )
+            if num_actions is not None and num_actions != partition.num_cells:
+                raise ConstraintError(
+                    f"num_actions={num_actions} but the partition has {partition.num_cells} "
+                    "cells; expected num_actions=None or the number of cells."
+                )
+            num_actions = partition.num_cells
+        self.partition = partition
         self.k = k
         self.num_actions = num_actions
         self.action_key = unravel_key(action_key)
         self.out_key = unravel_key(out_key)
         self.wrap_negative_actions = bool(wrap_negative_actions)
         super().__init__(in_keys=[self.action_key], out_keys=[self.out_key])
-        self._format: ActionFormat | None = None
+        self._format: ActionFormat | BoxCellFormat | None = None
 
     def _configure(self, env: Any) -> None:
         self._format = read_action_format(env, self.action_key, self.num_actions, "ActionHistory",
-                                          self.wrap_negative_actions)
+                                          self.wrap_negative_actions, partition=self.partition)
         self.num_actions = self._format.num_actions
 
     def set_container(self, container: Any) -> None:  # noqa: D102

@@ -54,8 +54,9 @@ from torchrl.envs.transforms import Transform
 from torchrl_fl._fast import get as _get
 from torchrl_fl._fast import set_entries as _set_group
 from torchrl_fl._fast import set_entry as _set
+from torchrl_fl.automata import ActionPartition
 from torchrl_fl.constraint import Constraint, ConstraintError
-from torchrl_fl.transforms.actions import ActionFormat, read_action_format
+from torchrl_fl.transforms.actions import ActionFormat, BoxCellFormat, read_action_format
 from torchrl_fl.transforms.combined_mask import CombinedMask
 from torchrl_fl.transforms.labels import label_keys, read_minterm
 from torchrl_fl.transforms.monitor_specs import (
@@ -113,7 +114,11 @@ class ConstraintMonitor(Transform):
 
     Args:
         constraint: The constraint to monitor.
-        action_key: Where the action is (one-hot or categorical).
+        action_key: Where the action is: one-hot or categorical, or, for a
+            constraint whose alphabet is an
+            :class:`~torchrl_fl.automata.ActionPartition`, a Box action
+            ``[*B, D]`` whose letter is its cell (the mask, tally and lookahead
+            are then over the cells).
         reward_key: The reward that receives the penalty on a violation.
         mask_key: Where to write the combined mask of allowed next actions;
             ``None`` disables the mask (and the tally and flag). A mask there
@@ -166,8 +171,11 @@ class ConstraintMonitor(Transform):
         ConstraintError: If ``constraint`` is not a :class:`Constraint` or two
             keys collide; when the specs are built, if the env's action space
             does not fit it, the env declares ``mask_key`` itself, or a mask
-            upstream comes without its tally; at a step,
-            if an action is not one of the env's actions.
+            upstream comes without its tally (and, over a partition, if the
+            action spec is not a float Box the partition fits: a threshold not
+            strictly inside the bounds, a read dimension beyond ``D``); at a
+            step, if an action is not one of the env's actions (a Box action
+            with a NaN or infinite value).
 
     Example:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -237,7 +245,7 @@ class ConstraintMonitor(Transform):
             self.owner, self._mask_t, self._tally_t, self._flag_t, self._env_mask_t)
         if self._mask is not None:
             self._mask.configure(joins_upstream=False, writes_tally=self.write_tally)
-        self._format: ActionFormat | None = None
+        self._format: ActionFormat | BoxCellFormat | None = None
         self._stop_keys: tuple[NestedKey, ...] = ()
         self._reward_has_dim = True
         self._pack_rows()
@@ -411,8 +419,10 @@ class ConstraintMonitor(Transform):
     def _configure(self, env: Any) -> None:
         """Read the parent's action and done specs once (never on the hot path)."""
         who = self.owner
-        self._format = read_action_format(env, self.action_key, self.constraint.num_actions, who,
-                                          self.wrap_negative_actions)
+        alphabet = self.constraint.alphabet
+        self._format = read_action_format(
+            env, self.action_key, self.constraint.num_actions, who, self.wrap_negative_actions,
+            partition=alphabet if isinstance(alphabet, ActionPartition) else None)
         reward_spec = env.full_reward_spec.get(self.reward_key, None)
         if self._tables.has_penalty and reward_spec is None:
             raise ConstraintError(
