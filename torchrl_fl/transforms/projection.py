@@ -163,15 +163,14 @@ def project_actions(
         ([0.5, 0.5, 0.6000000238418579], [True, True, False])
     """
     point = action.unsqueeze(-2)  # [N, 1, D]
-    candidates = torch.minimum(torch.maximum(point, lower), upper)  # [N, C, D]
-    inside = (candidates == point).all(-1) & allowed  # in an allowed box already
+    candidates = torch.clamp(point, lower, upper)  # [N, C, D]: the nearest point of each box
     wide = torch.float64 if action.device.type != "mps" else action.dtype
-    distance = (candidates.to(wide) - point.to(wide)).square().sum(-1)
-    distance = distance.masked_fill(~allowed, torch.inf)
-    best = distance.argmin(-1)  # the first of the nearest: the lowest box index
-    index = best.view(-1, 1, 1).expand(-1, 1, action.shape[-1])
-    nearest = candidates.gather(-2, index).squeeze(-2)
-    moved = ~inside.any(-1) & allowed.any(-1)
+    diff = candidates.to(wide) - point.to(wide)
+    inside = (diff == 0).all(-1).logical_and_(allowed).any(-1)  # in an allowed box already
+    distance = torch.where(allowed, diff.square().sum(-1), torch.inf)
+    best = distance.argmin(-1, keepdim=True)  # the first of the nearest: the lowest index
+    nearest = torch.take_along_dim(candidates, best.unsqueeze(-1), dim=-2).squeeze(-2)
+    moved = allowed.any(-1).logical_and_(~inside)
     return torch.where(moved.unsqueeze(-1), nearest, action), moved
 
 
@@ -201,22 +200,10 @@ def _partition_of(constraints: Sequence[Constraint]) -> ActionPartition:
     return partition
 
 
-def _with_fresh_parents(tensordict: TensorDictBase, key: NestedKey) -> TensorDictBase:
-    """Shallow-copy the sub-TensorDicts on the path to ``key``: setting it changes this copy only.
-
-    TorchRL's inverse transforms run on a shallow clone of the root, whose
-    nested TensorDicts are shared with the rollout's.
-    """
-    path = key[:-1] if isinstance(key, tuple) else ()
-    parent = tensordict
-    for name in path:
-        sub = parent.get(name, None)
-        if sub is None:
-            break
-        sub = sub.clone(recurse=False)
-        parent.set(name, sub)
-        parent = sub
-    return tensordict
+#: Where the inverse leaves the step's flags for ``_step``, at the root of TorchRL's copy of
+#: the input (the rollout's own TensorDict never holds it): bool ``[*B, 2]``, moved and
+#: no-allowed.
+_PENDING = "_action_projection_flags"
 
 
 class ActionProjection(Transform):
@@ -267,8 +254,11 @@ class ActionProjection(Transform):
         action_mask_key: An env's own mask over the cells (bool ``[*B, C]``) to
             AND with, as for ``ConstraintMask`` (``None``: none; ignored with
             ``mask_key``, where the monitors' mask already holds it).
-        check_states: Check that the DFA states are in range (one host read per
-            step; as for ``ConstraintMask``).
+        check_states: Check that the DFA states are in range with a clear error
+            (one reduction and host read per step, as ``ConstraintMask`` does).
+            Off by default: the states are the env's own monitors', and an
+            out-of-range one still fails the table lookup (an ``IndexError`` on
+            the CPU).
 
     Raises:
         ConstraintError: If a constraint is not over an ActionPartition, the
@@ -306,7 +296,7 @@ class ActionProjection(Transform):
         labels_key: NestedKey = "labels",
         no_allowed_key: NestedKey | None = ("constraints", "projection_no_allowed"),
         action_mask_key: NestedKey | None = None,
-        check_states: bool = True,
+        check_states: bool = False,
     ) -> None:
         if isinstance(constraints, Constraint):
             constraints = [constraints]
@@ -484,8 +474,8 @@ class ActionProjection(Transform):
                     f"{self.who}: DFA state {key!r} not found; expected a ConstraintMonitor "
                     f"of constraint {key[1]!r} inside the ActionProjection."
                 )
-            states.append(state.reshape(num))
-        stacked = torch.stack(states, -1)
+            states.append(state.reshape(num, 1))
+        stacked = states[0] if len(states) == 1 else torch.cat(states, -1)
         env_mask = None
         if self.action_mask_key is not None:
             env_mask = self.mask.enforcer.read_action_mask(tensordict, num,
@@ -507,9 +497,8 @@ class ActionProjection(Transform):
         shape = action.shape
         flat = action.reshape(-1, shape[-1])
         num = flat.shape[0]
-        finite = torch.isfinite(flat).all(-1)
-        if not bool(finite.all()):
-            row = int((~finite).nonzero()[0])
+        if not bool(torch.isfinite(flat).all()):
+            row = int((~torch.isfinite(flat).all(-1)).nonzero()[0])
             where = tuple(int(i) for i in torch.unravel_index(torch.tensor(row), shape[:-1]))
             raise ConstraintError(
                 f"{self.who}: action {flat[row].tolist()} in env {where} is not finite; "
@@ -519,22 +508,21 @@ class ActionProjection(Transform):
         allowed, no_allowed = self._allowed(tensordict, num)
         lower, upper = self._bounds(flat.dtype, flat.device)
         projected, moved = project_actions(flat, allowed, lower, upper)
-        tensordict = _with_fresh_parents(tensordict, self.action_key)
+        if isinstance(self.action_key, tuple):  # the nested TensorDicts are the rollout's
+            tensordict = tensordict.clone(recurse=True)
         tensordict.set(self.action_key, projected.view(shape))
-        # carried to _step (which sees this copy) at the flags' own keys
-        for key, flag in ((self.projected_key, moved), (self.no_allowed_key, no_allowed)):
-            if key is not None:
-                _with_fresh_parents(tensordict, key)
-                tensordict.set(key, flag.view(*shape[:-1], 1))
+        flags = moved if no_allowed is None else torch.stack((moved, no_allowed), -1)
+        tensordict.set(_PENDING, flags.view(*shape[:-1], -1))
         return tensordict
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
     ) -> TensorDictBase:
         next_tensordict.set(self.executed_key, tensordict.get(self.action_key))
-        for key in (self.projected_key, self.no_allowed_key):
-            if key is not None:
-                next_tensordict.set(key, tensordict.get(key))
+        flags = tensordict.get(_PENDING)
+        next_tensordict.set(self.projected_key, flags[..., :1])
+        if self.no_allowed_key is not None:
+            next_tensordict.set(self.no_allowed_key, flags[..., 1:])
         return next_tensordict
 
     def _zeros(self, tensordict: TensorDictBase | None,
