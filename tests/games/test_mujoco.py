@@ -16,13 +16,15 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
-from torchrl.envs import DoubleToFloat, GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, SerialEnv, TransformedEnv
 
-from torchrl_fl import Constraint, ConstraintError
+from torchrl_fl import Constraint, ConstraintError, ConstraintMonitor
 from torchrl_fl.automata import ActionPartition, presets
 from torchrl_fl.games import mujoco
 from torchrl_fl.games.mujoco import ReacherQuadrantLabels
 from torchrl_fl.transforms import Labeler
+
+EDGES = (0.2, 0.4, 0.6, 0.8)
 
 
 def _quadrant_of_angle(theta: float) -> int:
@@ -178,3 +180,108 @@ def test_alphabet_for_a_box_env_points_to_partitions() -> None:
         presets.alphabet_for("HalfCheetah-v5")
     low, high = mujoco.action_space_of("Reacher-v5")
     assert low.tolist() == [-1.0, -1.0] and high.tolist() == [1.0, 1.0]
+
+
+# --------------------------------------------------------- monitors on MuJoCo
+
+def _replay(violates, symbols, starts) -> list[bool]:
+    """Violations of a word with partial resets: the history restarts after each and at starts."""
+    history, out = [], []
+    for symbol, start in zip(symbols, starts, strict=True):
+        if start:
+            history = []
+        history.append(symbol)
+        hit = violates(history)
+        out.append(hit)
+        if hit:
+            history = []
+    return out
+
+
+def _level(a: float) -> int:
+    return sum(1 for e in EDGES if a >= e) if a >= 0 else sum(1 for e in EDGES if a < -e)
+
+
+def _window_sum(levels, window=3, threshold=5) -> bool:
+    return any(sum(levels[-k:]) >= threshold for k in range(1, min(window, len(levels)) + 1))
+
+
+def _alternates(signs) -> bool:
+    last = signs[-6:]
+    return len(last) == 6 and all(a != b for a, b in zip(last, last[1:], strict=False))
+
+
+def test_halfcheetah_presets_monitored_on_the_real_env() -> None:
+    joint = 2
+    dither = Constraint.from_preset("halfcheetah-dithering", env="HalfCheetah-v5", joint=joint)
+    over = Constraint.from_preset("halfcheetah-overactuation", env="HalfCheetah-v5", joint=joint)
+    # masks over two different partitions' cells cannot be ANDed: each its own keys
+    monitors = [ConstraintMonitor(c, mask_key=("constraints", c.name, "mask"),
+                                  tally_key=("constraints", c.name, "tally"),
+                                  mask_fallback_key=("constraints", c.name, "fallback"))
+                for c in (dither, over)]
+    env = TransformedEnv(GymEnv("HalfCheetah-v5"), Compose(DoubleToFloat(), *monitors))
+    env.set_seed(0)
+    torch.manual_seed(0)
+    td = env.rollout(600, break_when_any_done=False)
+    env.close()
+    torque = td["action"][:, joint].tolist()
+    starts = [True] + [False] * (len(torque) - 1)  # HalfCheetah runs 1000 steps: no episode end
+    signs = ["p" if a >= 0 else "n" for a in torque]
+    want_dither = _replay(_alternates, signs, starts)
+    want_over = _replay(_window_sum, [_level(a) for a in torque], starts)
+    got_dither = td[("next", *dither.violation_key)].reshape(-1).tolist()
+    got_over = td[("next", *over.violation_key)].reshape(-1).tolist()
+    assert got_dither == want_dither and got_over == want_over
+    assert sum(want_dither) >= 5 and sum(want_over) >= 50  # both constraints were met
+
+
+def test_reacher_revisit_monitored_on_the_real_env() -> None:
+    revisit = Constraint.from_preset("reacher-revisit", env="Reacher-v5")
+    labeler = Labeler(presets.labeling_of("reacher-revisit").declared, ReacherQuadrantLabels())
+    env = TransformedEnv(GymEnv("Reacher-v5"), Compose(labeler, ConstraintMonitor(revisit)))
+    env.set_seed(0)
+    torch.manual_seed(0)
+    td = env.rollout(2500, break_when_any_done=False)
+    env.close()
+    obs = td["observation"].numpy()  # the state each action was chosen in
+    cells = [4 * _quadrant_of_angle(math.atan2(o[2], o[0]))
+             + _quadrant_of_angle(math.atan2(o[3], o[1])) for o in obs]
+    done = td["next", "done"].reshape(-1).tolist()
+    starts = [True] + done[:-1]  # Reacher's episodes are 50 steps long
+
+    def revisits(history):
+        return len(history) >= 3 and history[-1] == history[-3] != history[-2]
+
+    want = _replay(revisits, cells, starts)
+    assert td[("next", *revisit.violation_key)].reshape(-1).tolist() == want
+    assert sum(want) >= 2  # a revisit happened
+
+
+@pytest.mark.parametrize(("preset", "reads"), [("halfcheetah-dithering", _alternates),
+                                               ("halfcheetah-overactuation", _window_sum)])
+def test_halfcheetah_presets_enforced_by_the_projection(preset, reads) -> None:
+    from torchrl_fl.transforms import ActionProjection
+
+    joint = 1
+    c = Constraint.from_preset(preset, env="HalfCheetah-v5", joint=joint)
+    env = TransformedEnv(GymEnv("HalfCheetah-v5"),
+                         Compose(DoubleToFloat(), ConstraintMonitor(c), ActionProjection(c)))
+    env.set_seed(1)
+    torch.manual_seed(1)
+    td = env.rollout(400, break_when_any_done=False)
+    env.close()
+    executed = td["next", "constraints", "executed_action"]
+    assert td[("next", *c.violation_key)].sum() == 0
+    # the executed torques, replayed, never violate; the policy's own would have
+    level_or_sign = ((lambda a: "p" if a >= 0 else "n") if reads is _alternates else _level)
+    starts = [True] + [False] * (executed.shape[0] - 1)
+    assert not any(_replay(reads, [level_or_sign(a) for a in executed[:, joint].tolist()],
+                           starts))
+    assert any(_replay(reads, [level_or_sign(a) for a in td["action"][:, joint].tolist()],
+                       starts))
+    # only the read joint moves, and only where the projection says it did
+    moved = td["next", "constraints", "projected"].reshape(-1)
+    others = [d for d in range(6) if d != joint]
+    assert torch.equal(executed[:, others], td["action"][:, others])
+    assert torch.equal(executed[:, joint] != td["action"][:, joint], moved) and moved.any()
