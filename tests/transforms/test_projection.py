@@ -20,7 +20,7 @@ import pytest
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.data import Binary
+from torchrl.data import Binary, Composite
 from torchrl.envs import (
     Compose,
     DoubleToFloat,
@@ -792,3 +792,31 @@ def test_around_a_gymnasium_vector_env():
         assert violations == 0 and projected > 0
     finally:
         env.close()
+
+
+class _NestedActionEnv(BoxEnv):
+    """BoxEnv whose action is at ``("agent", "action")``."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        spec = self.action_spec
+        self.full_action_spec = Composite(
+            agent=Composite(action=spec, shape=self.batch_size), shape=self.batch_size)
+
+    def _step(self, tensordict):
+        return super()._step(tensordict.set("action", tensordict.get(("agent", "action"))))
+
+
+def test_a_nested_action_key_keeps_the_rollouts_own_action():
+    c = dithering(signs([0]), 0, times=1)
+    key = ("agent", "action")
+    env = TransformedEnv(_NestedActionEnv(action_dim=2, batch_size=(3,)),
+                         Compose(ConstraintMonitor(c, action_key=key),
+                                 ActionProjection(c, action_key=key)))
+    td = env.reset()
+    td = env.step_mdp(env.step(td.set(key, torch.full((3, 2), -0.5))))
+    td = env.step(td.set(key, torch.full((3, 2), 0.5)))
+    assert td[key].eq(0.5).all()  # the rollout keeps the policy's action
+    assert td["next", "observation"][:, 0].lt(0).all()  # the env executed the projected one
+    assert td["next", "constraints", "projected"].all()
+    assert not td["next", c.violation_key].any()

@@ -508,8 +508,7 @@ class ActionProjection(Transform):
         allowed, no_allowed = self._allowed(tensordict, num)
         lower, upper = self._bounds(flat.dtype, flat.device)
         projected, moved = project_actions(flat, allowed, lower, upper)
-        if isinstance(self.action_key, tuple):  # the nested TensorDicts are the rollout's
-            tensordict = tensordict.clone(recurse=True)
+        # TorchRL's copy of the input (its nested TensorDicts too): the rollout keeps its own
         tensordict.set(self.action_key, projected.view(shape))
         flags = moved if no_allowed is None else torch.stack((moved, no_allowed), -1)
         tensordict.set(_PENDING, flags.view(*shape[:-1], -1))
