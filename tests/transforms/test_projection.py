@@ -32,6 +32,7 @@ from torchrl.envs import (
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.objectives import ClipPPOLoss
 
 from tests._guarantees import Oracle
 from tests.modules._oracle import BruteForceGame
@@ -457,8 +458,12 @@ def test_the_monitors_mask_at_mask_key():
 def test_the_rollout_keeps_the_policys_action_and_its_log_prob():
     partition = signs([0, 1, 2])
     constraints = [dithering(partition, 0, times=1)]  # no sign change at all on joint 0
-    env = box_stack(constraints)
-    actor = tanh_actor(3, 3, env.action_spec, seed=5)
+    # in float64, so that TanhNormal's inverse of tanh (the loss's log-prob of a stored
+    # sample near +-1) is exact to the tolerance below
+    base = BoxEnv(action_dim=3, batch_size=(6,), done_prob=0.15, dtype=torch.float64)
+    env = TransformedEnv(base, Compose(ConstraintMonitor(constraints[0]),
+                                       ActionProjection(constraints)))
+    actor = tanh_actor(3, 3, env.action_spec, seed=5).double()
     collector = Collector(env, actor, frames_per_batch=120, total_frames=240)
     moved = 0
     for batch in collector:
@@ -467,7 +472,7 @@ def test_the_rollout_keeps_the_policys_action_and_its_log_prob():
             dist = actor.get_dist(batch)
             log_prob = dist.log_prob(batch["action"])
         # the loss's log-prob of the stored action is the one recorded at collection
-        torch.testing.assert_close(log_prob, batch["action_log_prob"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(log_prob, batch["action_log_prob"], rtol=1e-9, atol=1e-9)
         executed = batch.get(("next", *EXECUTED))
         flag = batch.get(("next", *PROJECTED)).squeeze(-1)
         assert (batch["action"] != executed).any(-1).eq(flag).all()
@@ -476,6 +481,20 @@ def test_the_rollout_keeps_the_policys_action_and_its_log_prob():
         # the stored action is the policy's sample: it is in the open box (-1, 1) of
         # TanhNormal, not moved onto a cell's face (0.0 or the float just below it)
         assert (batch["action"][flag][:, 0] != executed[flag][:, 0]).all()
+        # PPO's clipped objective on the batch: with the collecting parameters every
+        # ratio is 1, so the objective is minus the mean advantage...
+        value = TensorDictModule(torch.nn.Linear(3, 1).double(), ["observation"],
+                                 ["state_value"])
+        loss = ClipPPOLoss(actor, value)
+        advantage = torch.randn(batch.shape + (1,), generator=torch.Generator().manual_seed(0),
+                                dtype=torch.float64)
+        batch = batch.clone().set("advantage", advantage).set("value_target", advantage)
+        objective = loss(batch)["loss_objective"]
+        torch.testing.assert_close(objective, -advantage.mean(), rtol=1e-9, atol=1e-9)
+        # ... and not if the executed action were stored in its place
+        executed_batch = batch.clone().set("action", executed)
+        ratio_off = loss(executed_batch)["loss_objective"]
+        assert not torch.allclose(ratio_off, -advantage.mean(), rtol=1e-3, atol=1e-4)
     assert moved > 20
     collector.shutdown()
 
