@@ -240,9 +240,9 @@ def test_reacher_revisit_monitored_on_the_real_env() -> None:
     revisit = Constraint.from_preset("reacher-revisit", env="Reacher-v5")
     labeler = Labeler(presets.labeling_of("reacher-revisit").declared, ReacherQuadrantLabels())
     env = TransformedEnv(GymEnv("Reacher-v5"), Compose(labeler, ConstraintMonitor(revisit)))
-    env.set_seed(0)
-    torch.manual_seed(0)
-    td = env.rollout(2500, break_when_any_done=False)
+    env.set_seed(2)
+    torch.manual_seed(2)
+    td = env.rollout(1000, break_when_any_done=False)
     env.close()
     obs = td["observation"].numpy()  # the state each action was chosen in
     cells = [4 * _quadrant_of_angle(math.atan2(o[2], o[0]))

@@ -605,8 +605,8 @@ class ReacherQuadrantLabels:
     The labels are :data:`REACHER_PROPOSITIONS` in order: ``j1-q0`` to
     ``j1-q3``, then ``j2-q0`` to ``j2-q3``; exactly one per joint holds. Give it
     the env's raw observation (before any normalization, which would move the
-    signs). It works on tensors of any float dtype and device through their
-    own methods, so this module imports no torch.
+    signs). It works on tensors of any float dtype and device; this module
+    imports torch only when the labels are computed.
 
     Raises:
         ConstraintError: When called (or checked by a
@@ -654,16 +654,13 @@ torch.float64 observation of shape (17,).
 
     def __call__(self, observation: Any) -> Any:
         """The labels, bool ``[*B, 8]``, of observations ``[*B, 10]``."""
+        import torch  # the observation is a tensor: torch is loaded already
+
         self.check_input((observation.shape, observation.dtype))
-        cos = observation[..., 0:2] >= 0
+        cos = observation[..., 0:2] >= 0  # [*B, 2]: joint 1, joint 2
         sin = observation[..., 2:4] >= 0
-        labels = cos.new_empty((*cos.shape[:-1], 8))
-        # columns k and 4 + k: joint 1 and joint 2 in quadrant k
-        labels[..., 0::4] = cos & sin
-        labels[..., 1::4] = ~cos & sin
-        labels[..., 2::4] = ~cos & ~sin
-        labels[..., 3::4] = cos & ~sin
-        return labels
+        # [*B, 2, 4] (joint, quadrant), flattened joint-major; on bools, a > b is a & ~b
+        return torch.stack([cos & sin, sin > cos, ~(cos | sin), cos > sin], -1).flatten(-2)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
