@@ -136,6 +136,10 @@ def test_from_preset_reads_the_action_size_from_every_kind_of_env() -> None:
     assert c.name == "o" and c.dfa.accepts(["m4", "m3"]) and not c.dfa.accepts(["m4", "m2"])
     r = Constraint.from_preset("reacher-revisit", env="Reacher-v5")
     assert r.is_state_conditioned and r.alphabet.num_cells == 1 and r.alphabet.action_dim == 2
+    for constraint in (c, r):  # as a ParallelEnv worker gets it
+        copy = pickle.loads(pickle.dumps(constraint))
+        assert copy.alphabet == constraint.alphabet and copy.dfa == constraint.dfa
+        assert torch.equal(copy.transition_table, constraint.transition_table)
     # without an env: no action size declared (the monitor checks the spec)
     assert Constraint.from_preset("halfcheetah-dithering", joint=9).alphabet.action_dim is None
 
