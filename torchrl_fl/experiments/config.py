@@ -192,10 +192,13 @@ def check_choice(name: str, value: Any, choices: tuple[str, ...], *, what: str) 
 
 
 def _constraint_names() -> tuple[str, ...]:
-    """The preset constraint names (the choices of ``constraints``), state-conditioned ones too."""
+    """The preset constraint names (the choices of ``constraints``): the discrete games', the
+    state-conditioned ones, and the MuJoCo games' (over action partitions)."""
     from torchrl_fl.automata import presets
 
-    return tuple(presets.names()) + presets.state_conditioned_names()
+    conditioned = presets.state_conditioned_names()
+    continuous = tuple(n for n in presets.continuous_names() if n not in conditioned)
+    return tuple(presets.names()) + conditioned + continuous
 
 
 # ------------------------------------------------------------------------------ sections

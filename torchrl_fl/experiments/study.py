@@ -40,6 +40,7 @@ from torchrl_fl.experiments.config import (
 from torchrl_fl.experiments.files import read_json
 from torchrl_fl.experiments.flags import flat_hints
 from torchrl_fl.experiments.game_ids import short_game, slug
+from torchrl_fl.experiments.mujoco import is_box_game, make_box_constraints
 
 __all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 
@@ -410,8 +411,17 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
     out = {}
     for game, constraints in games.items():
         key = f"games[{game!r}]"
+        if is_box_game(game):  # a MuJoCo game: its presets are over action partitions
+            names = _check_names(key, constraints, presets.continuous_names(), bad)
+            try:
+                make_box_constraints(game, names, penalty=0.0, reset="partial")
+            except ValueError as error:
+                raise bad(key, str(error)) from None
+            out[game] = names
+            continue
         if game not in presets.games():
-            raise bad(key, f"unknown game {game!r}; expected one of {presets.games()}.")
+            raise bad(key, f"unknown game {game!r}; expected one of {presets.games()} or a "
+                      "Gymnasium MuJoCo id (e.g. 'HalfCheetah-v5').")
         names = _check_names(key, constraints,
                              presets.names() + presets.state_conditioned_names(), bad)
         alphabet = presets.alphabet_for(game)

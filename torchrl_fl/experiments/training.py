@@ -30,9 +30,12 @@ new episodes (:func:`env_seed`). Only the fields in
 :data:`~torchrl_fl.experiments.config.RESUMABLE_FIELDS` may differ from the
 checkpoint's config.
 
-**CPU settings.** During :func:`train`, torch uses ``num_threads`` threads and
-flushes denormal floats to zero (Adam on CPU is several times faster); both are
-restored afterwards. With ``num_workers >= 1`` collectors run in worker
+**CPU settings.** During :func:`train`, torch uses ``num_threads`` threads, and
+flushes denormal floats to zero while the learner learns (Adam on CPU is several
+times faster; :func:`denormals_flushed`), not while the envs step: there a
+denormal is a value, e.g. the largest float below a cell's upper edge at 0, where
+the projection of Box actions puts an action (flushed, it becomes ``-0.0``, which
+is in the cell above). Both are restored afterwards. With ``num_workers >= 1`` collectors run in worker
 processes started with TorchRL's default ``spawn`` method, so scripts that
 train need the usual ``if __name__ == "__main__":`` guard.
 
@@ -111,6 +114,7 @@ __all__ = [
     "RunSchedule",
     "check_resumable",
     "cpu_settings",
+    "denormals_flushed",
     "env_kwargs",
     "make_collector",
     "make_logger",
@@ -272,7 +276,8 @@ def _collect(config: TrainConfig, learner: Learner, factory: EnvFactory, env: En
         for data in collector:
             frames += data.numel()
             metrics.add_batch(data, count_keys)
-            scalars = learner.learn(data, frames)
+            with denormals_flushed():
+                scalars = learner.learn(data, frames)
             if metrics.logger is not None:
                 for name, value in scalars.items():
                     metrics.logger.log_scalar(f"train/{name}", value, step=frames)
@@ -548,23 +553,39 @@ def _as_tuples(x: Any) -> Any:
 
 @contextlib.contextmanager
 def cpu_settings(num_threads: int) -> Iterator[None]:
-    """Torch threads, and denormal floats flushed to zero, for the duration of training.
+    """Torch threads for the duration of training (``num_threads``; 0 keeps torch's)."""
+    before = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[None]:
+    """Denormal floats flushed to zero inside the block (a learner's update).
 
     Adam's moment estimates of weights that get no gradient decay into denormal
     floats within a few hundred updates, and CPU arithmetic on denormals is
     slow: flushing them makes the optimizer step about 5x faster on MinAtar's
-    network (it changes values below 1e-38 only). Afterwards flushing is turned
+    network (it changes values below 1e-38 only). Collection runs outside it:
+    the env's transforms compute with IEEE floats (the projection of Box actions
+    relies on the float just below a cell's edge). Afterwards flushing is turned
     off again (torch's default; it has no getter to restore another state).
+
+    Example:
+        >>> with denormals_flushed():
+        ...     flushed = float(torch.tensor(1e-39) * 1.0)
+        >>> flushed, float(torch.tensor(1e-39) * 1.0) > 0
+        (0.0, True)
     """
-    before = torch.get_num_threads()
-    if num_threads:
-        torch.set_num_threads(num_threads)
     torch.set_flush_denormal(True)
     try:
         yield
     finally:
         torch.set_flush_denormal(False)
-        torch.set_num_threads(before)
 
 
 def make_logger(config: TrainConfig, run_dir: Path):

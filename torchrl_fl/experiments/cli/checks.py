@@ -16,6 +16,7 @@ from torchrl_fl.automata import presets
 from torchrl_fl.experiments.cli.arguments import UsageError
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.files import check_writable
+from torchrl_fl.experiments.mujoco import is_box_game, make_box_constraints
 
 __all__ = [
     "check_destination",
@@ -40,6 +41,14 @@ def check_game_constraints(game: str, constraints: Sequence[str]) -> None:
         except ValueError as error:
             raise UsageError(str(error)) from None
 
+    if is_box_game(game):  # a MuJoCo game: presets over a partition of its action box
+        if not constraints:
+            raise UsageError("Expected at least one constraint, got none.")
+        try:
+            make_box_constraints(game, constraints, penalty=0.0, reset="partial")
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        return
     for name in constraints:  # unknown names and other games' presets, before any env is made
         check(name)
     if not constraints:
