@@ -514,26 +514,39 @@ def test_random_frames_of_a_collector_are_projected():
     collector.shutdown()
 
 
-def _serial(constraint):
+def _monitored_box(constraint, *, shielded=False):
+    transforms = [ConstraintMonitor(constraint)]
+    if shielded:
+        transforms.append(ActionProjection(constraint))
     return TransformedEnv(make_box_env(action_dim=2, done_prob=0.2, seed=11),
-                          ConstraintMonitor(constraint))
+                          Compose(*transforms))
 
 
-@pytest.mark.parametrize("kind", ["serial", "parallel"])
+@pytest.mark.parametrize("kind", ["serial", "parallel", "serial-inside"])
 def test_around_a_batched_env_of_monitored_envs(kind):
     partition = signs([0, 1])
     c = dithering(partition, 1)
-    make = functools.partial(_serial, c)
-    batched = SerialEnv(3, make) if kind == "serial" else ParallelEnv(2, make)
-    env = TransformedEnv(batched, ActionProjection(c))
+    make = functools.partial(_monitored_box, c, shielded=kind.endswith("inside"))
+    batched = ParallelEnv(2, make) if kind == "parallel" else SerialEnv(3, make)
+    env = batched if kind.endswith("inside") else TransformedEnv(batched, ActionProjection(c))
     try:
         gen = torch.Generator().manual_seed(7)
-        steps = 40 if kind == "serial" else 25
+        steps = 40 if kind != "parallel" else 25
         for policy in _policies(env, gen):
             violations, projected = run_and_replay(env, [c], policy, steps)
             assert violations == 0 and projected > 0
     finally:
         env.close()
+
+
+def test_refuses_to_run_outside_an_env():
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    c = dithering(signs([0]), 0)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(10), transform=ActionProjection(c))
+    with pytest.raises(ConstraintError, match="has no parent env; use it inside a TransformedEnv"):
+        buffer.extend(TensorDict({"action": torch.zeros(4, 2)}, [4]))
 
 
 def test_halfcheetah_zero_violations_with_random_actions():

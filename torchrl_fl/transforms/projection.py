@@ -41,6 +41,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from torchrl_fl.automata import ActionPartition, AlphabetError
@@ -429,10 +430,15 @@ class ActionProjection(Transform):
 
     def _ensure_configured(self) -> None:
         if self._spec is None:
-            container = self.container
-            if container is None:
-                raise ConstraintError(f"{self.who} has no parent env; use it inside a "
-                                      "TransformedEnv.")
+            try:
+                container = self.container
+            except ValueError:  # in a replay buffer, say: TorchRL finds no env there
+                container = None
+            if not isinstance(container, EnvBase):
+                raise ConstraintError(
+                    f"{self.who} has no parent env; use it inside a TransformedEnv (it "
+                    "projects the actions an env executes, not stored data)."
+                )
             container.output_spec  # noqa: B018  (building the specs configures)
             if self._spec is None:
                 self._configure(self.parent)
