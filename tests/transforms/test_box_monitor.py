@@ -304,6 +304,36 @@ def test_box_format_reads_each_dtype_exactly(dtype):
                                                      zip(want, offset.tolist(), strict=True)]
 
 
+def test_set_over_two_partitions_of_one_box():
+    # Each constraint reads its own partition of the same action (no shared reading).
+    first = ActionPartition.sign(0, negative="m", positive="p")
+    second = ActionPartition.bins(1, [-0.3, 0.7], ["lo", "mid", "hi"])
+    constraints = [Constraint.from_regex("signs", ".* (m p){2}", first, reset="partial"),
+                   Constraint.from_regex("bins", ".* hi lo", second, reset="none")]
+    env = TransformedEnv(BoxEnv(2, batch_size=(6,), done_prob=0.05, seed=5),
+                         ConstraintSet(constraints, mask_key=None))
+    assert not env.transform._one_pass().shared_cells
+    readings = [({0: [0.0]}, ["m", "p"]), ({1: [-0.3, 0.7]}, ["lo", "mid", "hi"])]
+    gen = torch.Generator().manual_seed(5)
+    records = run(env, 80, gen, {0: [0.0], 1: [-0.3, 0.7]})
+    total = 0
+    for c, (thresholds, symbols) in zip(constraints, readings, strict=True):
+        state = [c.dfa.start] * 6
+        for r in records:
+            for b in range(6):
+                if r["starts"][b]:
+                    state[b] = c.dfa.start
+                cell = cell_of(r["action"][b].tolist(), thresholds)
+                state[b] = c.dfa.step(state[b], symbols[cell])
+                violated = state[b] in c.dfa.accepting
+                if violated and c.reset == "partial":
+                    state[b] = c.dfa.start
+                assert bool(r["next"][c.violation_key][b]) == violated
+                assert int(r["next"][c.state_key][b]) == state[b]
+                total += violated
+    assert total > 0
+
+
 # -------------------------------------------------------------- batched envs
 @pytest.mark.parametrize("inside", [False, True], ids=["outside", "inside"])
 def test_serial_env_of_toy_envs(inside):

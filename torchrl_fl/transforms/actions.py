@@ -279,8 +279,10 @@ finite floats (no NaN or infinite value).
             return torch.bucketize(action[..., self._dim].contiguous(), bounds, right=True)
         if not len(self._strides):
             return torch.zeros(action.shape[:-1], dtype=torch.int64, device=action.device)
-        read = action.index_select(-1, self._dims).unsqueeze(-1)
-        return (read >= bounds).sum(-1) @ self._strides
+        bins = (action.index_select(-1, self._dims).unsqueeze(-1) >= bounds).sum(-1)
+        if self._strides.device.type == "cpu":
+            return bins @ self._strides
+        return bins.mul(self._strides).sum(-1)  # no integer matmul on CUDA
 
     def _function_cells(self, action: torch.Tensor) -> torch.Tensor:
         cells = self.function(action)
@@ -299,11 +301,31 @@ finite floats (no NaN or infinite value).
         return cells if cells.dtype == torch.int64 else cells.long()
 
     def _bad(self, action: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """Where an action is no action: a NaN or infinite value, or a cell out of range."""
-        bad = ~torch.isfinite(action).all(-1)
+        """Where an action is no action: a NaN or infinite value, or a cell out of range.
+
+        ``x - x`` is exactly 0 for every finite ``x`` and NaN for a NaN or an
+        infinity, so the sum over the action is NaN exactly where some value is
+        not finite (no overflow can reach it); it is cheaper than
+        ``isfinite(action).all(-1)``.
+        """
+        bad = action.sub(action).sum(-1).isnan()
         if self.function is not None:
             bad = bad | (cells < 0) | (cells >= self.num_actions)
         return bad
+
+    def marked_cells(self, action: torch.Tensor) -> torch.Tensor:
+        """The cells ``[*B]``, with ``C`` (no cell) where an action is no action.
+
+        A row ``cell * stride + offset`` (``0 <= offset < stride``) of a table
+        of ``C * stride`` rows is then outside it exactly where the action is
+        invalid, so the gather refuses it on the CPU; on other devices the
+        actions are checked first, as by :meth:`indices`. Several tables read
+        with the same partition share one reading.
+        """
+        if self._arange.device.type != "cpu":
+            return self.indices(action)
+        cells = self._cells(action)
+        return cells.masked_fill(self._bad(action, cells), self.num_actions)
 
     def indices(self, action: torch.Tensor) -> torch.Tensor:
         """Return the cells ``[*B]`` (int64) of the actions ``[*B, D]``.
@@ -336,9 +358,7 @@ finite floats (no NaN or infinite value).
         """
         if offset.device.type != "cpu":
             return torch.add(offset, self.indices(action), alpha=stride)
-        cells = self._cells(action)
-        rows = torch.add(offset, cells, alpha=stride)
-        return rows.masked_fill_(self._bad(action, cells), self.num_actions * stride)
+        return torch.add(offset, self.marked_cells(action), alpha=stride)
 
     def checked(self, action: torch.Tensor) -> torch.Tensor:
         """The cells ``[*B]``, as :meth:`indices`, checked by a gather on the CPU.

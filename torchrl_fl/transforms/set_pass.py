@@ -7,7 +7,8 @@ empty, each in turn. :class:`SetPass` computes the same entries once: each
 constraint's state, violation, count, cost and penalty from its own table,
 then the combined mask as the AND of all the rules' rows, the tally as their
 sum, the flag as the OR of their fallbacks and of an empty AND, and the joint
-rule once. At a reset the rows that restart get the mask of the start states,
+rule once (and, over a Box action, the cells of one partition read once). At a
+reset the rows that restart get the mask of the start states,
 computed once, and the others keep what was written last, as the stacked
 monitors do. It serves the set's common case: action-only constraints whose
 mask joins neither an env's own mask nor a mask written upstream;
@@ -25,6 +26,7 @@ from tensordict import TensorDictBase
 from torchrl_fl._fast import get as _get
 from torchrl_fl._fast import set_entry as _set
 from torchrl_fl.constraint import no_allowed_rule
+from torchrl_fl.transforms.actions import BoxCellFormat
 from torchrl_fl.transforms.combined_mask import CombinedMask
 from torchrl_fl.transforms.monitor import ConstraintMonitor
 
@@ -76,6 +78,10 @@ class SetPass:
             fields = ["state", "violation"] + (["penalty"] if tables.has_penalty else [])
             self.rows.append(tables.rows(fields + mask_fields, mask_fields,
                                          squeeze_penalty=not m._reward_has_dim))
+        # monitors over one partition of a Box action share its reading
+        formats = [m._format for m in self.monitors]
+        self.shared_cells = all(
+            isinstance(f, BoxCellFormat) and f.partition == formats[0].partition for f in formats)
         self.start = None
         if self.masked:
             got = [reset.unpack(reset.gather(m._tables.start.view(1)), reader)
@@ -108,12 +114,18 @@ class SetPass:
         action = _get(tensordict, first._action_t)
         reward = None
         raws, fallbacks, tallies = [], [], []
+        cells = None
+        if self.shared_cells and action is not None:
+            cells = first._format.marked_cells(action)
         for m, (rows, reader, _, _) in zip(self.monitors, self.rows, strict=True):
             state = _get(tensordict, m._entry_keys["state"])
             if state is None or action is None:
                 return m._step(tensordict, next_tensordict)  # raises the monitor's error
             tables = m._tables
-            index = m._format.rows(action, state, tables.num_states)
+            if cells is None:
+                index = m._format.rows(action, state, tables.num_states)
+            else:
+                index = torch.add(state, cells, alpha=tables.num_states)
             try:
                 got = rows.gather(index)
             except IndexError:
