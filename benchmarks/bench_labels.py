@@ -148,7 +148,8 @@ def main() -> None:
     print("\nState-conditioned presets: compile (compile_guarded) and tables "
           f"(Constraint.from_preset), ms, best of {repeats}")
     symbols = {"breakout": ["n", "l", "r"], "space_invaders": ACTIONS,
-               "seaquest": ["n", "l", "u", "r", "d", "f"], "ale_breakout": ["n", "f", "r", "l"]}
+               "seaquest": ["n", "l", "u", "r", "d", "f"], "ale_breakout": ["n", "f", "r", "l"],
+               "reacher": ["any"]}
     for name in labelings.state_conditioned_names():
         game = labelings.state_conditioned(name)[0]
         compile_s, table_s = [], []
@@ -157,7 +158,10 @@ def main() -> None:
             ldfa = labelings.build_state_conditioned(name, symbols[game])
             compile_s.append(time.perf_counter() - start)
             start = time.perf_counter()
-            Constraint.from_preset(name, alphabet=symbols[game])
+            if game == "reacher":  # a continuous preset: its partition comes from the env
+                Constraint.from_preset(name, env="Reacher-v5")
+            else:
+                Constraint.from_preset(name, alphabet=symbols[game])
             table_s.append(time.perf_counter() - start)
         print(f"  {name:38s} Q={ldfa.num_states:<3d} M={ldfa.num_labels:<3d} "
               f"compile {min(compile_s) * 1e3:7.2f}  constraint {min(table_s) * 1e3:7.2f}")

@@ -79,13 +79,19 @@ def test_state_conditioned_constraint_moves_and_reprs():
 
 def test_every_state_conditioned_preset_builds_for_its_game():
     games = {"breakout": "MinAtar/Breakout-v1", "space_invaders": "MinAtar/SpaceInvaders-v1",
-             "seaquest": "MinAtar/Seaquest-v1", "ale_breakout": "ALE/Breakout-v5"}
+             "seaquest": "MinAtar/Seaquest-v1", "ale_breakout": "ALE/Breakout-v5",
+             "reacher": "Reacher-v5"}
     for name in presets.state_conditioned_names():
         game, pattern, why = presets.state_conditioned(name)
         c = Constraint.from_preset(name, env=games[game])
         assert c.is_state_conditioned and why and c.dfa.dfa.is_minimal()
-        # the start state is winning: the agent can always keep these constraints
-        assert c.start in c.dfa.winning_states()
+        if c.num_actions == 1:
+            # reacher-revisit reads no action (one cell): the labels alone decide, and an
+            # adversarial label sequence always revisits, so no state is winning
+            assert not c.dfa.winning_states()
+        else:
+            # the start state is winning: the agent can always keep these constraints
+            assert c.start in c.dfa.winning_states()
 
 
 def test_unknown_state_conditioned_preset_lists_them():

@@ -20,6 +20,7 @@ import torch
 
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
+from torchrl_fl.games.mujoco import ReacherQuadrantLabels
 from torchrl_fl.games.labelings import minatar_propositions
 
 __all__ = ["LABELERS", "MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
@@ -392,7 +393,8 @@ def minatar_game(game: str) -> str:
 
 
 #: The labeling functions by the name a :class:`~torchrl_fl.games.labelings.Labeling` gives.
-LABELERS: dict[str, type[torch.nn.Module]] = {
+LABELERS: dict[str, type] = {
     "MinAtarLabels": MinAtarLabels,
     "AtariBreakoutRAMLabels": AtariBreakoutRAMLabels,
+    "ReacherQuadrantLabels": ReacherQuadrantLabels,
 }
