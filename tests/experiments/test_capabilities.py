@@ -57,26 +57,67 @@ def _grid():
             continue
 
 
+#: The MuJoCo games' stacks (Box actions: the continuous recipes) and their constraints.
+BOX_GAMES = {"vector": ("HalfCheetah-v5", ("halfcheetah-dithering",)),
+             "single": ("Reacher-v5", ("reacher-revisit",))}
+
+
+def _box_grid():
+    for algo, method, enforce, stack, (workers, collector) in itertools.product(
+            ("dqn", "ppo", "sac"), METHODS, (False, True), BOX_GAMES,
+            ((0, "local"), (2, "local"), (2, "ray"))):
+        game, constraints = BOX_GAMES[stack]
+        try:
+            yield TrainConfig(algo=algo, method=method, enforce_train=enforce, game=game,
+                              constraints=constraints, num_workers=workers, collector=collector,
+                              num_envs=2 if stack == "vector" else 1, **SMALL)
+        except ConfigError:
+            continue
+
+
 GRID = list(_grid())
+BOX_GRID = list(_box_grid())
 
 
 def test_every_config_is_in_a_cell():
     seen = {axis: set() for axis in app.AXES}
-    for config in GRID:
+    for config in GRID + BOX_GRID:
         cell = app.cell_of(config)
         app.support(**cell)  # a value outside an axis raises
         for axis in app.AXES:
             seen[axis].add(cell[axis])
     assert seen["recipe"] == set(app.RECIPES)
-    assert seen["stack"] == set(GAMES) and seen["collector"] == {"collector", "multisync", "ray"}
+    assert seen["stack"] == set(GAMES) | set(BOX_GAMES)
+    assert seen["collector"] == {"collector", "multisync", "ray"}
     assert seen["actor"] == {"enforcer", "masked", "none"}
     assert seen["kind"] == {"action-only", "state-conditioned", "mixed"}
+
+
+def test_box_configs_train_the_continuous_recipes_with_an_unmasked_actor():
+    cells = [app.cell_of(c) for c in BOX_GRID]
+    assert {c["recipe"] for c in cells} == {"ppo-continuous", "ppo-continuous-lagrangian",
+                                             "sac", "sac-lagrangian"}  # no DQN on Box actions
+    assert {c["actor"] for c in cells} == {"none"}  # the projection is in the env stack
+    assert all(app.support(**c) == library.Exact() for c in cells)
+    with pytest.raises(ConfigError, match="algo='dqn' picks among discrete actions"):
+        TrainConfig(game="HalfCheetah-v5", constraints=("halfcheetah-dithering",))
+    answer = app.support("action-only", "none", "minatar", "collector", "sac")
+    with pytest.raises(ConfigError, match=answer.error):
+        TrainConfig(algo="sac", **SMALL)
+    answer = app.support("action-only", "none", "parallel", "collector", "ppo-continuous")
+    with pytest.raises(ConfigError, match=answer.error):
+        TrainConfig(algo="ppo", game="HalfCheetah-v5", constraints=("halfcheetah-dithering",),
+                    num_envs=2, parallel_envs=True, **SMALL)
+    answer = app.support("action-only", "enforcer", "vector", "collector", "sac")
+    with pytest.raises(ConfigError, match=answer.error):
+        TrainConfig(algo="sac", game="HalfCheetah-v5", constraints=("halfcheetah-dithering",),
+                    enforce_train=True, **SMALL)
 
 
 def test_no_config_lands_in_a_cell_not_offered():
     open_rules = [r for r in app.RULES[len(library.RULES):] if r.refused.error is None]
     assert open_rules
-    for config in GRID:
+    for config in GRID + BOX_GRID:
         cell = app.cell_of(config)
         for rule in open_rules:
             assert not rule.covers(cell, cell["reset"], "product"), (config, rule)

@@ -271,3 +271,38 @@ def test_evaluation_counts_violations_without_and_interventions_with_the_project
     assert off.violations[DITHERING] == 10 and off.interventions == 0
     assert on.violations[DITHERING] == 0 and on.interventions > 0
     assert on.reward != off.reward  # the env executed other actions
+
+
+# ------------------------------------------------------------------------- differential replay
+
+@pytest.mark.parametrize(("algo", "method"), [("ppo", "baseline"), ("ppo", "masked"),
+                                              ("sac", "lagrangian"), ("sac", "masked")])
+def test_monitored_states_and_violations_equal_a_replay_of_the_executed_actions(algo, method):
+    small = PPO_SMALL if algo == "ppo" else SAC_SMALL
+    config = TrainConfig.from_preset(f"{algo}-mujoco", method=method, **small)
+    cs = make_constraints(config)
+    (c,) = cs
+    env = training.EnvFactory(config, cs, seed=5)()
+    torch.manual_seed(5)
+    learner = (PPOLearner if algo == "ppo" else SACLearner)(config, env, cs)
+    # sampled actions, as a collector takes them (SAC's first frames: uniform random ones)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(300, learner.policy, break_when_any_done=False)
+    data = data.reshape(-1, 300) if data.ndim == 2 else data.reshape(1, 300)
+    key = ("next", "constraints", "executed_action") if method == "masked" else "action"
+    executed = data[key].double().numpy()
+    violations = 0
+    for i in range(data.shape[0]):
+        q = c.start
+        for t in range(300):
+            if t and bool(data["next", "done"][i, t - 1]):
+                q = c.start
+            assert int(data["constraints", DITHERING, "state"][i, t]) == q, (i, t)
+            cell = int(c.alphabet.cell_of(executed[i, t]))  # the partition's numpy reading
+            q = c.dfa.step(q, c.alphabet.action_symbols[cell])
+            violated = q in c.dfa.accepting
+            assert bool(data[VIOLATION][i, t]) == violated, (i, t)
+            violations += violated
+            if violated:
+                q = c.start  # partial reset mode
+    assert (violations == 0) if method == "masked" else (violations > 0)

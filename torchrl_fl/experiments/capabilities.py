@@ -2,7 +2,12 @@
 
 The library's matrix has four axes (constraint kind, actor, env stack,
 collection); the application adds a fifth, :data:`RECIPES`: the DQN and PPO
-recipes and their Lagrangian forms (``method="lagrangian"``). :data:`RULES`
+recipes on discrete actions, the continuous-control recipes on a Gymnasium
+MuJoCo game's Box actions (PPO with a ``TanhNormal`` actor, SAC), and their
+Lagrangian forms (``method="lagrangian"``). A MuJoCo game's stack is ``single``
+(one env) or ``vector`` (a ``SyncVectorEnv``); its enforcement
+(``method="masked"``) is the projection inside that stack
+(:class:`~torchrl_fl.ActionProjection`), so its actor is the unmasked ``none``. :data:`RULES`
 holds the library's refused regions followed by the application's own, and
 :func:`support` answers for a cell of all five axes. :func:`cell_of` names the
 cell a :class:`~torchrl_fl.experiments.config.TrainConfig` trains in and
@@ -28,12 +33,15 @@ from torchrl_fl import capabilities as library
 from torchrl_fl.capabilities import Exact, Refused, Rule
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.methods import get_method
+from torchrl_fl.experiments.mujoco import is_box_game
 
 __all__ = ["AXES", "RECIPES", "RULES", "CapabilityError", "cell_of", "check_config",
            "rules_table", "support"]
 
-#: The training recipes: DQN and PPO, and each with the Lagrange multiplier.
-RECIPES: tuple[str, ...] = ("dqn", "dqn-lagrangian", "ppo", "ppo-lagrangian")
+#: The training recipes: DQN and PPO on discrete actions, PPO and SAC on Box actions, and each
+#: with the Lagrange multiplier.
+RECIPES: tuple[str, ...] = ("dqn", "dqn-lagrangian", "ppo", "ppo-lagrangian", "ppo-continuous",
+                            "ppo-continuous-lagrangian", "sac", "sac-lagrangian")
 #: The library's axes and the recipe.
 AXES: dict[str, tuple[str, ...]] = {**library.AXES, "recipe": RECIPES}
 
@@ -42,7 +50,10 @@ AXES: dict[str, tuple[str, ...]] = {**library.AXES, "recipe": RECIPES}
 _RANDOM, _ENFORCER, _MASKED, _NO_ACTOR = library.ACTORS
 _DQN = ("dqn", "dqn-lagrangian")
 _PPO = ("ppo", "ppo-lagrangian")
+_DISCRETE = _DQN + _PPO
+_CONTINUOUS = ("ppo-continuous", "ppo-continuous-lagrangian", "sac", "sac-lagrangian")
 _GENERIC = ("single", "serial", "parallel", "vector", "batched")
+_GAME_STACKS = ("minatar", "ale-pixels", "ale-ram")
 
 #: The application's refused regions, after the library's (:data:`torchrl_fl.capabilities.RULES`).
 RULES: tuple[Rule, ...] = library.RULES + (
@@ -51,7 +62,7 @@ RULES: tuple[Rule, ...] = library.RULES + (
                  "frames): use a game='MinAtar/...' or 'ALE/...' id; a recipe batches its "
                  "envs itself (num_envs, parallel_envs).",
                  error="Cannot read the action meanings"),
-         axes={"stack": _GENERIC}),
+         axes={"stack": _GENERIC, "recipe": _DISCRETE}),
     Rule(Refused("The recipes observe ALE games on the screen (84x84 frames for the Nature "
                  "DQN network) and have no setting for RAM observations; a state-conditioned "
                  "ALE preset reads its labels from the RAM beside the frames."),
@@ -78,6 +89,22 @@ RULES: tuple[Rule, ...] = library.RULES + (
     Rule(Refused("method='lagrangian' samples from the unmasked actor and prices violations "
                  "with the multiplier; masked PPO is method='masked'."),
          axes={"actor": (_MASKED,), "recipe": ("ppo-lagrangian",)}),
+    Rule(Refused("SAC acts on Box actions: algo='sac' trains Gymnasium MuJoCo games "
+                 "(game='HalfCheetah-v5', ...); a MinAtar or ALE game is trained by DQN or PPO.",
+                 error="algo='sac' trains Gymnasium MuJoCo games"),
+         axes={"stack": _GAME_STACKS, "recipe": ("sac", "sac-lagrangian")}),
+    Rule(Refused("The continuous PPO recipe is what algo='ppo' trains on a Gymnasium MuJoCo "
+                 "game; a MinAtar or ALE game gets the discrete PPO recipe."),
+         axes={"stack": _GAME_STACKS, "recipe": ("ppo-continuous", "ppo-continuous-lagrangian")}),
+    Rule(Refused("A MuJoCo game's envs step together in one SyncVectorEnv (exact partial "
+                 "resets, faster than subprocesses on its cheap steps): leave "
+                 "parallel_envs=False.", error="parallel_envs=True"),
+         axes={"stack": ("serial", "parallel", "batched"), "recipe": _CONTINUOUS}),
+    Rule(Refused("On Box actions enforcement is the env's projection onto the allowed cells "
+                 "(method='masked'); the continuous recipes' actors are not masked and take no "
+                 "random steps from the enforcer: use method='masked'.",
+                 error="use method='masked', which projects"),
+         axes={"actor": (_RANDOM, _ENFORCER, _MASKED), "recipe": _CONTINUOUS}),
 )
 
 
@@ -143,9 +170,10 @@ def cell_of(config: TrainConfig) -> dict[str, str]:
     labeled = [name in conditioned for name in config.constraints]
     kind = ("mixed" if any(labeled) and not all(labeled) else
             "state-conditioned" if labeled and all(labeled) else "action-only")
+    box = is_box_game(config.game)
     if config.enforce_train:
         actor = _ENFORCER
-    elif method.mask:
+    elif method.mask and not box:  # on Box actions the env projects: the actor is unmasked
         actor = _ENFORCER if config.algo == "dqn" else _MASKED
     else:
         actor = _NO_ACTOR
@@ -153,12 +181,16 @@ def cell_of(config: TrainConfig) -> dict[str, str]:
         stack = "ale-pixels"
     elif config.game.startswith("MinAtar/"):
         stack = "minatar"
+    elif box:
+        stack = ("single" if config.num_envs == 1 else "parallel" if config.parallel_envs
+                 else "vector")
     else:
         stack = ("single" if config.num_envs == 1 else "parallel" if config.parallel_envs
                  else "batched")
     collector = ("collector" if config.num_workers == 0 else
                  "ray" if config.collector == "ray" else "multisync")
-    recipe = config.algo + ("-lagrangian" if method.lagrangian else "")
+    algo = "ppo-continuous" if box and config.algo == "ppo" else config.algo
+    recipe = algo + ("-lagrangian" if method.lagrangian else "")
     return {"kind": kind, "actor": actor, "stack": stack, "collector": collector,
             "recipe": recipe, "reset": config.reset, "lookahead": config.lookahead}
 

@@ -781,6 +781,10 @@ def _check_action_space(c: TrainConfig) -> None:
         raise ConfigError(
             f"enforce_train=True is the DQN recipes' masked training; on {c.game!r} (Box "
             "actions) use method='masked', which projects each action onto the allowed cells.")
+    if box and c.parallel_envs:
+        raise ConfigError(f"parallel_envs=True: the envs of {c.game!r} step together in one "
+                          "SyncVectorEnv (exact partial resets, faster than subprocesses on its "
+                          "cheap steps); set parallel_envs=False.")
     if box and c.atari.reward_clip:
         raise ConfigError(f"{setting('reward_clip', True)} clips Atari rewards; {c.game!r} "
                           "trains on its own reward: set reward_clip=False.")
