@@ -237,13 +237,15 @@ def test_sac_trains_resumes_and_evaluates(tmp_path, method):
 
 
 def test_sac_masked_training_executes_no_violation():
-    config = TrainConfig.from_preset("sac-mujoco", method="masked", **SAC_SMALL)
+    config = TrainConfig.from_preset("sac-mujoco", method="masked", **{**SAC_SMALL, "num_envs": 2})
     cs = make_constraints(config)
     env = training.EnvFactory(config, cs, seed=2)()
     learner = SACLearner(config, env, cs)
     learner.explore(0)  # uniform random actions: they dither often
     with torch.no_grad():
         data = env.rollout(400, learner.policy, break_when_any_done=False)
+    assert data["action"].shape == (2, 400, 6)
+    assert not torch.equal(data["action"][0], data["action"][1])  # one draw per env
     assert data["next", "constraints", "projected"].any() and not data[VIOLATION].any()
     learner.explore(10_000)  # the actor's samples
     assert not bool(learner.start.active)

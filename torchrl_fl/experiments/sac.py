@@ -70,7 +70,7 @@ class UniformStart(TensorDictModuleBase):
     policy follows it with the weights.
 
     Args:
-        spec: The env's (batched) action spec; its ``rand()`` gives the samples.
+        spec: The env's unbatched action spec; ``rand(batch)`` gives one sample per env.
     """
 
     def __init__(self, spec) -> None:
@@ -114,7 +114,7 @@ class SACLearner:
         agent = make_sac_agent(config, env, constraints)
         fit_observation_stats(env, [agent.actor, agent.qvalue])  # before the loss copies them
         self.q_actor = agent.q_actor
-        self.start = UniformStart(env.full_action_spec["action"].clone())
+        self.start = UniformStart(env.full_action_spec_unbatched["action"].clone())
         self.policy = TensorDictSequential(agent.actor, self.start)
         self.loss = SACLoss(agent.actor, agent.qvalue, num_qvalue_nets=2, loss_function="l2",
                             alpha_init=self.settings.alpha_init,
