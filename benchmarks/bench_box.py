@@ -15,7 +15,7 @@ projection moves whenever they would dither):
 - env + the monitor + ``ActionProjection`` of its constraint (outermost),
 - env + the set + ``ActionProjection`` of the three (their product's lookahead),
 - two rows that write zeros at the same entries as the monitor and as the set
-  (``bench_transforms.EntriesOnly``: no DFA, no cells read): what TorchRL's
+  (as ``bench_transforms.EntriesOnly``: no DFA, no cells read): what TorchRL's
   step, ``step_mdp`` and partial-reset ``where`` cost to carry those entries,
   the floor under the monitors' rows.
 
@@ -48,6 +48,7 @@ import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+import torch
 from _timing import clock, clock_name, micro_args
 from bench_transforms import EntriesOnly
 from torchrl.envs import Compose, EnvBase, GymEnv, GymWrapper, StepCounter, TransformedEnv
@@ -60,6 +61,15 @@ from tests.transforms.box_env import BoxEnv  # noqa: E402
 
 #: Dimensions of the toy env's action (HalfCheetah's).
 ACTION_DIM = 6
+
+
+class Entries(EntriesOnly):
+    """``bench_transforms.EntriesOnly`` for any batch shape, an unbatched env's included."""
+
+    def _write(self, out):
+        for key, (shape, dtype, _) in self.entries.items():
+            out.set(key, torch.zeros((*out.batch_size, *shape), dtype=dtype))
+        return out
 
 
 def dithering(name: str, alphabet: ActionPartition, positive: list[str],
@@ -95,9 +105,9 @@ def configs(make: Callable[[], EnvBase]) -> dict[str, EnvBase]:
             ConstraintMonitor(one), ActionProjection([one]))),
         "env + set(3) + projection": TransformedEnv(make(), Compose(
             ConstraintSet(three), ActionProjection(three))),
-        "entries of the monitor (zeros)": TransformedEnv(make(), EntriesOnly(
+        "entries of the monitor (zeros)": TransformedEnv(make(), Entries(
             [one.name], one.num_actions, tally=False)),
-        "entries of the set (zeros)": TransformedEnv(make(), EntriesOnly(
+        "entries of the set (zeros)": TransformedEnv(make(), Entries(
             [c.name for c in three], three[0].num_actions, tally=True)),
     }
 
