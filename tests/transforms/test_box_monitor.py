@@ -17,7 +17,7 @@ import random
 
 import pytest
 import torch
-from torchrl.envs import Compose, GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from tests._guarantees import Oracle
@@ -281,9 +281,14 @@ def test_monitor_on_float64_actions_after_to_float64():
     partition = ActionPartition.grid(thresholds, symbols)
     constraints = [Constraint.from_regex("c0", ".* (a b){2}", partition, penalty=-1.0),
                    Constraint.from_regex("c1", ".* c{2}", partition, reset="none")]
-    for dtype in (torch.float64, torch.float32):
+    for dtype, after in ((torch.float64, False), (torch.float32, False), (torch.float64, True)):
         base = BoxEnv(3, batch_size=(6,), done_prob=0.05, seed=3, dtype=dtype)
-        env = TransformedEnv(base, ConstraintSet(constraints).to(torch.float64))
+        if after:  # cast once the env is built and has stepped
+            env = TransformedEnv(base, ConstraintSet(constraints))
+            env.rollout(3, break_when_any_done=False)
+            env.transform.to(torch.float64)
+        else:
+            env = TransformedEnv(base, ConstraintSet(constraints).to(torch.float64))
         gen = torch.Generator().manual_seed(3)
         violations, _ = differential(env, constraints, thresholds, symbols, 50, gen,
                                      dtype=dtype)
@@ -335,23 +340,32 @@ def test_set_over_two_partitions_of_one_box():
 
 
 # -------------------------------------------------------------- batched envs
-@pytest.mark.parametrize("inside", [False, True], ids=["outside", "inside"])
-def test_serial_env_of_toy_envs(inside):
+def _monitored_worker(constraints, seed):
+    return TransformedEnv(make_box_env(action_dim=2, done_prob=0.05, seed=seed),
+                          ConstraintSet(constraints))
+
+
+@pytest.mark.parametrize("stack", ["serial-outside", "serial-inside", "parallel-inside"])
+def test_batched_envs_of_toy_envs(stack):
     thresholds, symbols = {0: [0.0], 1: [-0.5, 0.5]}, ["a", "b", "c", "c", "b", "a"]
     partition = ActionPartition.grid(thresholds, symbols)
     constraints = [Constraint.from_regex("c0", ".* (a b){2}", partition, reset="partial"),
                    Constraint.from_regex("c1", ".* c{3}", partition, reset="full")]
     factories = [functools.partial(make_box_env, action_dim=2, done_prob=0.05, seed=i)
                  for i in range(3)]
-    if inside:
-        def worker(i):
-            return TransformedEnv(factories[i](), ConstraintSet(constraints))
-        env = SerialEnv(3, [functools.partial(worker, i) for i in range(3)])
+    workers = [functools.partial(_monitored_worker, constraints, i) for i in range(3)]
+    if stack == "serial-inside":
+        env = SerialEnv(3, workers)
+    elif stack == "parallel-inside":
+        env = ParallelEnv(2, workers[:2], mp_start_method="fork")
     else:
         env = TransformedEnv(SerialEnv(3, factories), ConstraintSet(constraints))
-    check_env_specs(env)
-    gen = torch.Generator().manual_seed(7)
-    violations, partial = differential(env, constraints, thresholds, symbols, 60, gen)
+    try:
+        check_env_specs(env)
+        gen = torch.Generator().manual_seed(7)
+        violations, partial = differential(env, constraints, thresholds, symbols, 100, gen)
+    finally:
+        env.close()
     assert violations > 0 and partial > 0
 
 
