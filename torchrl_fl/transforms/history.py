@@ -61,6 +61,17 @@ class ActionHistory(Transform):
         >>> td = env.step_mdp(env.step(td.set("action", torch.tensor([1, 0]))))
         >>> td["action_history"]
         tensor([-1,  1,  0])
+
+        On Box actions, the history keeps the cells of a partition:
+
+        >>> from torchrl_fl.automata import ActionPartition
+        >>> sign = ActionPartition.sign(0, negative="m", positive="p")
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), ActionHistory(k=2, partition=sign))
+        >>> td = env.reset()
+        >>> td = env.step_mdp(env.step(td.set("action", torch.tensor([0.0]))))
+        >>> td = env.step_mdp(env.step(td.set("action", torch.tensor([-1.5]))))
+        >>> td["action_history"]  # zero torque is in the positive cell (1)
+        tensor([1, 0])
     """
 
     invertible = False

@@ -621,8 +621,10 @@ class ConstraintMonitor(Transform):
                      next_tensordict: TensorDictBase | None = None) -> torch.Tensor:
         """The step table's rows ``[*B]`` for this step's input letter and ``state``.
 
-        Today the letter is the action index (the alphabet is folded into the
-        tables). This is the one place a state-conditioned labeling would join.
+        The letter is the action index, or, over an
+        :class:`~torchrl_fl.automata.ActionPartition`, the Box action's cell (the
+        alphabet is folded into the tables), with the labels' minterm for a
+        state-conditioned constraint.
         """
         action = _get(tensordict, self._action_t)
         if action is None:
