@@ -61,10 +61,12 @@ def _first_at_or_above(t: float, np_dtype) -> float:
 
 
 def _last_below(t: float, np_dtype) -> float:
-    """The largest float of ``np_dtype`` that is < ``t``."""
+    """The largest float of ``np_dtype`` that is < ``t`` and not subnormal."""
     value = np_dtype(t)
     if float(value) >= t:
         value = np.nextafter(value, np_dtype(-np.inf))
+    if abs(float(value)) < np.finfo(np_dtype).tiny:  # subnormal or zero
+        value = np_dtype(0.0) if t > 0 else -np.finfo(np_dtype).tiny
     return float(value)
 
 
@@ -202,7 +204,7 @@ def test_ties_go_to_the_lowest_cell():
     # from (-.25, -.25) both allowed quadrants are .25 away; from (.25, .25) both are .25 + a float
     x = torch.tensor([[-0.25, -0.25], [0.25, 0.25]])
     out, moved = project_actions(x, allowed, lower, upper)
-    below_zero = torch.nextafter(torch.tensor(0.0), torch.tensor(-1.0)).item()
+    below_zero = -torch.finfo(torch.float32).tiny  # the largest normal float below 0
     assert out.tolist() == [[-0.25, 0.0], [below_zero, 0.25]]
     assert quadrants.cell_of(out.numpy()).tolist() == [1, 1] and moved.all()
 
@@ -852,3 +854,19 @@ def test_a_nested_action_key_keeps_the_rollouts_own_action():
     assert td["next", "observation"][:, 0].lt(0).all()  # the env executed the projected one
     assert td["next", "constraints", "projected"].all()
     assert not td["next", c.violation_key].any()
+
+
+@pytest.mark.parametrize("flush", [False, True])
+def test_exact_whether_the_cpu_flushes_denormals_or_not(flush):
+    # the largest float below 0 is subnormal: flushed, it would read as -0.0, in the upper cell
+    c = Constraint.from_regex("no-pp", ".* p p", ActionPartition.sign(0))
+    env = box_stack([c], batch=(4,), action_dim=2)
+    gen = torch.Generator().manual_seed(15)
+    previous = torch.set_flush_denormal(flush)
+    try:
+        for policy in _policies(env, gen):
+            violations, projected = run_and_replay(env, [c], policy, 40)
+            assert violations == 0 and projected > 0
+    finally:
+        torch.set_flush_denormal(False)
+    del previous

@@ -15,17 +15,21 @@ intersected with the action spec's box**. An action already in an allowed cell
 the action's dtype the cell holds exactly the floats ``v`` with ``v >= t_i``
 and ``v < t_{i+1}`` (the real numbers compared, as
 :meth:`ActionPartition.cell_of <torchrl_fl.automata.ActionPartition.cell_of>`
-does): the smallest float of the dtype not below ``t_i`` up to the largest
-float below ``t_{i+1}`` (``torch.nextafter`` of the first float not below
-it). Intersected with the spec's ``[low, high]`` (unread dimensions: the
-box's bounds), each cell is a closed box of floats, :func:`cell_boxes`, and
+does): its box of floats runs from the smallest float of the dtype not below
+``t_i`` up to the largest float below ``t_{i+1}`` (``torch.nextafter`` of the
+first float not below it) that is not subnormal. Below a threshold 0 that is
+``-finfo.tiny`` (``-1.2e-38`` in float32), not the subnormal ``-1.4e-45``,
+which a CPU flushing denormals (``torch.set_flush_denormal(True)``) reads as
+``-0.0``, in the upper bin: the projection is exact in both modes.
+Intersected with the spec's ``[low, high]`` (unread dimensions: the box's
+bounds), each cell is a closed box of floats, :func:`cell_boxes`, and
 the nearest point of a box is the action clamped to it: :func:`project_actions`
 clamps the action to every allowed box and keeps the nearest (squared
 distance in float64; ties go to the lowest cell index).
 
 **A post-posed shield.** The projection is part of the environment: TorchRL's
 inverse transforms work on a copy of the root TensorDict, so the rollout (and
-the collector) keeps the policy's own action and its ``sample_log_prob``,
+the collector) keeps the policy's own action and its log-probability,
 while the transforms' ``_step`` (the monitors) see the executed one. The agent
 thus solves the shielded MDP over (state, DFA state), and a policy-gradient
 loss's ratio is that of the policy's own, pre-projection action, whose
@@ -70,8 +74,9 @@ def cell_boxes(
     floats ``v`` with ``cell_low[c] <= v < cell_high[c]`` on its read
     dimensions (``v <= +inf`` for a last bin); its closed box runs from the
     smallest float not below the lower edge to the largest float below the
-    upper edge, and the unread dimensions are free. Each is then intersected
-    with the spec's box.
+    upper edge that is not subnormal (so that flushing denormals cannot carry
+    it across the edge), and the unread dimensions are free. Each is then
+    intersected with the spec's box.
 
     Args:
         partition: A partition with geometry (a grid).
@@ -94,8 +99,8 @@ def cell_boxes(
         >>> lower, upper = cell_boxes(p, torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0]))
         >>> lower.tolist(), upper[:, 1].tolist()
         ([[-1.0, -2.0], [0.0, -2.0]], [2.0, 2.0])
-        >>> upper[0, 0] == torch.nextafter(torch.tensor(0.0), torch.tensor(-1.0))
-        tensor(True)
+        >>> upper[0, 0].item() == -torch.finfo(torch.float32).tiny  # the largest normal < 0
+        True
     """
     if not partition.has_geometry:
         raise ConstraintError(
@@ -114,8 +119,16 @@ def cell_boxes(
     edges_high = torch.tensor(partition.cell_high, dtype=torch.float64, device=device)
     first = _not_below(edges_low, dtype)
     after = _not_below(edges_high, dtype)
-    last = torch.where(torch.isinf(edges_high), after,
-                       torch.nextafter(after, torch.full_like(after, -torch.inf)))
+    below = torch.nextafter(after, torch.full_like(after, -torch.inf))
+    # Below 0 the next float is subnormal, which a CPU flushing denormals
+    # (torch.set_flush_denormal(True)) reads as -0.0, in the upper bin (and has
+    # already made -0.0 here): take the largest float below the edge that is not
+    # subnormal.
+    tiny = torch.finfo(dtype).tiny
+    small = below.abs() < tiny
+    normal = torch.where(after > 0, torch.zeros_like(below), torch.full_like(below, -tiny))
+    below = torch.where(small, normal, below)
+    last = torch.where(torch.isinf(edges_high), after, below)
     num_cells = partition.num_cells
     lower = torch.full((num_cells, num_dims), -torch.inf, dtype=dtype, device=device)
     upper = torch.full((num_cells, num_dims), torch.inf, dtype=dtype, device=device)
