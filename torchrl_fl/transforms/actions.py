@@ -94,7 +94,10 @@ class ActionFormat:
         """
         if self.one_hot:
             ints = action if action.dtype == torch.int64 else action.long()
-            decoded = ints @ self.weights  # [*B, 2]: index, count of ones
+            if ints.device.type == "cpu":
+                decoded = ints @ self.weights  # [*B, 2]: index, count of ones
+            else:  # CUDA (and MPS) have no int64 matmul: the same sums, elementwise
+                decoded = (ints.unsqueeze(-1) * self.weights).sum(-2)
             index, ones = decoded.unbind(-1)
             bad = ones != 1
             if action.dtype != torch.bool:
