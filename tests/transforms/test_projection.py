@@ -870,3 +870,11 @@ def test_exact_whether_the_cpu_flushes_denormals_or_not(flush):
     finally:
         torch.set_flush_denormal(False)
     del previous
+
+
+def test_a_row_with_no_allowed_box_is_left_as_it_is():
+    sign = ActionPartition.sign(0)
+    lower, upper = cell_boxes(sign, torch.tensor([-1.0]), torch.tensor([1.0]))
+    x = torch.tensor([[0.5], [3.0]])
+    out, moved = project_actions(x, torch.zeros(2, 2, dtype=torch.bool), lower, upper)
+    assert torch.equal(out, x) and not moved.any()
