@@ -36,7 +36,8 @@ from torchrl_fl import ActionPartition
 
 sign = ActionPartition.sign(0, negative="n", positive="p", action_dim=6)
 print(sign.action_symbols, sign.action_names)
-torques = np.array([[-0.3, 0.9, 0, 0, 0, 0], [0.0, -1.0, 0, 0, 0, 0], [0.7, 0, 0, 0, 0, 0]])
+torques = np.zeros((3, 6))
+torques[:, 0] = [-0.3, 0.0, 0.7]  # joint 0's torque; the others 0
 print("cells:", sign.cell_of(torques).tolist())
 
 ######################################################################
@@ -66,7 +67,7 @@ from torchrl_fl.automata import presets
 
 preset = Constraint.from_preset("halfcheetah-dithering", env="HalfCheetah-v5", joint=0)
 print("the preset's DFA is ours:", preset.dfa == no_dithering.dfa)
-print(textwrap.fill(presets.describe("halfcheetah-dithering"), 88))
+print(textwrap.fill(presets.describe("halfcheetah-dithering"), 76))
 
 ######################################################################
 # Monitoring a Gaussian policy
@@ -77,7 +78,8 @@ print(textwrap.fill(presets.describe("halfcheetah-dithering"), 88))
 # untrained network with a ``TanhNormal`` head, as PPO and SAC use, started
 # at mean 0 (so each torque's sign is a coin flip, as an agent's early
 # exploration is). HalfCheetah's observation is float64: ``DoubleToFloat``
-# casts it for the network.
+# casts it for the network. ``env.rollout`` acts with the distribution's
+# mean unless told to sample, as TorchRL's collectors do:
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -94,7 +96,7 @@ monitored = TransformedEnv(GymEnv("HalfCheetah-v5"),
                            Compose(DoubleToFloat(), ConstraintMonitor(no_dithering)))
 layer = nn.Linear(17, 12)
 nn.init.zeros_(layer.weight)
-nn.init.zeros_(layer.bias)  # mean 0, scale softplus(0) + 1e-4: about 0.69
+nn.init.zeros_(layer.bias)  # mean 0; scale 1 (NormalParamExtractor's biased softplus)
 network = TensorDictModule(nn.Sequential(layer, NormalParamExtractor()),
                            ["observation"], ["loc", "scale"])
 policy = ProbabilisticActor(network, in_keys=["loc", "scale"], distribution_class=TanhNormal,
@@ -102,7 +104,7 @@ policy = ProbabilisticActor(network, in_keys=["loc", "scale"], distribution_clas
                             return_log_prob=True, spec=monitored.action_spec)
 
 monitored.set_seed(0)
-with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sample, as collectors do
+with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sample
     free = monitored.rollout(STEPS, policy, break_when_any_done=False)
 violations = int(free["next", "constraints", "no-dithering", "violation"].sum())
 print(f"violations without the projection: {violations} in {STEPS} steps")
@@ -167,10 +169,11 @@ plt.show()
 # sampled with, and a loss recomputes that log-probability from the stored
 # action, so PPO's ratio and SAC's targets are exact for the shielded MDP.
 # The executed action has no density (the projection puts mass on the cells'
-# faces), which is why it is not what the learner uses (see the Semantics
+# faces), which is why the learner does not use it (see the Semantics
 # page):
 
 with torch.no_grad():
     log_prob = policy.get_dist(run).log_prob(run["action"])
 match = torch.allclose(log_prob, run["action_log_prob"], atol=1e-5)
-print(f"log-probabilities recomputed from the stored actions match the recorded ones: {match}")
+print("log-probabilities recomputed from the stored actions match the recorded ones:",
+      match)
