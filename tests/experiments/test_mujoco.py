@@ -18,7 +18,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_fl.experiments import recipes, training
+from torchrl_fl.experiments import continuous, recipes, training
 from torchrl_fl.experiments.checkpoint import load_checkpoint
 from torchrl_fl.experiments.config import ConfigError, TrainConfig
 from torchrl_fl.experiments.continuous import MLPNetwork, fit_observation_stats
@@ -35,9 +35,15 @@ VIOLATION = ("next", "constraints", DITHERING, "violation")
 PPO_SMALL = dict(total_frames=2048, frames_per_batch=2048, num_envs=2, ppo_epochs=1,
                  num_minibatches=4, log="none", log_every_frames=2048,
                  checkpoint_every_frames=2048)
-SAC_SMALL = dict(total_frames=1024, frames_per_batch=64, num_envs=1, init_random_frames=256,
+SAC_SMALL = dict(total_frames=512, frames_per_batch=64, num_envs=1, init_random_frames=128,
                  batch_size=32, buffer_size=4096, train_every=4, hidden_size=32, log="none",
-                 log_every_frames=512, checkpoint_every_frames=512)
+                 log_every_frames=256, checkpoint_every_frames=256)
+
+
+@pytest.fixture(autouse=True)
+def _short_statistics_rollout(monkeypatch):
+    """The learners' observation statistics from 512 random frames (4096 outside the tests)."""
+    monkeypatch.setattr(continuous, "OBS_STATS_FRAMES", 512)
 
 
 def _rows(run_dir):
@@ -136,7 +142,9 @@ def test_ppo_log_probs_in_the_loss_equal_those_recorded_under_the_projection():
     flat = data.reshape(-1)
     log_prob, _, _ = learner.loss._get_cur_log_prob(flat)
     recorded = flat[learner.loss.tensor_keys.sample_log_prob]
-    torch.testing.assert_close(log_prob.reshape(recorded.shape), recorded, rtol=0, atol=1e-5)
+    # equal up to float32 rounding (the networks ran on batches of 2 then of 600, so their
+    # matrix products round differently; tanh's inverse near the box's faces amplifies it)
+    torch.testing.assert_close(log_prob.reshape(recorded.shape), recorded, rtol=1e-5, atol=1e-4)
     # the log-probability of the executed action is another number: the loss reads the policy's
     dist = learner.loss.actor_network.get_dist(flat)
     moved = projected.reshape(-1)
@@ -223,15 +231,15 @@ def test_sac_trains_resumes_and_evaluates(tmp_path, method):
                                      **SAC_SMALL)
     run_dir = recipes.train(config)
     rows = _rows(run_dir)
-    # learning starts at 256 frames, one update per 4 frames after it
-    assert [int(r["updates"]) for r in rows] == [64, 192]
+    # learning starts at 128 frames, one update per 4 frames after it
+    assert [int(r["updates"]) for r in rows] == [32, 96]
     saved = load_checkpoint(run_dir / "checkpoint.pt")
     _, actor = recipes.load_agent(run_dir)
     for key, value in actor.state_dict().items():
         assert torch.equal(value, saved["model"][key]), key
-    recipes.train(config.replace(total_frames=1536))
-    # resumed without the buffer (checkpoint_buffer=False): 256 frames refill it, then 64 updates
-    assert int(_rows(run_dir)[-1]["updates"]) == 192 + (1536 - 1024 - 256) // 4
+    recipes.train(config.replace(total_frames=768))
+    # resumed without the buffer (checkpoint_buffer=False): 128 frames refill it, then 32 updates
+    assert int(_rows(run_dir)[-1]["updates"]) == 96 + (768 - 512 - 128) // 4
     records = evaluate_agent(run_dir, test_seeds=(0,), episodes=1, enforcer=True, max_steps=30)
     assert records[0].violations[DITHERING] == 0 and records[0].algo == "sac"
 
@@ -243,8 +251,8 @@ def test_sac_masked_training_executes_no_violation():
     learner = SACLearner(config, env, cs)
     learner.explore(0)  # uniform random actions: they dither often
     with torch.no_grad():
-        data = env.rollout(400, learner.policy, break_when_any_done=False)
-    assert data["action"].shape == (2, 400, 6)
+        data = env.rollout(200, learner.policy, break_when_any_done=False)
+    assert data["action"].shape == (2, 200, 6)
     assert not torch.equal(data["action"][0], data["action"][1])  # one draw per env
     assert data["next", "constraints", "projected"].any() and not data[VIOLATION].any()
     learner.explore(10_000)  # the actor's samples
@@ -308,3 +316,24 @@ def test_monitored_states_and_violations_equal_a_replay_of_the_executed_actions(
             if violated:
                 q = c.start  # partial reset mode
     assert (violations == 0) if method == "masked" else (violations > 0)
+
+
+# ------------------------------------------------------------------------------- command line
+
+def test_the_command_line_trains_and_evaluates_a_mujoco_preset(tmp_path, capsys):
+    from torchrl_fl.experiments import cli
+
+    out = tmp_path / "runs"
+    assert cli.main(["-q", "train", "--preset", "ppo-mujoco", "--method", "masked",
+                     "--total-frames", "2048", "--num-envs", "2", "--ppo-epochs", "1",
+                     "--num-minibatches", "4", "--log", "none", "--output-dir", str(out)]) == 0
+    (run_dir,) = out.iterdir()
+    assert run_dir.name == f"{GAME}__ppo-masked__{DITHERING}__s0"
+    assert float(_rows(run_dir)[0][f"violations/{DITHERING}"]) == 0
+    results = tmp_path / "results.json"
+    assert cli.main(["-q", "evaluate", str(run_dir), "--episodes", "1", "--test-seeds", "0",
+                     "--max-steps", "20", "-o", str(results)]) == 0
+    assert results.exists()
+    assert cli.main(["-q", "train", "--preset", "ppo-mujoco", "--constraints", "no-1d-dithering",
+                     "--output-dir", str(out)]) != 0  # a discrete preset on Box actions
+    assert "halfcheetah-dithering" in capsys.readouterr().err

@@ -3,9 +3,10 @@
 Everything that serves the paper's experiments lives here and nowhere else:
 
 - training: the config in sections and its presets (``config``), the training
-  methods (``methods``), env stacks (``envs``) and networks (``agents``), the one
-  training loop and the parts of a run (``training``) over its learners (``dqn``,
-  ``ppo``), one entry point (``recipes``, whose ``train`` and
+  methods (``methods``), env stacks (``envs``; Gymnasium MuJoCo games with Box
+  actions: ``mujoco``) and networks (``agents``; the continuous recipes':
+  ``continuous``), the one training loop and the parts of a run (``training``)
+  over its learners (``dqn``, ``ppo``, ``sac``), one entry point (``recipes``, whose ``train`` and
   ``load_agent`` this package exports), distributed collection through TorchRL's
   ``RayCollector`` (``ray_collection``), checkpoints (``checkpoint``);
 - results: the evaluation protocol (``evaluation``), statistics and results files

@@ -87,7 +87,7 @@ from typing import Any
 
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.flags import option, section, setting
-from torchrl_fl.experiments.game_ids import slug
+from torchrl_fl.experiments.game_ids import is_box_game, slug
 from torchrl_fl.experiments.methods import BASELINE, get_method, method_names
 from torchrl_fl.objectives import MULTIPLIER_METHODS
 
@@ -765,8 +765,6 @@ def _check_across_sections(c: TrainConfig) -> None:
 
 def _check_action_space(c: TrainConfig) -> None:
     """Refuse a recipe that does not act in the game's action space (DQN on Box actions, ...)."""
-    from torchrl_fl.experiments.mujoco import is_box_game
-
     box = is_box_game(c.game)
     if box and c.algo == "dqn":
         raise ConfigError(

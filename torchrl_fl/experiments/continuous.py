@@ -296,7 +296,7 @@ def make_sac_agent(config: TrainConfig, env: EnvBase,
 
 @torch.no_grad()
 def fit_observation_stats(env: EnvBase, modules: Iterable[nn.Module], *,
-                          frames: int = OBS_STATS_FRAMES) -> tuple[torch.Tensor, torch.Tensor]:
+                          frames: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Set every :class:`MLPNetwork`'s observation statistics from a random rollout of ``env``.
 
     The env plays ``frames`` random actions (its action spec's uniform samples,
@@ -308,7 +308,7 @@ def fit_observation_stats(env: EnvBase, modules: Iterable[nn.Module], *,
     Args:
         env: The training env.
         modules: Modules holding the networks (searched with ``modules()``).
-        frames: Random frames to draw.
+        frames: Random frames to draw (``None``: :data:`OBS_STATS_FRAMES`).
 
     Returns:
         ``(mean, std)``.
@@ -319,6 +319,7 @@ def fit_observation_stats(env: EnvBase, modules: Iterable[nn.Module], *,
     networks = [m for module in modules for m in module.modules() if isinstance(m, MLPNetwork)]
     if not networks:
         raise ConfigError("fit_observation_stats found no MLPNetwork to set.")
+    frames = OBS_STATS_FRAMES if frames is None else frames
     steps = max(1, -(-frames // max(1, env.batch_size.numel())))
     data = env.rollout(steps, break_when_any_done=False)
     obs = data.get("observation").reshape(-1, networks[0].obs_dim).double()

@@ -217,7 +217,8 @@ def evaluate_agent(
         test_seeds: Seeds of the evaluation env.
         episodes: Episodes per test seed.
         enforcer: Wrap the greedy actor in a
-            :class:`~torchrl_fl.ConstraintEnforcer`.
+            :class:`~torchrl_fl.ConstraintEnforcer` (on Box actions: the env projects
+            each action onto the allowed cells, :class:`~torchrl_fl.ActionProjection`).
         lookahead: The enforcer's rule: ``True`` (dead-end aware), ``False``
             (the paper's one-step rule) or ``"per-constraint"``.
         max_steps: Step cap per episode; a capped episode is recorded as
@@ -229,7 +230,8 @@ def evaluate_agent(
         ``len(test_seeds) * episodes`` records, test seed by test seed.
 
     Raises:
-        ConfigError: If a protocol setting is out of range.
+        ConfigError: If a protocol setting is out of range, or does not apply to Box
+            actions (``eval_epsilon > 0``, ``lookahead="per-constraint"``).
         TypeError: If ``agent`` is neither a folder nor a pair.
     """
     check_protocol(test_seeds, episodes, max_steps, eval_epsilon, device)

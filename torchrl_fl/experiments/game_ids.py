@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["short_game", "slug"]
+__all__ = ["is_box_game", "short_game", "slug"]
+
+_MUJOCO_ENTRY = "gymnasium.envs.mujoco"
 
 
 def slug(game: str) -> str:
@@ -31,3 +33,32 @@ def short_game(game: str) -> str:
     """
     return re.sub(r"-v\d+$", "", game.rsplit("/", 1)[-1])
 
+
+
+def is_box_game(game: str) -> bool:
+    """Whether ``game`` is a registered Gymnasium MuJoCo id (the continuous-control games).
+
+    ``ALE/`` and ``MinAtar/`` ids answer without importing gymnasium; any other id
+    is looked up in gymnasium's registry (no env is made).
+
+    Args:
+        game: A gymnasium env id.
+
+    Returns:
+        ``True`` when Gymnasium registers ``game`` with an entry point in
+        ``gymnasium.envs.mujoco``; ``False`` for any other id, registered or not.
+
+    Example:
+        >>> is_box_game("HalfCheetah-v5"), is_box_game("MinAtar/Breakout-v1")
+        (True, False)
+    """
+    if not isinstance(game, str) or game.startswith(("ALE/", "MinAtar/")):
+        return False
+    import gymnasium
+
+    try:
+        spec = gymnasium.spec(game)
+    except gymnasium.error.Error:
+        return False
+    entry = spec.entry_point if isinstance(spec.entry_point, str) else ""
+    return entry.startswith(_MUJOCO_ENTRY)

@@ -40,30 +40,10 @@ from torchrl.envs import EnvBase, GymEnv, GymWrapper
 from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import ConfigError
 from torchrl_fl.experiments.flags import setting
+from torchrl_fl.experiments.game_ids import is_box_game
 
 __all__ = ["BoxSpace", "box_base_env", "box_space", "check_box_constraints", "check_box_game",
            "is_box_game", "make_box_constraints"]
-
-_MUJOCO_ENTRY = "gymnasium.envs.mujoco"
-
-
-def is_box_game(game: str) -> bool:
-    """Whether ``game`` is a registered Gymnasium MuJoCo id (the continuous-control games).
-
-    Args:
-        game: A gymnasium env id.
-
-    Returns:
-        ``True`` when Gymnasium registers ``game`` with an entry point in
-        ``gymnasium.envs.mujoco``; ``False`` for any other id, registered or not.
-    """
-    try:
-        spec = gymnasium.spec(game)
-    except gymnasium.error.Error:
-        return False
-    entry = spec.entry_point if isinstance(spec.entry_point, str) else ""
-    return entry.startswith(_MUJOCO_ENTRY)
-
 
 class BoxSpace(NamedTuple):
     """The spaces of a MuJoCo game.

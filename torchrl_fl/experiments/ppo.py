@@ -54,6 +54,19 @@ kind load.
 **Evaluation** loads the greedy actor (the argmax of the logits, the mode of
 the policy) as a Q-value actor over the logits, so the evaluation protocol and
 the enforcer apply to PPO agents unchanged.
+
+**Box actions** (a Gymnasium MuJoCo game, preset ``"ppo-mujoco"``): the agent is
+:func:`~torchrl_fl.experiments.continuous.make_box_ppo_agent`'s (a ``TanhNormal``
+actor and a separate critic, 64x64 tanh MLPs whose observation statistics are set
+from a random rollout when the learner is built); the loss, GAE, schedule and
+checkpoints are the same. The ``masked`` method's env projects each action onto
+the allowed cells (:class:`~torchrl_fl.ActionProjection`, a shield in the env):
+the rollout keeps the policy's own action and the log-probability recorded when
+it was sampled, which is what the loss recomputes (the ratio is that of the
+shielded MDP; ``tests/experiments/test_mujoco.py`` checks the identity). With no
+entropy bonus (``entropy_coef=0``, the MuJoCo setting) the loss does not estimate
+the ``TanhNormal``'s entropy (it has no closed form: a sampled pass). The greedy
+actor is the ``TanhNormal``'s deterministic sample.
 """
 
 from __future__ import annotations

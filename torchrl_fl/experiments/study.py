@@ -39,8 +39,7 @@ from torchrl_fl.experiments.config import (
 )
 from torchrl_fl.experiments.files import read_json
 from torchrl_fl.experiments.flags import flat_hints
-from torchrl_fl.experiments.game_ids import short_game, slug
-from torchrl_fl.experiments.mujoco import is_box_game, make_box_constraints
+from torchrl_fl.experiments.game_ids import is_box_game, short_game, slug
 
 __all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 
@@ -412,6 +411,8 @@ def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str,
     for game, constraints in games.items():
         key = f"games[{game!r}]"
         if is_box_game(game):  # a MuJoCo game: its presets are over action partitions
+            from torchrl_fl.experiments.mujoco import make_box_constraints
+
             names = _check_names(key, constraints, presets.continuous_names(), bad)
             try:
                 make_box_constraints(game, names, penalty=0.0, reset="partial")

@@ -9,8 +9,9 @@ potential, then collects batch after batch with the learner's policy
 (:func:`make_collector`), hands each batch to the
 learner, writes the ``metrics.csv`` rows and checkpoints on the
 :class:`RunSchedule`, and saves ``final.pt`` at the
-end. The DQN learner (:mod:`~torchrl_fl.experiments.dqn`) and the PPO learner
-(:mod:`~torchrl_fl.experiments.ppo`) are what differs.
+end. The DQN learner (:mod:`~torchrl_fl.experiments.dqn`), the PPO learner
+(:mod:`~torchrl_fl.experiments.ppo`) and the SAC learner
+(:mod:`~torchrl_fl.experiments.sac`, MuJoCo games) are what differs.
 
 **Run folder** (``output_dir/name``): ``config.json``; ``checkpoint.pt``
 (atomic, every ``checkpoint_every_frames`` and at the end); ``final.pt``;

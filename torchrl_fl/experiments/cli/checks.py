@@ -16,7 +16,7 @@ from torchrl_fl.automata import presets
 from torchrl_fl.experiments.cli.arguments import UsageError
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.files import check_writable
-from torchrl_fl.experiments.mujoco import is_box_game, make_box_constraints
+from torchrl_fl.experiments.game_ids import is_box_game
 
 __all__ = [
     "check_destination",
@@ -42,6 +42,8 @@ def check_game_constraints(game: str, constraints: Sequence[str]) -> None:
             raise UsageError(str(error)) from None
 
     if is_box_game(game):  # a MuJoCo game: presets over a partition of its action box
+        from torchrl_fl.experiments.mujoco import make_box_constraints
+
         if not constraints:
             raise UsageError("Expected at least one constraint, got none.")
         try:
