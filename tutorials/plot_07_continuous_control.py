@@ -118,7 +118,8 @@ print(f"violations without the projection: {violations} in {STEPS} steps")
 # cells its constraints allow next (the same lookahead as the discrete
 # enforcer's), and passes down the nearest point of those cells: here, a
 # torque on the other side of 0 is clamped to the boundary (0.0 for ``p``,
-# the largest float below 0 for ``n``). An allowed action passes unchanged.
+# ``-finfo.tiny``, the largest normal float below 0, for ``n``). An allowed
+# action passes unchanged.
 
 from torchrl_fl import ActionProjection
 
