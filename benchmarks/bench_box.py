@@ -163,6 +163,9 @@ def bench_toy(sizes: tuple[int, ...], repeats: int) -> None:
         envs = configs(lambda n=n: BoxEnv(ACTION_DIM, batch_size=(n,), done_prob=0.01))
         compare(f"Torch-batched toy Box env (6 dims, 1% done per step), B={n}", envs, n, steps,
                 repeats)
+    print("\nFor reference, bench_transforms' targets on discrete actions (no Box targets are "
+          "set): one monitor >= 0.90x and three constraints >= 0.80x at B >= 256, one monitor "
+          ">= 0.78x at batch 1")
 
 
 def main() -> None:
