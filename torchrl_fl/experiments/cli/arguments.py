@@ -39,8 +39,10 @@ def _preset_configs() -> dict[str, TrainConfig]:
 
 
 def _constraint_names() -> list[str]:
-    """Every preset constraint, state-conditioned ones included."""
-    return presets.names() + presets.state_conditioned_names()
+    """Every preset constraint: state-conditioned ones and the MuJoCo games' included."""
+    conditioned = presets.state_conditioned_names()
+    return (list(presets.names()) + list(conditioned)
+            + [n for n in presets.continuous_names() if n not in conditioned])
 
 
 @dataclass
