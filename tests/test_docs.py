@@ -72,6 +72,11 @@ EXPECTED_OUTPUT = {
         "masked PPO, violations in training: 0\n",
         "run: MinAtar-Breakout-v1__ppo-lagrangian__no-1d-dithering__s0",
     ],
+    "plot_07_continuous_control.py": [
+        "the preset's DFA is ours: True",
+        "violations with the projection: 0\n",
+        "log-probabilities recomputed from the stored actions match the recorded ones: True",
+    ],
 }
 
 CHROMIUM_CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
