@@ -836,6 +836,30 @@ class ConstraintEnforcer(TensorDictModuleBase):
             >>> action.tolist(), mask.tolist(), none.tolist()
             ([1], [[False, True]], [False])
         """
+        mask, no_allowed = self.allowed(states, action_mask, minterm)
+        return self._masked_argmax(action_values, mask), mask, no_allowed
+
+    def allowed(
+        self,
+        states: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+        minterm: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mask :meth:`select` chooses from, without choosing: on plain tensors.
+
+        Args:
+            states: As for :meth:`select`.
+            action_mask: As for :meth:`select`.
+            minterm: As for :meth:`select`.
+
+        Returns:
+            ``(mask, no_allowed)``: the allowed actions ``[N, A]`` (the fallback
+            candidates where none is allowed, so never an all-False row) and
+            whether none was allowed ``[N]``.
+
+        Raises:
+            ConstraintError: if a state is out of range (with ``check_states``).
+        """
         states = states.long()
         if self.check_states and not torch.compiler.is_compiling():
             self._check_states(states.unbind(-1), states.shape[:1])
@@ -864,7 +888,7 @@ class ConstraintEnforcer(TensorDictModuleBase):
             )
         else:
             mask, no_allowed = self._dynamic_mask(states, action_mask)
-        return self._masked_argmax(action_values, mask), mask, no_allowed
+        return mask, no_allowed
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Runs ``q_actor`` and replaces its action with the best allowed one.

@@ -159,8 +159,7 @@ class ConstraintMask(TensorDictModuleBase):
         Returns:
             ``(mask [N, A], no_allowed [N])``.
         """
-        zeros = torch.zeros(states.shape[0], self.num_actions, device=states.device)
-        _, mask, no_allowed = self.enforcer.select(zeros, states, action_mask, minterm)
+        mask, no_allowed = self.enforcer.allowed(states, action_mask, minterm)
         self.enforcer.count_no_allowed(no_allowed)
         return mask, no_allowed
 
