@@ -337,3 +337,22 @@ def test_the_command_line_trains_and_evaluates_a_mujoco_preset(tmp_path, capsys)
     assert cli.main(["-q", "train", "--preset", "ppo-mujoco", "--constraints", "no-1d-dithering",
                      "--output-dir", str(out)]) != 0  # a discrete preset on Box actions
     assert "halfcheetah-dithering" in capsys.readouterr().err
+
+
+def test_a_state_conditioned_preset_trains_and_its_projection_never_moves_an_action(tmp_path):
+    # Reacher revisit reads the joint angles' quadrants from the observation (a labeler) over
+    # one action cell: no action avoids a revisit, so the projection has nothing to choose
+    config = TrainConfig.from_preset("ppo-mujoco", game="Reacher-v5", method="masked",
+                                     constraints=("reacher-revisit",), output_dir=str(tmp_path),
+                                     **{**PPO_SMALL, "total_frames": 1024,
+                                        "frames_per_batch": 1024, "log_every_frames": 1024})
+    cs = make_constraints(config)
+    assert cs[0].is_state_conditioned and cs[0].alphabet.num_actions == 1
+    env = training.EnvFactory(config, cs, seed=3)()
+    learner = PPOLearner(config, env, cs)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(300, learner.policy, break_when_any_done=False)
+    assert not data["next", "constraints", "projected"].any()
+    assert torch.equal(data["next", "constraints", "executed_action"], data["action"])
+    (row,) = _rows(recipes.train(config.replace(method="dfa-onehot")))
+    assert int(row["episodes"]) == 20  # 50-step episodes of 2 envs, reset exactly

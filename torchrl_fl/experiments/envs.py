@@ -288,7 +288,8 @@ def _labeling(game: str, constraints: Sequence[Constraint]):
             f", but {game!r} has no labeler; the state-conditioned presets and their games: "
             f"{games}."
         )
-    written = Propositions(labeling.propositions, exclusive=labeling.exclusive)
+    written = Propositions(labeling.propositions, exclusive=labeling.exclusive,
+                           one_of=getattr(labeling, "one_of", ()))
     for c in labeled:
         if c.propositions != written:
             raise ConfigError(
@@ -521,7 +522,7 @@ def _box_env(game: str, constraints: Sequence[Constraint], *, method: str, seed:
     if project:
         from torchrl_fl.transforms import ActionProjection
 
-        transforms.append(ActionProjection(list(constraints), lookahead=lookahead))
+        transforms.append(ActionProjection(list(constraints), mask_key="action_mask"))
     env = TransformedEnv(box_base_env(game, num_envs=num_envs, device=device),
                          Compose(*transforms))
     if seed is not None:
