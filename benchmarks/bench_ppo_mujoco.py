@@ -47,7 +47,7 @@ def _sac(method: str, frames: int) -> TrainConfig:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batches", type=int, default=2,
+    parser.add_argument("--batches", type=int, default=4,
                         help="PPO batches of 2048 frames timed per run (after one warm-up)")
     parser.add_argument("--reps", type=int, default=3, help="interleaved runs per side")
     parser.add_argument("--sac", action="store_true", help="also time the SAC recipe")

@@ -356,3 +356,19 @@ def test_a_state_conditioned_preset_trains_and_its_projection_never_moves_an_act
     assert torch.equal(data["next", "constraints", "executed_action"], data["action"])
     (row,) = _rows(recipes.train(config.replace(method="dfa-onehot")))
     assert int(row["episodes"]) == 20  # 50-step episodes of 2 envs, reset exactly
+
+
+def test_the_mujoco_study_is_the_ppo_mujoco_preset_at_1m_frames():
+    from pathlib import Path
+
+    from torchrl_fl.experiments.config import PRESETS
+    from torchrl_fl.experiments.study import load_study
+
+    study = load_study(Path(__file__).resolve().parents[2] / "studies" / "mujoco.json")
+    assert study.games == {GAME: (DITHERING,)} and len(study.train_seeds) == 3
+    assert study.methods == ("baseline", "no-augmentation", "lagrangian", "masked")
+    preset = TrainConfig.from_preset("ppo-mujoco")
+    for name, value in study.overrides.items():  # every setting as the preset has it ...
+        expected = PRESETS["ppo-mujoco"].get(name, preset.value(name))
+        assert value == expected, name
+    assert preset.total_frames == study.overrides["total_frames"] == 1_000_000  # ... at 1M frames
