@@ -42,8 +42,8 @@ def test_readme_commands_match_ci() -> None:
     # The main job (MinAtar Breakout) needs the minatar extra; the tests, as CI's full job,
     # every extra, both game emulators included.
     assert run.endswith(f"{pinned} -e '.[minatar]' && torchrl-fl run")
-    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco]' && pytest")
-    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco]' && pytest" in ci
+    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]' && pytest")
+    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]' && pytest" in ci
 
 
 def test_readme_extras_are_the_projects() -> None:
@@ -52,7 +52,7 @@ def test_readme_extras_are_the_projects() -> None:
     extras = tomllib.loads((README.parent / "pyproject.toml").read_text())["project"][
         "optional-dependencies"]
     for command in _setup_commands():
-        named = re.search(r"-e '\.\[([a-z,]+)\]'", command).group(1).split(",")
+        named = re.search(r"-e '\.\[([a-z0-9,]+)\]'", command).group(1).split(",")
         assert set(named) <= set(extras), (named, sorted(extras))
     assert [d.split(">")[0] for d in extras["minatar"]] == ["minatar"]
     assert [d.split(">")[0] for d in extras["atari"]] == ["ale-py"]
