@@ -1,0 +1,30 @@
+"""Constraints for Gymnasium envs: masks, costs and DFA states outside TorchRL pipelines.
+
+:class:`ConstraintWrapper` wraps a ``gymnasium.Env`` with a Discrete action
+space; :class:`VectorConstraintWrapper` wraps a ``gymnasium.vector.VectorEnv``;
+:class:`ConstraintVecEnv` wraps a Stable-Baselines3 ``VecEnv`` (it needs the
+``sb3`` extra). :class:`ConstraintCore` is their NumPy core. Names are loaded on
+first use, so ``import torchrl_fl.gym`` never imports Stable-Baselines3.
+"""
+
+from __future__ import annotations
+
+from torchrl_fl._lazy import lazy_attributes
+
+__all__ = [
+    "ConstraintCore",
+    "ConstraintVecEnv",
+    "ConstraintWrapper",
+    "StepResult",
+    "VectorConstraintWrapper",
+]
+
+_LAZY = {
+    "ConstraintCore": "._core",
+    "ConstraintVecEnv": ".sb3",
+    "ConstraintWrapper": ".wrapper",
+    "StepResult": "._core",
+    "VectorConstraintWrapper": ".vector",
+}
+
+__getattr__, __dir__ = lazy_attributes(globals(), _LAZY)

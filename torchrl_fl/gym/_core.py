@@ -1,0 +1,535 @@
+"""The NumPy core of the Gymnasium wrappers: B rows of DFA states, stepped and masked.
+
+:class:`ConstraintCore` holds, for ``B`` rows (one per env: one for a single
+env, one per sub-env of a vector env), the DFA state of every constraint, the
+minterm of the labels of the current observation and the violations counted
+since each row's reset. Its tables are built once from the constraints (with
+:mod:`torchrl_fl.automata` and, for the no-allowed rule,
+:func:`~torchrl_fl.constraint.no_allowed_rule`); a step or a mask is then a few
+NumPy gathers over all rows at once, with no Python loop per row and no torch.
+
+**The model** is the one of the Semantics page and of the TorchRL
+:class:`~torchrl_fl.ConstraintMonitor`:
+
+- :meth:`ConstraintCore.step` advances every constraint with the action and
+  the labels of the observation the action was chosen in (the stored minterm,
+  set by :meth:`~ConstraintCore.reset`, :meth:`~ConstraintCore.observe` or the
+  previous step's ``next_minterm``). A violation is a step into an accepting
+  state. After it a ``"partial"`` constraint goes back to its start state, a
+  ``"none"`` one stays in the accepting state, and a ``"full"`` one stays there
+  too and asks for the episode to end (``terminate``).
+- :meth:`ConstraintCore.mask` is the mask of the next action: the actions
+  allowed from the joint state of all constraints under the labels of the
+  current observation. With ``lookahead=True`` an action is allowed iff it
+  leads to a joint state from which the agent can avoid every violation
+  forever, whatever the labels (the safety game on the product,
+  :func:`~torchrl_fl.automata.product_allowed_table` and
+  :func:`~torchrl_fl.automata.product_game`, as the
+  :class:`~torchrl_fl.ConstraintEnforcer` solves it); with ``lookahead=False``
+  iff it violates no constraint at this step. Where no action is allowed the
+  joint rule applies (fewest violating constraints, then least total severity
+  ``|penalty|``) and the row's fallback flag is set: a mask is never all False.
+
+**Labels.** A state-conditioned constraint reads propositions of the
+observation. The core takes them as the index of their *minterm* in
+:attr:`ConstraintCore.minterms` (the truth values of
+:attr:`ConstraintCore.propositions`, the union of the propositions the
+constraints use); :meth:`ConstraintCore.labels_of` computes it with the
+labeling function:
+
+- single env (``batched=False``): ``labeling(observation) -> Mapping[str, bool]``;
+- batched (``batched=True``): ``labeling(observations) -> Mapping[str, ndarray]``
+  with a bool array ``[B]`` per proposition.
+
+The mapping must hold every used proposition; other names must be declared
+propositions (they are ignored); values must be ``bool`` (or ``numpy.bool_``,
+or bool arrays when batched).
+
+**API** (the wrappers of :mod:`torchrl_fl.gym` build on it):
+
+- ``ConstraintCore(constraints, num_actions, *, lookahead=True, labeling=None,
+  batch_size=1, batched=None)``;
+- attributes ``names``, ``num_actions``, ``num_states`` (per constraint),
+  ``propositions``, ``minterms``, ``batch_size``, ``resets`` (per constraint),
+  and the per-row arrays ``states`` int64 ``[B, C]``, ``minterm`` int64 ``[B]``,
+  ``counts`` int64 ``[B, C]`` (violations since the row's reset);
+- ``labels_of(observations) -> int64 [B]``;
+- ``reset(rows=None, minterm=None)``, ``observe(minterm, rows=None)``;
+- ``mask(minterm=None) -> (bool [B, A], bool [B])``;
+- ``step(actions, minterm=None, next_minterm=None, rows=None) -> StepResult``.
+
+Example:
+    >>> from torchrl_fl import Constraint
+    >>> c = Constraint.from_regex("no-ll", ".* l l", ["l", "r"], penalty=-1.0)
+    >>> core = ConstraintCore([c], 2, batch_size=2)
+    >>> core.reset()
+    >>> core.step(np.array([0, 1])).violation.tolist()
+    [[False], [False]]
+    >>> core.mask()[0].tolist()        # row 0 after an l: only r is allowed
+    [[False, True], [True, True]]
+    >>> result = core.step(np.array([0, 0]))
+    >>> result.violation.tolist(), result.penalty.tolist(), core.states.tolist()
+    ([[True], [False]], [-1.0, 0.0], [[0], [1]])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from torchrl_fl.automata import ActionPartition, product_allowed_table
+from torchrl_fl.automata.labeled import LabeledDFA, product_game
+from torchrl_fl.constraint import Constraint, ConstraintError
+
+__all__ = ["ConstraintCore", "StepResult", "as_constraints"]
+
+
+class StepResult(NamedTuple):
+    """What one step of :class:`ConstraintCore` gives, per row.
+
+    Attributes:
+        violation: bool ``[B, C]``, whether each constraint was violated.
+        cost: float64 ``[B]``, the number of violations at this step.
+        penalty: float64 ``[B]``, the sum of the violated constraints' penalties.
+        terminate: bool ``[B]``, whether a ``"full"``-mode constraint was violated.
+    """
+
+    violation: np.ndarray
+    cost: np.ndarray
+    penalty: np.ndarray
+    terminate: np.ndarray
+
+
+def as_constraints(constraints: Constraint | Sequence[Constraint]) -> tuple[Constraint, ...]:
+    """Check a constraint or a sequence of them: distinct names, one discrete alphabet.
+
+    Args:
+        constraints: A :class:`~torchrl_fl.Constraint` or a non-empty sequence.
+
+    Returns:
+        The constraints as a tuple.
+
+    Raises:
+        ConstraintError: If it is empty, holds a non-Constraint, repeats a name,
+            mixes alphabets or has a Box partition as its alphabet.
+    """
+    if isinstance(constraints, Constraint):
+        constraints = [constraints]
+    if isinstance(constraints, str) or not isinstance(constraints, Sequence) or not constraints:
+        raise ConstraintError(
+            f"constraints must be a Constraint or a non-empty sequence of them, got "
+            f"{constraints!r}."
+        )
+    for i, c in enumerate(constraints):
+        if not isinstance(c, Constraint):
+            raise ConstraintError(
+                f"constraints[{i}] must be a Constraint, got {type(c).__name__}: {c!r}."
+            )
+        if isinstance(c.alphabet, ActionPartition):
+            raise ConstraintError(
+                f"Constraint {c.name!r} is over a partition of Box actions; expected a "
+                "constraint over discrete actions (the Gymnasium wrappers mask Discrete spaces)."
+            )
+    names = [c.name for c in constraints]
+    if len(set(names)) != len(names):
+        raise ConstraintError(f"constraint names must be distinct, got {names}.")
+    first = constraints[0]
+    for c in constraints[1:]:
+        if c.alphabet != first.alphabet:
+            raise ConstraintError(
+                f"All constraints must share one action alphabet: {first.name!r} has "
+                f"{list(first.alphabet.action_symbols)}, {c.name!r} has "
+                f"{list(c.alphabet.action_symbols)}."
+            )
+    return tuple(constraints)
+
+
+def _rule_tables(
+    constraints: Sequence[Constraint], nexts: Sequence[np.ndarray], allowed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The mask ``[J * M, A]`` and no-allowed flag ``[J * M]`` per joint state and minterm.
+
+    ``allowed`` ``[J, M, A]`` before any fallback; where a row is empty, the
+    joint rule (:func:`~torchrl_fl.constraint.no_allowed_rule`) over the count
+    and severity of the violations each action makes at once.
+    """
+    import torch
+
+    from torchrl_fl.constraint import no_allowed_rule
+
+    total, num_m, num_actions = allowed.shape
+    components = np.unravel_index(np.arange(total), [n.shape[0] for n in nexts])
+    count = np.zeros(allowed.shape, dtype=np.int64)
+    severity = np.zeros(allowed.shape, dtype=np.float32)
+    for c, table, q in zip(constraints, nexts, components, strict=True):
+        entered = table[q]
+        violating = c.accepting_mask.cpu().numpy()[entered]
+        count += violating
+        severity += np.where(violating, np.abs(c.penalty_table.cpu().numpy())[entered], 0.0)
+    allowed = allowed.reshape(-1, num_actions)
+    stuck = ~allowed.any(-1)
+    chosen = no_allowed_rule(torch.from_numpy(count.reshape(-1, num_actions)),
+                             torch.from_numpy(severity.reshape(-1, num_actions))).numpy()
+    mask = np.where(stuck[:, None], chosen, allowed)
+    return np.ascontiguousarray(mask), stuck
+
+
+class ConstraintCore:
+    """DFA states, masks, violations and counts of ``B`` rows, in NumPy.
+
+    Args:
+        constraints: A :class:`~torchrl_fl.Constraint` or a sequence of them,
+            over one alphabet of ``num_actions`` discrete actions.
+        num_actions: The env's number of actions ``A`` (its ``Discrete.n``).
+        lookahead: Mask dead ends of the product too (default), or only the
+            actions that violate at once.
+        labeling: For state-conditioned constraints, the labeling function of
+            the observation (see the module's docstring); required then, and
+            refused for action-only constraints.
+        batch_size: The number of rows ``B``.
+        batched: Whether ``labeling`` takes a batch of ``B`` observations and
+            returns bool arrays ``[B]``; default ``batch_size > 1``.
+
+    Raises:
+        ConstraintError: If the constraints do not fit (see
+            :func:`as_constraints`), their alphabet has another number of actions
+            than ``num_actions``, ``labeling`` is missing, not callable or given
+            for action-only constraints, or ``batch_size`` is not a positive int.
+        AutomataError: If the product of the constraints is too large.
+    """
+
+    def __init__(
+        self,
+        constraints: Constraint | Sequence[Constraint],
+        num_actions: int,
+        *,
+        lookahead: bool = True,
+        labeling: Callable[[Any], Mapping[str, Any]] | None = None,
+        batch_size: int = 1,
+        batched: bool | None = None,
+    ) -> None:
+        constraints = as_constraints(constraints)
+        if isinstance(num_actions, bool) or not isinstance(num_actions, (int, np.integer)) \
+                or num_actions < 1:
+            raise ConstraintError(f"num_actions must be a positive int, got {num_actions!r}.")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) \
+                or batch_size < 1:
+            raise ConstraintError(f"batch_size must be a positive int, got {batch_size!r}.")
+        if not isinstance(lookahead, bool):
+            raise ConstraintError(f"lookahead must be True or False, got {lookahead!r}.")
+        num_actions, batch_size = int(num_actions), int(batch_size)
+        alphabet = constraints[0].alphabet
+        if alphabet.num_actions != num_actions:
+            raise ConstraintError(
+                f"The constraints' alphabet {list(alphabet.action_symbols)} has "
+                f"{alphabet.num_actions} actions; expected {num_actions}, the env's number of "
+                "actions (one symbol per action index)."
+            )
+        conditioned = [c.name for c in constraints if c.is_state_conditioned]
+        if conditioned and labeling is None:
+            raise ConstraintError(
+                f"The constraints {conditioned} are state-conditioned; expected labeling=, a "
+                "function of the observation returning a mapping from proposition to bool."
+            )
+        if not conditioned and labeling is not None:
+            raise ConstraintError(
+                "labeling= was given but every constraint is action-only; expected "
+                "labeling=None (or a state-conditioned constraint that reads labels)."
+            )
+        if labeling is not None and not callable(labeling):
+            raise ConstraintError(f"labeling must be callable, got {labeling!r}.")
+        self._constraints = constraints
+        self._labeling = labeling
+        self._batched = batch_size > 1 if batched is None else bool(batched)
+        self.names: tuple[str, ...] = tuple(c.name for c in constraints)
+        self.num_actions = num_actions
+        self.batch_size = batch_size
+        self.lookahead = lookahead
+        self.num_states: tuple[int, ...] = tuple(c.num_states for c in constraints)
+        self.resets: tuple[str, ...] = tuple(c.reset for c in constraints)
+        self._build_tables(constraints, alphabet, lookahead)
+        self.states = np.zeros((batch_size, len(constraints)), dtype=np.int64)
+        self.minterm = np.zeros(batch_size, dtype=np.int64)
+        self.counts = np.zeros((batch_size, len(constraints)), dtype=np.int64)
+        self._labels_checked = False
+        self.reset()
+
+    # ------------------------------------------------------------------ tables
+    def _build_tables(self, constraints, alphabet, lookahead: bool) -> None:
+        dfas = [c.dfa for c in constraints]
+        if any(isinstance(d, LabeledDFA) for d in dfas):
+            used, minterms, nexts, allowed = product_game(dfas, alphabet, lookahead=lookahead)
+            self.propositions: tuple[str, ...] = tuple(used)
+            self.minterms: tuple[tuple[bool, ...], ...] = tuple(minterms)
+            self._declared = next(d.propositions for d in dfas if isinstance(d, LabeledDFA))
+        else:
+            allowed = product_allowed_table(dfas, alphabet, lookahead=lookahead)[:, None, :]
+            nexts = [d.action_table(alphabet)[:, None, :] for d in dfas]
+            self.propositions, self.minterms, self._declared = (), ((),), None
+        num_m, num_c, q_max = len(self.minterms), len(constraints), max(self.num_states)
+        mask, stuck = _rule_tables(constraints, nexts, np.asarray(allowed, dtype=bool))
+        self._mask_table, self._stuck_table = mask, stuck
+        # One flat next-state table [C * Qmax * M * A]; a row's entry is at
+        # c * Qmax*M*A + (q * M + m) * A + a.
+        table = np.zeros((num_c, q_max, num_m, self.num_actions), dtype=np.int64)
+        accepting = np.zeros((num_c, q_max), dtype=bool)
+        penalty = np.zeros((num_c, q_max), dtype=np.float64)
+        for i, (c, n) in enumerate(zip(constraints, nexts, strict=True)):
+            table[i, : c.num_states] = n
+            accepting[i, : c.num_states] = c.accepting_mask.cpu().numpy()
+            penalty[i, : c.num_states] = c.penalty_table.cpu().numpy()
+        self._next = table.reshape(-1)
+        self._next_offsets = np.arange(num_c, dtype=np.int64) * (q_max * num_m * self.num_actions)
+        self._accepting = accepting.reshape(-1)
+        self._penalty = penalty.reshape(-1)
+        self._state_offsets = np.arange(num_c, dtype=np.int64) * q_max
+        self._strides = np.array(
+            [math.prod(self.num_states[i + 1:]) for i in range(num_c)], dtype=np.int64
+        )
+        self._starts = np.array([c.start for c in constraints], dtype=np.int64)
+        self._partial = np.array([c.reset == "partial" for c in constraints])
+        self._full = np.array([c.reset == "full" for c in constraints])
+        self._any_full = bool(self._full.any())
+        k = len(self.propositions)
+        lut = np.full(2**k, -1, dtype=np.int64)
+        for i, m in enumerate(self.minterms):
+            lut[sum(int(v) << (k - 1 - j) for j, v in enumerate(m))] = i
+        self._minterm_lut = lut
+        self._weights = (1 << np.arange(k - 1, -1, -1)).astype(np.int64)
+
+    @property
+    def constraints(self) -> tuple[Constraint, ...]:
+        """The constraints, in order (column ``c`` of :attr:`states` is ``constraints[c]``)."""
+        return self._constraints
+
+    @property
+    def starts(self) -> np.ndarray:
+        """int64 ``[C]``: each constraint's start state."""
+        return self._starts.copy()
+
+    # ------------------------------------------------------------------ labels
+    def labels_of(self, observations: Any) -> np.ndarray:
+        """The minterm index ``[B]`` of the labels of ``observations``.
+
+        Args:
+            observations: One observation (``batched=False``) or a batch of ``B``
+                (``batched=True``), as the labeling function takes it.
+
+        Returns:
+            int64 ``[B]``; zeros when the constraints read no labels.
+
+        Raises:
+            ConstraintError: If the labeling returns something other than a
+                mapping, misses a used proposition, names an undeclared one, gives
+                a value that is not bool (a bool array ``[B]`` when batched), or
+                labels that the declarations rule out.
+        """
+        if self._labeling is None:
+            return np.zeros(self.batch_size, dtype=np.int64)
+        labels = self._labeling(observations)
+        if not isinstance(labels, Mapping):
+            raise ConstraintError(
+                f"The labeling returned {type(labels).__name__} {labels!r}; expected a mapping "
+                f"from proposition name to bool, with keys {list(self.propositions)}."
+            )
+        if not self._labels_checked:
+            self._check_names(labels)
+        code = np.zeros(self.batch_size, dtype=np.int64)
+        for name, weight in zip(self.propositions, self._weights, strict=True):
+            value = labels[name]
+            if self._batched:
+                if not isinstance(value, np.ndarray) or value.dtype != np.bool_ \
+                        or value.shape != (self.batch_size,):
+                    raise ConstraintError(
+                        f"The labeling's value for {name!r} is {_describe(value)}; expected a "
+                        f"numpy bool array of shape ({self.batch_size},), one label per env."
+                    )
+                code += value * weight
+            else:
+                if not isinstance(value, (bool, np.bool_)):
+                    raise ConstraintError(
+                        f"The labeling's value for {name!r} is {_describe(value)}; expected a "
+                        "bool (True or False)."
+                    )
+                if value:
+                    code += weight
+        minterm = self._minterm_lut[code]
+        if (minterm < 0).any():
+            row = int(np.flatnonzero(minterm < 0)[0])
+            got = {p: bool((code[row] >> (len(self.propositions) - 1 - j)) & 1)
+                   for j, p in enumerate(self.propositions)}
+            raise ConstraintError(
+                f"The labeling gave {got} (row {row}), which the declarations "
+                f"{self._declared!r} rule out; expected one of the minterms "
+                f"{list(self.minterms)} of {list(self.propositions)}."
+            )
+        return minterm
+
+    def _check_names(self, labels: Mapping[str, Any]) -> None:
+        missing = [p for p in self.propositions if p not in labels]
+        unknown = [k for k in labels if not isinstance(k, str) or k not in self._declared]
+        if missing or unknown:
+            raise ConstraintError(
+                f"The labeling returned the names {list(labels)}; expected every proposition "
+                f"the constraints read, {list(self.propositions)} (missing: {missing}), and "
+                f"only declared names {list(self._declared.names)} (unknown: {unknown})."
+            )
+        self._labels_checked = True
+
+    def _check_minterm(self, minterm: Any) -> np.ndarray:
+        minterm = np.asarray(minterm)
+        if minterm.shape != (self.batch_size,) or minterm.dtype.kind not in "iu":
+            raise ConstraintError(
+                f"minterm must be an int array of shape ({self.batch_size},), got "
+                f"{_describe(minterm)}."
+            )
+        if minterm.size and (minterm.min() < 0 or minterm.max() >= len(self.minterms)):
+            raise ConstraintError(
+                f"minterm values must be in [0, {len(self.minterms)}), got {minterm.tolist()}."
+            )
+        return minterm.astype(np.int64, copy=False)
+
+    def _check_rows(self, rows: Any) -> np.ndarray | None:
+        if rows is None:
+            return None
+        rows = np.asarray(rows)
+        if rows.dtype != np.bool_ or rows.shape != (self.batch_size,):
+            raise ConstraintError(
+                f"rows must be a bool array of shape ({self.batch_size},), got "
+                f"{_describe(rows)}."
+            )
+        return rows
+
+    # ------------------------------------------------------------------- state
+    def reset(self, rows: np.ndarray | None = None, minterm: np.ndarray | None = None) -> None:
+        """Restart the DFAs and counts of ``rows`` (all rows if ``None``).
+
+        Args:
+            rows: bool ``[B]``, the rows whose env reset.
+            minterm: int ``[B]``, the labels' minterm of the reset observations
+                (read on ``rows`` only); ``None`` for minterm 0 (no labels).
+        """
+        rows = self._check_rows(rows)
+        fresh = np.zeros(self.batch_size, dtype=np.int64) if minterm is None \
+            else self._check_minterm(minterm)
+        if rows is None:
+            self.states[:] = self._starts
+            self.counts[:] = 0
+            self.minterm[:] = fresh
+        else:
+            self.states[rows] = self._starts
+            self.counts[rows] = 0
+            self.minterm[rows] = fresh[rows]
+
+    def observe(self, minterm: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Store the labels' minterm of the current observations (of ``rows``, or all).
+
+        Args:
+            minterm: int ``[B]``.
+            rows: bool ``[B]``, the rows to store it for (``None``: all).
+        """
+        minterm = self._check_minterm(minterm)
+        rows = self._check_rows(rows)
+        if rows is None:
+            self.minterm[:] = minterm
+        else:
+            self.minterm[rows] = minterm[rows]
+
+    def joint(self) -> np.ndarray:
+        """int64 ``[B]``: the row-major index of each row's joint DFA state."""
+        return self.states @ self._strides
+
+    def mask(self, minterm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The allowed next actions of every row, never all False.
+
+        Args:
+            minterm: int ``[B]``, the labels' minterm of the current
+                observations; ``None`` for the stored one.
+
+        Returns:
+            ``(mask, fallback)``: bool ``[B, A]``, a copy, and bool ``[B]``, True
+            where no action was allowed and the joint rule chose the mask.
+        """
+        m = self.minterm if minterm is None else self._check_minterm(minterm)
+        index = self.joint() * len(self.minterms) + m
+        return self._mask_table[index], self._stuck_table[index]
+
+    def check_actions(self, actions: Any) -> np.ndarray:
+        """The actions as int64 ``[B]``, checked: integers in ``[0, A)``.
+
+        Raises:
+            ConstraintError: If an action is not an integer, is out of range, or
+                there is not one action per row.
+        """
+        array = np.asarray(actions)
+        if array.dtype.kind not in "iu" or array.shape not in ((self.batch_size,), ()) \
+                or (array.shape == () and self.batch_size != 1):
+            raise ConstraintError(
+                f"actions must be integers, one per env ({self.batch_size}), got "
+                f"{_describe(actions)}; expected action indices in [0, {self.num_actions})."
+            )
+        array = array.reshape(self.batch_size).astype(np.int64, copy=False)
+        if array.min() < 0 or array.max() >= self.num_actions:
+            bad = array[(array < 0) | (array >= self.num_actions)]
+            raise ConstraintError(
+                f"action {int(bad[0])} is out of range; expected an action index in "
+                f"[0, {self.num_actions})."
+            )
+        return array
+
+    def step(
+        self,
+        actions: Any,
+        minterm: np.ndarray | None = None,
+        next_minterm: np.ndarray | None = None,
+        rows: np.ndarray | None = None,
+    ) -> StepResult:
+        """Advance every constraint of every row (or of ``rows``) by one action.
+
+        Args:
+            actions: int ``[B]`` (or a scalar when ``B == 1``), checked.
+            minterm: int ``[B]``, the labels' minterm of the observations the
+                actions were chosen in; ``None`` for the stored one.
+            next_minterm: int ``[B]``, the minterm of the observations the env
+                returned, stored for the next mask and step (``None``: keep).
+            rows: bool ``[B]``, the rows that step (``None``: all); the others
+                keep their state and count and report no violation.
+
+        Returns:
+            The :class:`StepResult` per row.
+
+        Raises:
+            ConstraintError: If an action is not an integer in ``[0, A)``.
+        """
+        actions = self.check_actions(actions)
+        rows = self._check_rows(rows)
+        m = self.minterm if minterm is None else self._check_minterm(minterm)
+        num_m = len(self.minterms)
+        index = self._next_offsets + (self.states * num_m + m[:, None]) * self.num_actions \
+            + actions[:, None]
+        entered = self._next[index]
+        flat = entered + self._state_offsets
+        violation = self._accepting[flat]
+        penalty = np.where(violation, self._penalty[flat], 0.0)
+        after = np.where(violation & self._partial, self._starts, entered)
+        if rows is not None:
+            violation &= rows[:, None]
+            penalty[~rows] = 0.0
+            after = np.where(rows[:, None], after, self.states)
+        self.states[:] = after
+        self.counts += violation
+        if next_minterm is not None:
+            self.observe(next_minterm, rows)
+        terminate = (violation & self._full).any(1) if self._any_full \
+            else np.zeros(self.batch_size, dtype=bool)
+        return StepResult(violation, violation.sum(1).astype(np.float64), penalty.sum(1),
+                          terminate)
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"a {value.dtype} array of shape {value.shape}"
+    return f"{type(value).__name__} {value!r}"
