@@ -5,6 +5,16 @@ space; :class:`VectorConstraintWrapper` wraps a ``gymnasium.vector.VectorEnv``;
 :class:`ConstraintVecEnv` wraps a Stable-Baselines3 ``VecEnv`` (it needs the
 ``sb3`` extra). :class:`ConstraintCore` is their NumPy core. Names are loaded on
 first use, so ``import torchrl_fl.gym`` never imports Stable-Baselines3.
+
+Example:
+    >>> import gymnasium as gym
+    >>> from torchrl_fl import Constraint
+    >>> from torchrl_fl.gym import ConstraintWrapper
+    >>> c = Constraint.from_regex("no-dither", ".* (l r){2}", ["l", "r"])
+    >>> env = ConstraintWrapper(gym.make("CartPole-v1"), c)
+    >>> observation, info = env.reset(seed=0)
+    >>> info["action_mask"].tolist(), info["cost"]
+    ([1, 1], 0.0)
 """
 
 from __future__ import annotations
