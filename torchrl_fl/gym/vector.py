@@ -1,0 +1,358 @@
+"""Constraints on a Gymnasium vector env: one DFA state per sub-env, every autoreset mode.
+
+:class:`VectorConstraintWrapper` wraps a ``gymnasium.vector.VectorEnv`` whose
+sub-envs have a ``Discrete`` action space (so the batch's action space is a
+``MultiDiscrete``), and reports, batched over the ``B`` sub-envs, what
+:class:`~torchrl_fl.gym.ConstraintWrapper` reports for one env:
+
+- ``info["action_mask"]``: int8 ``[B, n]``, the actions allowed next, never a
+  row of zeros; ``envs.action_space.sample(mask=tuple(info["action_mask"]))``
+  samples an allowed action per sub-env. :meth:`~VectorConstraintWrapper.action_masks`
+  returns it as bool;
+- ``info["action_mask_fallback"]``: bool ``[B]``, where no action was allowed
+  and the joint rule chose the mask;
+- ``info["cost"]``: float64 ``[B]``, the number of constraints violated at
+  this step;
+- ``info["constraints"][name]``: ``{"violation": bool [B], "violations":
+  int64 [B], "state": int64 [B]}``, each constraint's violation at this step,
+  its violations in the episode and its DFA state after the step.
+
+Each top-level key has its ``"_key"`` bool array, as Gymnasium's vector infos do.
+All of it is a few NumPy operations over the batch
+(:class:`~torchrl_fl.gym.ConstraintCore`), with no Python loop per sub-env.
+
+**Autoreset modes** (``env.metadata["autoreset_mode"]``; Gymnasium's default
+``NEXT_STEP`` when the metadata has none):
+
+- ``NEXT_STEP``: the step after a sub-env's last step is a reset step, whose
+  action the env ignores and which returns the first observation of the next
+  episode; the sub-env's DFAs do not step on it, they restart, and the mask is
+  that of the episode's first action.
+- ``SAME_STEP``: a done sub-env's observation is already the next episode's
+  first (its last is in ``info["final_obs"]``); the DFAs step with the action,
+  then restart, so the mask is the next episode's first. The row's
+  ``violations`` and ``state`` in ``info["constraints"]`` are still those of the
+  episode that ended.
+- ``DISABLED``: the user resets done sub-envs with
+  ``reset(options={"reset_mask": done})``, which restarts their DFAs; stepping
+  a done sub-env before that is an error.
+
+A ``"full"`` constraint's violation ends its sub-env's episode
+(``terminated=True``) although the env itself goes on, so the wrapper resets
+that sub-env as the mode says: with ``reset(options={"reset_mask": ...})`` after
+the step (``SAME_STEP``, its last observation in ``info["final_obs"]``), or on
+its reset step (``NEXT_STEP``: the env steps it once more, unseen, and the
+wrapper returns the reset observation, reward 0 and no termination, as the env
+does on a reset step). With ``DISABLED`` the user resets it, as any done sub-env.
+
+State-conditioned constraints take a batched labeling function:
+``labeling(observations) -> Mapping[str, numpy.ndarray]``, a bool array
+``[B]`` per proposition, of the batch of observations.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector.utils import iterate
+
+from torchrl_fl.constraint import Constraint, ConstraintError
+from torchrl_fl.gym._core import ConstraintCore
+from torchrl_fl.gym.wrapper import discrete_actions
+
+__all__ = ["VectorConstraintWrapper", "autoreset_mode_of"]
+
+_log = logging.getLogger(__name__)
+
+
+def autoreset_mode_of(env: VectorEnv, mode: AutoresetMode | str | None = None) -> AutoresetMode:
+    """The autoreset mode of ``env``: ``mode`` if given, else its metadata's.
+
+    Args:
+        env: A Gymnasium vector env.
+        mode: An :class:`gymnasium.vector.AutoresetMode` or its value
+            (``"NextStep"``, ``"SameStep"``, ``"Disabled"``) that overrides the
+            metadata; ``None`` to read ``env.metadata["autoreset_mode"]``.
+
+    Returns:
+        The mode; ``NEXT_STEP`` (Gymnasium's default) when neither gives one.
+
+    Raises:
+        ConstraintError: If the mode is not one of Gymnasium's three.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> envs = gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync",
+        ...                     vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
+        >>> autoreset_mode_of(envs)
+        <AutoresetMode.SAME_STEP: 'SameStep'>
+    """
+    if mode is None:
+        if "autoreset_mode" not in env.metadata:
+            _log.warning("%s has no 'autoreset_mode' in its metadata; assuming Gymnasium's "
+                         "default, AutoresetMode.NEXT_STEP.", env)
+            return AutoresetMode.NEXT_STEP
+        mode = env.metadata["autoreset_mode"]
+    if isinstance(mode, AutoresetMode):
+        return mode
+    known = [m.value for m in AutoresetMode]
+    if isinstance(mode, str) and mode in known:
+        return AutoresetMode(mode)
+    raise ConstraintError(
+        f"Unknown autoreset mode {mode!r}; expected a gymnasium.vector.AutoresetMode "
+        f"(NEXT_STEP, SAME_STEP, DISABLED) or one of their values {known}."
+    )
+
+
+def _merge_rows(into: dict[str, Any], source: Mapping[str, Any], rows: np.ndarray,
+                num_envs: int) -> dict[str, Any]:
+    """Copy the ``rows`` of a vector info ``source`` into the vector info ``into``."""
+    for key, value in source.items():
+        if key.startswith("_"):
+            continue
+        has = np.asarray(source.get(f"_{key}", np.ones(num_envs, dtype=bool))) & rows
+        if isinstance(value, Mapping):
+            into[key] = _merge_rows(dict(into.get(key, {})), value, has, num_envs)
+        else:
+            value = np.asarray(value)
+            target = into.get(key)
+            if not isinstance(target, np.ndarray) or target.shape[1:] != value.shape[1:]:
+                target = np.zeros_like(value) if value.dtype != object \
+                    else np.full(value.shape, None, dtype=object)
+            else:
+                target = target.astype(np.result_type(target, value), copy=True)
+            target[has] = value[has]
+            into[key] = target
+        into[f"_{key}"] = np.asarray(into.get(f"_{key}", np.zeros(num_envs, dtype=bool))) | has
+    return into
+
+
+class VectorConstraintWrapper(VectorWrapper):
+    """Monitor, mask and (optionally) shape the actions of every sub-env of a vector env.
+
+    Args:
+        env: A ``gymnasium.vector.VectorEnv`` whose ``single_action_space`` is
+            ``Discrete`` (``SyncVectorEnv``, ``AsyncVectorEnv`` or a wrapper).
+        constraints: A :class:`~torchrl_fl.Constraint` or a sequence of them over
+            the sub-envs' actions, action-only or state-conditioned.
+        labeling: For state-conditioned constraints, the batched labeling
+            function ``labeling(observations) -> Mapping[str, ndarray]`` (a bool
+            array ``[B]`` per proposition the constraints read).
+        lookahead: Mask the actions into dead ends of the constraints' product
+            too (default), not only those that violate at once.
+        shaping: Add each violated constraint's penalty to the reward (default).
+        autoreset_mode: Override ``env.metadata["autoreset_mode"]`` (an
+            :class:`~gymnasium.vector.AutoresetMode` or its value).
+
+    Raises:
+        ConstraintError: Before any step: if ``env`` is not a vector env, its
+            sub-envs' action space is not ``Discrete``, the autoreset mode is
+            unknown, the constraints do not fit the actions, or the labeling is
+            missing; at reset or step, if the labeling returns wrong names or
+            types, the env's info holds its own ``"action_mask"``, an action is
+            out of range, or (``DISABLED``) a done sub-env is stepped before its
+            reset.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import numpy as np
+        >>> from torchrl_fl import Constraint
+        >>> c = Constraint.from_regex("no-dither", ".* (l r){2}", ["l", "r"])
+        >>> envs = VectorConstraintWrapper(
+        ...     gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync"), c)
+        >>> _, info = envs.reset(seed=0)
+        >>> for action in (0, 1, 0):
+        ...     _, _, _, _, info = envs.step(np.array([action, 1]))
+        >>> info["action_mask"].tolist()            # row 0 after l r l: r would dither
+        [[1, 0], [1, 1]]
+        >>> info["constraints"]["no-dither"]["state"].tolist(), info["cost"].tolist()
+        ([3, 0], [0.0, 0.0])
+        >>> envs.close()
+    """
+
+    def __init__(
+        self,
+        env: VectorEnv,
+        constraints: Constraint | Sequence[Constraint],
+        *,
+        labeling: Callable[[Any], Mapping[str, np.ndarray]] | None = None,
+        lookahead: bool = True,
+        shaping: bool = True,
+        autoreset_mode: AutoresetMode | str | None = None,
+    ) -> None:
+        if not isinstance(env, VectorEnv):
+            raise ConstraintError(
+                f"{type(self).__name__}: got {type(env).__name__} {env!r}; expected a "
+                "gymnasium.vector.VectorEnv (use ConstraintWrapper for a single env)."
+            )
+        space = discrete_actions(env.single_action_space, type(self).__name__)
+        super().__init__(env)
+        self.autoreset_mode = autoreset_mode_of(env, autoreset_mode)
+        self.core = ConstraintCore(constraints, int(space.n), lookahead=lookahead,
+                                   labeling=labeling, batch_size=env.num_envs, batched=True)
+        self.shaping = bool(shaping)
+        self._first = int(space.start)
+        num_envs = env.num_envs
+        # NEXT_STEP: rows whose next step is a reset step; DISABLED: rows to reset first.
+        self._pending = np.zeros(num_envs, dtype=bool)
+        # NEXT_STEP: the pending rows that only a "full" constraint ended (the env goes on).
+        self._forced = np.zeros(num_envs, dtype=bool)
+        self._mask, self._fallback = self.core.mask()
+        self._no_rows = np.zeros(num_envs, dtype=bool)
+
+    @property
+    def constraints(self) -> tuple[Constraint, ...]:
+        """The constraints, in the order of ``info["constraints"]``."""
+        return self.core.constraints
+
+    def action_masks(self) -> np.ndarray:
+        """The actions allowed next in each sub-env, bool ``[B, n]``."""
+        return self._mask.copy()
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset the sub-envs (all, or ``options["reset_mask"]``) and their DFAs."""
+        rows = None
+        if options is not None and "reset_mask" in options:
+            rows = np.asarray(options["reset_mask"])
+            if rows.dtype != np.bool_ or rows.shape != (self.num_envs,):
+                raise ConstraintError(
+                    f"{type(self).__name__}: options['reset_mask'] is {rows!r}; expected a "
+                    f"numpy bool array of shape ({self.num_envs},)."
+                )
+            # the env pops reset_mask: a copy keeps the caller's dict as it was
+            options = {**options, "reset_mask": rows.copy()}
+        observations, info = self.env.reset(seed=seed, options=options)
+        self._check_env_info(info)
+        self.core.reset(rows, minterm=self.core.labels_of(observations))
+        if rows is None:
+            self._pending[:] = False
+            self._forced[:] = False
+        else:
+            self._pending[rows] = False
+            self._forced[rows] = False
+        zeros = np.zeros((self.num_envs, len(self.core.names)), dtype=bool)
+        return observations, self._report(dict(info), zeros, np.zeros(self.num_envs))
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        """Step the sub-envs and their DFAs; ``info`` reports violations and the next masks."""
+        index = self._indices(actions)
+        mode = self.autoreset_mode
+        if mode is AutoresetMode.DISABLED and self._pending.any():
+            raise ConstraintError(
+                f"{type(self).__name__}: sub-envs {np.flatnonzero(self._pending).tolist()} "
+                "ended at their last step and the autoreset mode is DISABLED; expected "
+                "reset(options={'reset_mask': ...}) of them before the next step."
+            )
+        observations, rewards, terminations, truncations, info = self.env.step(actions)
+        self._check_env_info(info)
+        if mode is AutoresetMode.NEXT_STEP:
+            resetting = self._pending
+            if self._forced.any():
+                observations, rewards, terminations, truncations, info = self._reset_forced(
+                    observations, rewards, terminations, truncations, info)
+            minterm = self.core.labels_of(observations)
+            result = self.core.step(index, next_minterm=minterm,
+                                    rows=~resetting if resetting.any() else None)
+            if resetting.any():
+                self.core.reset(resetting, minterm=minterm)
+        else:
+            result = self.core.step(index)
+        if self.shaping and result.penalty.any():
+            rewards = rewards + result.penalty
+        ended = result.terminate & ~(terminations | truncations)
+        if ended.any():
+            terminations = terminations | result.terminate
+        done = terminations | truncations
+        if mode is AutoresetMode.SAME_STEP:
+            if ended.any():
+                observations, info = self._reset_now(observations, info, ended)
+            minterm = self.core.labels_of(observations)
+            self.core.observe(minterm)
+            info = self._report(dict(info), result.violation, result.cost)
+            if done.any():
+                self.core.reset(done, minterm=minterm)
+                self._mask, self._fallback = self.core.mask()
+                info["action_mask"] = self._mask.astype(np.int8)
+                info["action_mask_fallback"] = self._fallback
+            return observations, rewards, terminations, truncations, info
+        if mode is AutoresetMode.DISABLED:
+            self.core.observe(self.core.labels_of(observations))
+            self._pending = done
+        else:
+            self._pending = done
+            self._forced = ended
+        info = self._report(dict(info), result.violation, result.cost)
+        return observations, rewards, terminations, truncations, info
+
+    # ---------------------------------------------------------------- helpers
+    def _indices(self, actions: Any) -> np.ndarray:
+        """The actions as indices ``[B]`` in ``[0, n)``, checked before the env sees them."""
+        array = np.asarray(actions)
+        if array.dtype.kind not in "iu" or array.shape != (self.num_envs,):
+            raise ConstraintError(
+                f"{type(self).__name__}: the actions {actions!r} are not one integer action per "
+                f"sub-env; expected an int array of shape ({self.num_envs},) in "
+                f"{self.env.action_space!r}."
+            )
+        return self.core.check_actions(array - self._first if self._first else array)
+
+    def _check_env_info(self, info: Mapping[str, Any]) -> None:
+        if "action_mask" in info:
+            raise ConstraintError(
+                f"{type(self).__name__}: the env's own info holds 'action_mask'; expected an env "
+                "without its own mask, which this wrapper would overwrite."
+            )
+
+    def _reset_forced(self, observations, rewards, terminations, truncations, info):
+        """NEXT_STEP: the reset step of sub-envs a ``"full"`` constraint ended."""
+        forced = self._forced
+        observations, reset_info = self.env.reset(options={"reset_mask": forced.copy()})
+        rewards = np.where(forced, 0.0, rewards)
+        terminations = terminations & ~forced
+        truncations = truncations & ~forced
+        return observations, rewards, terminations, truncations, _merge_rows(
+            dict(info), reset_info, forced, self.num_envs)
+
+    def _reset_now(self, observations, info, ended):
+        """SAME_STEP: reset the sub-envs a ``"full"`` constraint ended, as the env would."""
+        info = dict(info)
+        final = np.asarray(info.get("final_obs", np.full(self.num_envs, None, dtype=object)))
+        final = final.copy()
+        for i, obs in enumerate(iterate(self.observation_space, observations)):
+            if ended[i]:
+                final[i] = obs if not isinstance(obs, np.ndarray) else obs.copy()
+        step_info = {k: v for k, v in info.items()
+                     if k not in ("final_obs", "_final_obs", "final_info", "_final_info")}
+        info["final_info"] = _merge_rows(dict(info.get("final_info", {})), step_info, ended,
+                                         self.num_envs)
+        info["_final_info"] = np.asarray(info.get("_final_info", self._no_rows)) | ended
+        info["final_obs"] = final
+        info["_final_obs"] = np.asarray(info.get("_final_obs", self._no_rows)) | ended
+        observations, reset_info = self.env.reset(options={"reset_mask": ended.copy()})
+        return observations, _merge_rows(info, reset_info, ended, self.num_envs)
+
+    def _report(self, info: dict[str, Any], violation: np.ndarray,
+                cost: np.ndarray) -> dict[str, Any]:
+        self._mask, self._fallback = self.core.mask()
+        every = np.ones(self.num_envs, dtype=bool)
+        info["action_mask"] = self._mask.astype(np.int8)
+        info["_action_mask"] = every
+        info["action_mask_fallback"] = self._fallback
+        info["_action_mask_fallback"] = every
+        info["cost"] = cost
+        info["_cost"] = every
+        states, counts = self.core.states, self.core.counts
+        info["constraints"] = {
+            name: {"violation": violation[:, i], "violations": counts[:, i].copy(),
+                   "state": states[:, i].copy()}
+            for i, name in enumerate(self.core.names)
+        }
+        info["_constraints"] = every
+        return info
+
