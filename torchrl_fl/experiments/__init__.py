@@ -6,9 +6,13 @@ Everything that serves the paper's experiments lives here and nowhere else:
   methods (``methods``), env stacks (``envs``; Gymnasium MuJoCo games with Box
   actions: ``mujoco``) and networks (``agents``; the continuous recipes':
   ``continuous``), the one training loop and the parts of a run (``training``)
-  over its learners (``dqn``, ``ppo``, ``sac``), one entry point (``recipes``, whose ``train`` and
-  ``load_agent`` this package exports), distributed collection through TorchRL's
+  over its learners (``dqn``, ``ppo``, ``sac``), one entry point (``recipes``, whose ``train``
+  this package exports), distributed collection through TorchRL's
   ``RayCollector`` (``ray_collection``), checkpoints (``checkpoint``);
+- using a trained agent: ``load_agent`` (``load``, exported here) reads a run folder and
+  returns a :class:`~torchrl_fl.experiments.load.TrainedAgent` that acts on plain Gymnasium
+  observations, the enforcer on by default (``recipes.load_agent`` gives the TorchRL
+  actor itself);
 - results: the evaluation protocol (``evaluation``), statistics and results files
   (``results``), plots (``plot``), two studies side by side (``compare``);
 - studies: the study file (``study``), the sweep (``sweep``) and its Ray backend
@@ -41,6 +45,7 @@ __all__ = [
     "PRESETS",
     "ConfigError",
     "TrainConfig",
+    "TrainedAgent",
     "load_agent",
     "make_agent",
     "make_constraints",
@@ -49,7 +54,8 @@ __all__ = [
 ]
 
 _LAZY = {
-    "load_agent": ".recipes",
+    "TrainedAgent": ".load",
+    "load_agent": ".load",
     "train": ".recipes",
     "make_agent": ".agents",
     "make_constraints": ".envs",
