@@ -180,3 +180,30 @@ def test_bad_input_is_refused_before_any_step():
     with pytest.raises(TorchrlFLError, match="own info holds 'action_mask'"):
         ConstraintWrapper(gym.make("Taxi-v4"), Constraint.from_regex(
             "c6", ".* a a", ["a", "b", "c", "d", "e", "f"])).reset(seed=0)
+
+
+def test_the_gymnasium_page_runs(tmp_path):
+    """The python code blocks of docs/gymnasium.rst run, and the first prints no violation."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    page = Path(__file__).resolve().parents[2] / "docs" / "gymnasium.rst"
+    lines, blocks, i = page.read_text().splitlines(), [], 0
+    while i < len(lines):
+        if lines[i].strip() == ".. code-block:: python":
+            i, body = i + 1, []
+            while i < len(lines) and (not lines[i].strip() or lines[i].startswith("   ")):
+                body.append(lines[i][3:])
+                i += 1
+            blocks.append("\n".join(body))
+        else:
+            i += 1
+    assert len(blocks) == 3
+    script = tmp_path / "page.py"
+    script.write_text("\n\n".join(blocks))
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "0.0 violations in 500 masked steps" in proc.stdout
+    assert "(9,)" in proc.stdout
