@@ -247,3 +247,30 @@ def test_bad_input_is_refused_before_any_step():
         with pytest.raises(TorchrlFLError, match=match):
             core.step(actions)
     assert core.states.tolist() == [[0], [0]]
+
+
+def test_step_one_is_step_for_one_row():
+    constraints = [*lrn_constraints(("partial", "none", "full"))[:2],
+                   Constraint.from_regex("blind", ".* n<!p>", LRN, propositions=PROPS,
+                                         penalty=-3.0, reset="partial")]
+    labeling = lambda obs: {"p": bool(obs == 1), "q": bool(obs == 2)}  # noqa: E731
+    one = ConstraintCore(constraints, 3, labeling=labeling)
+    batched = ConstraintCore(constraints, 3, labeling=labeling)
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        action, observation = int(rng.integers(0, 3)), int(rng.integers(0, 3))
+        minterm = one.labels_of(observation)
+        violations, cost, penalty, terminate = one.step_one(action, int(minterm[0]))
+        result = batched.step(np.array([action]), next_minterm=minterm)
+        assert violations == result.violation[0].tolist()
+        assert (cost, penalty, terminate) == (result.cost[0], result.penalty[0],
+                                              result.terminate[0])
+        assert one.states.tolist() == batched.states.tolist()
+        assert one.counts.tolist() == batched.counts.tolist()
+        mask, fallback = one.mask_one()
+        expected, stuck = batched.mask()
+        assert mask.tolist() == expected[0].tolist() and fallback == stuck[0]
+    with pytest.raises(TorchrlFLError, match="action 3 is not an action index"):
+        one.step_one(3)
+    with pytest.raises(TorchrlFLError, match="use step"):
+        ConstraintCore(constraints[:2], 3, batch_size=2).step_one(0)

@@ -56,7 +56,10 @@ or bool arrays when batched).
 - ``labels_of(observations) -> int64 [B]``;
 - ``reset(rows=None, minterm=None)``, ``observe(minterm, rows=None)``;
 - ``mask(minterm=None) -> (bool [B, A], bool [B])``;
-- ``step(actions, minterm=None, next_minterm=None, rows=None) -> StepResult``.
+- ``step(actions, minterm=None, next_minterm=None, rows=None) -> StepResult``;
+- for one row (``B == 1``), the same in plain Python, without NumPy's per-call
+  cost: ``step_one(action, next_minterm=None) -> (violations, cost, penalty,
+  terminate)`` and ``mask_one() -> (mask row, fallback)``.
 
 Example:
     >>> from torchrl_fl import Constraint
@@ -272,27 +275,35 @@ class ConstraintCore:
         num_m, num_c, q_max = len(self.minterms), len(constraints), max(self.num_states)
         mask, stuck = _rule_tables(constraints, nexts, np.asarray(allowed, dtype=bool))
         self._mask_table, self._stuck_table = mask, stuck
-        # One flat next-state table [C * Qmax * M * A]; a row's entry is at
-        # c * Qmax*M*A + (q * M + m) * A + a.
-        table = np.zeros((num_c, q_max, num_m, self.num_actions), dtype=np.int64)
+        # Flat step tables [C * Qmax * M * A], entry c * Qmax*M*A + (q * M + m) * A + a:
+        # the state after the step (a "partial" constraint's start after a violation), the
+        # violation, its penalty and whether it ends the episode ("full").
+        shape = (num_c, q_max, num_m, self.num_actions)
+        entered = np.zeros(shape, dtype=np.int64)
+        starts = np.array([c.start for c in constraints], dtype=np.int64)
         accepting = np.zeros((num_c, q_max), dtype=bool)
         penalty = np.zeros((num_c, q_max), dtype=np.float64)
         for i, (c, n) in enumerate(zip(constraints, nexts, strict=True)):
-            table[i, : c.num_states] = n
+            entered[i, : c.num_states] = n
             accepting[i, : c.num_states] = c.accepting_mask.cpu().numpy()
             penalty[i, : c.num_states] = c.penalty_table.cpu().numpy()
-        self._next = table.reshape(-1)
-        self._next_offsets = np.arange(num_c, dtype=np.int64) * (q_max * num_m * self.num_actions)
-        self._accepting = accepting.reshape(-1)
-        self._penalty = penalty.reshape(-1)
-        self._state_offsets = np.arange(num_c, dtype=np.int64) * q_max
+        rows = np.arange(num_c)[:, None, None, None]
+        violation = accepting[rows, entered]
+        partial = np.array([c.reset == "partial" for c in constraints])[:, None, None, None]
+        full = np.array([c.reset == "full" for c in constraints])[:, None, None, None]
+        self._after = np.where(violation & partial, starts[:, None, None, None],
+                               entered).reshape(-1)
+        self._violation = violation.reshape(-1)
+        self._step_penalty = np.where(violation, penalty[rows, entered], 0.0).reshape(-1)
+        self._terminates = (violation & full).reshape(-1)
+        self._any_full = bool(full.any())
+        self._row_stride = num_m * self.num_actions
+        self._offsets = np.arange(num_c, dtype=np.int64) * (q_max * self._row_stride)
         self._strides = np.array(
             [math.prod(self.num_states[i + 1:]) for i in range(num_c)], dtype=np.int64
         )
-        self._starts = np.array([c.start for c in constraints], dtype=np.int64)
-        self._partial = np.array([c.reset == "partial" for c in constraints])
-        self._full = np.array([c.reset == "full" for c in constraints])
-        self._any_full = bool(self._full.any())
+        self._starts = starts
+        self._scalar: tuple | None = None  # the tables as lists, for step_one (built on use)
         k = len(self.propositions)
         lut = np.full(2**k, -1, dtype=np.int64)
         for i, m in enumerate(self.minterms):
@@ -440,6 +451,8 @@ class ConstraintCore:
 
     def joint(self) -> np.ndarray:
         """int64 ``[B]``: the row-major index of each row's joint DFA state."""
+        if len(self.num_states) == 1:
+            return self.states[:, 0].copy()
         return self.states @ self._strides
 
     def mask(self, minterm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -453,8 +466,10 @@ class ConstraintCore:
             ``(mask, fallback)``: bool ``[B, A]``, a copy, and bool ``[B]``, True
             where no action was allowed and the joint rule chose the mask.
         """
-        m = self.minterm if minterm is None else self._check_minterm(minterm)
-        index = self.joint() * len(self.minterms) + m
+        index = self.joint()
+        if len(self.minterms) > 1:
+            index *= len(self.minterms)
+            index += self.minterm if minterm is None else self._check_minterm(minterm)
         return self._mask_table[index], self._stuck_table[index]
 
     def check_actions(self, actions: Any) -> np.ndarray:
@@ -464,21 +479,94 @@ class ConstraintCore:
             ConstraintError: If an action is not an integer, is out of range, or
                 there is not one action per row.
         """
-        array = np.asarray(actions)
-        if array.dtype.kind not in "iu" or array.shape not in ((self.batch_size,), ()) \
-                or (array.shape == () and self.batch_size != 1):
-            raise ConstraintError(
-                f"actions must be integers, one per env ({self.batch_size}), got "
-                f"{_describe(actions)}; expected action indices in [0, {self.num_actions})."
-            )
-        array = array.reshape(self.batch_size).astype(np.int64, copy=False)
-        if array.min() < 0 or array.max() >= self.num_actions:
+        array = actions
+        if type(array) is not np.ndarray or array.dtype != np.int64 \
+                or array.shape != (self.batch_size,):
+            array = np.asarray(actions)
+            if array.dtype.kind not in "iu" or array.shape not in ((self.batch_size,), ()) \
+                    or (array.shape == () and self.batch_size != 1):
+                raise ConstraintError(
+                    f"actions must be integers, one per env ({self.batch_size}), got "
+                    f"{_describe(actions)}; expected action indices in [0, {self.num_actions})."
+                )
+            if array.dtype.kind == "u" and array.max() >= self.num_actions:  # before a cast
+                raise ConstraintError(
+                    f"action {int(array.max())} is out of range; expected an action index in "
+                    f"[0, {self.num_actions})."
+                )
+            array = array.reshape(self.batch_size).astype(np.int64, copy=False)
+        if (array.view(np.uint64) >= self.num_actions).any():  # negatives wrap to huge values
             bad = array[(array < 0) | (array >= self.num_actions)]
             raise ConstraintError(
                 f"action {int(bad[0])} is out of range; expected an action index in "
                 f"[0, {self.num_actions})."
             )
         return array
+
+    def step_one(self, action: int, next_minterm: int | None = None
+                 ) -> tuple[list[bool], float, float, bool]:
+        """:meth:`step` for a single row (``B == 1``), in plain Python.
+
+        The same tables and the same result as :meth:`step`, for a single env,
+        where NumPy's cost per call would dominate a step.
+
+        Args:
+            action: The action index, an int in ``[0, A)`` (checked).
+            next_minterm: The minterm of the observation the env returned (stored
+                for the next mask and step); ``None`` to keep the stored one.
+
+        Returns:
+            ``(violations, cost, penalty, terminate)``: per constraint whether it
+            was violated, their number, the sum of their penalties, and whether a
+            ``"full"`` constraint was violated.
+
+        Raises:
+            ConstraintError: If the core has more than one row, or the action is
+                not an int in ``[0, A)``.
+        """
+        if self.batch_size != 1:
+            raise ConstraintError(
+                f"step_one steps a single row; this core has {self.batch_size}: use step()."
+            )
+        if isinstance(action, bool) or not isinstance(action, (int, np.integer)) \
+                or not 0 <= action < self.num_actions:
+            raise ConstraintError(
+                f"action {action!r} is not an action index; expected an int in "
+                f"[0, {self.num_actions})."
+            )
+        if self._scalar is None:
+            self._scalar = (self._after.tolist(), self._violation.tolist(),
+                            self._step_penalty.tolist(), self._terminates.tolist(),
+                            self._offsets.tolist())
+        after, violates, penalties, ends, offsets = self._scalar
+        column = int(self.minterm[0]) * self.num_actions + int(action)
+        states = self.states[0].tolist()
+        violations, penalty, terminate = [], 0.0, False
+        for i, q in enumerate(states):
+            index = offsets[i] + q * self._row_stride + column
+            states[i] = after[index]
+            violations.append(violates[index])
+            penalty += penalties[index]
+            terminate = terminate or ends[index]
+        self.states[0] = states
+        cost = sum(violations)
+        if cost:
+            self.counts[0] += violations
+        if next_minterm is not None:
+            if not 0 <= next_minterm < len(self.minterms):
+                raise ConstraintError(
+                    f"next_minterm must be in [0, {len(self.minterms)}), got {next_minterm!r}."
+                )
+            self.minterm[0] = next_minterm
+        return violations, float(cost), penalty, terminate
+
+    def mask_one(self) -> tuple[np.ndarray, bool]:
+        """:meth:`mask` of a single row (``B == 1``): bool ``[A]`` (a copy) and the fallback."""
+        joint = 0
+        for q, stride in zip(self.states[0].tolist(), self._strides.tolist(), strict=True):
+            joint += q * stride
+        index = joint * len(self.minterms) + int(self.minterm[0])
+        return self._mask_table[index].copy(), bool(self._stuck_table[index])
 
     def step(
         self,
@@ -505,29 +593,30 @@ class ConstraintCore:
             ConstraintError: If an action is not an integer in ``[0, A)``.
         """
         actions = self.check_actions(actions)
-        rows = self._check_rows(rows)
-        m = self.minterm if minterm is None else self._check_minterm(minterm)
-        num_m = len(self.minterms)
-        index = self._next_offsets + (self.states * num_m + m[:, None]) * self.num_actions \
-            + actions[:, None]
-        entered = self._next[index]
-        flat = entered + self._state_offsets
-        violation = self._accepting[flat]
-        penalty = np.where(violation, self._penalty[flat], 0.0)
-        after = np.where(violation & self._partial, self._starts, entered)
         if rows is not None:
+            rows = self._check_rows(rows)
+        index = self.states * self._row_stride
+        index += self._offsets
+        if len(self.minterms) == 1:
+            index += actions[:, None]
+        else:
+            m = self.minterm if minterm is None else self._check_minterm(minterm)
+            index += (m * self.num_actions + actions)[:, None]
+        violation = self._violation[index]
+        penalty = self._step_penalty[index].sum(1)
+        terminate = self._terminates[index].any(1) if self._any_full \
+            else np.zeros(self.batch_size, dtype=bool)
+        if rows is None:
+            self.states[:] = self._after[index]
+        else:
             violation &= rows[:, None]
             penalty[~rows] = 0.0
-            after = np.where(rows[:, None], after, self.states)
-        self.states[:] = after
+            terminate &= rows
+            self.states[rows] = self._after[index[rows]]
         self.counts += violation
         if next_minterm is not None:
             self.observe(next_minterm, rows)
-        terminate = (violation & self._full).any(1) if self._any_full \
-            else np.zeros(self.batch_size, dtype=bool)
-        return StepResult(violation, violation.sum(1).astype(np.float64), penalty.sum(1),
-                          terminate)
-
+        return StepResult(violation, violation.sum(1, dtype=np.float64), penalty, terminate)
 
 def _describe(value: Any) -> str:
     if isinstance(value, np.ndarray):

@@ -201,53 +201,62 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"({info['action_mask']!r}); expected an env without its own mask, which this "
                 "wrapper would overwrite."
             )
-        self.core.reset(minterm=self.core.labels_of(observation))
+        self.core.reset(minterm=self._labels(observation))
         info = dict(info)
-        self._report(info, np.zeros((1, len(self.core.names)), dtype=bool), 0.0)
+        self._report(info, [False] * len(self.core.names), 0.0)
         return self._observation(observation), info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env and the DFAs; ``info`` reports the violations and the next mask."""
         index = self._index(action)
         observation, reward, terminated, truncated, info = self.env.step(action)
-        result = self.core.step(index, next_minterm=self.core.labels_of(observation))
-        if self.shaping and result.penalty[0]:
-            reward = reward + float(result.penalty[0])
-        if result.terminate[0]:
+        labels = self._labels(observation)
+        violations, cost, penalty, terminate = self.core.step_one(
+            index, None if labels is None else int(labels[0]))
+        if self.shaping and penalty:
+            reward = reward + penalty
+        if terminate:
             terminated = True
         info = dict(info)
-        self._report(info, result.violation, float(result.cost[0]))
+        self._report(info, violations, cost)
         return self._observation(observation), reward, terminated, truncated, info
 
-    def _index(self, action: Any) -> np.ndarray:
+    def _labels(self, observation: Any) -> np.ndarray | None:
+        """The minterm of the observation's labels (``None`` for action-only constraints)."""
+        return self.core.labels_of(observation) if self.core.propositions else None
+
+    def _index(self, action: Any) -> int:
         """The action's index in ``[0, n)``, checked before the env sees it."""
-        array = np.asarray(action)
-        if array.shape != () or array.dtype.kind not in "iu":
-            raise ConstraintError(
-                f"{type(self).__name__}: the action {action!r} is not an integer action of "
-                f"{self.env.action_space!r}; expected one int in "
-                f"[{self._first}, {self._first + self.core.num_actions})."
-            )
-        index = int(array) - self._first
+        if type(action) is int or isinstance(action, np.integer):
+            value = int(action)
+        else:
+            array = np.asarray(action)
+            if array.shape != () or array.dtype.kind not in "iu":
+                raise ConstraintError(
+                    f"{type(self).__name__}: the action {action!r} is not an integer action of "
+                    f"{self.env.action_space!r}; expected one int in "
+                    f"[{self._first}, {self._first + self.core.num_actions})."
+                )
+            value = int(array)
+        index = value - self._first
         if not 0 <= index < self.core.num_actions:
             raise ConstraintError(
-                f"{type(self).__name__}: the action {int(array)} is out of range; expected an "
+                f"{type(self).__name__}: the action {value} is out of range; expected an "
                 f"action of {self.env.action_space!r}, in "
                 f"[{self._first}, {self._first + self.core.num_actions})."
             )
-        return np.array([index], dtype=np.int64)
+        return index
 
-    def _report(self, info: dict[str, Any], violation: np.ndarray, cost: float) -> None:
-        mask, fallback = self.core.mask()
-        self._mask, self._fallback = mask[0], bool(fallback[0])
+    def _report(self, info: dict[str, Any], violations: list[bool], cost: float) -> None:
+        self._mask, self._fallback = self.core.mask_one()
         info["action_mask"] = self._mask.astype(np.int8)
         info["action_mask_fallback"] = self._fallback
         info["cost"] = cost
-        states, counts = self.core.states[0], self.core.counts[0]
+        states, counts = self.core.states[0].tolist(), self.core.counts[0].tolist()
         info["constraints"] = {
-            name: {"violation": bool(violation[0, i]), "violations": int(counts[i]),
-                   "state": int(states[i])}
-            for i, name in enumerate(self.core.names)
+            name: {"violation": violation, "violations": count, "state": state}
+            for name, violation, count, state in zip(self.core.names, violations, counts, states,
+                                                      strict=True)
         }
 
     def _observation(self, observation: Any) -> Any:
