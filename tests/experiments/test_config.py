@@ -75,7 +75,7 @@ def test_overrides_and_lists():
         ({"method": "dfa-twohot"}, ["method", "'dfa-twohot'", "baseline"]),
         ({"loss": "huber"}, ["loss", "'huber'", "smooth_l1"]),
         ({"reset": "soft"}, ["reset", "partial"]),
-        ({"log": "wandb"}, ["log", "csv"]),
+        ({"log": "comet"}, ["log", "csv", "mlflow"]),
         ({"batch_size": 0}, ["batch_size", ">= 1"]),
         ({"seed": -1}, ["seed"]),
         ({"lr": 0.0}, ["lr"]),
@@ -156,7 +156,7 @@ def _other_value(name, value):
                "log": "none", "run_name": "my-run", "max_grad_norm": 3.0, "output_dir": "x",
                "preset": "mine", "num_workers": 2, "eps_end": 0.05, "gamma": 0.5, "gae_lambda": 0.5,
                "repeat_action_probability": 0.5, "penalty": -3.0, "eps_start": 0.5,
-               "buffer_size": 200_000, "frames_per_batch": 16}
+               "buffer_size": 200_000, "frames_per_batch": 16, "actions": ("n", "l", "r")}
     if name in special:
         return special[name]
     if isinstance(value, bool):
@@ -181,7 +181,7 @@ def test_every_setting_has_one_flat_name_and_one_home():
         # the value lands in exactly one section (or in the common part), under its own name
         assert moved in (["common"], [k for k in SECTIONS if hasattr(getattr(changed, k), name)])
         assert changed.value(name) == _other_value(name, default.value(name))
-        assert changed.to_dict()[name] == changed.value(name) or name == "constraints"
+        assert changed.to_dict()[name] == changed.value(name) or name in ("constraints", "actions")
         homes[name] = moved[0]
     assert homes["batch_size"] == "dqn" and homes["ppo_epochs"] == "ppo"
     assert homes["lagrange_kp"] == "lagrangian" and homes["frame_skip"] == "atari"

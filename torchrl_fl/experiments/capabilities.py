@@ -2,8 +2,9 @@
 
 The library's matrix has four axes (constraint kind, actor, env stack,
 collection); the application adds a fifth, :data:`RECIPES`: the DQN and PPO
-recipes on discrete actions, the continuous-control recipes on a Gymnasium
-MuJoCo game's Box actions (PPO with a ``TanhNormal`` actor, SAC), and their
+recipes on discrete actions (MinAtar, the ALE, or any Gymnasium env with Discrete
+actions: a ``single``, ``batched`` or ``parallel`` stack), the continuous-control
+recipes on a Gymnasium MuJoCo game's Box actions (PPO with a ``TanhNormal`` actor, SAC), and their
 Lagrangian forms (``method="lagrangian"``). A MuJoCo game's stack is ``single``
 (one env) or ``vector`` (a ``SyncVectorEnv``); its enforcement
 (``method="masked"``) is the projection inside that stack
@@ -57,12 +58,17 @@ _GAME_STACKS = ("minatar", "ale-pixels", "ale-ram")
 
 #: The application's refused regions, after the library's (:data:`torchrl_fl.capabilities.RULES`).
 RULES: tuple[Rule, ...] = library.RULES + (
-    Rule(Refused("The recipes train MinAtar and ALE games (their alphabets come from the "
-                 "games' action meanings, their networks read [10, 10, C] grids or 84x84 "
-                 "frames): use a game='MinAtar/...' or 'ALE/...' id; a recipe batches its "
-                 "envs itself (num_envs, parallel_envs).",
-                 error="Cannot read the action meanings"),
-         axes={"stack": _GENERIC, "recipe": _DISCRETE}),
+    Rule(Refused("A Gymnasium env outside MinAtar and the ALE is trained as one env "
+                 "(single), as num_envs envs in gymnasium's SyncVectorEnv with autoreset "
+                 "disabled, reset row by row through _reset (batched), or in subprocesses with "
+                 "parallel_envs=True (parallel): a recipe batches its envs itself."),
+         axes={"stack": ("serial", "vector"), "recipe": _DISCRETE}),
+    Rule(Refused("The labelers read MinAtar, ALE and MuJoCo states only: on another Gymnasium "
+                 "env the constraints are action-only, presets over its action names "
+                 "(actions=...) or NAME=PATTERN regexes.",
+                 error="is state-conditioned on the labels of"),
+         axes={"kind": ("state-conditioned", "mixed"), "stack": ("single", "batched", "parallel"),
+               "recipe": _DISCRETE}),
     Rule(Refused("The recipes observe ALE games on the screen (84x84 frames for the Nature "
                  "DQN network) and have no setting for RAM observations; a state-conditioned "
                  "ALE preset reads its labels from the RAM beside the frames."),

@@ -79,9 +79,10 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +98,7 @@ __all__ = [
     "ConfigError", "DQNSettings", "LagrangianSettings", "OutputSettings", "PPOSettings",
     "SACSettings",
     "TrainConfig", "check_bool", "check_choice", "check_float", "check_int", "config_differences",
+    "LOGGER_PACKAGES", "check_allows_actions", "check_logger", "constraint_spec", "parse_actions",
 ]
 
 #: The names of the training methods (:mod:`torchrl_fl.experiments.methods`).
@@ -109,8 +111,9 @@ COLLECTORS: tuple[str, ...] = ("local", "ray")
 ALGOS: tuple[str, ...] = ("dqn", "ppo", "sac")
 #: ``DQNLoss`` distance losses: mean absolute error, Huber, mean squared error.
 LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "l2")
-#: Loggers: TorchRL's ``CSVLogger``, ``TensorboardLogger`` (needs tensorboard), or none.
-LOGGERS: tuple[str, ...] = ("csv", "tensorboard", "none")
+#: Loggers: TorchRL's ``CSVLogger``, ``TensorboardLogger`` (needs tensorboard),
+#: ``WandbLogger`` (needs wandb), ``MLFlowLogger`` (needs mlflow), or none.
+LOGGERS: tuple[str, ...] = ("csv", "tensorboard", "wandb", "mlflow", "none")
 #: Monitor reset modes (see the Semantics page of the docs).
 RESETS: tuple[str, ...] = ("full", "partial", "none")
 #: Potential-based shaping over DFA states (:class:`~torchrl_fl.transforms.PotentialShaping`).
@@ -121,6 +124,8 @@ POTENTIAL_CHOICES: tuple[str, ...] = ("none", "distance", "learned")
 MAX_SEED: int = 2**31 - 1
 
 _GAME_ID = re.compile(r"(?:[A-Za-z0-9_.-]+/)?[A-Za-z0-9_.-]+-v\d+")
+#: A custom constraint's name and an action's name: letters, digits, ``_`` and ``-``.
+_NAME = re.compile(r"[A-Za-z0-9_-]+")
 _DEVICE = re.compile(r"cpu|cuda(?::\d+)?|mps")
 
 
@@ -191,9 +196,140 @@ def check_choice(name: str, value: Any, choices: tuple[str, ...], *, what: str) 
         raise ConfigError(f"{setting(name, value)} is not {what}; expected one of {choices}.")
 
 
+def constraint_spec(entry: str) -> tuple[str, str | None]:
+    """A ``constraints`` entry as ``(name, pattern)``: a preset name, or ``NAME=PATTERN``.
+
+    A preset name has no ``=``; ``NAME=PATTERN`` is a custom constraint, the
+    prohibited action sequences as a regex over the game's action symbols
+    (:mod:`torchrl_fl.automata.regex`), split at the first ``=``.
+
+    Args:
+        entry: One entry of :attr:`TrainConfig.constraints`.
+
+    Returns:
+        ``(name, None)`` for a preset, ``(name, pattern)`` for a custom constraint.
+
+    Raises:
+        ConfigError: If ``entry`` is not a string, or a custom constraint's name is
+            not a plain name or its pattern is empty.
+
+    Example:
+        >>> constraint_spec("no-1d-dithering")
+        ('no-1d-dithering', None)
+        >>> constraint_spec("no-dither=.* (left right){2}")
+        ('no-dither', '.* (left right){2}')
+    """
+    if not isinstance(entry, str):
+        raise ConfigError(f"Constraint {entry!r} must be a string: a preset name or "
+                          "NAME=PATTERN (a regex over the game's action names).")
+    if "=" not in entry:
+        return entry, None
+    name, pattern = (part.strip() for part in entry.split("=", 1))
+    if not _NAME.fullmatch(name):
+        raise ConfigError(f"Constraint {entry!r}: the name {name!r} before '=' must be a plain "
+                          "name (letters, digits, '_', '-'), e.g. 'no-dither=.* (l r){2}'.")
+    if not pattern:
+        raise ConfigError(f"Constraint {entry!r} has an empty pattern after '=': expected "
+                          "NAME=PATTERN, a regex over the game's action names.")
+    return name, pattern
+
+
+def parse_actions(actions: str | Sequence[str]) -> tuple[str, ...]:
+    """Action names as a tuple, from ``"left,right"``, ``["left", "right"]`` or ``["left,right"]``.
+
+    Args:
+        actions: Names separated by commas, or a sequence of them (each may hold commas).
+
+    Returns:
+        The names, in order.
+
+    Raises:
+        ConfigError: If a name is empty or not made of letters, digits, ``_`` and ``-``.
+
+    Example:
+        >>> parse_actions("noop, left,right")
+        ('noop', 'left', 'right')
+    """
+    given = (actions,) if isinstance(actions, str) else actions
+    if not isinstance(given, (list, tuple)) or not all(isinstance(a, str) for a in given):
+        raise ConfigError(f"{setting('actions', actions)} must be action names, e.g. "
+                          "('left', 'right') or 'left,right'.")
+    names = tuple(n.strip() for part in given for n in part.split(","))
+    bad = [n for n in names if not _NAME.fullmatch(n)]
+    if bad or not names:
+        raise ConfigError(f"{setting('actions', actions)} has the action name "
+                          f"{bad[0] if bad else ''!r}: expected names of letters, digits, '_' "
+                          "and '-', one per action, e.g. 'left,right'.")
+    return names
+
+
+def check_allows_actions(name: str, pattern: str | None, dfa: Any) -> None:
+    """Refuse a constraint that no action sequence escapes from its start.
+
+    A pattern that matches the empty word (``.*``) counts every episode as
+    violating before it starts, and one whose start state is a dead end
+    (``l|r`` over ``l r``) leaves no allowed action: the masks would fall back
+    to all actions at every step, so such a constraint is a mistake.
+
+    Args:
+        name: The constraint's name, for the message.
+        pattern: Its regex, for the message.
+        dfa: Its :class:`~torchrl_fl.automata.DFA`.
+
+    Raises:
+        ConfigError: If the DFA's start is accepting or a dead end.
+
+    Example:
+        >>> from torchrl_fl.automata import compile_regex
+        >>> check_allows_actions("all", "l|r", compile_regex("l|r", ["l", "r"]))
+        Traceback (most recent call last):
+        ...
+        torchrl_fl.experiments.config.ConfigError: Constraint 'all' ('l|r') allows no action: \
+every action sequence from the start violates it; expected a regex of the sequences to prohibit, \
+e.g. '.* (l r){2}'.
+    """
+    what = f"Constraint {name!r}" + ("" if pattern is None else f" ({pattern!r})")
+    if dfa.start in dfa.accepting:
+        raise ConfigError(f"{what} matches the empty word: every episode would violate it "
+                          "before its first action; expected a regex of the sequences to "
+                          "prohibit, e.g. '.* (l r){2}'.")
+    if dfa.start in dfa.dead_ends():
+        raise ConfigError(f"{what} allows no action: every action sequence from the start "
+                          "violates it; expected a regex of the sequences to prohibit, e.g. "
+                          "'.* (l r){2}'.")
+
+
+#: ``log`` -> the package its TorchRL logger imports, and how to install it.
+LOGGER_PACKAGES: dict[str, tuple[str, str]] = {
+    "tensorboard": ("tensorboard", "pip install 'torchrl_fl[tensorboard]'"),
+    "wandb": ("wandb", "pip install wandb"),
+    "mlflow": ("mlflow", "pip install mlflow"),
+}
+
+
+def check_logger(log: str) -> None:
+    """Refuse a logger whose package is not installed (before a run folder is touched).
+
+    Args:
+        log: A value of ``config.output.log`` (:data:`LOGGERS`).
+
+    Raises:
+        ConfigError: If the logger's package (:data:`LOGGER_PACKAGES`) cannot be
+            imported; the message names it and how to install it.
+
+    Example:
+        >>> check_logger("csv")
+    """
+    if log not in LOGGER_PACKAGES:
+        return
+    package, install = LOGGER_PACKAGES[log]
+    if importlib.util.find_spec(package) is None:
+        raise ConfigError(f"{setting('log', log)} needs the {package} package, which is not "
+                          f"installed ({install}); use {setting('log', 'csv')} otherwise.")
+
+
 def _constraint_names() -> tuple[str, ...]:
-    """The preset constraint names (the choices of ``constraints``): the discrete games', the
-    state-conditioned ones, and the MuJoCo games' (over action partitions)."""
+    """The preset constraint names: the discrete games', state-conditioned and MuJoCo ones."""
     from torchrl_fl.automata import presets
 
     conditioned = presets.state_conditioned_names()
@@ -333,7 +469,10 @@ class OutputSettings:
     checkpoint_every_frames: int = 50_000
     """Agent steps between checkpoints (and one at the end)."""
     log: str = option("csv", choices=LOGGERS)
-    """Logger: csv (TorchRL CSVLogger), tensorboard (needs the tensorboard package) or none."""
+    """Logger of the training metrics, in the run folder's logs/: csv (TorchRL's CSVLogger),
+    tensorboard (TensorboardLogger, the [tensorboard] extra), wandb (WandbLogger, offline, needs
+    the wandb package), mlflow (MLFlowLogger, a file store in logs/mlruns, needs the mlflow
+    package) or none."""
     log_every_frames: int = 5_000
     """Agent steps between two rows of training metrics."""
 
@@ -401,13 +540,13 @@ def _check_output(s: OutputSettings) -> None:
 
 #: The flat settings in the order :meth:`TrainConfig.to_dict` writes them (as files always had).
 _FILE_ORDER: tuple[str, ...] = (
-    "algo", "game", "constraints", "method", "preset", "seed", "total_frames",
+    "algo", "game", "constraints", "actions", "method", "preset", "seed", "total_frames",
     "frames_per_batch", "num_envs", "parallel_envs", "num_workers", "collector", "device",
     "num_threads", "compile", "lr", "gamma", "loss", "double_dqn", "max_grad_norm", "batch_size",
     "buffer_size", "init_random_frames", "train_every", "target_update_frames", "eps_start",
     "eps_end", "eps_frames", "ppo_epochs", "num_minibatches", "clip_epsilon", "gae_lambda",
-    "entropy_coef", "value_coef", "anneal_lr", "tau", "alpha_init", "hidden_size", "penalty", "reset", "history_k",
-    "embedding_dim", "enforce_train", "lookahead", "potential", "cost_budget",
+    "entropy_coef", "value_coef", "anneal_lr", "tau", "alpha_init", "hidden_size", "penalty",
+    "reset", "history_k", "embedding_dim", "enforce_train", "lookahead", "potential", "cost_budget",
     "lagrange_method", "lagrange_lr", "lagrange_kp", "lagrange_kd", "frame_stack",
     "frame_skip", "repeat_action_probability", "noop_max", "reward_clip", "output_dir",
     "run_name", "checkpoint_every_frames", "checkpoint_buffer", "log", "log_every_frames",
@@ -447,9 +586,14 @@ class TrainConfig:
     """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``), an Atari game
     (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network) or a
     Gymnasium MuJoCo game with Box actions (``HalfCheetah-v5``; PPO or SAC)."""
-    constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names)
-    """Distinct preset constraint names (see ``torchrl-fl constraints list``); monitored in every
-    method."""
+    constraints: tuple[str, ...] = option(("no-1d-dithering",), metavar="NAME[=PATTERN]")
+    """Distinct constraints, monitored in every method: preset names (see ``torchrl-fl
+    constraints list``) or NAME=PATTERN, a regex over the game's action names (``'no-dither=.*
+    (left right){2}'``)."""
+    actions: tuple[str, ...] | None = option(None, metavar="NAME")
+    """The names (symbols) of the game's actions, one per action of its Discrete space, in order,
+    comma- or space-separated (``left,right`` for CartPole-v1); None reads the env's own action
+    meanings (ALE and MinAtar games declare them)."""
     method: str = option(BASELINE.name, choices=METHODS)
     """One of METHODS: baseline (no shaping, no augmentation), no-augmentation (shaping only),
     action-history, dfa-onehot, dfa-embedding (all three with shaping)."""
@@ -548,6 +692,7 @@ class TrainConfig:
         """Check the common settings, then what spans sections."""
         _check_constraints(self)
         _check_common(self)
+        _check_actions(self)
         _check_across_sections(self)
 
     # ------------------------------------------------------------ derived
@@ -567,7 +712,7 @@ class TrainConfig:
         if self.output.run_name is not None:
             return self.output.run_name
         game = slug(self.game)
-        constraints = "+".join(self.constraints) or "none"
+        constraints = "+".join(constraint_spec(c)[0] for c in self.constraints) or "none"
         method = self.method if self.algo == "dqn" else f"{self.algo}-{self.method}"
         return f"{game}__{method}__{constraints}__s{self.seed}"
 
@@ -607,6 +752,8 @@ class TrainConfig:
             values.update({f.name: getattr(section_, f.name)
                            for f in dataclasses.fields(section_)})
         values["constraints"] = list(self.constraints)
+        if self.actions is not None:
+            values["actions"] = list(self.actions)
         return {name: values[name] for name in _FILE_ORDER}
 
     @classmethod
@@ -691,12 +838,31 @@ def _check_constraints(c: TrainConfig) -> None:
             f"e.g. ({c.constraints!r},)."
         )
     object.__setattr__(c, "constraints", tuple(c.constraints))
-    repeated = sorted({name for name in c.constraints if c.constraints.count(name) > 1})
+    names = [constraint_spec(entry)[0] for entry in c.constraints]
+    repeated = sorted({name for name in names if names.count(name) > 1})
     if repeated:
         raise ConfigError(
             f"constraints={c.constraints!r} names {repeated[0]!r} more than once: expected "
-            "distinct preset names (a repeated constraint would be penalized twice)."
+            "distinct names (a repeated constraint would be penalized twice)."
         )
+    presets = set(_constraint_names())
+    for entry in c.constraints:
+        name, pattern = constraint_spec(entry)
+        if pattern is not None and name in presets:
+            raise ConfigError(f"Constraint {entry!r} is named like the preset {name!r}: give "
+                              "the regex another name.")
+
+
+def _check_actions(c: TrainConfig) -> None:
+    """Turn ``actions`` into a tuple of names (``"l,r"`` and ``("l", "r")`` alike) and check it."""
+    if c.actions is None:
+        return
+    names = parse_actions(c.actions)
+    if is_box_game(c.game):
+        raise ConfigError(f"{setting('actions', names)} names discrete actions, but "
+                          f"{c.game!r} has Box actions: leave actions out (its presets partition "
+                          "the action box themselves).")
+    object.__setattr__(c, "actions", names)
 
 
 def _check_common(c: TrainConfig) -> None:

@@ -2,8 +2,17 @@
 
 :func:`make_env` builds one TorchRL env for a game, with a
 :class:`~torchrl_fl.transforms.ConstraintMonitor` per constraint;
-:func:`make_constraints` builds a run's constraints from its preset names.
-(The networks are built by :mod:`torchrl_fl.experiments.agents`.)
+:func:`make_constraints` builds a run's constraints from its preset names and
+``NAME=PATTERN`` regexes. (The networks are built by :mod:`torchrl_fl.experiments.agents`.)
+
+**Any discrete Gymnasium env.** Besides MinAtar and ALE games, any registered
+env with a ``Discrete`` action space and flat vector observations
+(``CartPole-v1``, ``Acrobot-v1``, ``LunarLander-v3``) gets the same stack: a
+``GymEnv`` (one env), TorchRL's ``GymWrapper`` around gymnasium's
+``SyncVectorEnv`` with autoreset disabled (several), or ``ParallelEnv``;
+float64 observations become float32 (``DoubleToFloat``). Its alphabet comes
+from the action names of the run (``actions``) when the env declares no
+meanings (:func:`~torchrl_fl.experiments.game_ids.game_alphabet`).
 
 **The stack.** Per env sits only what must see the gymnasium env: the
 ``GymEnv`` (categorical actions, so replay buffers store action indices) and,
@@ -77,12 +86,18 @@ from torchrl.envs import (
 
 from torchrl_fl.automata import ActionAlphabet, Propositions, presets
 from torchrl_fl.constraint import Constraint
-from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig, check_choice, check_int
+from torchrl_fl.experiments.config import (
+    METHODS,
+    ConfigError,
+    TrainConfig,
+    check_allows_actions,
+    check_choice,
+    check_int,
+    constraint_spec,
+)
 from torchrl_fl.experiments.flags import setting
+from torchrl_fl.experiments.game_ids import discrete_action_count, game_alphabet
 from torchrl_fl.experiments.methods import BASELINE, get_method
-from torchrl_fl.games import labelings
-from torchrl_fl.games.envs import alphabet_for, register_envs_for
-from torchrl_fl.games.minatar_env import MinAtarEnv
 from torchrl_fl.experiments.mujoco import (
     box_base_env,
     check_box_constraints,
@@ -90,6 +105,9 @@ from torchrl_fl.experiments.mujoco import (
     is_box_game,
     make_box_constraints,
 )
+from torchrl_fl.games import labelings
+from torchrl_fl.games.envs import alphabet_for, register_envs_for
+from torchrl_fl.games.minatar_env import MinAtarEnv
 from torchrl_fl.transforms import (
     ActionHistory,
     ConstraintMonitor,
@@ -98,10 +116,20 @@ from torchrl_fl.transforms import (
     make_labeler,
 )
 
-__all__ = ["check_device", "check_game", "check_observation", "is_atari", "make_constraints",
-           "make_env"]
+__all__ = ["check_device", "check_game", "check_observation",
+           "is_atari", "is_game", "make_constraints", "make_env"]
 
 logger = logging.getLogger(__name__)
+
+def is_game(game: str) -> bool:
+    """Whether ``game`` is a MinAtar or ALE id (a game whose env declares its action meanings).
+
+    Example:
+        >>> is_game("MinAtar/Breakout-v1"), is_game("CartPole-v1")
+        (True, False)
+    """
+    return game.startswith(("ALE/", "MinAtar/"))
+
 
 def is_atari(game: str) -> bool:
     """Whether ``game`` is an ALE id (``ALE/...``) rather than a MinAtar one.
@@ -172,13 +200,20 @@ def _observation_shape(game: str) -> tuple[int, ...]:
 
 
 def check_observation(game: str, shape: Sequence[int]) -> None:
-    """Refuse a non-ALE game whose observations the MinAtar network cannot read."""
+    """Refuse a non-ALE game whose observations neither the MinAtar network nor an MLP reads.
+
+    A flat vector ``[D]`` (``CartPole-v1``'s) gets an MLP; any other shape outside
+    the ``ALE/`` namespace gets the MinAtar network, which expects ``[10, 10, C]``.
+    """
     shape = tuple(int(n) for n in shape)
-    if not is_atari(game) and (len(shape) != 3 or shape[:2] != (10, 10)):
+    if is_atari(game) or len(shape) == 1 and not game.startswith("MinAtar/"):
+        return
+    if len(shape) != 3 or shape[:2] != (10, 10):
         raise ConfigError(
             f"{setting('game', game)} has observations of shape {shape}, but a game outside "
-            "the ALE/ namespace gets the MinAtar network, which expects [10, 10, C]; for an "
-            "Atari game use its ALE/ id (e.g. 'ALE/Breakout-v5')."
+            "the ALE/ namespace gets the MinAtar network, which expects [10, 10, C] (or an "
+            "MLP, which expects a flat vector [D]); for an Atari game use its ALE/ id (e.g. "
+            "'ALE/Breakout-v5')."
         )
 
 
@@ -208,6 +243,11 @@ def check_game(game: str) -> None:
     if is_box_game(game):  # a Gymnasium MuJoCo id: the continuous recipes' MLPs read it
         check_box_game(game)
         return
+    if not is_game(game):  # any other Gymnasium id: Discrete actions (the alphabet: actions=)
+        if discrete_action_count(game) is None:
+            game_alphabet(game)  # a GameError naming its action space
+        check_observation(game, _observation_shape(game))
+        return
     _alphabet(game)  # a ValueError naming an unknown game
     register_envs_for(game)  # its emulator, or an error naming the extra to install
     if not is_atari(game):
@@ -224,54 +264,85 @@ def make_constraints(
     *,
     penalty: float = 0.0,
     reset: str = "partial",
+    actions: Sequence[str] | None = None,
 ) -> list[Constraint]:
-    """The preset constraints of a run, over the game's own action alphabet.
+    """The constraints of a run (presets and ``NAME=PATTERN`` regexes) over the game's alphabet.
 
     Args:
         config: A :class:`~torchrl_fl.experiments.config.TrainConfig` (its
-            ``game``, ``constraints``, ``penalty`` and ``reset`` are used; the
-            other arguments must be left out), or a game id.
-        names: Preset names, when ``config`` is a game id.
+            ``game``, ``constraints``, ``actions``, ``penalty`` and ``reset`` are
+            used; the other arguments must be left out), or a game id.
+        names: Preset names or ``NAME=PATTERN`` entries, when ``config`` is a game id.
         penalty: Shaping reward per violation, when ``config`` is a game id.
         reset: Reset mode, when ``config`` is a game id.
+        actions: The game's action names, when ``config`` is a game id whose env
+            declares no action meanings (``("left", "right")`` for ``CartPole-v1``).
 
     Returns:
-        One :class:`~torchrl_fl.constraint.Constraint` per name, in order.
+        One :class:`~torchrl_fl.constraint.Constraint` per entry, in order.
 
     Raises:
         ValueError: If the game or a preset name is unknown, a name is given
-            twice, or a preset does not apply to the game (its actions do not
+            twice, a preset does not apply to the game (its actions do not
             fit, or a state-conditioned preset reads another game's labels:
-            :func:`torchrl_fl.automata.presets.check_applies`).
+            :func:`torchrl_fl.automata.presets.check_applies`), a regex does
+            not parse (the message gives the position) or names an action the
+            alphabet lacks (the message lists the alphabet), a regex allows no
+            action (:func:`~torchrl_fl.experiments.config.check_allows_actions`), or
+            ``actions`` does not fit the env
+            (:func:`~torchrl_fl.experiments.game_ids.game_alphabet`).
 
     Example:
         >>> [c.name for c in make_constraints("MinAtar/Breakout-v1", ["no-1d-dithering"])]
         ['no-1d-dithering']
         >>> make_constraints(TrainConfig(penalty=-5.0))[0].penalty
         -5.0
+        >>> c, = make_constraints("CartPole-v1", ["no-dither=.* (left right){2}"],
+        ...                       actions=("left", "right"))
+        >>> c.name, c.num_states
+        ('no-dither', 5)
     """
     if isinstance(config, TrainConfig):
-        if names is not None:
-            raise ConfigError("make_constraints(config) takes no names; they come from config.")
+        if names is not None or actions is not None:
+            raise ConfigError("make_constraints(config) takes no names or actions; they come "
+                              "from config.")
         game, names, penalty, reset = config.game, config.constraints, config.penalty, config.reset
+        actions = config.actions
     else:
         game = config
         if names is None:
             raise ConfigError(f"make_constraints({game!r}) needs the preset names.")
     names = tuple(names)
-    repeated = sorted({n for n in names if names.count(n) > 1})
+    specs = [constraint_spec(entry) for entry in names]
+    given = [name for name, _ in specs]
+    repeated = sorted({n for n in given if given.count(n) > 1})
     if repeated:
         raise ConfigError(f"Constraint {repeated[0]!r} is named more than once in {list(names)}: "
-                          "expected distinct preset names.")
+                          "expected distinct names.")
     if is_box_game(game):  # presets over a partition of the action box
+        custom = [entry for entry, (_, pattern) in zip(names, specs, strict=True) if pattern]
+        if custom:
+            raise ConfigError(f"Constraint {custom[0]!r} is a regex over action names, but "
+                              f"{game!r} has Box actions: use its presets (over a partition of "
+                              "the action box).")
         return make_box_constraints(game, names, penalty=penalty, reset=reset)
-    alphabet = _alphabet(game)
-    for name in names:
+    for name, pattern in specs:  # unknown presets before any env is made
+        if pattern is None:
+            presets.check_applies(name, None)
+    alphabet = _alphabet(game) if actions is None and is_game(game) else game_alphabet(
+        game, actions)
+    return [_constraint(game, name, pattern, alphabet, penalty, reset) for name, pattern in specs]
+
+
+def _constraint(game: str, name: str, pattern: str | None, alphabet: ActionAlphabet,
+                penalty: float, reset: str) -> Constraint:
+    """A preset (``pattern=None``), checked to apply to the game, or a custom regex, checked."""
+    if pattern is None:
         presets.check_applies(name, game, alphabet, option="game")
-    return [
-        Constraint.from_preset(name, alphabet=alphabet, penalty=penalty, reset=reset)
-        for name in names
-    ]
+        return Constraint.from_preset(name, alphabet=alphabet, penalty=penalty, reset=reset)
+    c = Constraint.from_regex(name, pattern, alphabet, penalty=penalty, reset=reset)
+    check_allows_actions(name, pattern, c.dfa)
+    return c
 
 
 def _labeling(game: str, constraints: Sequence[Constraint]):
@@ -415,7 +486,7 @@ def make_env(
     """The training or evaluation env of a game, constraints monitored (see the module doc).
 
     Args:
-        game: A MinAtar, ALE or Gymnasium MuJoCo id (``"HalfCheetah-v5"``: Box actions).
+        game: A MinAtar, ALE, MuJoCo (Box actions) or other Gymnasium id (see the module doc).
         constraints: The constraints to monitor (any penalty they carry is
             applied only with ``shaping=True``).
         method: One of :data:`~torchrl_fl.experiments.config.METHODS`; only
@@ -539,7 +610,18 @@ def _check_stack(game: str, constraints: Sequence[Constraint], method: str, proj
                           "discrete actions: enforce them with the ConstraintEnforcer.")
     for name, value in sizes.items():
         check_int(name, value, low=1)
-    alphabet = _alphabet(game)
+    if is_game(game):
+        alphabet = _alphabet(game)
+    else:  # any other discrete env: the run's action names, which its constraints carry
+        count = discrete_action_count(game)
+        if count is None:
+            game_alphabet(game)  # a GameError naming its action space
+        alphabet = (constraints[0].alphabet if constraints
+                    else ActionAlphabet([f"a{i}" for i in range(count)]))
+        if alphabet.num_actions != count:
+            raise ConfigError(f"Constraint {constraints[0].name!r} is over "
+                              f"{alphabet.num_actions} actions {alphabet.action_symbols}, but "
+                              f"{game!r} has {count}; build it with make_constraints.")
     for c in constraints:
         if c.alphabet != alphabet:
             raise ConfigError(
@@ -562,7 +644,12 @@ def _batched(create: Callable[..., EnvBase], game: str, num_envs: int,
 
 
 def _observation_transforms(game: str, frame_stack: int) -> list[Transform]:
-    """Atari: 84x84 frames, ``frame_stack`` of them; MinAtar observations stay as they are."""
+    """Atari: 84x84 frames (``frame_stack`` of them); other envs: float64 becomes float32.
+
+    MinAtar observations stay as they are.
+    """
+    if not is_game(game):
+        return [DoubleToFloat()]
     if not is_atari(game):
         return []
     return [_Downsample(84), CatFrames(N=frame_stack, dim=-3, in_keys=["observation"])]

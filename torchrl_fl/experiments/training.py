@@ -36,9 +36,9 @@ flushes denormal floats to zero while the learner learns (Adam on CPU is several
 times faster; :func:`denormals_flushed`), not while the envs step: there a
 denormal is a value, e.g. the largest float below a cell's upper edge at 0, where
 the projection of Box actions puts an action (flushed, it becomes ``-0.0``, which
-is in the cell above). Both are restored afterwards. With ``num_workers >= 1`` collectors run in worker
-processes started with TorchRL's default ``spawn`` method, so scripts that
-train need the usual ``if __name__ == "__main__":`` guard.
+is in the cell above). Both are restored afterwards. With ``num_workers >= 1``
+collectors run in worker processes started with TorchRL's default ``spawn``
+method, so scripts that train need the usual ``if __name__ == "__main__":`` guard.
 
 The Lagrangian methods are a learner option: an :class:`EpisodeCostMultiplier`
 (one Lagrange multiplier per constraint, stepped on the violations per episode)
@@ -64,10 +64,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
-import importlib.util
 import io
 import logging
 import math
+import os
 import random
 import shutil
 import time
@@ -88,6 +88,7 @@ from torchrl_fl.experiments.config import (
     RESUMABLE_FIELDS,
     ConfigError,
     TrainConfig,
+    check_logger,
     config_differences,
 )
 from torchrl_fl.experiments.envs import (
@@ -118,6 +119,7 @@ __all__ = [
     "denormals_flushed",
     "env_kwargs",
     "make_collector",
+    "logged_hparams",
     "make_logger",
     "open_run",
     "planned_frames",
@@ -269,7 +271,7 @@ def _collect(config: TrainConfig, learner: Learner, factory: EnvFactory, env: En
     metrics = Metrics(run_dir / "metrics.csv", [c.name for c in constraints],
                       make_logger(config, run_dir), frames)
     if frames == 0 and metrics.logger is not None:
-        metrics.logger.log_hparams(config.to_dict())
+        metrics.logger.log_hparams(logged_hparams(config))
     count_keys = [c.count_key for c in constraints]
     collector = make_collector(config, factory, env, learner.policy)
     schedule = RunSchedule(config, metrics, frames, progress=progress, callback=callback)
@@ -589,24 +591,57 @@ def denormals_flushed() -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+def logged_hparams(config: TrainConfig) -> dict[str, int | float | str | bool]:
+    """The config as every TorchRL logger's ``log_hparams`` takes it: scalars and strings.
+
+    Lists (``constraints``, ``actions``) become comma-separated strings and ``None``
+    the string ``"None"`` (TensorBoard's hparams take int, float, str and bool only).
+
+    Example:
+        >>> logged_hparams(TrainConfig(constraints=("no-1d-dithering", "lr=.* l r")))["constraints"]
+        'no-1d-dithering,lr=.* l r'
+    """
+    def scalar(value: Any) -> int | float | str | bool:
+        if isinstance(value, (list, tuple)):
+            return ",".join(map(str, value))
+        return str(value) if value is None else value
+
+    return {name: scalar(value) for name, value in config.to_dict().items()}
+
+
 def make_logger(config: TrainConfig, run_dir: Path):
-    """The run's TorchRL logger (``config.output.log``: csv, tensorboard or none) in ``logs/``.
+    """The run's TorchRL logger (``config.output.log``), writing under ``run_dir/logs``.
+
+    ``csv``: TorchRL's ``CSVLogger`` (``logs/scalars/*.csv``); ``tensorboard``:
+    ``TensorboardLogger`` (event files in ``logs/``); ``wandb``: ``WandbLogger``
+    (files in ``logs/``; project ``$WANDB_PROJECT`` or ``torchrl_fl``, the run
+    named after the run folder; ``WANDB_MODE=offline`` keeps it local);
+    ``mlflow``: ``MLFlowLogger`` (``$MLFLOW_TRACKING_URI``, or a file store in
+    ``logs/mlruns``; the experiment named after the run folder); ``none``: no logger.
 
     Raises:
-        ConfigError: For ``log="tensorboard"`` without the tensorboard package.
+        ConfigError: If the logger's package is not installed
+            (:func:`~torchrl_fl.experiments.config.check_logger`).
     """
-    if config.output.log == "none":
+    log = config.output.log
+    if log == "none":
         return None
-    if config.output.log == "tensorboard":
-        try:
-            from torchrl.record.loggers.tensorboard import TensorboardLogger
+    check_logger(log)
+    if log == "tensorboard":
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
 
-            return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
-        except ImportError as err:
-            raise ConfigError(
-                "log='tensorboard' needs the tensorboard package (pip install tensorboard); "
-                "use log='csv' otherwise."
-            ) from err
+        return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
+    if log == "wandb":
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        return WandbLogger(exp_name=config.name, save_dir=str(run_dir / "logs"),
+                           project=os.environ.get("WANDB_PROJECT", "torchrl_fl"))
+    if log == "mlflow":
+        from torchrl.record.loggers.mlflow import MLFlowLogger
+
+        uri = os.environ.get("MLFLOW_TRACKING_URI") or (run_dir / "logs" / "mlruns").resolve(
+            ).as_uri()
+        return MLFlowLogger(exp_name=config.name, tracking_uri=uri)
     from torchrl.record.loggers.csv import CSVLogger
 
     return CSVLogger(exp_name="logs", log_dir=str(run_dir))
@@ -745,9 +780,7 @@ def open_run(config: TrainConfig, *, resume: bool) -> RunFolder:
     check_device(config.device)
     check_game(config.game)
     make_constraints(config)  # each preset fits the game's actions
-    if config.output.log == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
-        raise ConfigError(f"{setting('log', 'tensorboard')} needs the tensorboard package (pip "
-                          f"install tensorboard); use {setting('log', 'csv')} otherwise.")
+    check_logger(config.output.log)
     if config.collector == "ray":
         from torchrl_fl.experiments.ray_sweep import require_ray
 

@@ -16,10 +16,15 @@ help; a new field of ``TrainConfig`` is a ``train`` flag with no other edit.
   Figures 3-5.
 - ``torchrl-fl constraints list`` / ``constraints describe NAME --game ID``: the
   preset constraints, their DFAs (states, dead ends, shortest violating word),
-  as DOT or PNG.
-- ``torchrl-fl run``: the main job. On its defaults it trains ``baseline`` and
-  ``dfa-onehot`` on MinAtar Breakout under no-1D-dithering, evaluates both with
-  and without the enforcer, prints the table and writes the plot. Rerun in the
+  as DOT or PNG; ``describe 'NAME=PATTERN' --actions l,r`` (or ``--game``) does the
+  same for a custom regex.
+- ``torchrl-fl run``: the main job, on any Gymnasium env with Discrete actions
+  (``--game CartPole-v1 --actions left,right``; ALE and MinAtar games name their
+  actions themselves), with presets and ``NAME=PATTERN`` regexes as constraints
+  and TorchRL's CSV, TensorBoard, W&B or MLflow logger (``--log``). On its
+  defaults it trains ``baseline`` and ``dfa-onehot`` on MinAtar Breakout under
+  no-1D-dithering, evaluates both with and without the enforcer, prints the
+  table and writes the plot. Rerun in the
   same ``--output-dir`` it resumes; a job with other seeds, methods, frames or
   evaluation settings is refused there, and the results it would replace are kept.
 - ``torchrl-fl sweep STUDY.json``: a whole study (games x constraints x methods
@@ -149,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     Example:
         >>> ns = build_parser().parse_args(["constraints", "describe", "no-1d-dithering"])
         >>> ns.make(ns)
-        ConstraintsDescribeArgs(name='no-1d-dithering', game='MinAtar/Breakout-v1', dot=None, png=None)
+        ConstraintsDescribeArgs(name='no-1d-dithering', game=None, actions=None, dot=None, png=None)
     """  # noqa: E501
     parser = _Parser(prog=PROG, description=__doc__.split("\n\n")[0].replace("``", ""))
     add_options(parser, GlobalArgs)

@@ -10,9 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from torchrl_fl.automata import presets
 from torchrl_fl.errors import TorchrlFLError
-from torchrl_fl.experiments.config import METHODS, PRESETS, TrainConfig
+from torchrl_fl.experiments.config import LOGGERS, METHODS, PRESETS, TrainConfig
 from torchrl_fl.experiments.flags import option
 from torchrl_fl.experiments.methods import BASELINE, DFA_ONEHOT
 
@@ -38,13 +37,6 @@ def _preset_configs() -> dict[str, TrainConfig]:
     return {name: TrainConfig.from_preset(name) for name in PRESETS}
 
 
-def _constraint_names() -> list[str]:
-    """Every preset constraint: state-conditioned ones and the MuJoCo games' included."""
-    conditioned = presets.state_conditioned_names()
-    return (list(presets.names()) + list(conditioned)
-            + [n for n in presets.continuous_names() if n not in conditioned])
-
-
 @dataclass
 class GlobalArgs:
     """Options of every command (given before it)."""
@@ -64,10 +56,15 @@ class ConstraintsListArgs:
 class ConstraintsDescribeArgs:
     """Arguments of ``constraints describe``."""
 
-    name: str = option(choices=_constraint_names, metavar="NAME")
-    """Preset constraint name (see ``torchrl-fl constraints list``)."""
-    game: str = "MinAtar/Breakout-v1"
-    """Env id whose action meanings give the alphabet."""
+    name: str = option(metavar="NAME[=PATTERN]")
+    """A preset constraint's name (see ``torchrl-fl constraints list``), or NAME=PATTERN: a regex
+    over the action names (``'no-dither=.* (l r){2}'``)."""
+    game: str | None = None
+    """Env id whose action meanings (or --actions) give the alphabet; default MinAtar/Breakout-v1,
+    or none when --actions is given alone."""
+    actions: tuple[str, ...] | None = option(None, metavar="NAME")
+    """The names of the game's actions in order, comma- or space-separated (``l,r``): with
+    --game, one per action of its Discrete space; alone, the alphabet itself."""
     dot: str | None = option(None, metavar="FILE")
     """Write the DFA as Graphviz DOT to this file."""
     png: str | None = option(None, metavar="FILE")
@@ -134,9 +131,13 @@ class RunArgs:
 
     game: str = "MinAtar/Breakout-v1"
     """Env id."""
-    constraints: tuple[str, ...] = option(("no-1d-dithering",), choices=_constraint_names,
-                                          metavar="NAME")
-    """Preset constraint names (state-conditioned ones on their MinAtar game)."""
+    constraints: tuple[str, ...] = option(("no-1d-dithering",), metavar="NAME[=PATTERN]")
+    """Preset constraint names (state-conditioned ones on their MinAtar game) or NAME=PATTERN
+    regexes over the action names (``'no-dither=.* (left right){2}'``), mixed as needed."""
+    actions: tuple[str, ...] | None = option(None, metavar="NAME")
+    """The names of the game's actions, one per action of its Discrete space, comma- or
+    space-separated (``left,right`` for CartPole-v1); default: the env's own action meanings
+    (ALE and MinAtar games)."""
     methods: tuple[str, ...] = option((BASELINE.name, DFA_ONEHOT.name), choices=METHODS,
                                       metavar="METHOD")
     """Training methods to compare."""
@@ -160,6 +161,9 @@ class RunArgs:
     other seeds, methods, frames or evaluation settings is refused, keeping the results there."""
     device: str = "cpu"
     """Torch device."""
+    log: str = option("csv", choices=LOGGERS)
+    """Logger of each run's training metrics, in its logs/: csv, tensorboard, wandb, mlflow
+    (TorchRL's loggers; the last three need their package) or none."""
     overrides: dict[str, Any] = option(default_factory=dict, flags=("--set",))
     """Further TrainConfig fields, e.g. --set lr=1e-4 (repeatable). Fields that have their own
     argument here are set there: on the command line --set game=X sets game (so does --set

@@ -14,26 +14,37 @@ from typing import Any
 
 from torchrl_fl.automata import presets
 from torchrl_fl.experiments.cli.arguments import UsageError
-from torchrl_fl.experiments.config import TrainConfig
+from torchrl_fl.experiments.config import (
+    TrainConfig,
+    check_allows_actions,
+    check_logger,
+    constraint_spec,
+    parse_actions,
+)
 from torchrl_fl.experiments.files import check_writable
-from torchrl_fl.experiments.game_ids import is_box_game
+from torchrl_fl.experiments.game_ids import game_alphabet, is_box_game
 
 __all__ = [
+    "alphabet_of",
     "check_destination",
     "check_distinct",
     "check_game_constraints",
     "check_jobs",
     "config_from",
+    "custom_dfa",
     "output_files",
 ]
 
 
-def check_game_constraints(game: str, constraints: Sequence[str]) -> None:
+def check_game_constraints(game: str, constraints: Sequence[str],
+                           actions: Sequence[str] | None = None) -> None:
     """Reject an unknown game or constraint, or a constraint that does not apply to the game.
 
-    The check is :func:`~torchrl_fl.automata.presets.check_applies`, the one that
-    ``Constraint.from_preset``, ``make_constraints`` and study files run, with
-    ``--game`` in its messages.
+    A preset goes through :func:`~torchrl_fl.automata.presets.check_applies`, the
+    check that ``Constraint.from_preset``, ``make_constraints`` and study files run,
+    with ``--game`` in its messages; a ``NAME=PATTERN`` regex is compiled over the
+    game's alphabet (:func:`custom_dfa`). The alphabet is the game's action
+    meanings, or ``actions`` (:func:`~torchrl_fl.experiments.game_ids.game_alphabet`).
     """
     def check(name: str, alphabet: Any = None) -> None:
         try:
@@ -41,23 +52,74 @@ def check_game_constraints(game: str, constraints: Sequence[str]) -> None:
         except ValueError as error:
             raise UsageError(str(error)) from None
 
+    specs = [constraint_spec(entry) for entry in constraints]  # ConfigError: a bad NAME=
     if is_box_game(game):  # a MuJoCo game: presets over a partition of its action box
         from torchrl_fl.experiments.mujoco import make_box_constraints
 
         if not constraints:
             raise UsageError("Expected at least one constraint, got none.")
+        for entry, (_, pattern) in zip(constraints, specs, strict=True):
+            if pattern is not None:
+                raise UsageError(f"Constraint {entry!r} is a regex over action names, but "
+                                 f"{game!r} has Box actions: use its presets (over a partition "
+                                 "of the action box).")
         try:
             make_box_constraints(game, constraints, penalty=0.0, reset="partial")
         except ValueError as error:
             raise UsageError(str(error)) from None
         return
-    for name in constraints:  # unknown names and other games' presets, before any env is made
-        check(name)
+    for name, pattern in specs:  # unknown names and other games' presets, before any env is made
+        if pattern is None:
+            check(name)
     if not constraints:
         raise UsageError("Expected at least one constraint, got none.")
-    alphabet = presets.alphabet_for(game)  # ValueError naming the game and listing games()
-    for name in constraints:
-        check(name, alphabet)
+    alphabet = alphabet_of(game, actions)
+    for name, pattern in specs:
+        if pattern is None:
+            check(name, alphabet)
+        else:
+            custom_dfa(name, pattern, alphabet)
+
+
+def alphabet_of(game: str | None, actions: Sequence[str] | None) -> Any:
+    """The alphabet of ``--game`` (its action meanings, or ``--actions`` checked against it).
+
+    With no game, ``actions`` alone is the alphabet.
+
+    Raises:
+        UsageError: If the game is unknown, its actions are not Discrete, ``actions``
+            does not name each of them, or neither the env nor ``actions`` names them.
+    """
+    from torchrl_fl.automata import ActionAlphabet
+
+    try:
+        names = None if actions is None else parse_actions(actions)
+        if game is None:
+            return ActionAlphabet(names)
+        return game_alphabet(game, names)  # ValueError naming the game, or the count
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def custom_dfa(name: str, pattern: str, alphabet: Any) -> Any:
+    """The DFA of a ``NAME=PATTERN`` constraint over ``alphabet``, checked as training checks it.
+
+    Raises:
+        UsageError: If the regex does not parse (with its position), names an action
+            the alphabet lacks (listing the alphabet), or allows no action
+            (:func:`~torchrl_fl.experiments.config.check_allows_actions`).
+    """
+    from torchrl_fl.automata import compile_regex
+
+    try:
+        dfa = compile_regex(pattern, alphabet.symbols)
+    except ValueError as error:
+        raise UsageError(f"Constraint {name!r}: {error}") from None
+    try:
+        check_allows_actions(name, pattern, dfa)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return dfa
 
 
 def check_destination(path: str | os.PathLike, what: str, *, folder: bool = False) -> Path:
@@ -109,5 +171,6 @@ def check_jobs(jobs: Any) -> None:
 def config_from(preset: str, overrides: dict[str, Any]) -> TrainConfig:
     """The preset's config with ``overrides``, its game and constraints checked."""
     config = TrainConfig.from_preset(preset, **overrides)  # ConfigError names a bad value
-    check_game_constraints(config.game, tuple(config.constraints))
+    check_game_constraints(config.game, tuple(config.constraints), config.actions)
+    check_logger(config.output.log)  # its package, before anything is trained
     return config

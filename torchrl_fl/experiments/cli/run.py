@@ -39,8 +39,9 @@ from torchrl_fl.experiments.sweep import train_parallel
 __all__ = ["cmd_run", "run_args", "run_configs", "run_spelling"]
 
 #: TrainConfig fields that ``run`` sets from its own arguments (field -> RunArgs attribute).
-_FIELDS_WITH_FLAGS = {"game": "game", "constraints": "constraints", "device": "device",
-                      "output_dir": "output_dir", "total_frames": "frames"}
+_FIELDS_WITH_FLAGS = {"game": "game", "constraints": "constraints", "actions": "actions",
+                      "device": "device", "log": "log", "output_dir": "output_dir",
+                      "total_frames": "frames"}
 #: TrainConfig fields that differ between the runs of ``run`` (field -> where they come from).
 _FIELDS_PER_RUN = {"method": "--methods", "seed": "--seeds", "preset": "--preset",
                    "run_name": "the run's own folder name"}
@@ -61,7 +62,7 @@ def run_args(ns: argparse.Namespace) -> RunArgs:
             raise UsageError(f"--{attr.replace('_', '-')} {_shown(getattr(ns, attr))} and --set "
                              f"{key}={overrides[key]!r} both set {key}: give one of them.")
         value = overrides.pop(key)
-        if attr == "constraints":
+        if attr in ("constraints", "actions"):
             value = (value,) if isinstance(value, str) else tuple(value)
         given[attr] = value
     return dataclasses.replace(args, overrides=overrides, **given)
@@ -103,7 +104,7 @@ def run_configs(args: RunArgs) -> list[TrainConfig]:
     for path in (*output_files(out / "results.json"), out / "results.png"):
         check_destination(path, "--output-dir")
     common = dict(args.overrides, game=args.game, constraints=tuple(args.constraints),
-                  device=args.device, output_dir=str(out))
+                  actions=args.actions, device=args.device, log=args.log, output_dir=str(out))
     if args.frames is not None:
         common["total_frames"] = args.frames
     configs = [config_from(args.preset, dict(common, method=m, seed=s))
