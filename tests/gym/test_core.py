@@ -90,6 +90,7 @@ def test_rows_that_do_not_step_keep_their_state():
     core.step(np.array([0, 0]))
     result = core.step(np.array([0, 0]), rows=np.array([True, False]))
     assert result.violation.tolist() == [[True, False], [False, False]]
+    assert result.cost.tolist() == [1.0, 0.0] and result.penalty.tolist() == [-1.0, 0.0]
     # "l l": c0 in its accepting state 2, c1 after an l (state 1); row 1 saw one l
     assert core.states.tolist() == [[2, 1], [1, 1]]
     assert core.counts.tolist() == [[1, 0], [0, 0]]

@@ -294,7 +294,11 @@ class ConstraintCore:
         self._after = np.where(violation & partial, starts[:, None, None, None],
                                entered).reshape(-1)
         self._violation = violation.reshape(-1)
+        # the same as int64 and float64, so that counts and costs add without a cast
+        self._violation_int = self._violation.astype(np.int64)
+        self._violation_float = self._violation.astype(np.float64)
         self._step_penalty = np.where(violation, penalty[rows, entered], 0.0).reshape(-1)
+        self._any_penalty = bool(self._step_penalty.any())
         self._terminates = (violation & full).reshape(-1)
         self._any_full = bool(full.any())
         self._row_stride = num_m * self.num_actions
@@ -303,6 +307,7 @@ class ConstraintCore:
             [math.prod(self.num_states[i + 1:]) for i in range(num_c)], dtype=np.int64
         )
         self._starts = starts
+        self._limit = np.uint64(self.num_actions)
         self._scalar: tuple | None = None  # the tables as lists, for step_one (built on use)
         k = len(self.propositions)
         lut = np.full(2**k, -1, dtype=np.int64)
@@ -495,7 +500,7 @@ class ConstraintCore:
                     f"[0, {self.num_actions})."
                 )
             array = array.reshape(self.batch_size).astype(np.int64, copy=False)
-        if (array.view(np.uint64) >= self.num_actions).any():  # negatives wrap to huge values
+        if np.count_nonzero(array.view(np.uint64) >= self._limit):  # negatives wrap to huge
             bad = array[(array < 0) | (array >= self.num_actions)]
             raise ConstraintError(
                 f"action {int(bad[0])} is out of range; expected an action index in "
@@ -603,20 +608,24 @@ class ConstraintCore:
             m = self.minterm if minterm is None else self._check_minterm(minterm)
             index += (m * self.num_actions + actions)[:, None]
         violation = self._violation[index]
-        penalty = self._step_penalty[index].sum(1)
+        cost = self._violation_float[index].sum(1)
+        penalty = self._step_penalty[index].sum(1) if self._any_penalty \
+            else np.zeros(self.batch_size)
         terminate = self._terminates[index].any(1) if self._any_full \
             else np.zeros(self.batch_size, dtype=bool)
         if rows is None:
             self.states[:] = self._after[index]
+            self.counts += self._violation_int[index]
         else:
             violation &= rows[:, None]
+            cost[~rows] = 0.0
             penalty[~rows] = 0.0
             terminate &= rows
             self.states[rows] = self._after[index[rows]]
-        self.counts += violation
+            self.counts[rows] += self._violation_int[index[rows]]
         if next_minterm is not None:
             self.observe(next_minterm, rows)
-        return StepResult(violation, violation.sum(1, dtype=np.float64), penalty, terminate)
+        return StepResult(violation, cost, penalty, terminate)
 
 def _describe(value: Any) -> str:
     if isinstance(value, np.ndarray):
