@@ -253,3 +253,79 @@ def test_observation_of_the_wrong_shape(dqn_run):
     with pytest.raises(AgentError, match="numeric array"):
         agent.act({"observation": observation})
     assert agent.act(observation) in range(3)  # a refused observation changes nothing
+
+
+def diverge_where_the_greedy_action_would_violate(run_dir, *, steps: int, symbol_of):
+    """Enforced and unenforced agents on the same seed: equal until the greedy one violates.
+
+    Returns the unenforced agent's violations (by a plain-Python replay); asserts that
+    the enforced agent has none, that both agree on every step before the first of
+    them, and that they differ there.
+    """
+    played = {}
+    for enforce in (False, True):
+        agent = load_agent(run_dir, enforce=enforce)
+        env = agent.make_env()
+        (c,) = agent.constraints
+        observation, _ = env.reset(seed=0)
+        state, actions, violations = c.dfa.start, [], []
+        for _ in range(steps):
+            action = agent.act(observation)
+            state = c.dfa.step(state, symbol_of(c, action))
+            violations.append(state in c.dfa.accepting)
+            if violations[-1]:
+                state = c.dfa.start
+            actions.append(action)
+            observation, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break  # the test's budgets end within one episode
+        env.close()
+        played[enforce] = actions, violations
+    (greedy, violated), (enforced, enforced_violated) = played[False], played[True]
+    assert not any(enforced_violated)
+    assert any(violated), "the greedy agent never violates: the test checks nothing"
+    first = violated.index(True)
+    for a, b in zip(greedy[:first], enforced[:first], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(greedy[first], enforced[first])
+    return sum(violated)
+
+
+def test_atari_agent_reads_raw_frames_and_is_enforced(tmp_path):
+    config = TrainConfig(game="ALE/Breakout-v5", constraints=("no-1d-overactuating",),
+                         method="masked", total_frames=200, init_random_frames=100,
+                         batch_size=8, buffer_size=1000, num_envs=1, frames_per_batch=50,
+                         log="none", seed=0, output_dir=str(tmp_path))
+    run = recipes.train(config)
+    observation, _ = load_agent(run).make_env().reset(seed=0)
+    assert observation.shape == (210, 160) and observation.dtype == np.uint8
+    diverge_where_the_greedy_action_would_violate(
+        run, steps=60, symbol_of=lambda c, a: c.alphabet.symbol_of(int(a)))
+
+
+def test_box_agent_is_projected(tmp_path):
+    config = TrainConfig.from_preset("ppo-mujoco", constraints=("halfcheetah-overactuation",),
+                                     total_frames=256, num_envs=1, frames_per_batch=256,
+                                     num_minibatches=2, ppo_epochs=1, log="none", seed=0,
+                                     output_dir=str(tmp_path))
+    run = recipes.train(config)
+    # Joint 0's torque saturated (its loc's output weights 0, bias 10): the greedy action
+    # over-actuates from its second step, so the projection has work to do.
+    saved = torch.load(run / "final.pt", weights_only=True)
+    out = [k for k in saved["model"] if k.endswith("out.bias")]
+    assert len(out) == 1, list(saved["model"])
+    saved["model"][out[0]][0] = 10.0
+    saved["model"][out[0].replace("bias", "weight")][0] = 0.0
+    torch.save(saved, run / "final.pt")
+    agent = load_agent(run)
+    observation, _ = agent.make_env().reset(seed=0)
+    action = agent.act(observation)
+    assert isinstance(action, np.ndarray) and action.shape == (6,)
+    assert action.dtype == np.float32 and np.all(np.abs(action) <= 1.0)
+
+    def symbol_of(c, a):
+        return c.alphabet.action_symbols[int(c.alphabet.cell_of(np.asarray(a)[None])[0])]
+
+    diverge_where_the_greedy_action_would_violate(run, steps=200, symbol_of=symbol_of)
+    with pytest.raises(AgentError, match="per-constraint"):
+        load_agent(run, lookahead="per-constraint")
