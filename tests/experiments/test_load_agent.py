@@ -329,3 +329,39 @@ def test_box_agent_is_projected(tmp_path):
     diverge_where_the_greedy_action_would_violate(run, steps=200, symbol_of=symbol_of)
     with pytest.raises(AgentError, match="per-constraint"):
         load_agent(run, lookahead="per-constraint")
+
+
+def test_state_conditioned_and_several_constraints_follow_the_evaluation_stack(tmp_path):
+    """Two constraints, one reading labels of the observation: lockstep with make_env's stack.
+
+    The agent's DFA states equal the evaluation env's before every action, and the enforced
+    actions violate neither constraint (as that env counts them).
+    """
+    names = ("no-1d-dithering", "breakout-no-moving-away")
+    config = TrainConfig(constraints=names, method="masked", total_frames=1000,
+                         init_random_frames=200, num_envs=1, frames_per_batch=50,
+                         log="none", seed=0, output_dir=str(tmp_path))
+    run = recipes.train(config)
+    _, actor = recipes.load_agent(run)
+    constraints = make_constraints(GAME, names, penalty=0.0, reset="partial")
+    env = make_env(GAME, constraints, method="masked", shaping=False, seed=4)
+    policy = ConstraintEnforcer(actor, constraints)
+    agent = load_agent(run)
+    assert [c.name for c in agent.constraints] == list(names)
+    td, start, violations, states_seen = env.reset(), True, 0, set()
+    with torch.no_grad():
+        for _ in range(300):
+            td = policy(td)
+            action = agent.act(td["observation"].numpy(), episode_start=start)
+            assert action == int(td["action"])
+            states = {c.name: int(td[c.state_key]) for c in constraints}
+            assert agent.dfa_states == states
+            states_seen.add(tuple(states.values()))
+            td = env.step(td)
+            violations += sum(int(td["next", c.violation_key]) for c in constraints)
+            start = bool(td["next", "done"])
+            td = env.reset() if start else td["next"].exclude("reward", "done",
+                                                              "terminated", "truncated")
+    env.close()
+    assert violations == 0
+    assert len(states_seen) > 2  # both automata moved
