@@ -207,3 +207,50 @@ def test_the_gymnasium_page_runs(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "0.0 violations in 500 masked steps" in proc.stdout
     assert "(9,)" in proc.stdout
+
+
+class Shifted(gym.Env):
+    """Three actions numbered -1, 0, 1 (``Discrete(3, start=-1)``); the observation counts."""
+
+    action_space = gym.spaces.Discrete(3, start=-1)
+    observation_space = gym.spaces.Box(0.0, 1000.0, (1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(action)
+        self.t += 1
+        return np.full(1, self.t, dtype=np.float32), 0.0, False, self.t >= 50, {}
+
+
+def test_a_discrete_space_with_a_start():
+    # symbols by index: action -1 is "a", 0 is "b", 1 is "c"; "a a" is prohibited
+    c = Constraint.from_regex("no-aa", ".* a a", ["a", "b", "c"])
+    env = ConstraintWrapper(Shifted(), c)
+    _, info = env.reset(seed=0)
+    _, _, _, _, info = env.step(-1)
+    assert info["constraints"]["no-aa"]["state"] == 1
+    assert info["action_mask"].tolist() == [0, 1, 1]
+    _, _, _, _, info = env.step(-1)
+    assert info["cost"] == 1.0
+    env.action_space.seed(0)
+    for _ in range(40):
+        action = env.action_space.sample(mask=info["action_mask"])
+        _, _, _, _, info = env.step(action)
+        assert info["cost"] == 0.0
+    with pytest.raises(TorchrlFLError, match="action 2 is out of range.*\\[-1, 2\\)"):
+        env.step(2)
+
+
+def test_import_loads_neither_sb3_nor_the_vector_module():
+    import subprocess
+    import sys
+
+    code = ("import sys, torchrl_fl.gym as g; g.ConstraintWrapper; g.ConstraintCore; "
+            "print('stable_baselines3' in sys.modules, 'torchrl_fl.gym.sb3' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    assert out == ["False", "False"]

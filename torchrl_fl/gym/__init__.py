@@ -1,9 +1,9 @@
 """Constraints for Gymnasium envs: masks, costs and DFA states outside TorchRL pipelines.
 
 :class:`ConstraintWrapper` wraps a ``gymnasium.Env`` with a Discrete action
-space; ``VectorConstraintWrapper`` wraps a ``gymnasium.vector.VectorEnv``;
-``ConstraintVecEnv`` wraps a Stable-Baselines3 ``VecEnv`` (it needs the ``sb3``
-extra). :class:`ConstraintCore` is their NumPy core. Names are loaded on
+space; :class:`VectorConstraintWrapper` wraps a ``gymnasium.vector.VectorEnv``;
+:class:`ConstraintVecEnv` wraps a Stable-Baselines3 ``VecEnv`` (it needs the
+``sb3`` extra). :class:`ConstraintCore` is their NumPy core. Names are loaded on
 first use, so ``import torchrl_fl.gym`` never imports Stable-Baselines3.
 
 Example:
