@@ -365,3 +365,23 @@ def test_state_conditioned_and_several_constraints_follow_the_evaluation_stack(t
     env.close()
     assert violations == 0
     assert len(states_seen) > 2  # both automata moved
+
+
+def test_atari_labels_from_the_ram_come_beside_the_frame(tmp_path):
+    config = TrainConfig(game="ALE/Breakout-v5", constraints=("ale-breakout-no-moving-away",),
+                         method="masked", total_frames=100, init_random_frames=50,
+                         batch_size=8, buffer_size=1000, num_envs=1, frames_per_batch=50,
+                         log="none", seed=0, output_dir=str(tmp_path))
+    agent = load_agent(recipes.train(config))
+    env = agent.make_env()
+    observation, _ = env.reset(seed=0)
+    assert sorted(observation) == ["observation", "ram"]
+    np.testing.assert_array_equal(observation["ram"], env.unwrapped.ale.getRAM())
+    with pytest.raises(AgentError, match=r"keys \['observation', 'ram'\] .* got ndarray"):
+        agent.act(observation["observation"])
+    for _ in range(20):
+        action = agent.act(observation)
+        assert action in range(4)
+        observation, *_ = env.step(action)
+    assert set(agent.dfa_states) == {"ale-breakout-no-moving-away"}
+    env.close()

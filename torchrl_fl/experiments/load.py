@@ -198,7 +198,9 @@ class TrainedAgent:
         ``gymnasium.make(config.game, **kwargs)``; for an ALE game, with the
         grayscale screen and the run's frame skip and sticky actions (the
         observations the run was trained on, before its 84x84 resize and frame
-        stack, which the agent applies itself).
+        stack, which the agent applies itself), and, when a constraint's labeler
+        reads the ALE's RAM, observations ``{"observation": frame, "ram": uint8
+        [128]}``.
 
         Args:
             **kwargs: More arguments of ``gymnasium.make`` (``render_mode``, ...).
@@ -209,11 +211,21 @@ class TrainedAgent:
         from torchrl_fl.games.envs import register_envs_for
 
         register_envs_for(self.config.game)
-        if is_atari(self.config.game):
-            atari = self.config.atari
-            kwargs = {"obs_type": "grayscale", "frameskip": atari.frame_skip,
-                      "repeat_action_probability": atari.repeat_action_probability, **kwargs}
-        return gymnasium.make(self.config.game, **kwargs)
+        if not is_atari(self.config.game):
+            return gymnasium.make(self.config.game, **kwargs)
+        atari = self.config.atari
+        kwargs = {"obs_type": "grayscale", "frameskip": atari.frame_skip,
+                  "repeat_action_probability": atari.repeat_action_probability, **kwargs}
+        env = gymnasium.make(self.config.game, **kwargs)
+        if "ram" not in self._obs_spec.keys():
+            return env
+        # A labeler reads the ALE's RAM: it goes beside the frame, read after the frame skip.
+        space = gymnasium.spaces.Dict({
+            "observation": env.observation_space,
+            "ram": gymnasium.spaces.Box(0, 255, (128,), np.uint8)})
+        return gymnasium.wrappers.TransformObservation(
+            env, lambda frame: {"observation": frame, "ram": env.unwrapped.ale.getRAM()},
+            space)
 
     def _observation(self, observation: Any) -> TensorDictBase:
         """The observation as the fed env's entries, checked against its specs."""
