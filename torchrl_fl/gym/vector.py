@@ -61,7 +61,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import iterate
 
 from torchrl_fl.constraint import Constraint, ConstraintError
-from torchrl_fl.gym._core import ConstraintCore
+from torchrl_fl.gym._core import ConstraintCore, StepResult
 from torchrl_fl.gym.wrapper import discrete_actions
 
 __all__ = ["VectorConstraintWrapper", "autoreset_mode_of"]
@@ -106,6 +106,20 @@ def autoreset_mode_of(env: VectorEnv, mode: AutoresetMode | str | None = None) -
         f"Unknown autoreset mode {mode!r}; expected a gymnasium.vector.AutoresetMode "
         f"(NEXT_STEP, SAME_STEP, DISABLED) or one of their values {known}."
     )
+
+
+def _any(array: np.ndarray) -> bool:
+    """Whether any entry is nonzero (``count_nonzero`` skips ``ndarray.any``'s Python layer)."""
+    return np.count_nonzero(array) > 0
+
+
+def _without(result: StepResult, rows: np.ndarray) -> StepResult:
+    """``result`` with no violation, cost, penalty or termination on ``rows``."""
+    keep = ~rows
+    penalty, terminate = result.penalty, result.terminate
+    return StepResult(result.violation & keep[:, None], result.cost * keep,
+                      penalty * keep if _any(penalty) else penalty,
+                      terminate & keep if _any(terminate) else terminate)
 
 
 def _merge_rows(into: dict[str, Any], source: Mapping[str, Any], rows: np.ndarray,
@@ -203,6 +217,10 @@ class VectorConstraintWrapper(VectorWrapper):
         self._forced = np.zeros(num_envs, dtype=bool)
         self._mask, self._fallback = self.core.mask()
         self._no_rows = np.zeros(num_envs, dtype=bool)
+        self._no_rows.flags.writeable = False
+        self._any_full = "full" in self.core.resets
+        self._every = np.ones(num_envs, dtype=bool)
+        self._every.flags.writeable = False
 
     @property
     def constraints(self) -> tuple[Constraint, ...]:
@@ -231,11 +249,9 @@ class VectorConstraintWrapper(VectorWrapper):
         self._check_env_info(info)
         self.core.reset(rows, minterm=self.core.labels_of(observations))
         if rows is None:
-            self._pending[:] = False
-            self._forced[:] = False
+            self._pending, self._forced = self._no_rows, self._no_rows
         else:
-            self._pending[rows] = False
-            self._forced[rows] = False
+            self._pending, self._forced = self._pending & ~rows, self._forced & ~rows
         zeros = np.zeros((self.num_envs, len(self.core.names)), dtype=bool)
         return observations, self._report(dict(info), zeros, np.zeros(self.num_envs))
 
@@ -243,7 +259,7 @@ class VectorConstraintWrapper(VectorWrapper):
         """Step the sub-envs and their DFAs; ``info`` reports violations and the next masks."""
         index = self._indices(actions)
         mode = self.autoreset_mode
-        if mode is AutoresetMode.DISABLED and self._pending.any():
+        if mode is AutoresetMode.DISABLED and _any(self._pending):
             raise ConstraintError(
                 f"{type(self).__name__}: sub-envs {np.flatnonzero(self._pending).tolist()} "
                 "ended at their last step and the autoreset mode is DISABLED; expected "
@@ -251,44 +267,54 @@ class VectorConstraintWrapper(VectorWrapper):
             )
         observations, rewards, terminations, truncations, info = self.env.step(actions)
         self._check_env_info(info)
+        resetting = None
         if mode is AutoresetMode.NEXT_STEP:
-            resetting = self._pending
-            if self._forced.any():
-                observations, rewards, terminations, truncations, info = self._reset_forced(
-                    observations, rewards, terminations, truncations, info)
-            minterm = self.core.labels_of(observations)
-            result = self.core.step(index, next_minterm=minterm,
-                                    rows=~resetting if resetting.any() else None)
-            if resetting.any():
+            if _any(self._pending):
+                resetting = self._pending
+                if _any(self._forced):
+                    observations, rewards, terminations, truncations, info = \
+                        self._reset_forced(observations, rewards, terminations, truncations,
+                                           info)
+            minterm = self._labels(observations)
+            result = self.core.step(index, next_minterm=minterm)
+            if resetting is not None:
+                # The reset step's action is ignored: its rows restart (the step above
+                # left their states and counts, overwritten here) and report nothing.
                 self.core.reset(resetting, minterm=minterm)
+                result = _without(result, resetting)
         else:
             result = self.core.step(index)
-        if self.shaping and result.penalty.any():
+        if self.shaping and _any(result.penalty):
             rewards = rewards + result.penalty
-        ended = result.terminate & ~(terminations | truncations)
-        if ended.any():
-            terminations = terminations | result.terminate
         done = terminations | truncations
-        if mode is AutoresetMode.SAME_STEP:
-            if ended.any():
-                observations, info = self._reset_now(observations, info, ended)
-            minterm = self.core.labels_of(observations)
-            self.core.observe(minterm)
-            info = self._report(dict(info), result.violation, result.cost)
-            if done.any():
-                self.core.reset(done, minterm=minterm)
-                self._mask, self._fallback = self.core.mask()
-                info["action_mask"] = self._mask.astype(np.int8)
-                info["action_mask_fallback"] = self._fallback
-            return observations, rewards, terminations, truncations, info
+        ended = self._no_rows
+        if self._any_full and _any(result.terminate & ~done):
+            ended = result.terminate & ~done
+            terminations = terminations | ended
+            done = done | ended
+        if mode is AutoresetMode.NEXT_STEP:
+            self._pending, self._forced = done, ended
+            return observations, rewards, terminations, truncations, self._report(
+                dict(info), result.violation, result.cost)
         if mode is AutoresetMode.DISABLED:
-            self.core.observe(self.core.labels_of(observations))
             self._pending = done
-        else:
-            self._pending = done
-            self._forced = ended
-        info = self._report(dict(info), result.violation, result.cost)
-        return observations, rewards, terminations, truncations, info
+            minterm = self._labels(observations)
+            if minterm is not None:
+                self.core.observe(minterm)
+            return observations, rewards, terminations, truncations, self._report(
+                dict(info), result.violation, result.cost)
+        # SAME_STEP: report the ended episodes' states and counts, mask the new ones.
+        if ended is not self._no_rows:
+            observations, info = self._reset_now(observations, info, ended)
+        minterm = self._labels(observations)
+        if minterm is not None:
+            self.core.observe(minterm)
+        states = counts = None
+        if _any(done):
+            states, counts = self.core.states.copy(), self.core.counts.copy()
+            self.core.reset(done, minterm=minterm)
+        return observations, rewards, terminations, truncations, self._report(
+            dict(info), result.violation, result.cost, states, counts)
 
     # ---------------------------------------------------------------- helpers
     def _indices(self, actions: Any) -> np.ndarray:
@@ -301,6 +327,10 @@ class VectorConstraintWrapper(VectorWrapper):
                 f"{self.env.action_space!r}."
             )
         return self.core.check_actions(array - self._first if self._first else array)
+
+    def _labels(self, observations: Any) -> np.ndarray | None:
+        """The minterms of the observations' labels; ``None`` for action-only constraints."""
+        return self.core.labels_of(observations) if self.core.propositions else None
 
     def _check_env_info(self, info: Mapping[str, Any]) -> None:
         if "action_mask" in info:
@@ -337,20 +367,23 @@ class VectorConstraintWrapper(VectorWrapper):
         observations, reset_info = self.env.reset(options={"reset_mask": ended.copy()})
         return observations, _merge_rows(info, reset_info, ended, self.num_envs)
 
-    def _report(self, info: dict[str, Any], violation: np.ndarray,
-                cost: np.ndarray) -> dict[str, Any]:
+    def _report(self, info: dict[str, Any], violation: np.ndarray, cost: np.ndarray,
+                states: np.ndarray | None = None,
+                counts: np.ndarray | None = None) -> dict[str, Any]:
+        """Write the wrapper's keys into ``info``; the states and counts default to the DFAs'."""
         self._mask, self._fallback = self.core.mask()
-        every = np.ones(self.num_envs, dtype=bool)
-        info["action_mask"] = self._mask.astype(np.int8)
+        every = self._every
+        info["action_mask"] = self._mask.view(np.int8)  # a fresh gather each step
         info["_action_mask"] = every
         info["action_mask_fallback"] = self._fallback
         info["_action_mask_fallback"] = every
         info["cost"] = cost
         info["_cost"] = every
-        states, counts = self.core.states, self.core.counts
+        states = (self.core.states if states is None else states).T.copy()
+        counts = (self.core.counts if counts is None else counts).T.copy()
+        violation = violation.T
         info["constraints"] = {
-            name: {"violation": violation[:, i], "violations": counts[:, i].copy(),
-                   "state": states[:, i].copy()}
+            name: {"violation": violation[i], "violations": counts[i], "state": states[i]}
             for i, name in enumerate(self.core.names)
         }
         info["_constraints"] = every
