@@ -365,6 +365,6 @@ constraints=['no-1d-dithering'], enforce=True)
         raise AgentError(f"lookahead='per-constraint' is the discrete enforcer's rule; the "
                          f"projection of {config.game!r}'s Box actions takes True or False.")
     constraints = make_constraints(config.game, config.constraints, penalty=0.0,
-                                   reset="partial")
+                                   reset="partial", actions=config.actions)
     return TrainedAgent(config, actor, constraints, enforce=enforce, lookahead=lookahead,
                         device=device)
