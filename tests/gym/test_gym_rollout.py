@@ -34,6 +34,7 @@ def masked_rollout(env, steps, seed, replay=None, labeling=None, masked=True):
     for _ in range(steps):
         mask = info["action_mask"]
         assert mask.dtype == np.int8 and mask.any() and not info["action_mask_fallback"]
+        assert env.observation_space.contains(observation)
         action = env.action_space.sample(mask=mask if masked else None)
         taken[action] += 1
         labels = None if labeling is None else labeling(observation)
@@ -67,7 +68,8 @@ def test_cartpole_no_dithering_zero_violations():
 def test_minatar_breakout_paper_presets_zero_violations(presets):
     constraints = [Constraint.from_preset(p, env=BREAKOUT, penalty=-1000.0, reset="none")
                    for p in presets]
-    env = ConstraintWrapper(make_minatar(BREAKOUT), constraints)
+    env = ConstraintWrapper(make_minatar(BREAKOUT), constraints, augment="box")
+    assert env.observation_space.shape == (400 + sum(c.num_states for c in constraints),)
     violations, taken, _ = masked_rollout(env, 1500, seed=1, replay=Replay(constraints))
     assert violations == 0
     assert (taken > 100).all()
