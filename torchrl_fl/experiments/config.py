@@ -584,8 +584,9 @@ class TrainConfig:
     (torchrl_fl.experiments.sac, MuJoCo games only)."""
     game: str = "MinAtar/Breakout-v1"
     """Gymnasium env id with its version: a MinAtar game (``MinAtar/Breakout-v1``), an Atari game
-    (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network) or a
-    Gymnasium MuJoCo game with Box actions (``HalfCheetah-v5``; PPO or SAC)."""
+    (``ALE/Breakout-v5``; Atari ids outside the ALE/ namespace do not fit the MinAtar network), a
+    Gymnasium MuJoCo game with Box actions (``HalfCheetah-v5``; PPO or SAC), or any Gymnasium env
+    with Discrete actions and flat observations (``CartPole-v1``; name its actions in actions)."""
     constraints: tuple[str, ...] = option(("no-1d-dithering",), metavar="NAME[=PATTERN]")
     """Distinct constraints, monitored in every method: preset names (see ``torchrl-fl
     constraints list``) or NAME=PATTERN, a regex over the game's action names (``'no-dither=.*

@@ -130,7 +130,9 @@ class RunArgs:
     """Arguments of ``run`` (the main job)."""
 
     game: str = "MinAtar/Breakout-v1"
-    """Env id."""
+    """Env id: a MinAtar or ALE game, a Gymnasium MuJoCo game (Box actions; --preset ppo-mujoco),
+    or any Gymnasium env with Discrete actions and flat observations (CartPole-v1, with
+    --actions)."""
     constraints: tuple[str, ...] = option(("no-1d-dithering",), metavar="NAME[=PATTERN]")
     """Preset constraint names (state-conditioned ones on their MinAtar game) or NAME=PATTERN
     regexes over the action names (``'no-dither=.* (left right){2}'``), mixed as needed."""
