@@ -333,3 +333,46 @@ def test_bad_input_is_refused_before_any_step():
                                   labeling=lambda o: {"tilt": bool(o[0, 2] > 0)})
     with pytest.raises(TorchrlFLError, match="numpy bool array of shape"):
         bad.reset(seed=0)
+
+
+class Tagged(gym.Wrapper):
+    """CartPole whose info says the step count, and ``reset=True`` in reset's info."""
+
+    def reset(self, **kwargs):
+        self.t = 0
+        observation, info = self.env.reset(**kwargs)
+        return observation, {**info, "reset": True}
+
+    def step(self, action):
+        self.t += 1
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        return observation, reward, terminated, truncated, {**info, "t": self.t}
+
+
+def test_a_full_reset_gives_the_infos_gymnasium_gives_a_done_sub_env():
+    rrr = Constraint.from_regex("no-rrr", ".* r r r", LR, reset="full")
+
+    def tagged(mode):
+        return gym.vector.SyncVectorEnv([lambda: Tagged(gym.make("CartPole-v1"))] * 2,
+                                        autoreset_mode=mode)
+
+    envs = VectorConstraintWrapper(tagged(AutoresetMode.SAME_STEP), rrr)
+    envs.reset(seed=0)
+    for _ in range(2):
+        envs.step(np.array([1, 0]))
+    _, _, terminated, _, info = envs.step(np.array([1, 0]))
+    assert terminated.tolist() == [True, False]
+    assert info["_final_info"].tolist() == [True, False]
+    assert info["final_info"]["t"][0] == 3 and info["final_info"]["_t"].tolist() == [True, False]
+    assert info["reset"].tolist()[0] and info["_reset"].tolist() == [True, False]
+    assert info["t"].tolist()[1] == 3 and info["_t"].tolist() == [False, True]
+
+    envs = VectorConstraintWrapper(tagged(AutoresetMode.NEXT_STEP), rrr)
+    envs.reset(seed=0)
+    for _ in range(3):
+        _, _, terminated, _, info = envs.step(np.array([1, 0]))
+    assert terminated.tolist() == [True, False] and info["t"].tolist() == [3, 3]
+    _, rewards, _, _, info = envs.step(np.array([0, 0]))
+    assert rewards.tolist() == [0.0, 1.0]
+    assert info["_reset"].tolist() == [True, False] and info["t"][1] == 4
+    assert info["_t"].tolist() == [False, True]  # the unseen step's info is not reported

@@ -122,6 +122,18 @@ def _without(result: StepResult, rows: np.ndarray) -> StepResult:
                       terminate & keep if _any(terminate) else terminate)
 
 
+def _drop_rows(info: Mapping[str, Any], rows: np.ndarray, num_envs: int) -> dict[str, Any]:
+    """The vector info ``info`` with its entries marked absent (``"_key"`` False) on ``rows``."""
+    out = dict(info)
+    for key, value in info.items():
+        if key.startswith("_"):
+            continue
+        if isinstance(value, Mapping):
+            out[key] = _drop_rows(value, rows, num_envs)
+        out[f"_{key}"] = np.asarray(info.get(f"_{key}", np.ones(num_envs, dtype=bool))) & ~rows
+    return out
+
+
 def _merge_rows(into: dict[str, Any], source: Mapping[str, Any], rows: np.ndarray,
                 num_envs: int) -> dict[str, Any]:
     """Copy the ``rows`` of a vector info ``source`` into the vector info ``into``."""
@@ -281,7 +293,8 @@ class VectorConstraintWrapper(VectorWrapper):
                 # The reset step's action is ignored: its rows restart (the step above
                 # left their states and counts, overwritten here) and report nothing.
                 self.core.reset(resetting, minterm=minterm)
-                result = _without(result, resetting)
+                if np.dot(result.cost, resetting):
+                    result = _without(result, resetting)
         else:
             result = self.core.step(index)
         if self.shaping and _any(result.penalty):
@@ -347,7 +360,7 @@ class VectorConstraintWrapper(VectorWrapper):
         terminations = terminations & ~forced
         truncations = truncations & ~forced
         return observations, rewards, terminations, truncations, _merge_rows(
-            dict(info), reset_info, forced, self.num_envs)
+            _drop_rows(info, forced, self.num_envs), reset_info, forced, self.num_envs)
 
     def _reset_now(self, observations, info, ended):
         """SAME_STEP: reset the sub-envs a ``"full"`` constraint ended, as the env would."""
@@ -365,7 +378,9 @@ class VectorConstraintWrapper(VectorWrapper):
         info["final_obs"] = final
         info["_final_obs"] = np.asarray(info.get("_final_obs", self._no_rows)) | ended
         observations, reset_info = self.env.reset(options={"reset_mask": ended.copy()})
-        return observations, _merge_rows(info, reset_info, ended, self.num_envs)
+        kept = {k: v for k, v in info.items() if k not in step_info}
+        kept.update(_drop_rows(step_info, ended, self.num_envs))
+        return observations, _merge_rows(kept, reset_info, ended, self.num_envs)
 
     def _report(self, info: dict[str, Any], violation: np.ndarray, cost: np.ndarray,
                 states: np.ndarray | None = None,
