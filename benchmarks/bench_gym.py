@@ -11,6 +11,10 @@ tests, ``.* (l r){2}`` over CartPole's two actions; "3 constraints" adds
   :class:`~torchrl_fl.gym.VectorConstraintWrapper`, in the NEXT_STEP and
   SAME_STEP autoreset modes. Target: the wrapper adds at most 10% to the
   vector step (ratio >= 0.91).
+- NumPy-batched vector, B=64: Gymnasium's ``CartPoleVectorEnv``
+  (``vectorization_mode="vector_entry_point"``), whose step is a few NumPy
+  operations too, so the wrapper's share is large there: its absolute cost
+  per vector step is the figure to read.
 - Single env: ``gym.make("CartPole-v1")`` under a bare ``gymnasium.Wrapper``
   and under :class:`~torchrl_fl.gym.ConstraintWrapper`.
 - SB3, B=64: a ``DummyVecEnv`` of 64 CartPoles under a pass-through
@@ -174,6 +178,24 @@ def bench_vector(num_envs: int, steps: int, repeats: int) -> dict[str, float]:
     return ratios
 
 
+def bench_numpy_vector(num_envs: int, steps: int, repeats: int) -> None:
+    """Gymnasium's NumPy-batched CartPoleVectorEnv: the wrapper's cost next to a cheap step."""
+    def make():
+        return gym.make_vec("CartPole-v1", num_envs=num_envs,
+                            vectorization_mode="vector_entry_point")
+
+    actions = np.random.default_rng(0).integers(0, 2, (steps, num_envs))
+    loops = {
+        "bare VectorWrapper": vector_loop(VectorWrapper(make()), actions),
+        "VectorConstraintWrapper(1)": vector_loop(
+            VectorConstraintWrapper(make(), constraints(1)), actions),
+        "VectorConstraintWrapper(3)": vector_loop(
+            VectorConstraintWrapper(make(), constraints(3)), actions),
+    }
+    compare(f"CartPole-v1, NumPy-batched CartPoleVectorEnv B={num_envs}, NEXT_STEP", loops,
+            steps * num_envs, repeats, "bare VectorWrapper")
+
+
 def bench_single(steps: int, repeats: int) -> None:
     actions = np.random.default_rng(0).integers(0, 2, steps)
     loops = {
@@ -218,6 +240,7 @@ def main() -> None:
     args = micro_args(__doc__, "fewer steps and repeats")
     repeats = 3 if args.quick else 9
     ratios = bench_vector(64, 50 if args.quick else 200, repeats)
+    bench_numpy_vector(64, 200 if args.quick else 1000, repeats)
     bench_single(2000 if args.quick else 10000, repeats)
     bench_sb3(64, 50 if args.quick else 200, repeats)
     print(f"\nTarget: the vector wrapper at B=64 adds at most 10% to CartPole's vector step "
