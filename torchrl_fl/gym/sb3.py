@@ -209,14 +209,14 @@ class ConstraintVecEnv(VecEnvWrapper):
         self._mask, self._fallback = self.core.mask()
         states = (self.core.states if states is None else states).tolist()
         counts = (self.core.counts if counts is None else counts).tolist()
-        masks = self._mask.astype(np.int8)
-        fallback, cost, violation = self._fallback.tolist(), cost.tolist(), violation.tolist()
         names = self.core.names
-        for i, info in enumerate(infos):
-            info["action_mask"] = masks[i]
-            info["action_mask_fallback"] = fallback[i]
-            info["cost"] = cost[i]
+        rows = zip(infos, self._mask.view(np.int8), self._fallback.tolist(), cost.tolist(),
+                   violation.tolist(), counts, states, strict=True)
+        for info, mask, fallback, step_cost, flags, row_counts, row_states in rows:
+            info["action_mask"] = mask
+            info["action_mask_fallback"] = fallback
+            info["cost"] = step_cost
             info["constraints"] = {
                 name: {"violation": v, "violations": n, "state": q}
-                for name, v, n, q in zip(names, violation[i], counts[i], states[i], strict=True)
+                for name, v, n, q in zip(names, flags, row_counts, row_states, strict=True)
             }
