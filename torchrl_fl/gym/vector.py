@@ -293,7 +293,7 @@ class VectorConstraintWrapper(VectorWrapper):
                 # The reset step's action is ignored: its rows restart (the step above
                 # left their states and counts, overwritten here) and report nothing.
                 self.core.reset(resetting, minterm=minterm)
-                if np.dot(result.cost, resetting):
+                if _any(result.cost) and np.dot(result.cost, resetting):
                     result = _without(result, resetting)
         else:
             result = self.core.step(index)
