@@ -99,7 +99,6 @@ class _FedEnv(EnvBase):
         self.reward_spec = base.full_reward_spec.clone()
         self.done_spec = base.full_done_spec.clone()
         self._fed: TensorDictBase | None = None
-        self.last_action: torch.Tensor | None = None
 
     def feed(self, observation: TensorDictBase) -> None:
         self._fed = observation
@@ -116,7 +115,6 @@ class _FedEnv(EnvBase):
         return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self.last_action = tensordict.get("action").clone()
         out = self._output()
         for key, spec in self.full_reward_spec.items(True, True):
             out.set(key, spec.zero())
