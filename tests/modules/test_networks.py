@@ -16,6 +16,7 @@ from torchrl_fl.modules.networks import (
     ImageInput,
     make_q_actor,
     minatar_dqn,
+    mlp_dqn,
     nature_dqn,
 )
 
@@ -202,3 +203,24 @@ def test_q_actor_trains_with_dqn_loss_and_pickles():
         {"observation": _minatar_obs(n), "dfa_state": torch.zeros(n, dtype=torch.long)}, [n]
     )
     torch.testing.assert_close(clone(td.clone())["action_value"], actor(td.clone())["action_value"])
+
+
+def test_mlp_dqn_reads_flat_vectors_of_any_dtype_and_its_augmentation():
+    net = mlp_dqn(obs_dim=4, num_actions=2, aug_dim=3)
+    obs = torch.randn(5, 4)
+    q = net(obs, torch.zeros(5, 3))
+    assert q.shape == (5, 2)
+    assert not torch.equal(net(obs, torch.ones(5, 3)), q)
+    # float64 (Gymnasium's) and integer vectors are cast, not scaled: the same Q-values
+    whole = torch.randint(-3, 4, (5, 4))
+    torch.testing.assert_close(net(whole, torch.zeros(5, 3)), net(whole.float(), torch.zeros(5, 3)))
+    torch.testing.assert_close(net(obs.double(), torch.zeros(5, 3)), q)
+    # the layers: FC obs_dim -> hidden, then the augmented head [hidden + aug] -> hidden -> actions
+    linears = [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(4, 64), (67, 64), (64, 2)]
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True])
+def test_mlp_dqn_refuses_a_bad_size(bad):
+    with pytest.raises(ValueError, match="obs_dim must be an int >= 1"):
+        mlp_dqn(obs_dim=bad, num_actions=2)

@@ -20,7 +20,13 @@ from torchrl_fl.constraint import Constraint
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import check_observation, is_atari, make_constraints
 from torchrl_fl.experiments.methods import get_method
-from torchrl_fl.modules import make_enforced_actors, make_q_actor, minatar_dqn, nature_dqn
+from torchrl_fl.modules import (
+    make_enforced_actors,
+    make_q_actor,
+    minatar_dqn,
+    mlp_dqn,
+    nature_dqn,
+)
 from torchrl_fl.modules.encoders import ActionHistoryEncoder, AugmentationModule
 
 __all__ = ["Agent", "make_agent", "make_augmentation", "network_for"]
@@ -44,11 +50,18 @@ class Agent(NamedTuple):
 
 
 def network_for(config: TrainConfig, env: EnvBase, num_outputs: int, aug_dim: int):
-    """The network for the env's observations: MinAtar's, or the Nature DQN for Atari frames."""
+    """The network for the env's observations.
+
+    The Nature DQN for Atari frames, MinAtar's for its grids, an MLP
+    (:func:`~torchrl_fl.modules.mlp_dqn`) for flat vectors: any other discrete
+    Gymnasium env, e.g. ``CartPole-v1``.
+    """
     obs_shape = env.observation_spec["observation"].shape[len(env.batch_size):]
     check_observation(config.game, obs_shape)
     if is_atari(config.game):
         return nature_dqn(num_outputs, aug_dim, in_channels=int(obs_shape[-3]))
+    if len(obs_shape) == 1 and not config.game.startswith("MinAtar/"):
+        return mlp_dqn(int(obs_shape[0]), num_outputs, aug_dim)
     return minatar_dqn(int(obs_shape[-1]), num_outputs, aug_dim)
 
 

@@ -22,7 +22,14 @@ from .enforcer import (
     make_enforced_actors,
 )
 from .masking import MASK_DISTRIBUTIONS, ConstraintMask, masked_actor
-from .networks import AugmentedQNetwork, ImageInput, make_q_actor, minatar_dqn, nature_dqn
+from .networks import (
+    AugmentedQNetwork,
+    ImageInput,
+    make_q_actor,
+    minatar_dqn,
+    mlp_dqn,
+    nature_dqn,
+)
 
 __all__ = [
     "ENFORCE_WHERE",
@@ -41,5 +48,6 @@ __all__ = [
     "make_q_actor",
     "masked_actor",
     "minatar_dqn",
+    "mlp_dqn",
     "nature_dqn",
 ]

@@ -5,8 +5,9 @@ network and concatenates the augmentation vector ``f(a_t)`` (action history,
 DFA one-hot or DFA embedding) to the input of the penultimate fully connected
 layer: ``conv stack -> flatten -> [features, f(a_t)] -> FC(hidden) -> ReLU ->
 FC(num_actions)``. :class:`AugmentedQNetwork` is that head on top of any
-convolutional trunk; :func:`nature_dqn` and :func:`minatar_dqn` build the two
-trunks used in this project from TorchRL's :class:`~torchrl.modules.ConvNet`
+trunk; :func:`nature_dqn` and :func:`minatar_dqn` build the two convolutional
+trunks of the paper's games, :func:`mlp_dqn` a fully connected one for flat
+vector observations (``CartPole-v1``'s), from TorchRL's :class:`~torchrl.modules.ConvNet`
 and :class:`~torchrl.modules.MLP`.
 
 **Observation layout.** The networks take the environment's raw observation
@@ -34,6 +35,7 @@ __all__ = [
     "ImageInput",
     "make_q_actor",
     "minatar_dqn",
+    "mlp_dqn",
     "nature_dqn",
 ]
 
@@ -274,6 +276,43 @@ def minatar_dqn(
     return AugmentedQNetwork(
         trunk, hidden, num_actions, aug_dim, trunk_features=16 * (grid - 2) ** 2
     )
+
+
+def mlp_dqn(
+    obs_dim: int,
+    num_actions: int,
+    aug_dim: int = 0,
+    *,
+    hidden: int = 64,
+) -> AugmentedQNetwork:
+    """A Q-network for flat vector observations ``[*B, obs_dim]`` (classic control).
+
+    ``FC hidden -> ReLU -> [hidden, aug] -> FC hidden -> ReLU -> FC num_actions``:
+    the augmentation enters at the penultimate layer, as in the image networks.
+    Observations of any dtype are cast to float, unscaled.
+
+    Args:
+        obs_dim: the observation's size.
+        num_actions: number of actions.
+        aug_dim: augmentation size concatenated before the hidden FC layer.
+        hidden: width of both hidden layers.
+
+    Returns:
+        An :class:`AugmentedQNetwork`.
+
+    Raises:
+        ValueError: if ``obs_dim`` or ``hidden`` is not a positive int.
+
+    Example:
+        >>> net = mlp_dqn(obs_dim=4, num_actions=2, aug_dim=3)
+        >>> net(torch.zeros(5, 4), torch.zeros(5, 3)).shape
+        torch.Size([5, 2])
+    """
+    for name, value in (("obs_dim", obs_dim), ("hidden", hidden)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+    trunk = nn.Sequential(ImageInput(scale=1.0), nn.Linear(obs_dim, hidden), nn.ReLU())
+    return AugmentedQNetwork(trunk, hidden, num_actions, aug_dim, trunk_features=hidden)
 
 
 def make_q_actor(
