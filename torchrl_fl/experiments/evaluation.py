@@ -245,7 +245,8 @@ def evaluate_agent(
         raise ConfigError(f"{setting('lookahead', lookahead)} is the discrete enforcer's rule; "
                           f"the projection of {config.game!r}'s Box actions takes True or False.")
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
-    constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial")
+    constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial",
+                                   actions=config.actions)
     atari = config.atari
     env_kwargs = dict(
         method=config.method, num_envs=1, shaping=False, history_k=config.history_k,
