@@ -96,6 +96,26 @@ def test_rows_that_do_not_step_keep_their_state():
     assert core.counts.tolist() == [[1, 0], [0, 0]]
 
 
+def test_states_are_set_whole_and_checked():
+    # Each row is one running index: states are read from it, written as a whole array.
+    constraints = lrn_constraints(("none", "none"))
+    core = ConstraintCore(constraints, 3, batch_size=2)
+    core.states = np.array([[2, 1], [1, 0]])
+    assert core.states.tolist() == [[2, 1], [1, 0]]
+    assert core.state_columns().tolist() == [[2, 1], [1, 0]]
+    replay = Replay(constraints)
+    replay.states = [1, 0]
+    expected = replay.step(2)[0]  # an n from row 1's states
+    assert core.step(np.array([2, 2])).violation[1].tolist() == expected
+    assert core.states[1].tolist() == replay.states
+    with pytest.raises(ValueError):
+        core.states[0, 0] = 0  # a read-only array: no silent write to a copy
+    with pytest.raises(TorchrlFLError, match=r"states must be an int array of shape \(2, 2\)"):
+        core.states = np.array([[0, 0]])
+    with pytest.raises(TorchrlFLError, match=r"in \[0, num_states\[c\]\)"):
+        core.states = np.array([[0, 0], [0, 99]])
+
+
 def _dfs_safe(constraints, states, depth):
     """Some continuation of ``depth`` actions avoids every violation (plain recursion)."""
     if depth == 0:
@@ -131,7 +151,7 @@ def test_mask_matches_a_brute_force_on_every_joint_state(lookahead):
     sizes = [c.num_states for c in constraints]
     joint = list(itertools.product(*[range(q) for q in sizes]))
     core = ConstraintCore(constraints, 2, lookahead=lookahead, batch_size=len(joint))
-    core.states[:] = np.array(joint)
+    core.states = np.array(joint)
     mask, fallback = core.mask()
     differs = 0
     for b, states in enumerate(joint):

@@ -7,6 +7,10 @@ since each row's reset. Its tables are built once from the constraints (with
 :mod:`torchrl_fl.automata` and, for the no-allowed rule,
 :func:`~torchrl_fl.constraint.no_allowed_rule`); a step or a mask is then a few
 NumPy gathers over all rows at once, with no Python loop per row and no torch.
+Inside, a row is one running index, its joint DFA state times the number of
+minterms plus its minterm, and a step is one gather per result from tables
+fused over the product (the next index, each constraint's violation, the cost,
+the penalty, the end of episode), a mask one gather.
 
 **The model** is the one of the Semantics page and of the TorchRL
 :class:`~torchrl_fl.ConstraintMonitor`:
@@ -51,12 +55,15 @@ or bool arrays when batched).
   batch_size=1, batched=None)``;
 - attributes ``names``, ``num_actions``, ``num_states`` (per constraint),
   ``propositions``, ``minterms``, ``batch_size``, ``resets`` (per constraint),
-  and the per-row arrays ``states`` int64 ``[B, C]``, ``minterm`` int64 ``[B]``,
-  ``counts`` int64 ``[B, C]`` (violations since the row's reset);
+  and the per-row arrays ``states`` int64 ``[B, C]`` (read-only; assign a whole
+  array to set it), ``minterm`` int64 ``[B]`` (a copy), ``counts`` int64
+  ``[B, C]`` (violations since the row's reset); ``state_columns()``, the
+  states as ``[C, B]``;
 - ``labels_of(observations) -> int64 [B]``;
 - ``reset(rows=None, minterm=None)``, ``observe(minterm, rows=None)``;
 - ``mask(minterm=None) -> (bool [B, A], bool [B])``;
-- ``step(actions, minterm=None, next_minterm=None, rows=None) -> StepResult``;
+- ``step(actions, minterm=None, next_minterm=None, rows=None, *, checked=False)
+  -> StepResult``;
 - for one row (``B == 1``), the same in plain Python, without NumPy's per-call
   cost: ``step_one(action, next_minterm=None) -> (violations, cost, penalty,
   terminate)`` and ``mask_one() -> (mask row, fallback)``.
@@ -254,9 +261,14 @@ class ConstraintCore:
         self.num_states: tuple[int, ...] = tuple(c.num_states for c in constraints)
         self.resets: tuple[str, ...] = tuple(c.reset for c in constraints)
         self._build_tables(constraints, alphabet, lookahead)
-        self.states = np.zeros((batch_size, len(constraints)), dtype=np.int64)
-        self.minterm = np.zeros(batch_size, dtype=np.int64)
-        self.counts = np.zeros((batch_size, len(constraints)), dtype=np.int64)
+        self._jm = np.zeros(batch_size, dtype=np.int64)  # joint * M + minterm per row
+        self._counts_t = np.zeros((len(constraints), batch_size), dtype=np.int64)
+        #: int64 ``[B, C]``: each row's violations per constraint since its reset (a view).
+        self.counts = self._counts_t.T
+        self._zeros = np.zeros(batch_size)
+        self._zeros.flags.writeable = False
+        self._falses = np.zeros(batch_size, dtype=bool)
+        self._falses.flags.writeable = False
         self._labels_checked = False
         self.reset()
 
@@ -272,41 +284,48 @@ class ConstraintCore:
             allowed = product_allowed_table(dfas, alphabet, lookahead=lookahead)[:, None, :]
             nexts = [d.action_table(alphabet)[:, None, :] for d in dfas]
             self.propositions, self.minterms, self._declared = (), ((),), None
-        num_m, num_c, q_max = len(self.minterms), len(constraints), max(self.num_states)
+        num_m, num_c = len(self.minterms), len(constraints)
         mask, stuck = _rule_tables(constraints, nexts, np.asarray(allowed, dtype=bool))
         self._mask_table, self._stuck_table = mask, stuck
-        # Flat step tables [C * Qmax * M * A], entry c * Qmax*M*A + (q * M + m) * A + a:
-        # the state after the step (a "partial" constraint's start after a violation), the
-        # violation, its penalty and whether it ends the episode ("full").
-        shape = (num_c, q_max, num_m, self.num_actions)
-        entered = np.zeros(shape, dtype=np.int64)
-        starts = np.array([c.start for c in constraints], dtype=np.int64)
-        accepting = np.zeros((num_c, q_max), dtype=bool)
-        penalty = np.zeros((num_c, q_max), dtype=np.float64)
-        for i, (c, n) in enumerate(zip(constraints, nexts, strict=True)):
-            entered[i, : c.num_states] = n
-            accepting[i, : c.num_states] = c.accepting_mask.cpu().numpy()
-            penalty[i, : c.num_states] = c.penalty_table.cpu().numpy()
-        rows = np.arange(num_c)[:, None, None, None]
-        violation = accepting[rows, entered]
-        partial = np.array([c.reset == "partial" for c in constraints])[:, None, None, None]
-        full = np.array([c.reset == "full" for c in constraints])[:, None, None, None]
-        self._after = np.where(violation & partial, starts[:, None, None, None],
-                               entered).reshape(-1)
-        self._violation = violation.reshape(-1)
-        # the same as int64 and float64, so that counts and costs add without a cast
-        self._violation_int = self._violation.astype(np.int64)
-        self._violation_float = self._violation.astype(np.float64)
-        self._step_penalty = np.where(violation, penalty[rows, entered], 0.0).reshape(-1)
+        # The rows' truth is one running index per row, jm = joint * M + minterm (joint:
+        # the row-major index of the DFA states). The fused step tables are indexed by
+        # jm * A + a: the joint state after the step (a "partial" constraint back at its
+        # start after a violation) times M, each constraint's violation, their number, the
+        # sum of their penalties and whether one ends the episode ("full").
+        sizes = self.num_states
+        total = math.prod(sizes)
+        components = np.unravel_index(np.arange(total), sizes)  # C arrays [J]
+        shape = (total, num_m, self.num_actions)
+        after_joint = np.zeros(shape, dtype=np.int64)
+        violation = np.zeros(shape + (num_c,), dtype=bool)
+        penalty = np.zeros(shape, dtype=np.float64)
+        terminate = np.zeros(shape, dtype=bool)
+        strides = [math.prod(sizes[i + 1:]) for i in range(num_c)]
+        for i, (c, n, q) in enumerate(zip(constraints, nexts, components, strict=True)):
+            entered = n[q]  # [J, M, A]
+            violated = c.accepting_mask.cpu().numpy()[entered]
+            after = np.where(violated & (c.reset == "partial"), c.start, entered)
+            after_joint += after * strides[i]
+            violation[..., i] = violated
+            penalty += np.where(violated, c.penalty_table.cpu().numpy()[entered], 0.0)
+            if c.reset == "full":
+                terminate |= violated
+        self._next_j = (after_joint * num_m).reshape(-1)
+        self._violation_rows = violation.reshape(-1, num_c)
+        self._violation_t = np.ascontiguousarray(self._violation_rows.T)
+        self._cost = self._violation_rows.sum(1).astype(np.float64)
+        self._step_penalty = penalty.reshape(-1)
         self._any_penalty = bool(self._step_penalty.any())
-        self._terminates = (violation & full).reshape(-1)
-        self._any_full = bool(full.any())
-        self._row_stride = num_m * self.num_actions
-        self._offsets = np.arange(num_c, dtype=np.int64) * (q_max * self._row_stride)
-        self._strides = np.array(
-            [math.prod(self.num_states[i + 1:]) for i in range(num_c)], dtype=np.int64
-        )
+        self._terminates = terminate.reshape(-1)
+        self._any_full = "full" in self.resets
+        # the DFA states of each jm, [J * M, C] and [C, J * M]
+        self._states_of = np.repeat(np.stack(components, 1).astype(np.int64), num_m, axis=0)
+        self._states_t = np.ascontiguousarray(self._states_of.T)
+        self._strides = np.array(strides, dtype=np.int64)
+        starts = np.array([c.start for c in constraints], dtype=np.int64)
         self._starts = starts
+        self._start_jm = int(starts @ self._strides) * num_m
+        self._num_m = num_m
         self._limit = np.uint64(self.num_actions)
         self._scalar: tuple | None = None  # the tables as lists, for step_one (built on use)
         k = len(self.propositions)
@@ -420,6 +439,41 @@ class ConstraintCore:
         return rows
 
     # ------------------------------------------------------------------- state
+    @property
+    def states(self) -> np.ndarray:
+        """int64 ``[B, C]``: each row's DFA state per constraint (read-only; assign to set).
+
+        Assigning an int array ``[B, C]`` of states (each in
+        ``[0, num_states[c])``) sets every row's DFA states, keeping minterms and
+        counts.
+        """
+        states = self._states_of.take(self._jm, axis=0)
+        states.flags.writeable = False  # a write to this copy would be lost
+        return states
+
+    @states.setter
+    def states(self, value: Any) -> None:
+        value = np.asarray(value)
+        if value.shape != (self.batch_size, len(self.names)) or value.dtype.kind not in "iu" \
+                or (value < 0).any() or (value >= np.array(self.num_states)).any():
+            raise ConstraintError(
+                f"states must be an int array of shape ({self.batch_size}, {len(self.names)}) "
+                f"with column c in [0, num_states[c]) {list(self.num_states)}, got "
+                f"{_describe(value)}."
+            )
+        self._jm[:] = (value.astype(np.int64) @ self._strides) * self._num_m + self.minterm
+
+    def state_columns(self) -> np.ndarray:
+        """int64 ``[C, B]``, a fresh array: :attr:`states` transposed, row ``c`` per constraint."""
+        return self._states_t.take(self._jm, axis=1)
+
+    @property
+    def minterm(self) -> np.ndarray:
+        """int64 ``[B]``: the stored labels' minterm of each row (a copy)."""
+        if self._num_m == 1:
+            return np.zeros(self.batch_size, dtype=np.int64)
+        return self._jm % self._num_m
+
     def reset(self, rows: np.ndarray | None = None, minterm: np.ndarray | None = None) -> None:
         """Restart the DFAs and counts of ``rows`` (all rows if ``None``).
 
@@ -429,16 +483,14 @@ class ConstraintCore:
                 (read on ``rows`` only); ``None`` for minterm 0 (no labels).
         """
         rows = self._check_rows(rows)
-        fresh = np.zeros(self.batch_size, dtype=np.int64) if minterm is None \
-            else self._check_minterm(minterm)
+        fresh = self._start_jm if minterm is None \
+            else self._check_minterm(minterm) + self._start_jm
         if rows is None:
-            self.states[:] = self._starts
-            self.counts[:] = 0
-            self.minterm[:] = fresh
+            self._jm[:] = fresh
+            self._counts_t.fill(0)
         else:
-            self.states[rows] = self._starts
-            self.counts[rows] = 0
-            self.minterm[rows] = fresh[rows]
+            np.copyto(self._jm, fresh, where=rows)
+            np.copyto(self._counts_t, 0, where=rows)
 
     def observe(self, minterm: np.ndarray, rows: np.ndarray | None = None) -> None:
         """Store the labels' minterm of the current observations (of ``rows``, or all).
@@ -449,16 +501,14 @@ class ConstraintCore:
         """
         minterm = self._check_minterm(minterm)
         rows = self._check_rows(rows)
-        if rows is None:
-            self.minterm[:] = minterm
-        else:
-            self.minterm[rows] = minterm[rows]
+        if self._num_m == 1:
+            return  # the only minterm, 0, is already stored
+        jm = self._jm - self._jm % self._num_m + minterm
+        np.copyto(self._jm, jm, where=True if rows is None else rows)
 
     def joint(self) -> np.ndarray:
         """int64 ``[B]``: the row-major index of each row's joint DFA state."""
-        if len(self.num_states) == 1:
-            return self.states[:, 0].copy()
-        return self.states @ self._strides
+        return self._jm // self._num_m if self._num_m > 1 else self._jm.copy()
 
     def mask(self, minterm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The allowed next actions of every row, never all False.
@@ -471,11 +521,10 @@ class ConstraintCore:
             ``(mask, fallback)``: bool ``[B, A]``, a copy, and bool ``[B]``, True
             where no action was allowed and the joint rule chose the mask.
         """
-        index = self.joint()
-        if len(self.minterms) > 1:
-            index *= len(self.minterms)
-            index += self.minterm if minterm is None else self._check_minterm(minterm)
-        return self._mask_table[index], self._stuck_table[index]
+        index = self._jm
+        if minterm is not None:
+            index = index - index % self._num_m + self._check_minterm(minterm)
+        return self._mask_table.take(index, axis=0), self._stuck_table.take(index)
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """The actions as int64 ``[B]``, checked: integers in ``[0, A)``.
@@ -540,37 +589,29 @@ class ConstraintCore:
                 f"[0, {self.num_actions})."
             )
         if self._scalar is None:
-            self._scalar = (self._after.tolist(), self._violation.tolist(),
-                            self._step_penalty.tolist(), self._terminates.tolist(),
-                            self._offsets.tolist())
-        after, violates, penalties, ends, offsets = self._scalar
-        column = int(self.minterm[0]) * self.num_actions + int(action)
-        states = self.states[0].tolist()
-        violations, penalty, terminate = [], 0.0, False
-        for i, q in enumerate(states):
-            index = offsets[i] + q * self._row_stride + column
-            states[i] = after[index]
-            violations.append(violates[index])
-            penalty += penalties[index]
-            terminate = terminate or ends[index]
-        self.states[0] = states
-        cost = sum(violations)
+            self._scalar = (self._next_j.tolist(), self._violation_rows.tolist(),
+                            self._cost.tolist(), self._step_penalty.tolist(),
+                            self._terminates.tolist())
+        after, violates, costs, penalties, ends = self._scalar
+        jm = int(self._jm[0])
+        index = jm * self.num_actions + int(action)
+        violations, cost = violates[index], costs[index]
         if cost:
-            self.counts[0] += violations
+            self._counts_t[:, 0] += violations
         if next_minterm is not None:
-            if not 0 <= next_minterm < len(self.minterms):
+            if isinstance(next_minterm, bool) or not isinstance(next_minterm, (int, np.integer)) \
+                    or not 0 <= next_minterm < self._num_m:
                 raise ConstraintError(
-                    f"next_minterm must be in [0, {len(self.minterms)}), got {next_minterm!r}."
+                    f"next_minterm must be an int in [0, {self._num_m}), got {next_minterm!r}."
                 )
-            self.minterm[0] = next_minterm
-        return violations, float(cost), penalty, terminate
+            self._jm[0] = after[index] + int(next_minterm)
+        else:
+            self._jm[0] = after[index] + jm % self._num_m
+        return list(violations), cost, penalties[index], ends[index]
 
     def mask_one(self) -> tuple[np.ndarray, bool]:
         """:meth:`mask` of a single row (``B == 1``): bool ``[A]`` (a copy) and the fallback."""
-        joint = 0
-        for q, stride in zip(self.states[0].tolist(), self._strides.tolist(), strict=True):
-            joint += q * stride
-        index = joint * len(self.minterms) + int(self.minterm[0])
+        index = int(self._jm[0])
         return self._mask_table[index].copy(), bool(self._stuck_table[index])
 
     def step(
@@ -579,6 +620,8 @@ class ConstraintCore:
         minterm: np.ndarray | None = None,
         next_minterm: np.ndarray | None = None,
         rows: np.ndarray | None = None,
+        *,
+        checked: bool = False,
     ) -> StepResult:
         """Advance every constraint of every row (or of ``rows``) by one action.
 
@@ -589,43 +632,55 @@ class ConstraintCore:
             next_minterm: int ``[B]``, the minterm of the observations the env
                 returned, stored for the next mask and step (``None``: keep).
             rows: bool ``[B]``, the rows that step (``None``: all); the others
-                keep their state and count and report no violation.
+                keep their state, minterm and count and report no violation.
+            checked: Whether ``actions`` is already what :meth:`check_actions`
+                returned for them (an int64 array ``[B]`` in ``[0, A)``), so that
+                the check is not made twice.
 
         Returns:
-            The :class:`StepResult` per row.
+            The :class:`StepResult` per row: ``violation`` and ``cost`` fresh
+            arrays; ``penalty`` and ``terminate`` fresh too, or shared read-only
+            zeros when no constraint has a penalty or a ``"full"`` reset.
 
         Raises:
             ConstraintError: If an action is not an integer in ``[0, A)``.
         """
-        actions = self.check_actions(actions)
+        if not checked:
+            actions = self.check_actions(actions)
         if rows is not None:
             rows = self._check_rows(rows)
-        index = self.states * self._row_stride
-        index += self._offsets
-        if len(self.minterms) == 1:
-            index += actions[:, None]
-        else:
-            m = self.minterm if minterm is None else self._check_minterm(minterm)
-            index += (m * self.num_actions + actions)[:, None]
-        violation = self._violation[index]
-        cost = self._violation_float[index].sum(1)
-        penalty = self._step_penalty[index].sum(1) if self._any_penalty \
-            else np.zeros(self.batch_size)
-        terminate = self._terminates[index].any(1) if self._any_full \
-            else np.zeros(self.batch_size, dtype=bool)
-        if rows is None:
-            self.states[:] = self._after[index]
-            self.counts += self._violation_int[index]
-        else:
-            violation &= rows[:, None]
-            cost[~rows] = 0.0
-            penalty[~rows] = 0.0
-            terminate &= rows
-            self.states[rows] = self._after[index[rows]]
-            self.counts[rows] += self._violation_int[index[rows]]
+        num_m = self._num_m
+        jm = self._jm
+        if minterm is not None:
+            jm = jm - jm % num_m + self._check_minterm(minterm)
+        index = jm * self.num_actions
+        index += actions
+        # take() rather than [index]: the same gather, without fancy indexing's cost per call
+        cost = self._cost.take(index)
+        violation = self._violation_rows.take(index, axis=0)
+        penalty = self._step_penalty.take(index) if self._any_penalty else self._zeros
+        terminate = self._terminates.take(index) if self._any_full else self._falses
+        after = self._next_j.take(index)
         if next_minterm is not None:
-            self.observe(next_minterm, rows)
+            after += self._check_minterm(next_minterm)
+        elif num_m > 1:
+            after += self._jm % num_m
+        if rows is None:
+            self._jm[:] = after
+            if np.count_nonzero(cost):
+                self._counts_t += self._violation_t.take(index, axis=1)
+        else:
+            np.copyto(self._jm, after, where=rows)
+            violation &= rows[:, None]
+            cost *= rows
+            if self._any_penalty:
+                penalty *= rows
+            if self._any_full:
+                terminate &= rows
+            if np.count_nonzero(cost):
+                self._counts_t += self._violation_t.take(index, axis=1) * rows
         return StepResult(violation, cost, penalty, terminate)
+
 
 def _describe(value: Any) -> str:
     if isinstance(value, np.ndarray):

@@ -159,7 +159,7 @@ class ConstraintVecEnv(VecEnvWrapper):
         """Step the DFAs with the actions; ``infos`` report violations and the next masks."""
         observations, rewards, dones, infos = self.venv.step_wait()
         self._check_env_infos(infos)
-        result = self.core.step(self._actions)
+        result = self.core.step(self._actions, checked=True)
         if self.shaping and result.penalty.any():
             rewards = rewards + result.penalty.astype(rewards.dtype)
         ended = result.terminate & ~dones
@@ -168,7 +168,7 @@ class ConstraintVecEnv(VecEnvWrapper):
             dones = dones | ended
         minterm = self.core.labels_of(observations)
         self.core.observe(minterm)
-        states, counts = self.core.states.copy(), self.core.counts.copy()
+        states, counts = self.core.states, self.core.counts.copy()
         if dones.any():
             self.core.reset(dones, minterm=minterm)
         self._report(infos, result.violation, result.cost, states, counts)

@@ -288,7 +288,7 @@ class VectorConstraintWrapper(VectorWrapper):
                         self._reset_forced(observations, rewards, terminations, truncations,
                                            info)
             minterm = self._labels(observations)
-            result = self.core.step(index, next_minterm=minterm)
+            result = self.core.step(index, next_minterm=minterm, checked=True)
             if resetting is not None:
                 # The reset step's action is ignored: its rows restart (the step above
                 # left their states and counts, overwritten here) and report nothing.
@@ -296,7 +296,7 @@ class VectorConstraintWrapper(VectorWrapper):
                 if _any(result.cost) and np.dot(result.cost, resetting):
                     result = _without(result, resetting)
         else:
-            result = self.core.step(index)
+            result = self.core.step(index, checked=True)
         if self.shaping and _any(result.penalty):
             rewards = rewards + result.penalty
         done = terminations | truncations
@@ -324,7 +324,7 @@ class VectorConstraintWrapper(VectorWrapper):
             self.core.observe(minterm)
         states = counts = None
         if _any(done):
-            states, counts = self.core.states.copy(), self.core.counts.copy()
+            states, counts = self.core.states, self.core.counts.copy()
             self.core.reset(done, minterm=minterm)
         return observations, rewards, terminations, truncations, self._report(
             dict(info), result.violation, result.cost, states, counts)
@@ -394,7 +394,7 @@ class VectorConstraintWrapper(VectorWrapper):
         info["_action_mask_fallback"] = every
         info["cost"] = cost
         info["_cost"] = every
-        states = (self.core.states if states is None else states).T.copy()
+        states = self.core.state_columns() if states is None else states.T.copy()
         counts = (self.core.counts if counts is None else counts).T.copy()
         violation = violation.T
         info["constraints"] = {
