@@ -142,19 +142,18 @@ def test_refused_configs_are_refused_before_any_frame(tmp_path):
             app.check_config(config)
 
 
-def test_a_game_outside_minatar_and_the_ale_is_refused_before_any_frame(tmp_path):
+def test_a_game_outside_minatar_and_the_ale_needs_its_action_names_before_any_frame(tmp_path):
     out = tmp_path / "runs"
     config = TrainConfig(game="CartPole-v1", output_dir=str(out), **SMALL)
-    rule = app.support(**app.cell_of(config))
-    assert isinstance(rule, library.Refused)
-    with pytest.raises(TorchrlFLError) as err:
-        training.open_run(config, resume=False)
-    assert rule.error in str(err.value) and not out.exists()
-    with pytest.raises(app.CapabilityError, match="MinAtar and ALE games"):
-        app.check_config(config)
+    assert isinstance(app.support(**app.cell_of(config)), library.Exact)  # a single stack
+    with pytest.raises(TorchrlFLError, match="Cannot read the action meanings of 'CartPole-v1'"):
+        training.open_run(config, resume=False)  # it declares none: actions= names them
+    assert not out.exists()
+    training.open_run(config.replace(actions=("l", "r")), resume=False)
+    assert (out / config.name / "config.json").exists()
     # a game with action meanings outside the ALE/ namespace: refused for its observations
+    out = tmp_path / "other"
     config = TrainConfig(game="Breakout-v4", output_dir=str(out), **SMALL)
-    assert app.support(**app.cell_of(config)) == rule
     with pytest.raises(ConfigError, match="gets the MinAtar network, which expects"):
         training.open_run(config, resume=False)
     assert not out.exists()
