@@ -27,6 +27,10 @@ def test_readme_usage_runs_and_the_enforcer_removes_violations(tmp_path) -> None
     # 200 uniformly random pushes dither many times; the enforcer never lets it happen.
     assert int(random_line.group(1)) > 0
     assert int(enforced_line.group(1)) == 0
+    # The Gymnasium wrapper's mask, sampled from, never lets CartPole dither either.
+    masked_line = re.search(r"masked Gymnasium sampling: (\d+) violations", proc.stdout)
+    assert masked_line, proc.stdout
+    assert int(masked_line.group(1)) == 0
 
 
 def _setup_commands() -> list[str]:
