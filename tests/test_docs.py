@@ -182,7 +182,7 @@ def _python_blocks(rst: Path) -> list[str]:
 
 
 @pytest.mark.docs
-@pytest.mark.parametrize("page", ["index.rst", "quickstart.rst"])
+@pytest.mark.parametrize("page", ["index.rst", "quickstart.rst", "sb3.rst"])
 def test_page_code_blocks_run(page, tmp_path):
     blocks = _python_blocks(DOCS / page)
     assert blocks, f"{page} has no python code blocks"
