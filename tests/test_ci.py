@@ -73,7 +73,8 @@ def test_ci_runs_both_jobs_and_removes_its_venvs_and_temp_files(tmp_path, main_r
     # torchrl/tensordict ranges for the other, without them.
     installs = [line.split(" | ") for line in lines if " -c " in line]
     assert [args.split()[-1] for args, _ in installs] == [
-        "torch==2.13.0", ".[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]", "torch==2.13.0", ".[dev,ray,mujoco,sb3]",
+        "torch==2.13.0", ".[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]",
+        "torch==2.13.0", ".[dev,ray,mujoco,sb3]",
         "torch==2.13.0", ".[dev,ray,mujoco,sb3]"]
     pins = [set(constraints.split()) for _, constraints in installs]
     pinned = {line.strip() for line in (ROOT / "constraints.txt").read_text().splitlines()

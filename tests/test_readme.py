@@ -46,8 +46,9 @@ def test_readme_commands_match_ci() -> None:
     # The main job (MinAtar Breakout) needs the minatar extra; the tests, as CI's full job,
     # every extra, both game emulators included.
     assert run.endswith(f"{pinned} -e '.[minatar]' && torchrl-fl run")
-    assert tests.endswith(f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]' && pytest")
-    assert f"{pinned} -e '.[dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard]' && pytest" in ci
+    extras = "dev,docs,ray,minatar,atari,mujoco,sb3,tensorboard"
+    assert tests.endswith(f"{pinned} -e '.[{extras}]' && pytest")
+    assert f"{pinned} -e '.[{extras}]' && pytest" in ci
 
 
 def test_readme_extras_are_the_projects() -> None:

@@ -80,6 +80,7 @@ class UniformStart(TensorDictModuleBase):
         self.register_buffer("active", torch.ones((), dtype=torch.bool))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Replace ``"action"`` by a uniform sample of the box while active; else pass it on."""
         if bool(self.active):
             action = tensordict.get("action")
             tensordict.set("action", self.spec.rand(action.shape[:-1]).to(action))

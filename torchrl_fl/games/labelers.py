@@ -20,8 +20,8 @@ import torch
 
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.constraint import ConstraintError
-from torchrl_fl.games.mujoco import ReacherQuadrantLabels
 from torchrl_fl.games.labelings import minatar_propositions
+from torchrl_fl.games.mujoco import ReacherQuadrantLabels
 
 __all__ = ["LABELERS", "MINATAR_CHANNELS", "AtariBreakoutRAMLabels", "MinAtarLabels",
            "minatar_game"]
