@@ -376,3 +376,83 @@ def test_a_full_reset_gives_the_infos_gymnasium_gives_a_done_sub_env():
     assert rewards.tolist() == [0.0, 1.0]
     assert info["_reset"].tolist() == [True, False] and info["t"][1] == 4
     assert info["_t"].tolist() == [False, True]  # the unseen step's info is not reported
+
+
+def decode_one_hot(flat, constraints):
+    """The states of a ``"box"`` observation's tail, each block checked to be a one-hot."""
+    sizes = [c.num_states for c in constraints]
+    tail = flat[len(flat) - sum(sizes):]
+    states, start = [], 0
+    for size in sizes:
+        block = tail[start:start + size]
+        assert sorted(block.tolist()) == [0.0] * (size - 1) + [1.0]
+        states.append(int(np.argmax(block)))
+        start += size
+    return states
+
+
+@pytest.mark.parametrize("mode", MODES[:2], ids=lambda m: m.value)
+def test_augmented_observations_are_in_the_spaces_and_carry_the_replayed_states(mode):
+    # Random unmasked actions: "partial" and "full" violations, forced resets included; a
+    # "dict" and a "box" wrapper in lockstep, checked against each other and the replay.
+    constraints = [Constraint.from_regex("no-dither", ".* (l r){2}", LR),
+                   Constraint.from_regex("no-l4", ".* l{4}", LR, reset="full")]
+    dict_envs = VectorConstraintWrapper(cartpoles(mode), constraints, augment="dict")
+    box_envs = VectorConstraintWrapper(cartpoles(mode), constraints, augment="box")
+    assert box_envs.single_observation_space.shape == (5 + 5 + 5,)
+    assert box_envs.observation_space.shape == (B, 15)
+    assert dict_envs.observation_space["constraints"].shape == (B, 2)
+    replays = [Replay(constraints) for _ in range(B)]
+    rng = np.random.default_rng(3)
+
+    def check(obs_dict, obs_box):
+        assert dict_envs.observation_space.contains(obs_dict)
+        assert box_envs.observation_space.contains(obs_box)
+        for b in range(B):
+            row = {"observation": obs_dict["observation"][b],
+                   "constraints": obs_dict["constraints"][b]}
+            assert dict_envs.single_observation_space.contains(row)
+            assert box_envs.single_observation_space.contains(obs_box[b])
+            assert obs_dict["constraints"][b].tolist() == replays[b].states
+            assert decode_one_hot(obs_box[b], constraints) == replays[b].states
+        np.testing.assert_array_equal(obs_box[:, :5], obs_dict["observation"])
+
+    obs_dict, _ = dict_envs.reset(seed=2)
+    obs_box, _ = box_envs.reset(seed=2)
+    check(obs_dict, obs_box)
+    pending = np.zeros(B, dtype=bool)
+    forced = finals = 0
+    for _ in range(300):
+        actions = rng.integers(0, 2, B)
+        obs_dict, _, term_d, trunc_d, info_d = dict_envs.step(actions)
+        obs_box, _, term_b, trunc_b, info_b = box_envs.step(actions)
+        assert term_d.tolist() == term_b.tolist() and trunc_d.tolist() == trunc_b.tolist()
+        done = term_d | trunc_d
+        for b in range(B):
+            if mode is AutoresetMode.NEXT_STEP and pending[b]:
+                replays[b].reset()
+            else:
+                _, _, terminate = replays[b].step(actions[b])
+                forced += terminate
+                if mode is AutoresetMode.SAME_STEP and done[b]:
+                    last = replays[b].states
+                    assert info_d["final_obs"][b]["constraints"].tolist() == last
+                    assert box_envs.single_observation_space.contains(info_b["final_obs"][b])
+                    assert decode_one_hot(info_b["final_obs"][b], constraints) == last
+                    np.testing.assert_array_equal(info_b["final_obs"][b][:5],
+                                                  info_d["final_obs"][b]["observation"])
+                    finals += 1
+                    replays[b].reset()
+        check(obs_dict, obs_box)
+        pending = done
+    assert forced >= 10
+    if mode is AutoresetMode.SAME_STEP:
+        assert finals >= 10
+    dict_envs.close()
+    box_envs.close()
+
+
+def test_unknown_augment_is_refused_before_any_step():
+    c = Constraint.from_regex("no-dither", ".* (l r){2}", LR)
+    with pytest.raises(TorchrlFLError, match="augment must be one of"):
+        VectorConstraintWrapper(cartpoles(AutoresetMode.NEXT_STEP), c, augment="onehot")

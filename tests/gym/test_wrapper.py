@@ -199,14 +199,14 @@ def test_the_gymnasium_page_runs(tmp_path):
             blocks.append("\n".join(body))
         else:
             i += 1
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     script = tmp_path / "page.py"
     script.write_text("\n\n".join(blocks))
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "0.0 violations in 500 masked steps" in proc.stdout
-    assert "(9,)" in proc.stdout
+    assert "(9,)" in proc.stdout and "(9,) (4, 9)" in proc.stdout
 
 
 class Shifted(gym.Env):

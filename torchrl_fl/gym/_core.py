@@ -316,6 +316,8 @@ class ConstraintCore:
         self._cost = self._violation_rows.sum(1).astype(np.float64)
         self._step_penalty = penalty.reshape(-1)
         self._any_penalty = bool(self._step_penalty.any())
+        #: Whether some violation has a nonzero penalty (else a step's penalty is all 0).
+        self.penalized = self._any_penalty
         self._terminates = terminate.reshape(-1)
         self._any_full = "full" in self.resets
         # the DFA states of each jm, [J * M, C] and [C, J * M]

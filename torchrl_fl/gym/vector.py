@@ -45,6 +45,15 @@ its reset step (``NEXT_STEP``: the env steps it once more, unseen, and the
 wrapper returns the reset observation, reward 0 and no termination, as the env
 does on a reset step). With ``DISABLED`` the user resets it, as any done sub-env.
 
+**The DFA states in the observation** (``augment=``, as for
+:class:`~torchrl_fl.gym.ConstraintWrapper`): ``"dict"`` gives
+``{"observation": observations, "constraints": states}``, the states int64
+``[B, C]``; ``"box"`` concatenates each sub-env's observation, flattened, with
+the one-hot of its states, ``[B, D + sum(num_states)]``. Both are declared in
+``single_observation_space`` and ``observation_space``. The states are those
+the next action is chosen from (a new episode's first after a reset); with
+``SAME_STEP`` an ended episode's ``info["final_obs"]`` carries its last states.
+
 State-conditioned constraints take a batched labeling function:
 ``labeling(observations) -> Mapping[str, numpy.ndarray]``, a bool array
 ``[B]`` per proposition, of the batch of observations.
@@ -57,12 +66,13 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
-from gymnasium.vector.utils import iterate
+from gymnasium.vector.utils import batch_space, iterate
 
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.gym._core import ConstraintCore, StepResult
-from torchrl_fl.gym.wrapper import discrete_actions
+from torchrl_fl.gym.wrapper import augmented_space, discrete_actions, one_hot_states
 
 __all__ = ["VectorConstraintWrapper", "autoreset_mode_of"]
 
@@ -108,9 +118,15 @@ def autoreset_mode_of(env: VectorEnv, mode: AutoresetMode | str | None = None) -
     )
 
 
+try:  # the C function itself, without the array-function dispatch of np.count_nonzero
+    from numpy._core.multiarray import count_nonzero as _count_nonzero
+except ImportError:  # pragma: no cover - NumPy 1
+    _count_nonzero = np.count_nonzero
+
+
 def _any(array: np.ndarray) -> bool:
     """Whether any entry is nonzero (``count_nonzero`` skips ``ndarray.any``'s Python layer)."""
-    return np.count_nonzero(array) > 0
+    return _count_nonzero(array) > 0
 
 
 def _without(result: StepResult, rows: np.ndarray) -> StepResult:
@@ -173,12 +189,16 @@ class VectorConstraintWrapper(VectorWrapper):
         shaping: Add each violated constraint's penalty to the reward (default).
         autoreset_mode: Override ``env.metadata["autoreset_mode"]`` (an
             :class:`~gymnasium.vector.AutoresetMode` or its value).
+        augment: ``None`` (default), ``"dict"`` or ``"box"``: put the DFA
+            states in the observations (see the module's docstring and
+            :func:`~torchrl_fl.gym.augmented_space`).
 
     Raises:
         ConstraintError: Before any step: if ``env`` is not a vector env, its
             sub-envs' action space is not ``Discrete``, the autoreset mode is
-            unknown, the constraints do not fit the actions, or the labeling is
-            missing; at reset or step, if the labeling returns wrong names or
+            unknown, the constraints do not fit the actions, the labeling is
+            missing, or ``augment`` is unknown (or ``"box"`` over a non-``Box``
+            observation space); at reset or step, if the labeling returns wrong names or
             types, the env's info holds its own ``"action_mask"``, an action is
             out of range, or (``DISABLED``) a done sub-env is stepped before its
             reset.
@@ -209,6 +229,7 @@ class VectorConstraintWrapper(VectorWrapper):
         lookahead: bool = True,
         shaping: bool = True,
         autoreset_mode: AutoresetMode | str | None = None,
+        augment: str | None = None,
     ) -> None:
         if not isinstance(env, VectorEnv):
             raise ConstraintError(
@@ -221,6 +242,16 @@ class VectorConstraintWrapper(VectorWrapper):
         self.core = ConstraintCore(constraints, int(space.n), lookahead=lookahead,
                                    labeling=labeling, batch_size=env.num_envs, batched=True)
         self.shaping = bool(shaping)
+        self.augment = augment
+        single = augmented_space(env.single_observation_space, self.core.num_states, augment)
+        if augment is not None:
+            self.single_observation_space = single
+            if augment == "dict":
+                self.observation_space = spaces.Dict({
+                    "observation": env.observation_space,
+                    "constraints": batch_space(single["constraints"], env.num_envs)})
+            else:
+                self.observation_space = batch_space(single, env.num_envs)
         self._first = int(space.start)
         num_envs = env.num_envs
         # NEXT_STEP: rows whose next step is a reset step; DISABLED: rows to reset first.
@@ -265,7 +296,8 @@ class VectorConstraintWrapper(VectorWrapper):
         else:
             self._pending, self._forced = self._pending & ~rows, self._forced & ~rows
         zeros = np.zeros((self.num_envs, len(self.core.names)), dtype=bool)
-        return observations, self._report(dict(info), zeros, np.zeros(self.num_envs))
+        info = self._report(dict(info), zeros, np.zeros(self.num_envs))
+        return self._observation(observations), info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Step the sub-envs and their DFAs; ``info`` reports violations and the next masks."""
@@ -283,7 +315,7 @@ class VectorConstraintWrapper(VectorWrapper):
         if mode is AutoresetMode.NEXT_STEP:
             if _any(self._pending):
                 resetting = self._pending
-                if _any(self._forced):
+                if self._any_full and _any(self._forced):
                     observations, rewards, terminations, truncations, info = \
                         self._reset_forced(observations, rewards, terminations, truncations,
                                            info)
@@ -297,7 +329,7 @@ class VectorConstraintWrapper(VectorWrapper):
                     result = _without(result, resetting)
         else:
             result = self.core.step(index, checked=True)
-        if self.shaping and _any(result.penalty):
+        if self.shaping and self.core.penalized and _any(result.penalty):
             rewards = rewards + result.penalty
         done = terminations | truncations
         ended = self._no_rows
@@ -307,15 +339,15 @@ class VectorConstraintWrapper(VectorWrapper):
             done = done | ended
         if mode is AutoresetMode.NEXT_STEP:
             self._pending, self._forced = done, ended
-            return observations, rewards, terminations, truncations, self._report(
-                dict(info), result.violation, result.cost)
+            return self._observation(observations), rewards, terminations, truncations, \
+                self._report(dict(info), result.violation, result.cost)
         if mode is AutoresetMode.DISABLED:
             self._pending = done
             minterm = self._labels(observations)
             if minterm is not None:
                 self.core.observe(minterm)
-            return observations, rewards, terminations, truncations, self._report(
-                dict(info), result.violation, result.cost)
+            return self._observation(observations), rewards, terminations, truncations, \
+                self._report(dict(info), result.violation, result.cost)
         # SAME_STEP: report the ended episodes' states and counts, mask the new ones.
         if ended is not self._no_rows:
             observations, info = self._reset_now(observations, info, ended)
@@ -326,8 +358,10 @@ class VectorConstraintWrapper(VectorWrapper):
         if _any(done):
             states, counts = self.core.states, self.core.counts.copy()
             self.core.reset(done, minterm=minterm)
-        return observations, rewards, terminations, truncations, self._report(
-            dict(info), result.violation, result.cost, states, counts)
+            if self.augment is not None and "final_obs" in info:
+                info = self._augment_final(info, done, states)
+        return self._observation(observations), rewards, terminations, truncations, \
+            self._report(dict(info), result.violation, result.cost, states, counts)
 
     # ---------------------------------------------------------------- helpers
     def _indices(self, actions: Any) -> np.ndarray:
@@ -344,6 +378,31 @@ class VectorConstraintWrapper(VectorWrapper):
     def _labels(self, observations: Any) -> np.ndarray | None:
         """The minterms of the observations' labels; ``None`` for action-only constraints."""
         return self.core.labels_of(observations) if self.core.propositions else None
+
+    def _observation(self, observations: Any, states: np.ndarray | None = None) -> Any:
+        """``observations`` with the DFA states (default: the current ones) as ``augment`` says."""
+        if self.augment is None:
+            return observations
+        states = self.core.states.copy() if states is None else states
+        if self.augment == "dict":
+            return {"observation": observations, "constraints": states}
+        dtype = self.single_observation_space.dtype
+        flat = np.asarray(observations, dtype=dtype).reshape(states.shape[0], -1)
+        return np.concatenate([flat, one_hot_states(states, self.core.num_states, dtype)],
+                              axis=1)
+
+    def _augment_final(self, info: Mapping[str, Any], done: np.ndarray,
+                       states: np.ndarray) -> dict[str, Any]:
+        """SAME_STEP: each ended episode's ``final_obs`` with its last DFA states."""
+        info = dict(info)
+        final = np.array(info["final_obs"], dtype=object, copy=True)
+        for i in np.flatnonzero(done & np.asarray(info.get("_final_obs", done))).tolist():
+            if self.augment == "dict":
+                final[i] = {"observation": final[i], "constraints": states[i].copy()}
+            else:
+                final[i] = self._observation(np.asarray(final[i])[None], states[i:i + 1])[0]
+        info["final_obs"] = final
+        return info
 
     def _check_env_info(self, info: Mapping[str, Any]) -> None:
         if "action_mask" in info:
@@ -367,7 +426,7 @@ class VectorConstraintWrapper(VectorWrapper):
         info = dict(info)
         final = np.asarray(info.get("final_obs", np.full(self.num_envs, None, dtype=object)))
         final = final.copy()
-        for i, obs in enumerate(iterate(self.observation_space, observations)):
+        for i, obs in enumerate(iterate(self.env.observation_space, observations)):
             if ended[i]:
                 final[i] = obs if not isinstance(obs, np.ndarray) else obs.copy()
         step_info = {k: v for k, v in info.items()
