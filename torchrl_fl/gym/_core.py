@@ -96,6 +96,13 @@ from torchrl_fl.constraint import Constraint, ConstraintError
 
 __all__ = ["ConstraintCore", "StepResult", "as_constraints"]
 
+try:  # the C function itself, without the array-function dispatch of np.count_nonzero
+    from numpy._core.multiarray import count_nonzero as _count_nonzero
+except ImportError:  # pragma: no cover - NumPy 1
+    _count_nonzero = np.count_nonzero
+
+_UINT64 = np.dtype(np.uint64)
+
 
 class StepResult(NamedTuple):
     """What one step of :class:`ConstraintCore` gives, per row.
@@ -328,7 +335,7 @@ class ConstraintCore:
         self._starts = starts
         self._start_jm = int(starts @ self._strides) * num_m
         self._num_m = num_m
-        self._limit = np.uint64(self.num_actions)
+        self._limit = np.array(self.num_actions, dtype=np.uint64)  # 0-d: a cheaper compare
         self._scalar: tuple | None = None  # the tables as lists, for step_one (built on use)
         k = len(self.propositions)
         lut = np.full(2**k, -1, dtype=np.int64)
@@ -551,7 +558,7 @@ class ConstraintCore:
                     f"[0, {self.num_actions})."
                 )
             array = array.reshape(self.batch_size).astype(np.int64, copy=False)
-        if np.count_nonzero(array.view(np.uint64) >= self._limit):  # negatives wrap to huge
+        if _count_nonzero(array.view(_UINT64) >= self._limit):  # negatives wrap to huge
             bad = array[(array < 0) | (array >= self.num_actions)]
             raise ConstraintError(
                 f"action {int(bad[0])} is out of range; expected an action index in "
@@ -669,7 +676,7 @@ class ConstraintCore:
             after += self._jm % num_m
         if rows is None:
             self._jm[:] = after
-            if np.count_nonzero(cost):
+            if _count_nonzero(cost):
                 self._counts_t += self._violation_t.take(index, axis=1)
         else:
             np.copyto(self._jm, after, where=rows)
@@ -679,7 +686,7 @@ class ConstraintCore:
                 penalty *= rows
             if self._any_full:
                 terminate &= rows
-            if np.count_nonzero(cost):
+            if _count_nonzero(cost):
                 self._counts_t += self._violation_t.take(index, axis=1) * rows
         return StepResult(violation, cost, penalty, terminate)
 
