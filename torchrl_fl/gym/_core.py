@@ -675,7 +675,7 @@ class ConstraintCore:
         elif num_m > 1:
             after += self._jm % num_m
         if rows is None:
-            self._jm[:] = after
+            self._jm = after  # a fresh gather, owned from here on
             if _count_nonzero(cost):
                 self._counts_t += self._violation_t.take(index, axis=1)
         else:
