@@ -34,14 +34,15 @@ ratio bare / wrapped (1.0: as cheap as doing nothing).
 
 Run: ``python benchmarks/bench_gym.py [--quick] [--wall]``.
 
-Figures (5 runs on a 2-core machine with one core busy, CPU time): SyncVectorEnv
-B=64, bare / wrapped 0.889-0.932 (NEXT_STEP) and 0.886-0.969 (SAME_STEP) as
-ratios of separate runs, which the load moves by a few percent; split within
-each run 0.931-0.951, the wrapper adding 5.1-7.4% (the code before its fused
-core, same machine: 0.900-0.920, adding 8.7-11.2%). NumPy-batched
-CartPoleVectorEnv B=64: 0.60-0.65, the wrapper adding about 0.75 us per env-step
-(about 48 us per vector step, against 78-90 us for the env). Single env
-0.45-0.50 (about 11 us added per step); SB3 DummyVecEnv B=64 0.76-0.81.
+Figures (2-core machine with one core busy, CPU time): SyncVectorEnv B=64,
+bare / wrapped 0.889-0.982 as ratios of separate runs (7 runs), which the load
+moves by a few percent; split within each run 0.931-0.951, the wrapper adding
+5.1-7.4% (NEXT_STEP 0.938-0.944 in the last 2 runs, its reset step restarting
+rows inside the core's step). The code before the fused core, same machine:
+split 0.900-0.920, adding 8.7-11.2%. NumPy-batched CartPoleVectorEnv B=64:
+0.60-0.65, the wrapper adding about 0.75 us per env-step (about 48 us per vector
+step, against 78-90 us for the env). Single env 0.45-0.50 (about 11 us added
+per step); SB3 DummyVecEnv B=64 0.76-0.81.
 """
 
 from __future__ import annotations

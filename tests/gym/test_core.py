@@ -84,6 +84,39 @@ def test_steps_match_the_plain_replay(modes):
     assert saw == {0, 1, 2}  # every constraint was violated at least once
 
 
+@pytest.mark.parametrize("modes", [("partial", "none", "full"), ("none", "full", "partial")])
+def test_restart_rows_ignore_their_action_and_start_over(modes):
+    # step(restart=rows): a vector env's reset step, against the replay reset at once.
+    rng = np.random.default_rng(1)
+    constraints = lrn_constraints(modes)
+    batch = 6
+    core = ConstraintCore(constraints, 3, batch_size=batch)
+    replays = [Replay(constraints) for _ in range(batch)]
+    restarted = 0
+    for _ in range(300):
+        actions = rng.integers(0, 3, batch)
+        restart = rng.random(batch) < 0.2
+        result = core.step(actions, restart=restart)
+        for b, replay in enumerate(replays):
+            if restart[b]:
+                replay.reset()
+                violations, penalty, terminate = [False] * len(constraints), 0.0, False
+                restarted += 1
+            else:
+                violations, penalty, terminate = replay.step(actions[b])
+            assert result.violation[b].tolist() == violations
+            assert result.cost[b] == sum(violations)
+            assert result.penalty[b] == pytest.approx(penalty)
+            assert bool(result.terminate[b]) == terminate
+            assert core.states[b].tolist() == replay.states
+            assert core.counts[b].tolist() == replay.counts
+        mask, _ = core.mask()
+        assert mask.shape == (batch, 3)
+    assert restarted > 200
+    with pytest.raises(TorchrlFLError, match="rows must be a bool array"):
+        core.step(np.zeros(batch, dtype=np.int64), restart=np.zeros(batch, dtype=int))
+
+
 def test_rows_that_do_not_step_keep_their_state():
     constraints = lrn_constraints(("none", "none"))
     core = ConstraintCore(constraints, 3, batch_size=2)

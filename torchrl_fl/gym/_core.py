@@ -317,23 +317,31 @@ class ConstraintCore:
             penalty += np.where(violated, c.penalty_table.cpu().numpy()[entered], 0.0)
             if c.reset == "full":
                 terminate |= violated
-        self._next_j = (after_joint * num_m).reshape(-1)
-        self._violation_rows = violation.reshape(-1, num_c)
+        # One more row of A entries, jm = J * M, for the rows that restart at a step
+        # (step(restart=...)): the start state whatever the action, no violation.
+        starts = np.array([c.start for c in constraints], dtype=np.int64)
+        start_j = int(starts @ np.array(strides, dtype=np.int64)) * num_m
+        pad = self.num_actions
+        self._restart_jm = total * num_m
+        self._next_j = np.concatenate([(after_joint * num_m).reshape(-1),
+                                       np.full(pad, start_j, dtype=np.int64)])
+        self._violation_rows = np.concatenate([violation.reshape(-1, num_c),
+                                               np.zeros((pad, num_c), dtype=bool)])
         self._violation_t = np.ascontiguousarray(self._violation_rows.T)
         self._cost = self._violation_rows.sum(1).astype(np.float64)
-        self._step_penalty = penalty.reshape(-1)
+        self._step_penalty = np.concatenate([penalty.reshape(-1), np.zeros(pad)])
+        terminate = np.concatenate([terminate.reshape(-1), np.zeros(pad, dtype=bool)])
         self._any_penalty = bool(self._step_penalty.any())
         #: Whether some violation has a nonzero penalty (else a step's penalty is all 0).
         self.penalized = self._any_penalty
-        self._terminates = terminate.reshape(-1)
+        self._terminates = terminate
         self._any_full = "full" in self.resets
         # the DFA states of each jm, [J * M, C] and [C, J * M]
         self._states_of = np.repeat(np.stack(components, 1).astype(np.int64), num_m, axis=0)
         self._states_t = np.ascontiguousarray(self._states_of.T)
         self._strides = np.array(strides, dtype=np.int64)
-        starts = np.array([c.start for c in constraints], dtype=np.int64)
         self._starts = starts
-        self._start_jm = int(starts @ self._strides) * num_m
+        self._start_jm = start_j
         self._num_m = num_m
         self._limit = np.array(self.num_actions, dtype=np.uint64)  # 0-d: a cheaper compare
         self._scalar: tuple | None = None  # the tables as lists, for step_one (built on use)
@@ -631,6 +639,7 @@ class ConstraintCore:
         rows: np.ndarray | None = None,
         *,
         checked: bool = False,
+        restart: np.ndarray | None = None,
     ) -> StepResult:
         """Advance every constraint of every row (or of ``rows``) by one action.
 
@@ -645,6 +654,11 @@ class ConstraintCore:
             checked: Whether ``actions`` is already what :meth:`check_actions`
                 returned for them (an int64 array ``[B]`` in ``[0, A)``), so that
                 the check is not made twice.
+            restart: bool ``[B]``, rows whose env reset at this step instead of
+                stepping (a vector env's reset step): their action is ignored,
+                their DFAs and counts restart (minterm ``next_minterm``, or the
+                stored one) and they report nothing, as :meth:`reset` of them after the step
+                would leave them.
 
         Returns:
             The :class:`StepResult` per row: ``violation`` and ``cost`` fresh
@@ -662,6 +676,10 @@ class ConstraintCore:
         jm = self._jm
         if minterm is not None:
             jm = jm - jm % num_m + self._check_minterm(minterm)
+        if restart is not None:
+            restart = self._check_rows(restart)
+            jm = np.where(restart, self._restart_jm, jm)
+            np.copyto(self._counts_t, 0, where=restart)
         index = jm * self.num_actions
         index += actions
         # take() rather than [index]: the same gather, without fancy indexing's cost per call

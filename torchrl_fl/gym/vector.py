@@ -71,7 +71,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space, iterate
 
 from torchrl_fl.constraint import Constraint, ConstraintError
-from torchrl_fl.gym._core import ConstraintCore, StepResult
+from torchrl_fl.gym._core import ConstraintCore
 from torchrl_fl.gym.wrapper import augmented_space, discrete_actions, one_hot_states
 
 __all__ = ["VectorConstraintWrapper", "autoreset_mode_of"]
@@ -127,15 +127,6 @@ except ImportError:  # pragma: no cover - NumPy 1
 def _any(array: np.ndarray) -> bool:
     """Whether any entry is nonzero (``count_nonzero`` skips ``ndarray.any``'s Python layer)."""
     return _count_nonzero(array) > 0
-
-
-def _without(result: StepResult, rows: np.ndarray) -> StepResult:
-    """``result`` with no violation, cost, penalty or termination on ``rows``."""
-    keep = ~rows
-    penalty, terminate = result.penalty, result.terminate
-    return StepResult(result.violation & keep[:, None], result.cost * keep,
-                      penalty * keep if _any(penalty) else penalty,
-                      terminate & keep if _any(terminate) else terminate)
 
 
 def _drop_rows(info: Mapping[str, Any], rows: np.ndarray, num_envs: int) -> dict[str, Any]:
@@ -320,13 +311,9 @@ class VectorConstraintWrapper(VectorWrapper):
                         self._reset_forced(observations, rewards, terminations, truncations,
                                            info)
             minterm = self._labels(observations)
-            result = self.core.step(index, next_minterm=minterm, checked=True)
-            if resetting is not None:
-                # The reset step's action is ignored: its rows restart (the step above
-                # left their states and counts, overwritten here) and report nothing.
-                self.core.reset(resetting, minterm=minterm)
-                if _any(result.cost) and np.dot(result.cost, resetting):
-                    result = _without(result, resetting)
+            # The reset step's action is ignored: its rows restart and report nothing.
+            result = self.core.step(index, next_minterm=minterm, checked=True,
+                                    restart=resetting)
         else:
             result = self.core.step(index, checked=True)
         if self.shaping and self.core.penalized and _any(result.penalty):
