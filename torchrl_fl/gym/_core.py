@@ -62,8 +62,8 @@ or bool arrays when batched).
 - ``labels_of(observations) -> int64 [B]``;
 - ``reset(rows=None, minterm=None)``, ``observe(minterm, rows=None)``;
 - ``mask(minterm=None) -> (bool [B, A], bool [B])``;
-- ``step(actions, minterm=None, next_minterm=None, rows=None, *, checked=False)
-  -> StepResult``;
+- ``step(actions, minterm=None, next_minterm=None, rows=None, *, checked=False,
+  restart=None) -> StepResult``;
 - for one row (``B == 1``), the same in plain Python, without NumPy's per-call
   cost: ``step_one(action, next_minterm=None) -> (violations, cost, penalty,
   terminate)`` and ``mask_one() -> (mask row, fallback)``.
