@@ -9,44 +9,13 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
+from tests.gym._replay import Replay
 from torchrl_fl import Constraint, ConstraintEnforcer, TorchrlFLError
 from torchrl_fl.automata import Propositions
 from torchrl_fl.gym._core import ConstraintCore
 
 LRN = ["l", "r", "n"]
 PROPS = Propositions(["p", "q"], exclusive=[("p", "q")])
-
-
-class Replay:
-    """One env's constraints, stepped symbol by symbol with ``dfa.step`` / ``LabeledDFA.trace``."""
-
-    def __init__(self, constraints):
-        self.constraints = constraints
-        self.reset()
-
-    def reset(self):
-        self.states = [c.dfa.start for c in self.constraints]
-        self.counts = [0] * len(self.constraints)
-
-    def step(self, action, labels=None):
-        violations, penalty, terminate = [], 0.0, False
-        for i, c in enumerate(self.constraints):
-            symbol = c.alphabet.symbol_of(int(action))
-            if c.is_state_conditioned:
-                q = c.dfa.trace([(symbol, labels)], state=self.states[i])[-1]
-            else:
-                q = c.dfa.step(self.states[i], symbol)
-            violated = q in c.dfa.accepting
-            if violated:
-                self.counts[i] += 1
-                p = c.penalty
-                penalty += p.get(q, 0.0) if isinstance(p, dict) else p
-                terminate |= c.reset == "full"
-                if c.reset == "partial":
-                    q = c.dfa.start
-            self.states[i] = q
-            violations.append(violated)
-        return violations, penalty, terminate
 
 
 def lrn_constraints(modes):

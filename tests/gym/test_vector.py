@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
+from tests.gym._replay import Replay
 from torchrl_fl import Constraint, TorchrlFLError
 from torchrl_fl.automata import Propositions
 from torchrl_fl.gym import VectorConstraintWrapper
@@ -30,37 +31,6 @@ def cartpoles(mode, num_envs=B, vectorization="sync"):
     return gym.make_vec("CartPole-v1", num_envs=num_envs, vectorization_mode=vectorization,
                         vector_kwargs={"autoreset_mode": mode},
                         wrappers=(gym.wrappers.TimeAwareObservation,))
-
-
-class Replay:
-    """One sub-env's constraints, stepped with ``dfa.step`` / ``LabeledDFA.trace``."""
-
-    def __init__(self, constraints):
-        self.constraints = constraints
-        self.reset()
-
-    def reset(self):
-        self.states = [c.dfa.start for c in self.constraints]
-        self.counts = [0] * len(self.constraints)
-
-    def step(self, action, labels=None):
-        violations, penalty, terminate = [], 0.0, False
-        for i, c in enumerate(self.constraints):
-            symbol = c.alphabet.symbol_of(int(action))
-            if c.is_state_conditioned:
-                q = c.dfa.trace([(symbol, labels)], state=self.states[i])[-1]
-            else:
-                q = c.dfa.step(self.states[i], symbol)
-            violated = q in c.dfa.accepting
-            if violated:
-                self.counts[i] += 1
-                penalty += c.penalty
-                terminate |= c.reset == "full"
-                if c.reset == "partial":
-                    q = c.dfa.start
-            self.states[i] = q
-            violations.append(violated)
-        return violations, penalty, terminate
 
 
 def safe_actions(constraints, states):
