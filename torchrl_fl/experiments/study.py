@@ -3,7 +3,10 @@
 It reads and checks a study's settings
 (every bad key or value raises :class:`StudyError` naming the file, the key
 and what was expected) and expands the matrix into one :class:`Run` per game,
-constraint, method and training seed.
+constraint, method and training seed. A game's constraints are presets or
+``NAME=PATTERN`` regexes over its action names; a game whose env declares no
+action meanings (``CartPole-v1``) names its actions in the study, as
+``{"actions": [...], "constraints": [...]}``.
 
 Example:
     >>> from torchrl_fl.experiments.study import Study
@@ -12,6 +15,13 @@ Example:
     ...     "methods": ["baseline"], "train_seeds": [0, 1]})
     >>> [run.seed for run in study.runs()]
     [0, 1]
+    >>> custom = Study.from_dict({
+    ...     "name": "demo", "games": {"CartPole-v1": {
+    ...         "actions": ["left", "right"], "constraints": ["no-dither=.* (left right){2}"]}},
+    ...     "methods": ["baseline"], "train_seeds": [0]})
+    >>> run, = custom.runs()
+    >>> run.cell.constraint, run.config.constraints, run.config.actions
+    ('no-dither', ('no-dither=.* (left right){2}',), ('left', 'right'))
 """
 
 from __future__ import annotations
@@ -34,17 +44,21 @@ from torchrl_fl.experiments.config import (
     PRESETS,
     ConfigError,
     TrainConfig,
+    check_allows_actions,
     check_float,
     check_int,
+    constraint_spec,
+    parse_actions,
 )
 from torchrl_fl.experiments.files import read_json
 from torchrl_fl.experiments.flags import flat_hints
-from torchrl_fl.experiments.game_ids import is_box_game, short_game, slug
+from torchrl_fl.experiments.game_ids import game_alphabet, is_box_game, short_game, slug
 
 __all__ = ["Cell", "Resources", "Run", "Study", "StudyError", "load_study"]
 
 #: TrainConfig fields the sweep sets itself; a study may not override them.
-_SET_BY_SWEEP = ("game", "constraints", "method", "seed", "output_dir", "run_name", "preset")
+_SET_BY_SWEEP = ("game", "constraints", "actions", "method", "seed", "output_dir", "run_name",
+                 "preset")
 
 
 class StudyError(TorchrlFLError):
@@ -60,7 +74,7 @@ class Cell:
 
     Attributes:
         game: Env id.
-        constraint: Preset constraint name.
+        constraint: Constraint name: a preset's, or the ``NAME`` of a ``NAME=PATTERN`` regex.
         method: Training method.
     """
 
@@ -141,7 +155,9 @@ _KEYS: dict[str, str] = {
     "name": "study name (a plain folder name)",
     "description": "free text",
     "preset": f"training preset, one of {tuple(PRESETS)}",
-    "games": "mapping of env id -> list of preset constraint names",
+    "games": "mapping of env id -> list of constraints (preset names or NAME=PATTERN "
+             "regexes over the action names), or -> {\"actions\": [names], \"constraints\": "
+             "[...]}",
     "methods": f"list of methods, of {METHODS}",
     "train_seeds": "list of distinct training seeds (ints >= 0)",
     "test_seeds": "list of distinct test seeds (ints >= 0)",
@@ -170,7 +186,8 @@ class Study:
 
     Attributes:
         name: Study name (names the default folders).
-        games: Env id -> the constraints studied on it (one cell set per constraint).
+        games: Env id -> the names of the constraints studied on it (one cell set per
+            constraint): preset names, and the ``NAME`` of each ``NAME=PATTERN`` regex.
         methods: Training methods.
         train_seeds: Training seeds (one agent per cell and seed).
         test_seeds: Seeds of the evaluation envs.
@@ -190,6 +207,9 @@ class Study:
         resources: What each agent's task asks of the Ray backend (:class:`Resources`).
         description: Free text.
         source: Where the study was read from (for error messages).
+        patterns: Env id -> ``{NAME: PATTERN}`` of its custom regex constraints.
+        actions: Env id -> its action names, for the games whose study entry names them
+            (the env's own action meanings otherwise).
     """
 
     name: str
@@ -211,6 +231,8 @@ class Study:
     resources: Resources = Resources()
     description: str = ""
     source: str = "<study>"
+    patterns: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+    actions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, source: str = "<study>") -> Study:
@@ -251,8 +273,9 @@ class Study:
             raise bad("preset", f"unknown preset {preset!r}; expected one of {tuple(PRESETS)}.")
         seeds = {k: _check_seeds(k, data[k], bad) for k in ("train_seeds", "test_seeds")
                  if k in data}
+        games, patterns, actions = _check_games(data["games"], bad)
         study = cls(
-            name=name, games=_check_games(data["games"], bad),
+            name=name, games=games, patterns=patterns, actions=actions,
             methods=_check_names("methods", data["methods"], METHODS, bad),
             train_seeds=seeds["train_seeds"], test_seeds=seeds.get("test_seeds", (0, 1, 2)),
             **_check_protocol(data, bad), preset=preset,
@@ -314,11 +337,24 @@ class Study:
             out += [m for m in match if m not in out]
         return out
 
+    def entry(self, game: str, constraint: str) -> str:
+        """The ``constraints`` entry of a cell's runs: the preset name, or ``NAME=PATTERN``.
+
+        Example:
+            >>> study = Study.from_dict({"name": "s", "games": {"MinAtar/Breakout-v1": [
+            ...     "no-1d-dithering", "lr=.* l r"]}, "methods": ["baseline"], "train_seeds": [0]})
+            >>> [study.entry("MinAtar/Breakout-v1", c) for c in study.games["MinAtar/Breakout-v1"]]
+            ['no-1d-dithering', 'lr=.* l r']
+        """
+        pattern = self.patterns.get(game, {}).get(constraint)
+        return constraint if pattern is None else f"{constraint}={pattern}"
+
     def _run(self, cell: Cell, seed: int) -> Run:
         config = TrainConfig.from_preset(
-            self.preset, **{**self.overrides, "game": cell.game, "constraints": (cell.constraint,),
-                            "method": cell.method, "seed": seed, "output_dir": self.runs_dir,
-                            "device": self.device})
+            self.preset, **{**self.overrides, "game": cell.game,
+                            "constraints": (self.entry(cell.game, cell.constraint),),
+                            "actions": self.actions.get(cell.game), "method": cell.method,
+                            "seed": seed, "output_dir": self.runs_dir, "device": self.device})
         return Run(cell, seed, config)
 
     def protocol(self) -> dict[str, Any]:
@@ -404,35 +440,147 @@ def _check_overrides(overrides: Any, preset: str, bad: _BadKey) -> dict[str, Any
     return dict(overrides)
 
 
-def _check_games(games: Any, bad: Callable[[str, str], StudyError]) -> dict[str, tuple[str, ...]]:
+_GAME_KEYS = {"constraints": "list of preset names or NAME=PATTERN regexes",
+              "actions": "list of action names, one per action of the env's Discrete space"}
+
+
+def _check_games(games: Any, bad: _BadKey) -> tuple[
+        dict[str, tuple[str, ...]], dict[str, dict[str, str]], dict[str, tuple[str, ...]]]:
+    """The games' constraint names, their custom regexes and the action names given, checked."""
     if not isinstance(games, Mapping) or not games:
         raise bad("games", f"{games!r} must be a non-empty mapping of env id -> constraints.")
-    out = {}
-    for game, constraints in games.items():
+    names, patterns, actions = {}, {}, {}
+    for game, value in games.items():
         key = f"games[{game!r}]"
-        if is_box_game(game):  # a MuJoCo game: its presets are over action partitions
-            from torchrl_fl.experiments.mujoco import make_box_constraints
-
-            names = _check_names(key, constraints, presets.continuous_names(), bad)
-            try:
-                make_box_constraints(game, names, penalty=0.0, reset="partial")
-            except ValueError as error:
-                raise bad(key, str(error)) from None
-            out[game] = names
+        entries, given = _game_entry(key, value, bad)
+        box = is_box_game(game)
+        specs = _constraint_specs(key, entries, bad, box=box)
+        if box:  # a MuJoCo game: its presets are over action partitions
+            names[game] = _check_box_game(key, game, specs, given, bad)
             continue
-        if game not in presets.games():
-            raise bad(key, f"unknown game {game!r}; expected one of {presets.games()} or a "
-                      "Gymnasium MuJoCo id (e.g. 'HalfCheetah-v5').")
-        names = _check_names(key, constraints,
-                             presets.names() + presets.state_conditioned_names(), bad)
-        alphabet = presets.alphabet_for(game)
-        for name in names:  # the check of from_preset, make_constraints and the CLI
+        alphabet = _game_alphabet(key, game, given, bad)
+        custom = {}
+        for name, pattern in specs:  # the checks of from_preset, make_constraints and the CLI
             try:
-                presets.check_applies(name, game, alphabet, option="games[]")
+                if pattern is None:
+                    presets.check_applies(name, game, alphabet, option="games[]")
+                else:
+                    _check_regex(name, pattern, alphabet)
+                    custom[name] = pattern
             except ValueError as error:
                 raise bad(key, str(error)) from None
-        out[game] = names
-    return out
+        names[game] = tuple(name for name, _ in specs)
+        if custom:
+            patterns[game] = custom
+        if given is not None:
+            actions[game] = given
+    return names, patterns, actions
+
+
+def _game_entry(key: str, value: Any, bad: _BadKey) -> tuple[Any, tuple[str, ...] | None]:
+    """A game's constraint entries and its action names (checked), from a list or an object."""
+    if not isinstance(value, Mapping):
+        return value, None
+    unknown = sorted(set(value) - set(_GAME_KEYS))
+    if unknown:
+        raise bad(f"{key}.{unknown[0]}", f"unknown key {unknown[0]!r}; expected "
+                                         f"{sorted(_GAME_KEYS)} ({_GAME_KEYS}).")
+    if "constraints" not in value:
+        raise bad(key, f"missing key 'constraints'; expected a {_GAME_KEYS['constraints']}.")
+    if "actions" not in value:
+        return value["constraints"], None
+    given = value["actions"]
+    if isinstance(given, str) or not isinstance(given, Sequence) or not given:
+        raise bad(f"{key}.actions", f"{given!r} must be a non-empty list of action names, "
+                                    "one per action, e.g. [\"left\", \"right\"].")
+    try:
+        names = parse_actions(list(given))
+    except ConfigError as error:
+        raise bad(f"{key}.actions", str(error)) from None
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise bad(f"{key}.actions", f"{list(names)!r} names the action {repeated[0]!r} twice; "
+                                    "expected one distinct name per action.")
+    return value["constraints"], names
+
+
+def _constraint_specs(key: str, entries: Any, bad: _BadKey, *,
+                      box: bool) -> list[tuple[str, str | None]]:
+    """``(name, pattern)`` per entry: known presets and well-formed ``NAME=PATTERN``, distinct.
+
+    A MuJoCo game (``box``) takes its presets only; others take any preset (whether
+    it applies to the game is checked later) or a regex.
+    """
+    every = presets.names() + presets.state_conditioned_names() + presets.continuous_names()
+    choices = tuple(dict.fromkeys(presets.continuous_names() if box else every))
+    regex = "" if box else " or NAME=PATTERN (a regex over the game's action names)"
+    if isinstance(entries, str) or not isinstance(entries, Sequence) or not entries:
+        raise bad(key, f"{entries!r} must be a non-empty list of constraints: preset names from "
+                       f"{choices}{regex}.")
+    specs = []
+    for entry in entries:
+        try:
+            name, pattern = constraint_spec(entry)
+        except ConfigError as error:
+            raise bad(key, str(error)) from None
+        if pattern is None and name not in choices:
+            raise bad(key, f"unknown name {name!r}; expected one of {choices}{regex}.")
+        if pattern is not None and name in every:
+            raise bad(key, f"Constraint {entry!r} is named like the preset {name!r}: expected "
+                           "another name for the regex.")
+        specs.append((name, pattern))
+    given = [name for name, _ in specs]
+    repeated = sorted({n for n in given if given.count(n) > 1})
+    if repeated:
+        raise bad(key, f"{list(entries)!r} names {repeated[0]!r} more than once; expected "
+                       "distinct names.")
+    return specs
+
+
+def _check_box_game(key: str, game: str, specs: list[tuple[str, str | None]],
+                    given: tuple[str, ...] | None, bad: _BadKey) -> tuple[str, ...]:
+    """A MuJoCo game's presets (no regex, no action names: its actions are a box)."""
+    from torchrl_fl.experiments.mujoco import make_box_constraints
+
+    if given is not None:
+        raise bad(f"{key}.actions", f"{list(given)!r} names discrete actions, but {game!r} has "
+                                    "Box actions: expected no actions (its presets partition the "
+                                    "action box themselves).")
+    for name, pattern in specs:
+        if pattern is not None:
+            raise bad(key, f"Constraint {f'{name}={pattern}'!r} is a regex over action names, but "
+                           f"{game!r} has Box actions: use its presets (over a partition of the "
+                           "action box).")
+    names = tuple(name for name, _ in specs)
+    try:
+        make_box_constraints(game, names, penalty=0.0, reset="partial")
+    except ValueError as error:
+        raise bad(key, str(error)) from None
+    return names
+
+
+def _game_alphabet(key: str, game: str, given: tuple[str, ...] | None, bad: _BadKey) -> Any:
+    """The game's action alphabet: its env's action meanings, or the names given, checked."""
+    try:
+        return game_alphabet(game, given)
+    except ValueError as error:
+        if given is not None:
+            raise bad(f"{key}.actions", str(error)) from None
+        hint = ("" if "action meanings" not in str(error) else
+                f" In a study file, expected {key} = {{\"actions\": [one name per action], "
+                "\"constraints\": [...]}.")
+        raise bad(key, f"{error}{hint}") from None
+
+
+def _check_regex(name: str, pattern: str, alphabet: Any) -> None:
+    """Compile a ``NAME=PATTERN`` regex over the alphabet, checked as training checks it."""
+    from torchrl_fl.automata import compile_regex
+
+    try:
+        dfa = compile_regex(pattern, alphabet.symbols)
+    except ValueError as error:
+        raise ValueError(f"Constraint {name!r}: {error}") from None
+    check_allows_actions(name, pattern, dfa)
 
 
 def _check_claims(names: Any, bad: Callable[[str, str], StudyError]) -> tuple[str, ...]:
