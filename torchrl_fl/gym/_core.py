@@ -61,12 +61,16 @@ or bool arrays when batched).
   states as ``[C, B]``;
 - ``labels_of(observations) -> int64 [B]``;
 - ``reset(rows=None, minterm=None)``, ``observe(minterm, rows=None)``;
-- ``mask(minterm=None) -> (bool [B, A], bool [B])``;
+- ``mask(minterm=None) -> (bool [B, A], bool [B])``, and
+  ``mask_within(env_mask, minterm=None)``, the same combined with an env's own
+  mask of legal actions (the joint rule among the legal ones where nothing
+  legal is allowed);
 - ``step(actions, minterm=None, next_minterm=None, rows=None, *, checked=False,
   restart=None) -> StepResult``;
 - for one row (``B == 1``), the same in plain Python, without NumPy's per-call
   cost: ``step_one(action, next_minterm=None) -> (violations, cost, penalty,
-  terminate)`` and ``mask_one() -> (mask row, fallback)``.
+  terminate)``, ``mask_one() -> (mask row, fallback)`` and
+  ``mask_one_within(env_mask row)``.
 
 Example:
     >>> from torchrl_fl import Constraint
@@ -164,6 +168,24 @@ def as_constraints(constraints: Constraint | Sequence[Constraint]) -> tuple[Cons
     return tuple(constraints)
 
 
+def _tallies(constraints: Sequence[Constraint], nexts: Sequence[np.ndarray],
+             shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint state, minterm and action ``[J, M, A]``: the count and severity of violations.
+
+    The number of constraints the action violates at once and their total
+    severity ``|penalty|`` (float32, as the TorchRL side sums it).
+    """
+    components = np.unravel_index(np.arange(shape[0]), [n.shape[0] for n in nexts])
+    count = np.zeros(shape, dtype=np.int64)
+    severity = np.zeros(shape, dtype=np.float32)
+    for c, table, q in zip(constraints, nexts, components, strict=True):
+        entered = table[q]
+        violating = c.accepting_mask.cpu().numpy()[entered]
+        count += violating
+        severity += np.where(violating, np.abs(c.penalty_table.cpu().numpy())[entered], 0.0)
+    return count, severity
+
+
 def _rule_tables(
     constraints: Sequence[Constraint], nexts: Sequence[np.ndarray], allowed: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -177,15 +199,8 @@ def _rule_tables(
 
     from torchrl_fl.constraint import no_allowed_rule
 
-    total, num_m, num_actions = allowed.shape
-    components = np.unravel_index(np.arange(total), [n.shape[0] for n in nexts])
-    count = np.zeros(allowed.shape, dtype=np.int64)
-    severity = np.zeros(allowed.shape, dtype=np.float32)
-    for c, table, q in zip(constraints, nexts, components, strict=True):
-        entered = table[q]
-        violating = c.accepting_mask.cpu().numpy()[entered]
-        count += violating
-        severity += np.where(violating, np.abs(c.penalty_table.cpu().numpy())[entered], 0.0)
+    num_actions = allowed.shape[-1]
+    count, severity = _tallies(constraints, nexts, allowed.shape)
     allowed = allowed.reshape(-1, num_actions)
     stuck = ~allowed.any(-1)
     chosen = no_allowed_rule(torch.from_numpy(count.reshape(-1, num_actions)),
@@ -294,6 +309,8 @@ class ConstraintCore:
         num_m, num_c = len(self.minterms), len(constraints)
         mask, stuck = _rule_tables(constraints, nexts, np.asarray(allowed, dtype=bool))
         self._mask_table, self._stuck_table = mask, stuck
+        self._nexts = nexts  # for the env-mask tables, built on first use (_env_tables)
+        self._env_rule: tuple[np.ndarray, np.ndarray] | None = None
         # The rows' truth is one running index per row, jm = joint * M + minterm (joint:
         # the row-major index of the DFA states). The fused step tables are indexed by
         # jm * A + a: the joint state after the step (a "partial" constraint back at its
@@ -542,6 +559,85 @@ class ConstraintCore:
         if minterm is not None:
             index = index - index % self._num_m + self._check_minterm(minterm)
         return self._mask_table.take(index, axis=0), self._stuck_table.take(index)
+
+    def _env_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rule's inputs for an env's own mask, per running index ``[J * M, A]``.
+
+        The allowed actions before any fallback (bool), and each action's rank
+        under the joint rule (int64: how many actions violate fewer
+        constraints, or as many with less total severity), so that among any
+        set of candidates the minimum rank picks exactly the rule's choice.
+        Built on first use: an env without its own mask never pays for them.
+        """
+        if self._env_rule is None:
+            num_a = self.num_actions
+            count, severity = _tallies(self._constraints, self._nexts,
+                                       (math.prod(self.num_states), self._num_m, num_a))
+            count, severity = count.reshape(-1, num_a), severity.reshape(-1, num_a)
+            rank = np.empty(count.shape, dtype=np.int64)
+            for start in range(0, count.shape[0], 4096):  # [rows, A, A] a chunk at a time
+                c, v = count[start:start + 4096], severity[start:start + 4096]
+                before = (c[:, None, :] < c[:, :, None]) \
+                    | ((c[:, None, :] == c[:, :, None]) & (v[:, None, :] < v[:, :, None]))
+                rank[start:start + 4096] = before.sum(-1)
+            raw = self._mask_table & ~self._stuck_table[:, None]
+            self._env_rule = (raw, rank)
+        return self._env_rule
+
+    def mask_within(self, env_mask: np.ndarray, minterm: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`mask` combined with an env's own mask of legal actions.
+
+        The actions both allow; in a row where none is, the joint rule among
+        the env's legal actions (fewest violating constraints, then least
+        total severity) and the row's fallback flag. A row whose env mask is
+        all False stays all False, with the flag set (as the TorchRL
+        :class:`~torchrl_fl.ConstraintMonitor` does with ``env_mask_key``).
+
+        Args:
+            env_mask: bool ``[B, A]``, the env's legal actions (not checked:
+                the wrappers check what the env gives).
+            minterm: int ``[B]``, the labels' minterm of the current
+                observations; ``None`` for the stored one.
+
+        Returns:
+            ``(mask, fallback)``: bool ``[B, A]``, fresh, and bool ``[B]``.
+
+        Example:
+            >>> from torchrl_fl import Constraint
+            >>> c = Constraint.from_regex("no-ll", ".* l l", ["l", "r", "s"])
+            >>> core = ConstraintCore([c], 3, batch_size=2)
+            >>> _ = core.step(np.array([0, 1]))             # row 0 after l: l would violate
+            >>> mask, fallback = core.mask_within(np.array([[True, True, False],
+            ...                                             [True, False, False]]))
+            >>> mask.tolist(), fallback.tolist()
+            ([[False, True, False], [True, False, False]], [False, False])
+            >>> core.mask_within(np.array([[True, False, False]] * 2))[1].tolist()
+            [True, False]
+        """
+        index = self._jm
+        if minterm is not None:
+            index = index - index % self._num_m + self._check_minterm(minterm)
+        raw, rank = self._env_tables()
+        mask = raw.take(index, axis=0)
+        mask &= env_mask
+        empty = ~mask.any(1)
+        if _count_nonzero(empty):
+            rows = np.flatnonzero(empty)
+            legal = env_mask[rows]
+            ranks = np.where(legal, rank.take(index[rows], axis=0), self.num_actions)
+            mask[rows] = legal & (ranks == ranks.min(1, keepdims=True))
+        return mask, empty
+
+    def mask_one_within(self, env_mask: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`mask_within` of a single row (``B == 1``): bool ``[A]`` and the fallback."""
+        index = int(self._jm[0])
+        raw, rank = self._env_tables()
+        mask = raw[index] & env_mask
+        if mask.any():
+            return mask, False
+        ranks = np.where(env_mask, rank[index], self.num_actions)
+        return env_mask & (ranks == ranks.min()), True
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """The actions as int64 ``[B]``, checked: integers in ``[0, A)``.

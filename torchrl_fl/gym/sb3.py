@@ -27,6 +27,18 @@ the env goes on: the wrapper marks it done, puts its observation in
 ``info["terminal_observation"]`` and resets that env (``env_method("reset")``),
 as SB3 resets a done env.
 
+**Envs with their own mask.** Where the envs bring their legal actions, the
+wrapper combines them with the constraints' mask as
+:class:`~torchrl_fl.gym.ConstraintWrapper` does for one env (the actions both
+allow; where none is, the joint rule among the env's legal actions, flagged in
+``"action_mask_fallback"``; an all-zero env mask stays all zero, flagged),
+and puts each env's own mask in its info's ``"env_action_mask"``. The masks
+are read from each env's ``action_masks()`` method when the wrapped ``VecEnv``
+has it (``has_attr("action_masks")``: sb3-contrib's ``ActionMasker``, a
+:class:`~torchrl_fl.gym.ConstraintWrapper`), otherwise from the infos'
+``"action_mask"`` (Gymnasium's Taxi), a done env's from its reset info (SB3
+keeps it in ``reset_infos``), since its next action is the new episode's first.
+
 State-conditioned constraints take a batched labeling function,
 ``labeling(observations) -> Mapping[str, numpy.ndarray]`` (a bool array ``[B]``
 per proposition) of the batch of observations the ``VecEnv`` returns.
@@ -46,7 +58,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvS
 
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.gym._core import ConstraintCore
-from torchrl_fl.gym.wrapper import discrete_actions
+from torchrl_fl.gym.wrapper import discrete_actions, env_mask_of
 
 __all__ = ["MASK_METHOD", "ConstraintVecEnv"]
 
@@ -71,8 +83,9 @@ class ConstraintVecEnv(VecEnvWrapper):
         ConstraintError: Before any step: if ``venv`` is not an SB3 ``VecEnv``,
             its action space is not ``Discrete``, the constraints do not fit the
             actions, or the labeling is missing; at reset or step, if the
-            labeling returns wrong names or types, an env's info holds its own
-            ``"action_mask"``, or an action is not an action index.
+            labeling returns wrong names or types, an env's own mask is not a
+            0/1 array ``[n]`` (or some envs give one in their infos and others
+            not), or an action is not an action index.
 
     Example:
         >>> import gymnasium as gym
@@ -112,6 +125,9 @@ class ConstraintVecEnv(VecEnvWrapper):
         self._first = int(space.start)
         self._actions = np.zeros(venv.num_envs, dtype=np.int64)
         self._mask, self._fallback = self.core.mask()
+        self._steps = 0  # steps since the reset, for the messages about the envs' masks
+        self._from_method = False  # the envs' own masks: from their action_masks() ...
+        self._from_infos = False  # ... or from their infos' "action_mask"
 
     @property
     def constraints(self) -> tuple[Constraint, ...]:
@@ -137,10 +153,13 @@ class ConstraintVecEnv(VecEnvWrapper):
         """Reset every env and its DFAs; ``reset_infos`` hold the first masks."""
         observations = self.venv.reset()
         self.core.reset(minterm=self.core.labels_of(observations))
-        self.reset_infos = [dict(i) for i in self.venv.reset_infos]
-        self._check_env_infos(self.reset_infos)
+        self.reset_infos = [dict(i) for i in _reset_infos(self.venv)]
+        self._steps = 0
+        self._from_method = self.venv.has_attr(MASK_METHOD)
+        self._from_infos = not self._from_method \
+            and any("action_mask" in info for info in self.reset_infos)
         zeros = np.zeros((self.num_envs, len(self.core.names)), dtype=bool)
-        self._report(self.reset_infos, zeros, np.zeros(self.num_envs))
+        self._report(self.reset_infos, zeros, np.zeros(self.num_envs), sources=self.reset_infos)
         return observations
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -158,7 +177,10 @@ class ConstraintVecEnv(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step the DFAs with the actions; ``infos`` report violations and the next masks."""
         observations, rewards, dones, infos = self.venv.step_wait()
-        self._check_env_infos(infos)
+        self._steps += 1
+        if not (self._from_method or self._from_infos) and "action_mask" in infos[0]:
+            self._from_infos = True
+        own_dones = dones
         result = self.core.step(self._actions, checked=True)
         if self.shaping and result.penalty.any():
             rewards = rewards + result.penalty.astype(rewards.dtype)
@@ -171,7 +193,14 @@ class ConstraintVecEnv(VecEnvWrapper):
         states, counts = self.core.states, self.core.counts.copy()
         if dones.any():
             self.core.reset(dones, minterm=minterm)
-        self._report(infos, result.violation, result.cost, states, counts)
+        sources = None
+        if self._from_infos:  # a done env's next mask is in its reset info
+            sources = infos
+            if dones.any():
+                base = _reset_infos(self.venv)
+                sources = [self.reset_infos[i] if ended[i] else base[i] if own_dones[i]
+                           else infos[i] for i in range(self.num_envs)]
+        self._report(infos, result.violation, result.cost, states, counts, sources)
         return observations, rewards, dones, infos
 
     # ---------------------------------------------------------------- helpers
@@ -196,17 +225,43 @@ class ConstraintVecEnv(VecEnvWrapper):
             self.reset_infos[i] = dict(reset_info)
         return observations
 
-    def _check_env_infos(self, infos: Sequence[Mapping[str, Any]]) -> None:
-        for i, info in enumerate(infos):
-            if "action_mask" in info:
+    def _env_masks(self, sources: Sequence[Mapping[str, Any]] | None) -> np.ndarray | None:
+        """The envs' own legal actions, bool ``[B, n]``, or ``None`` when they give none."""
+        where = f"step {self._steps} after the reset" if self._steps else "reset"
+        who = type(self).__name__
+        shape = (self.core.num_actions,)
+        if self._from_method:  # rows from the envs themselves, after any autoreset
+            rows = self.venv.env_method(MASK_METHOD)
+        elif self._from_infos and sources is not None:
+            missing = [i for i, info in enumerate(sources) if "action_mask" not in info]
+            if missing:
                 raise ConstraintError(
-                    f"{type(self).__name__}: env {i}'s own info holds 'action_mask'; expected "
-                    "envs without their own mask, which this wrapper would overwrite."
+                    f"{who}: at {where}, the infos of envs {missing} hold no 'action_mask' "
+                    "while the others' do; expected every env to give its own mask."
                 )
+            rows = [info["action_mask"] for info in sources]
+        else:
+            return None
+        try:
+            stacked = np.stack(rows)
+        except ValueError:
+            raise ConstraintError(
+                f"{who}: at {where}, the envs' own masks have the shapes "
+                f"{[np.shape(row) for row in rows]}; expected {shape} each, the env's legal "
+                "actions."
+            ) from None
+        return env_mask_of(stacked, (self.num_envs, *shape), who, where)
 
     def _report(self, infos: list[dict[str, Any]], violation: np.ndarray, cost: np.ndarray,
-                states: np.ndarray | None = None, counts: np.ndarray | None = None) -> None:
-        self._mask, self._fallback = self.core.mask()
+                states: np.ndarray | None = None, counts: np.ndarray | None = None,
+                sources: Sequence[Mapping[str, Any]] | None = None) -> None:
+        legal = self._env_masks(sources) if self._from_method or self._from_infos else None
+        if legal is None:
+            self._mask, self._fallback = self.core.mask()
+        else:
+            self._mask, self._fallback = self.core.mask_within(legal)
+            for info, row in zip(infos, legal.view(np.int8), strict=True):
+                info["env_action_mask"] = row
         states = (self.core.states if states is None else states).tolist()
         counts = (self.core.counts if counts is None else counts).tolist()
         names = self.core.names
@@ -220,3 +275,11 @@ class ConstraintVecEnv(VecEnvWrapper):
                 name: {"violation": v, "violations": n, "state": q}
                 for name, v, n, q in zip(names, flags, row_counts, row_states, strict=True)
             }
+
+
+def _reset_infos(venv: VecEnv) -> list[dict[str, Any]]:
+    """The reset infos of the innermost ``VecEnv`` (wrappers keep lists of their own)."""
+    while isinstance(venv, VecEnvWrapper) and not venv.reset_infos[0] \
+            and isinstance(getattr(venv, "venv", None), VecEnv):
+        venv = venv.venv
+    return venv.reset_infos

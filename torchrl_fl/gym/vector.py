@@ -6,8 +6,9 @@ sub-envs have a ``Discrete`` action space (so the batch's action space is a
 :class:`~torchrl_fl.gym.ConstraintWrapper` reports for one env:
 
 - ``info["action_mask"]``: int8 ``[B, n]``, the actions allowed next, never a
-  row of zeros; ``envs.action_space.sample(mask=tuple(info["action_mask"]))``
-  samples an allowed action per sub-env. :meth:`~VectorConstraintWrapper.action_masks`
+  row of zeros (unless a sub-env's own mask is, see below);
+  ``envs.action_space.sample(mask=tuple(info["action_mask"]))`` samples an
+  allowed action per sub-env. :meth:`~VectorConstraintWrapper.action_masks`
   returns it as bool;
 - ``info["action_mask_fallback"]``: bool ``[B]``, where no action was allowed
   and the joint rule chose the mask;
@@ -18,6 +19,17 @@ sub-envs have a ``Discrete`` action space (so the batch's action space is a
   its violations in the episode and its DFA state after the step.
 
 Each top-level key has its ``"_key"`` bool array, as Gymnasium's vector infos do.
+
+**Sub-envs with their own mask** (Gymnasium's Taxi gives its legal moves in
+``info["action_mask"]``): the env's ``info["action_mask"]`` ``[B, n]`` is read
+at every reset and step (a row whose ``"_action_mask"`` flag is False has no
+mask: every action is legal there) and combined with the constraints' mask as
+:class:`~torchrl_fl.gym.ConstraintWrapper` does for one env: the actions both
+allow; where none is, the joint rule among the env's legal actions, with the
+row's ``action_mask_fallback``; a row whose env mask is all zero stays all
+zero, flagged. The env's own masks move to ``info["env_action_mask"]``. On a
+reset step (``NEXT_STEP``) or a ``SAME_STEP`` reset the row's env mask is the
+new episode's, as the env's info gives it.
 All of it is a few NumPy operations over the batch
 (:class:`~torchrl_fl.gym.ConstraintCore`), with no Python loop per sub-env.
 
@@ -72,7 +84,12 @@ from gymnasium.vector.utils import batch_space, iterate
 
 from torchrl_fl.constraint import Constraint, ConstraintError
 from torchrl_fl.gym._core import ConstraintCore
-from torchrl_fl.gym.wrapper import augmented_space, discrete_actions, one_hot_states
+from torchrl_fl.gym.wrapper import (
+    augmented_space,
+    discrete_actions,
+    env_mask_of,
+    one_hot_states,
+)
 
 __all__ = ["VectorConstraintWrapper", "autoreset_mode_of"]
 
@@ -190,9 +207,9 @@ class VectorConstraintWrapper(VectorWrapper):
             unknown, the constraints do not fit the actions, the labeling is
             missing, or ``augment`` is unknown (or ``"box"`` over a non-``Box``
             observation space); at reset or step, if the labeling returns wrong names or
-            types, the env's info holds its own ``"action_mask"``, an action is
-            out of range, or (``DISABLED``) a done sub-env is stepped before its
-            reset.
+            types, the env's own ``info["action_mask"]`` is not a 0/1 array
+            ``[B, n]``, an action is out of range, or (``DISABLED``) a done
+            sub-env is stepped before its reset.
 
     Example:
         >>> import gymnasium as gym
@@ -255,6 +272,7 @@ class VectorConstraintWrapper(VectorWrapper):
         self._any_full = "full" in self.core.resets
         self._every = np.ones(num_envs, dtype=bool)
         self._every.flags.writeable = False
+        self._steps = 0  # steps since the reset, for the messages about the env's mask
 
     @property
     def constraints(self) -> tuple[Constraint, ...]:
@@ -280,7 +298,7 @@ class VectorConstraintWrapper(VectorWrapper):
             # the env pops reset_mask: a copy keeps the caller's dict as it was
             options = {**options, "reset_mask": rows.copy()}
         observations, info = self.env.reset(seed=seed, options=options)
-        self._check_env_info(info)
+        self._steps = 0
         self.core.reset(rows, minterm=self.core.labels_of(observations))
         if rows is None:
             self._pending, self._forced = self._no_rows, self._no_rows
@@ -301,7 +319,7 @@ class VectorConstraintWrapper(VectorWrapper):
                 "reset(options={'reset_mask': ...}) of them before the next step."
             )
         observations, rewards, terminations, truncations, info = self.env.step(actions)
-        self._check_env_info(info)
+        self._steps += 1
         resetting = None
         if mode is AutoresetMode.NEXT_STEP:
             if _any(self._pending):
@@ -391,12 +409,23 @@ class VectorConstraintWrapper(VectorWrapper):
         info["final_obs"] = final
         return info
 
-    def _check_env_info(self, info: Mapping[str, Any]) -> None:
-        if "action_mask" in info:
-            raise ConstraintError(
-                f"{type(self).__name__}: the env's own info holds 'action_mask'; expected an env "
-                "without its own mask, which this wrapper would overwrite."
-            )
+    def _env_mask(self, info: Mapping[str, Any]) -> np.ndarray:
+        """The sub-envs' own legal actions, bool ``[B, n]``; all legal where a row has none."""
+        where = f"step {self._steps} after the reset" if self._steps else "reset"
+        legal = env_mask_of(info["action_mask"], (self.num_envs, self.core.num_actions),
+                            type(self).__name__, where)
+        has = info.get("_action_mask")
+        if has is not None:
+            has = np.asarray(has)
+            if has.dtype != np.bool_ or has.shape != (self.num_envs,):
+                raise ConstraintError(
+                    f"{type(self).__name__}: at {where}, the env's info['_action_mask'] is "
+                    f"{has!r}; expected a bool array of shape ({self.num_envs},), the "
+                    "sub-envs whose info holds a mask."
+                )
+            if not has.all():
+                legal = legal | ~has[:, None]
+        return legal
 
     def _reset_forced(self, observations, rewards, terminations, truncations, info):
         """NEXT_STEP: the reset step of sub-envs a ``"full"`` constraint ended."""
@@ -432,8 +461,13 @@ class VectorConstraintWrapper(VectorWrapper):
                 states: np.ndarray | None = None,
                 counts: np.ndarray | None = None) -> dict[str, Any]:
         """Write the wrapper's keys into ``info``; the states and counts default to the DFAs'."""
-        self._mask, self._fallback = self.core.mask()
         every = self._every
+        if "action_mask" in info:  # the sub-envs' own legal actions: ANDed in, kept aside
+            self._mask, self._fallback = self.core.mask_within(self._env_mask(info))
+            info["env_action_mask"] = info["action_mask"]
+            info["_env_action_mask"] = info.get("_action_mask", every)
+        else:
+            self._mask, self._fallback = self.core.mask()
         info["action_mask"] = self._mask.view(np.int8)  # a fresh gather each step
         info["_action_mask"] = every
         info["action_mask_fallback"] = self._fallback

@@ -27,6 +27,17 @@ in, then reads the labels of the observation it returns for the next mask.
 Reset modes are the constraints' own: a ``"full"`` constraint's violation ends
 the episode (``terminated=True``), a ``"partial"`` one's DFA restarts after the
 step, a ``"none"`` one keeps its accepting state.
+
+**An env with its own mask.** Where the env's ``info`` already holds
+``"action_mask"`` (Gymnasium's Taxi does: its legal moves), the wrapper reads
+it at the reset and at every step (0/1 or bool ``[n]``, checked) and combines
+it with the constraints' mask, as the TorchRL
+:class:`~torchrl_fl.ConstraintMonitor` does with ``env_mask_key``:
+``info["action_mask"]`` holds the actions both allow; where none is, the
+joint rule chooses among the env's legal actions only (fewest violating
+constraints, then least severe) and ``info["action_mask_fallback"]`` is True;
+where the env's own mask is all zero, the combined one is all zero too, with
+the flag set. The env's own mask moves to ``info["env_action_mask"]``.
 """
 
 from __future__ import annotations
@@ -39,7 +50,7 @@ import numpy as np
 from gymnasium import spaces
 
 from torchrl_fl.constraint import Constraint, ConstraintError
-from torchrl_fl.gym._core import ConstraintCore
+from torchrl_fl.gym._core import ConstraintCore, _count_nonzero
 
 __all__ = ["AUGMENT_MODES", "ConstraintWrapper", "augmented_space", "one_hot_states"]
 
@@ -114,6 +125,40 @@ def one_hot_states(states: np.ndarray, num_states: Sequence[int], dtype: Any) ->
     return out
 
 
+def env_mask_of(value: Any, shape: tuple[int, ...], who: str, where: str) -> np.ndarray:
+    """An env's own ``action_mask`` as bool of ``shape``, checked: 0/1 (or bool) entries.
+
+    Args:
+        value: What the env gave (Gymnasium's ``info["action_mask"]`` is int8).
+        shape: ``(n,)`` for one env, ``(B, n)`` for a batch.
+        who: The wrapper, for the error message.
+        where: Where the mask was read (``"reset"``, ``"step 12"``), for the message.
+
+    Raises:
+        ConstraintError: If the mask has another shape, or entries other than 0
+            and 1 (or bool).
+
+    Example:
+        >>> env_mask_of(np.array([1, 0, 1], dtype=np.int8), (3,), "w", "reset").tolist()
+        [True, False, True]
+    """
+    array = np.asarray(value)
+    if array.dtype == np.bool_ and array.shape == shape:
+        return array
+    if array.shape != shape or array.dtype.kind not in "iu" \
+            or _count_nonzero((array != 0) & (array != 1)):
+        raise ConstraintError(
+            f"{who}: at {where}, the env's own info['action_mask'] is {_shown(array)}; "
+            f"expected a 0/1 (or bool) array of shape {shape}, the env's legal actions."
+        )
+    return array != 0
+
+
+def _shown(array: np.ndarray) -> str:
+    text = np.array2string(array, threshold=20)
+    return f"{text} ({array.dtype}, shape {array.shape})"
+
+
 class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Monitor, mask and (optionally) shape a Discrete env's actions with constraints.
 
@@ -139,8 +184,9 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ``Discrete``, the constraints' alphabet has another number of
             actions, ``augment`` is unknown (or ``"box"`` over a non-``Box``
             space), the labeling is missing or returns wrong names or types; at
-            reset, if the env's own ``info`` holds ``"action_mask"``; at a step,
-            if the action is not an integer action of the space.
+            reset or a step, if the env's own ``info["action_mask"]`` is not a
+            0/1 array ``[n]``; at a step, if the action is not an integer
+            action of the space.
 
     Example:
         >>> import gymnasium as gym
@@ -180,6 +226,7 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._first = int(space.start)
         self._mask = np.ones(int(space.n), dtype=bool)
         self._fallback = False
+        self._steps = 0  # steps since the reset, for the messages about the env's mask
 
     @property
     def constraints(self) -> tuple[Constraint, ...]:
@@ -195,13 +242,8 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[Any, dict[str, Any]]:
         """Reset the env and every DFA; the ``info`` holds the mask of the first action."""
         observation, info = self.env.reset(seed=seed, options=options)
-        if "action_mask" in info:
-            raise ConstraintError(
-                f"{type(self).__name__}: the env's own info holds 'action_mask' "
-                f"({info['action_mask']!r}); expected an env without its own mask, which this "
-                "wrapper would overwrite."
-            )
         self.core.reset(minterm=self._labels(observation))
+        self._steps = 0
         info = dict(info)
         self._report(info, [False] * len(self.core.names), 0.0)
         return self._observation(observation), info
@@ -217,6 +259,7 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             reward = reward + penalty
         if terminate:
             terminated = True
+        self._steps += 1
         info = dict(info)
         self._report(info, violations, cost)
         return self._observation(observation), reward, terminated, truncated, info
@@ -248,7 +291,14 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return index
 
     def _report(self, info: dict[str, Any], violations: list[bool], cost: float) -> None:
-        self._mask, self._fallback = self.core.mask_one()
+        if "action_mask" in info:  # the env's own legal actions: ANDed in, kept aside
+            where = f"step {self._steps} after the reset" if self._steps else "reset"
+            legal = env_mask_of(info["action_mask"], (self.core.num_actions,),
+                                type(self).__name__, where)
+            info["env_action_mask"] = info["action_mask"]
+            self._mask, self._fallback = self.core.mask_one_within(legal)
+        else:
+            self._mask, self._fallback = self.core.mask_one()
         info["action_mask"] = self._mask.astype(np.int8)
         info["action_mask_fallback"] = self._fallback
         info["cost"] = cost
