@@ -188,6 +188,7 @@ def test_an_all_zero_env_mask_stays_all_zero_with_the_flag():
     (lambda m, t: m[:5] if t == 3 else m, r"at step 3 after the reset.*shape \(6,\)"),
     (lambda m, t: m * 2 if t == 0 else m, r"at reset, .*\[2 2 0 0 0 0\].*0/1"),
     (lambda m, t: m.astype(np.float32) if t == 1 else m, r"at step 1 after.*float32"),
+    (lambda m, t: m - 1 if t == 2 else m, r"at step 2 after.*-1.*0/1"),
 ])
 def test_a_bad_env_mask_is_refused_naming_the_step(edit, match):
     env = ConstraintWrapper(_EditMask(make_taxi(), edit), dithering())

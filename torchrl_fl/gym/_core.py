@@ -311,6 +311,7 @@ class ConstraintCore:
         self._mask_table, self._stuck_table = mask, stuck
         self._nexts = nexts  # for the env-mask tables, built on first use (_env_tables)
         self._env_rule: tuple[np.ndarray, np.ndarray] | None = None
+        self._env_lists: tuple[list, list] | None = None  # the same as lists, for one row
         # The rows' truth is one running index per row, jm = joint * M + minterm (joint:
         # the row-major index of the DFA states). The fused step tables are indexed by
         # jm * A + a: the joint state after the step (a "partial" constraint back at its
@@ -629,15 +630,26 @@ class ConstraintCore:
             mask[rows] = legal & (ranks == ranks.min(1, keepdims=True))
         return mask, empty
 
-    def mask_one_within(self, env_mask: np.ndarray) -> tuple[np.ndarray, bool]:
-        """:meth:`mask_within` of a single row (``B == 1``): bool ``[A]`` and the fallback."""
+    def mask_one_within(self, env_mask: Sequence[bool]) -> tuple[list[bool], bool]:
+        """:meth:`mask_within` of a single row (``B == 1``), in plain Python.
+
+        Args:
+            env_mask: The env's legal actions, ``A`` truth values (a list of
+                bools or 0/1 ints; not checked).
+
+        Returns:
+            ``(mask, fallback)``: a fresh list of ``A`` bools and the flag.
+        """
+        if self._env_lists is None:
+            raw, rank = self._env_tables()
+            self._env_lists = (raw.tolist(), rank.tolist())
         index = int(self._jm[0])
-        raw, rank = self._env_tables()
-        mask = raw[index] & env_mask
-        if mask.any():
+        mask = [bool(r and e) for r, e in zip(self._env_lists[0][index], env_mask, strict=True)]
+        if True in mask:
             return mask, False
-        ranks = np.where(env_mask, rank[index], self.num_actions)
-        return env_mask & (ranks == ranks.min()), True
+        ranks = self._env_lists[1][index]
+        best = min((k for k, e in zip(ranks, env_mask, strict=True) if e), default=None)
+        return [bool(e) and k == best for k, e in zip(ranks, env_mask, strict=True)], True
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """The actions as int64 ``[B]``, checked: integers in ``[0, A)``.

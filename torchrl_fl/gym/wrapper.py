@@ -125,6 +125,10 @@ def one_hot_states(states: np.ndarray, num_states: Sequence[int], dtype: Any) ->
     return out
 
 
+_MASK_DTYPES = (np.dtype(np.int8), np.dtype(np.uint8), np.dtype(np.bool_))
+_ZERO_ONE = frozenset((0, 1))  # True and False hash as 1 and 0
+
+
 def env_mask_of(value: Any, shape: tuple[int, ...], who: str, where: str) -> np.ndarray:
     """An env's own ``action_mask`` as bool of ``shape``, checked: 0/1 (or bool) entries.
 
@@ -145,6 +149,9 @@ def env_mask_of(value: Any, shape: tuple[int, ...], who: str, where: str) -> np.
     array = np.asarray(value)
     if array.dtype == np.bool_ and array.shape == shape:
         return array
+    if array.dtype.itemsize == 1 and array.dtype.kind in "iu" and array.shape == shape \
+            and not _count_nonzero(array.view(np.uint8) > 1):  # Gymnasium's int8 masks
+        return array.view(np.bool_)  # 0/1 bytes are False/True
     if array.shape != shape or array.dtype.kind not in "iu" \
             or _count_nonzero((array != 0) & (array != 1)):
         raise ConstraintError(
@@ -292,11 +299,16 @@ class ConstraintWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _report(self, info: dict[str, Any], violations: list[bool], cost: float) -> None:
         if "action_mask" in info:  # the env's own legal actions: ANDed in, kept aside
-            where = f"step {self._steps} after the reset" if self._steps else "reset"
-            legal = env_mask_of(info["action_mask"], (self.core.num_actions,),
-                                type(self).__name__, where)
-            info["env_action_mask"] = info["action_mask"]
-            self._mask, self._fallback = self.core.mask_one_within(legal)
+            value = info["action_mask"]
+            legal = value.tolist() if type(value) is np.ndarray \
+                and value.shape == self._mask.shape and value.dtype in _MASK_DTYPES else None
+            if legal is None or not _ZERO_ONE.issuperset(legal):
+                where = f"step {self._steps} after the reset" if self._steps else "reset"
+                legal = env_mask_of(value, self._mask.shape, type(self).__name__,
+                                    where).tolist()
+            info["env_action_mask"] = value
+            mask, self._fallback = self.core.mask_one_within(legal)
+            self._mask = np.array(mask)
         else:
             self._mask, self._fallback = self.core.mask_one()
         info["action_mask"] = self._mask.astype(np.int8)
