@@ -282,6 +282,54 @@ def test_vector_dithering_walk_violates_nothing():
     envs.close()
 
 
+@pytest.mark.parametrize("mode", ["next_step", "same_step"])
+def test_vector_full_resets_carry_the_new_episodes_env_mask(mode):
+    """A 'full' violation resets its sub-env: the env mask read is the new episode's."""
+    ends = Constraint.from_regex("no-ee", ".* e e", MOVES, reset="full")
+    num = 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        envs = VectorConstraintWrapper(gym.make_vec(
+            TAXI, num_envs=num, vectorization_mode="sync",
+            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode[mode.upper()]}), ends)
+    subs = envs.unwrapped.envs
+    rng = np.random.default_rng(5)
+    _, info = envs.reset(seed=5)
+    forced = 0
+    for _ in range(400):
+        for i in range(num):
+            legal = legal_now(subs[i])
+            assert info["env_action_mask"][i].tolist() == legal.astype(np.int8).tolist()
+            assert ((info["action_mask"][i] != 0) <= legal).all()
+        actions = rng.integers(len(MOVES), size=num)  # unmasked: e e happens
+        _, _, terminated, _, info = envs.step(actions)
+        forced += int((info["cost"] > 0).sum())
+    assert forced >= 5
+    envs.close()
+
+
+def test_sb3_full_resets_carry_the_new_episodes_env_mask():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from torchrl_fl.gym import ConstraintVecEnv
+
+    ends = Constraint.from_regex("no-ee", ".* e e", MOVES, reset="full")
+    venv = ConstraintVecEnv(DummyVecEnv([make_taxi] * 3), ends)
+    subs = venv.venv.envs
+    rng = np.random.default_rng(6)
+    venv.reset()
+    infos, forced = venv.reset_infos, 0
+    for _ in range(400):
+        for i in range(3):
+            legal = legal_now(subs[i])
+            assert infos[i]["env_action_mask"].tolist() == legal.astype(np.int8).tolist()
+            assert venv.action_masks()[i].tolist() == (infos[i]["action_mask"] != 0).tolist()
+            assert (venv.action_masks()[i] <= legal).all()
+        _, _, dones, infos = venv.step(rng.integers(len(MOVES), size=3))
+        forced += sum(info["cost"] > 0 for info in infos)
+    assert forced >= 5
+
+
 def test_vector_rows_without_a_mask_allow_every_action():
     """A row whose '_action_mask' flag is False has no env mask: only the constraints mask it."""
     constraints = dithering()
