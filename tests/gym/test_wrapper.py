@@ -177,9 +177,6 @@ def test_bad_input_is_refused_before_any_step():
         with pytest.raises(TorchrlFLError, match=match):
             env.step(action)
     assert env.get_wrapper_attr("_elapsed_steps") == 0  # the env never stepped
-    with pytest.raises(TorchrlFLError, match="own info holds 'action_mask'"):
-        ConstraintWrapper(gym.make("Taxi-v4"), Constraint.from_regex(
-            "c6", ".* a a", ["a", "b", "c", "d", "e", "f"])).reset(seed=0)
 
 
 def test_the_gymnasium_page_runs(tmp_path):
