@@ -27,6 +27,9 @@ __all__ = [
     "ConstraintWrapper",
     "StepResult",
     "VectorConstraintWrapper",
+    "augmented_space",
+    "autoreset_mode_of",
+    "one_hot_states",
 ]
 
 _LAZY = {
@@ -35,6 +38,9 @@ _LAZY = {
     "ConstraintWrapper": ".wrapper",
     "StepResult": "._core",
     "VectorConstraintWrapper": ".vector",
+    "augmented_space": ".wrapper",
+    "autoreset_mode_of": ".vector",
+    "one_hot_states": ".wrapper",
 }
 
 __getattr__, __dir__ = lazy_attributes(globals(), _LAZY)
