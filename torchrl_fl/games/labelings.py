@@ -25,6 +25,7 @@ from torchrl_fl.automata.alphabet import ActionAlphabet, check_symbols
 from torchrl_fl.automata.errors import AutomataError
 from torchrl_fl.automata.propositions import Propositions
 from torchrl_fl.games import mujoco
+from torchrl_fl.games.mujoco import _use
 
 __all__ = [
     "LABELINGS",
@@ -206,15 +207,6 @@ def every_state_conditioned() -> str:
     """
     return "; ".join(f"{list(state_conditioned_names(g))} on {' or '.join(lab.envs)}"
                      for g, lab in LABELINGS.items())
-
-
-def _use(option: str, value: str) -> str:
-    """How a message spells setting the game: ``--game X``, ``games['X']`` or ``env='X'``."""
-    if option.startswith("-"):
-        return f"{option} {value}"
-    if option.endswith("[]"):
-        return f"{option[:-2]}[{value!r}]"
-    return f"{option}={value!r}"
 
 
 def check_state_conditioned_applies(

@@ -475,6 +475,7 @@ def build(
 
 
 def _use(option: str, value: str) -> str:
+    """How a message spells setting the game: ``--game X``, ``games['X']`` or ``env='X'``."""
     if option.startswith("-"):
         return f"{option} {value}"
     if option.endswith("[]"):
