@@ -579,7 +579,7 @@ def _check_regex(name: str, pattern: str, alphabet: Any) -> None:
     try:
         dfa = compile_regex(pattern, alphabet.symbols)
     except ValueError as error:
-        raise ValueError(f"Constraint {name!r}: {error}") from None
+        raise StudyError(f"Constraint {name!r}: {error}") from None
     check_allows_actions(name, pattern, dfa)
 
 
