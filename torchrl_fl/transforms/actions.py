@@ -377,13 +377,7 @@ finite floats (no NaN or infinite value).
         except IndexError:
             raise self.explain(action) from None
 
-    def explain(self, action: torch.Tensor) -> ConstraintError | None:
-        """The error that names the first invalid action, or ``None`` if all are valid."""
-        try:
-            self.indices(action)
-        except ConstraintError as error:
-            return error
-        return None
+    explain = ActionFormat.explain  # the error of indices(), or None: the same rule
 
     def _invalid(self, action: torch.Tensor, cells: torch.Tensor,
                  bad: torch.Tensor) -> ConstraintError:
