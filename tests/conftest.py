@@ -120,3 +120,16 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def sb3_logs_in_pytest_temp(tmp_path_factory):
+    """Stable-Baselines3's ``learn`` makes a log folder ``$TMPDIR/SB3-<time>`` on every call
+    unless ``SB3_LOGDIR`` names one: point it into pytest's own temp folder."""
+    previous = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3-logs"))
+    yield
+    if previous is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = previous
