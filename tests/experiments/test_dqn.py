@@ -13,7 +13,7 @@ from torchrl_fl.experiments.config import METHODS, ConfigError, TrainConfig
 from torchrl_fl.experiments.dqn import _loss, epsilon_at, train
 from torchrl_fl.experiments.envs import make_constraints, make_env
 from torchrl_fl.experiments.files import atomic_save
-from torchrl_fl.experiments.recipes import load_agent
+from torchrl_fl.experiments.recipes import load_actor
 
 
 def tiny(tmp_path, **changes) -> TrainConfig:
@@ -52,7 +52,7 @@ def test_train_each_method(tmp_path, method):
     assert (ckpt["frames"], ckpt["updates"]) == (384, (384 - 64) // 2)
     assert ckpt["config"] == config.to_dict()
 
-    loaded_config, actor = load_agent(run_dir)
+    loaded_config, actor = load_actor(run_dir)
     assert loaded_config == config
     final = torch.load(run_dir / "final.pt", weights_only=True)["model"]
     for k, v in actor.state_dict().items():
@@ -260,7 +260,7 @@ def test_train_paper_atari_tiny(tmp_path):
     assert [int(r["frames"]) for r in table] == [32, 64, 96]
     assert all(math.isfinite(v) for v in floats(table, "loss"))
     assert int(table[-1]["updates"]) == (96 - 32) // 4
-    _, actor = load_agent(run_dir)
+    _, actor = load_actor(run_dir)
     env = make_env(config.game, make_constraints(config), method=config.method, noop_max=0)
     assert actor(env.reset())["action_value"].shape == (4,)
 
@@ -285,9 +285,9 @@ def test_a_run_too_short_to_learn_says_so(tmp_path, caplog):
                r.getMessage() for r in caplog.records)
 
 
-def test_load_agent_refuses_a_device_that_is_not_here(tmp_path):
+def test_load_actor_refuses_a_device_that_is_not_here(tmp_path):
     with pytest.raises(ConfigError, match="device='meta' cannot run agents"):
-        load_agent(tmp_path, device="meta")
+        load_actor(tmp_path, device="meta")
 
 
 def _recorded_potentials(monkeypatch) -> list:

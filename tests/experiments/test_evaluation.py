@@ -194,3 +194,24 @@ def test_records_name_the_agents_recipe(algo):
     recs = evaluate_agent(agent_for(noop_q, algo=algo), test_seeds=(0,), episodes=1,
                           enforcer=False, max_steps=5)
     assert [r.algo for r in recs] == [algo]
+
+
+@pytest.mark.parametrize("enforce", [True, False])
+def test_evaluation_env_kwargs_project_box_actions_only_when_enforcing(enforce):
+    from torchrl_fl import ActionProjection
+    from torchrl_fl.experiments.evaluation import evaluation_env_kwargs
+
+    config = TrainConfig(game="HalfCheetah-v5", algo="ppo", constraints=("halfcheetah-dithering",),
+                         num_envs=4, log="none")
+    constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial")
+    kwargs = evaluation_env_kwargs(config, constraints, enforce=enforce, lookahead=True,
+                                   device="cpu")
+    env = make_env(config.game, constraints, seed=0, **kwargs)
+    try:
+        projections = [t for t in env.transform if isinstance(t, ActionProjection)]
+        assert len(projections) == (1 if enforce else 0)
+        assert env.batch_size == torch.Size([])  # one env, whatever the run trained on
+    finally:
+        env.close()
+    no_constraints = evaluation_env_kwargs(config, [], enforce=True, lookahead=True, device="cpu")
+    assert no_constraints["project"] is False

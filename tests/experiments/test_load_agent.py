@@ -77,7 +77,7 @@ def play(agent: TrainedAgent, run_dir, *, steps: int = STEPS, seed: int = 0):
     replay = Replay(agent.constraints)
     observation, _ = env.reset(seed=seed)
     start, out = True, []
-    _, actor = recipes.load_agent(run_dir)
+    _, actor = recipes.load_actor(run_dir)
     for _ in range(steps):
         action = agent.act(observation, episode_start=start)
         if start:
@@ -124,7 +124,7 @@ def test_ppo_agent_is_the_mode_of_its_policy(ppo_run):
 @pytest.mark.parametrize("enforce", [True, False])
 def test_actions_are_the_evaluation_envs_step_for_step(dqn_run, enforce):
     """In lockstep with the evaluation stack: same observation, same action, every step."""
-    config, actor = recipes.load_agent(dqn_run)
+    config, actor = recipes.load_actor(dqn_run)
     constraints = make_constraints(config.game, config.constraints, penalty=0.0,
                                    reset="partial")
     env = make_env(config.game, constraints, method=config.method, shaping=False, seed=3)
@@ -342,7 +342,7 @@ def test_state_conditioned_and_several_constraints_follow_the_evaluation_stack(t
                          init_random_frames=200, num_envs=1, frames_per_batch=50,
                          log="none", seed=0, output_dir=str(tmp_path))
     run = recipes.train(config)
-    _, actor = recipes.load_agent(run)
+    _, actor = recipes.load_actor(run)
     constraints = make_constraints(GAME, names, penalty=0.0, reset="partial")
     env = make_env(GAME, constraints, method="masked", shaping=False, seed=4)
     policy = ConstraintEnforcer(actor, constraints)

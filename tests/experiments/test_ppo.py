@@ -81,10 +81,10 @@ def test_learned_potential_is_trained_and_checkpointed(tmp_path):
     assert (table > 0).any()  # h(q) = E[gamma_h ** steps to violation] > 0 where one was seen
 
 
-def test_load_agent_is_the_argmax_of_the_policy_logits(tmp_path):
+def test_load_actor_is_the_argmax_of_the_policy_logits(tmp_path):
     config = _config(tmp_path, method="action-history", total_frames=128)
     run = recipes.train(config)
-    loaded_config, q_actor = recipes.load_agent(run)
+    loaded_config, q_actor = recipes.load_actor(run)
     assert loaded_config == config
     cs = make_constraints(config)
     env = make_env(config.game, cs, seed=0,

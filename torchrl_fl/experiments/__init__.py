@@ -11,7 +11,7 @@ Everything that serves the paper's experiments lives here and nowhere else:
   ``RayCollector`` (``ray_collection``), checkpoints (``checkpoint``);
 - using a trained agent: ``load_agent`` (``load``, exported here) reads a run folder and
   returns a :class:`~torchrl_fl.experiments.load.TrainedAgent` that acts on plain Gymnasium
-  observations, the enforcer on by default (``recipes.load_agent`` gives the TorchRL
+  observations, the enforcer on by default (``recipes.load_actor`` gives the TorchRL
   actor itself);
 - results: the evaluation protocol (``evaluation``), statistics and results files
   (``results``), plots (``plot``), two studies side by side (``compare``);

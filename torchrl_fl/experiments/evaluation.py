@@ -52,15 +52,16 @@ from torchrl.envs.utils import step_mdp
 from torchrl.modules import EGreedyModule
 from tqdm.auto import tqdm
 
-from torchrl_fl.experiments.config import MAX_SEED, ConfigError
+from torchrl_fl.experiments.config import MAX_SEED, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.mujoco import is_box_game
-from torchrl_fl.experiments.recipes import load_agent
+from torchrl_fl.experiments.recipes import load_actor
 from torchrl_fl.experiments.results import EpisodeRecord, Results
 from torchrl_fl.modules import ConstraintEnforcer
 
-__all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "run_episodes"]
+__all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "evaluation_env_kwargs",
+           "run_episodes"]
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ _PROJECTED_KEY = ("next", "constraints", "projected")
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
     """(config, q_actor, run name) from a run folder or a ``(config, q_actor)`` pair."""
     if isinstance(agent, str | os.PathLike):
-        config, q_actor = load_agent(agent, device=device)
+        config, q_actor = load_actor(agent, device=device)
         return config, q_actor, Path(agent).name
     if isinstance(agent, tuple) and len(agent) == 2:
         config, q_actor = agent
@@ -197,6 +198,33 @@ def _policy(q_actor: TensorDictModuleBase, constraints: Sequence[Any], env: Any,
     return policy
 
 
+def evaluation_env_kwargs(config: TrainConfig, constraints: Sequence[Any], *, enforce: bool,
+                          lookahead: bool | str, device: str) -> dict[str, Any]:
+    """The keyword arguments of ``make_env`` that evaluate a run of ``config``.
+
+    All of :func:`~torchrl_fl.experiments.envs.make_env`'s but the game, constraints and
+    seed: one env, the run's method, history and Atari settings, no shaping, raw reward,
+    no end-of-life episodes, and on Box actions the projection when ``enforce`` and there
+    are constraints. :func:`evaluate_agent` and
+    :func:`~torchrl_fl.experiments.load.load_agent` build their envs with it.
+
+    Example:
+        >>> kwargs = evaluation_env_kwargs(TrainConfig(), [], enforce=True, lookahead=True,
+        ...                                device="cpu")
+        >>> kwargs["num_envs"], kwargs["shaping"], kwargs["reward_clip"]
+        (1, False, False)
+    """
+    atari = config.atari
+    kwargs: dict[str, Any] = dict(
+        method=config.method, num_envs=1, shaping=False, history_k=config.history_k,
+        reward_clip=False, end_of_life=False, frame_stack=atari.frame_stack,
+        frame_skip=atari.frame_skip, repeat_action_probability=atari.repeat_action_probability,
+        noop_max=atari.noop_max, lookahead=lookahead is not False, device=device)
+    if is_box_game(config.game):
+        kwargs["project"] = bool(enforce) and bool(constraints)
+    return kwargs
+
+
 def evaluate_agent(
     agent: str | os.PathLike | tuple[Any, TensorDictModuleBase],
     *,
@@ -213,7 +241,7 @@ def evaluate_agent(
     Args:
         agent: A run folder written by :func:`~torchrl_fl.experiments.recipes.train`,
             or a ``(config, q_actor)`` pair (``q_actor`` the greedy Q-value
-            actor, as :func:`~torchrl_fl.experiments.recipes.load_agent` returns).
+            actor, as :func:`~torchrl_fl.experiments.recipes.load_actor` returns).
         test_seeds: Seeds of the evaluation env.
         episodes: Episodes per test seed.
         enforcer: Wrap the greedy actor in a
@@ -247,14 +275,8 @@ def evaluate_agent(
     # The paper's protocol: raw reward, every constraint counted in partial reset mode.
     constraints = make_constraints(config.game, config.constraints, penalty=0.0, reset="partial",
                                    actions=config.actions)
-    atari = config.atari
-    env_kwargs = dict(
-        method=config.method, num_envs=1, shaping=False, history_k=config.history_k,
-        reward_clip=False, end_of_life=False, frame_stack=atari.frame_stack,
-        frame_skip=atari.frame_skip, repeat_action_probability=atari.repeat_action_probability,
-        noop_max=atari.noop_max, lookahead=lookahead is not False, device=device)
-    if box:
-        env_kwargs["project"] = bool(enforcer) and bool(constraints)
+    env_kwargs = evaluation_env_kwargs(config, constraints, enforce=enforcer,
+                                       lookahead=lookahead, device=device)
     records = []
     for test_seed in test_seeds:
         env = make_env(config.game, constraints, seed=int(test_seed), **env_kwargs)
@@ -324,7 +346,7 @@ def evaluate_runs(
     episodes_out: list[EpisodeRecord] = []
     runs = []
     # every agent loaded before the bar is drawn: a folder without a model is one error line
-    agents = [(d, *load_agent(d, device=device)) for d in run_dirs]
+    agents = [(d, *load_actor(d, device=device)) for d in run_dirs]
     bar = None
     if progress:
         bar = tqdm(total=len(run_dirs) * len(enforcer) * len(test_seeds) * episodes,

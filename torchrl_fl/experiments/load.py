@@ -69,6 +69,7 @@ from torchrl_fl.experiments import recipes
 from torchrl_fl.experiments.checkpoint import CheckpointError
 from torchrl_fl.experiments.config import TrainConfig
 from torchrl_fl.experiments.envs import check_device, is_atari, make_constraints, make_env
+from torchrl_fl.experiments.evaluation import evaluation_env_kwargs
 from torchrl_fl.experiments.mujoco import is_box_game
 from torchrl_fl.modules import ConstraintEnforcer
 
@@ -145,15 +146,9 @@ class TrainedAgent:
         self.enforce = enforce
         self.lookahead = lookahead
         self._box = is_box_game(config.game)
-        atari = config.atari
-        kwargs: dict[str, Any] = dict(
-            method=config.method, num_envs=1, shaping=False, history_k=config.history_k,
-            reward_clip=False, end_of_life=False, frame_stack=atari.frame_stack,
-            frame_skip=atari.frame_skip,
-            repeat_action_probability=atari.repeat_action_probability, noop_max=0,
-            lookahead=lookahead is not False, device=device)
-        if self._box:
-            kwargs["project"] = enforce and bool(constraints)
+        # Evaluation's env, but no no-op starts: the user's env starts its own episodes.
+        kwargs = evaluation_env_kwargs(config, constraints, enforce=enforce,
+                                       lookahead=lookahead, device=device) | {"noop_max": 0}
         game_env = make_env(config.game, constraints, **kwargs)
         try:
             transforms = [t.clone() for t in game_env.transform
@@ -358,7 +353,7 @@ constraints=['no-1d-dithering'], enforce=True)
                               + ("is a file" if path.exists() else "does not exist")
                               + ": expected a folder written by torchrl-fl run (or "
                                 "torchrl_fl.experiments.train).")
-    config, actor = recipes.load_agent(path, device=device)
+    config, actor = recipes.load_actor(path, device=device)
     if is_box_game(config.game) and lookahead == "per-constraint":
         raise AgentError(f"lookahead='per-constraint' is the discrete enforcer's rule; the "
                          f"projection of {config.game!r}'s Box actions takes True or False.")

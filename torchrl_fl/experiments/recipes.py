@@ -1,4 +1,4 @@
-"""Training and loading a run, whatever its algorithm: :func:`train` and :func:`load_agent`.
+"""Training and loading a run, whatever its algorithm: :func:`train` and :func:`load_actor`.
 
 The sweep, the CLI and evaluation go through these two, so a study or a command
 line picks the algorithm with the ``algo`` field of
@@ -8,7 +8,7 @@ runs the one training loop (:func:`torchrl_fl.experiments.training.train`) with 
 the same keyword arguments (``progress``, ``resume``, ``callback``) and
 returns the run folder, whose files follow the same layout (``config.json``,
 ``checkpoint.pt``, ``final.pt``, ``metrics.csv``, ``logs/``).
-:func:`load_agent` rebuilds any run's greedy actor from its saved model.
+:func:`load_actor` rebuilds any run's greedy actor from its saved model.
 
 Example:
     >>> recipe_module("dqn").__name__
@@ -33,7 +33,7 @@ from torchrl_fl.experiments.checkpoint import CheckpointError, load_checkpoint
 from torchrl_fl.experiments.config import ALGOS, ConfigError, TrainConfig
 from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
 
-__all__ = ["load_agent", "recipe_module", "train"]
+__all__ = ["load_actor", "recipe_module", "train"]
 
 #: ``algo`` -> the module holding that recipe's learner, ``train`` and ``greedy_actor``: each
 #: name in :data:`~torchrl_fl.experiments.config.ALGOS` is its module's name.
@@ -71,7 +71,7 @@ def train(config: TrainConfig, **kwargs: Any) -> Path:
     return recipe_module(config.algo).train(config, **kwargs)
 
 
-def load_agent(
+def load_actor(
     run_dir: str | Path, *, device: str = "cpu"
 ) -> tuple[TrainConfig, TensorDictModuleBase]:
     """The config and the trained greedy actor of a run folder, whichever recipe wrote it.
@@ -96,7 +96,7 @@ def load_agent(
         >>> import tempfile
         >>> config = TrainConfig(total_frames=16, init_random_frames=16, num_envs=1,
         ...                      frames_per_batch=8, log="none", output_dir=tempfile.mkdtemp())
-        >>> config2, actor = load_agent(train(config))
+        >>> config2, actor = load_actor(train(config))
         >>> config2 == config, type(actor).__name__
         (True, 'QValueActor')
     """
