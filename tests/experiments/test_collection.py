@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 
 import pytest
@@ -90,3 +91,23 @@ def test_metrics_add_batch_reads_the_unflattened_batch(tmp_path):
     assert row["episode_length"] == pytest.approx(sum(n for _, n, _ in ended) / len(ended))
     assert row["violations/c"] == pytest.approx(sum(c for _, _, c in ended) / len(ended))
     assert row["q_value"] == pytest.approx(float(q.mean()), rel=1e-5)
+    assert math.isnan(row["projected"])  # no projection in these batches: an empty cell
+
+
+def test_metrics_projected_is_the_share_of_moved_steps_over_the_window(tmp_path):
+    gen = torch.Generator().manual_seed(int(torch.randint(0, 2**16, ())))
+    metrics = training.Metrics(tmp_path / "metrics.csv", ["c"], None, 0)
+    moved = []
+    for _ in range(3):  # three batches in one window
+        batch = _batch([[False] * 4] * 2, [[0.0] * 4] * 2, [[1] * 4] * 2, [[0] * 4] * 2)
+        flags = torch.rand(2, 4, 1, generator=gen) < 0.3
+        batch["next", "constraints", "projected"] = flags
+        metrics.add_batch(batch, [("constraints", "c", "count")])
+        moved += flags.reshape(-1).tolist()
+    row = metrics.row(24, 0, math.nan, math.nan)
+    assert row["projected"] == pytest.approx(sum(moved) / len(moved))
+    assert math.isnan(metrics.row(24, 0, math.nan, math.nan)["projected"])  # a new window
+    with (tmp_path / "metrics.csv").open() as f:
+        written = list(csv.DictReader(f))
+    assert float(written[0]["projected"]) == pytest.approx(sum(moved) / len(moved))
+    assert written[1]["projected"] == ""

@@ -164,6 +164,9 @@ def test_ppo_trains_and_evaluates_each_method(tmp_path, method):
     violations = float(row[f"violations/{DITHERING}"])
     if method == "masked":
         assert violations == 0  # the projection enforced every step of training
+        assert 0 < float(row["projected"]) < 0.5  # and moved the actions that would dither
+    else:
+        assert row["projected"] == ""  # no projection in the env
     if method == "baseline":
         assert violations > 0  # the untrained policy dithers; the check above can fail
     for enforcer in (False, True):
@@ -191,7 +194,7 @@ def test_ppo_checkpoints_round_trip_and_resume(tmp_path):
     scale = [v for k, v in saved["model"].items() if k.endswith("obs_scale")]
     assert loc and not torch.equal(loc[0], torch.zeros_like(loc[0]))  # the fitted statistics
     assert not torch.equal(scale[0], torch.ones_like(scale[0]))
-    loaded_config, actor = recipes.load_agent(run_dir)
+    loaded_config, actor = recipes.load_actor(run_dir)
     assert loaded_config == config
     for key, value in actor.state_dict().items():
         assert torch.equal(value, saved["model"][key]), key
@@ -234,7 +237,7 @@ def test_sac_trains_resumes_and_evaluates(tmp_path, method):
     # learning starts at 128 frames, one update per 4 frames after it
     assert [int(r["updates"]) for r in rows] == [32, 96]
     saved = load_checkpoint(run_dir / "checkpoint.pt")
-    _, actor = recipes.load_agent(run_dir)
+    _, actor = recipes.load_actor(run_dir)
     for key, value in actor.state_dict().items():
         assert torch.equal(value, saved["model"][key]), key
     recipes.train(config.replace(total_frames=768))

@@ -249,6 +249,27 @@ def test_end_of_training_means_average_the_last_fifth_of_the_curve(tmp_path):
     assert all(math.isnan(x) for x in _end_of_training_means(path, "other", total_frames=100))
 
 
+def test_projected_shares_weight_each_interval_by_its_frames(tmp_path):
+    from torchrl_fl.experiments.report import _projected_shares
+
+    path = tmp_path / "metrics.csv"
+    # intervals of 10, 30 and 60 frames (a resumed run logs a short one); the last fifth
+    # of 100 frames is the interval that ends at frame 100 (frames > 80)
+    path.write_text("frames,projected\n10,0.5\n40,0.1\n100,0.02\n")
+    whole, late = _projected_shares(path, total_frames=100)
+    assert whole == pytest.approx((0.5 * 10 + 0.1 * 30 + 0.02 * 60) / 100)
+    assert late == pytest.approx(0.02)
+    # an interval without a value (a run before the column was logged) counts no frames
+    path.write_text("frames,projected\n10,\n40,0.1\n100,0.04\n")
+    assert _projected_shares(path, total_frames=100)[0] == pytest.approx(
+        (0.1 * 30 + 0.04 * 60) / 90)
+    # no projection: no share, whether the column is missing or empty
+    path.write_text("frames,projected\n10,\n20,\n")
+    assert _projected_shares(path, total_frames=20) is None
+    path.write_text("frames,episode_reward\n10,1.0\n")
+    assert _projected_shares(path, total_frames=10) is None
+
+
 def _record(monkeypatch):
     calls = {"train": [], "evaluate": []}
     real_train, real_eval = dqn.train, evaluation.evaluate_runs

@@ -40,10 +40,11 @@ from torchrl_fl.experiments.claims import (
 )
 from torchrl_fl.experiments.files import read_json, utc_now
 from torchrl_fl.experiments.game_ids import short_game
-from torchrl_fl.experiments.results import SummaryRow, mean_ci
+from torchrl_fl.experiments.results import MeanCI, SummaryRow, mean_ci
 from torchrl_fl.experiments.study import Run, Study, StudyError
 
-__all__ = ["end_of_training_table", "read_curve", "read_sessions", "render_report"]
+__all__ = ["end_of_training_table", "projection_table", "read_curve", "read_sessions",
+           "render_report"]
 
 
 # --------------------------------------------------------------------------- files read
@@ -163,6 +164,78 @@ def end_of_training_table(study: Study,
             per_cell.setdefault(key, []).append(means)
     return {key: (mean_ci(v for v, _ in got), mean_ci(r for _, r in got))
             for key, got in per_cell.items()}
+
+
+def _projected_shares(curve: Path, total_frames: int) -> tuple[float, float] | None:
+    """(whole run, last 20% of frames): the share of training steps the projection moved.
+
+    Read from the curve's ``projected`` column, each log interval weighted by its
+    frames; ``None`` for a curve without that column or with no value in it (a run
+    whose env does not project, or one trained before the column was logged).
+    """
+    rows = read_curve(curve)
+    start = total_frames * (1 - END_OF_TRAINING_SHARE)
+    whole, late = [0.0, 0], [0.0, 0]  # (sum of share x frames, frames)
+    for previous, row in zip([0, *(int(r["frames"]) for r in rows)], rows, strict=False):
+        if not row.get("projected"):
+            continue
+        frames = int(row["frames"])
+        for acc in (whole, late) if frames > start else (whole,):
+            acc[0] += float(row["projected"]) * (frames - previous)
+            acc[1] += frames - previous
+    if not whole[1]:
+        return None
+    return whole[0] / whole[1], late[0] / late[1] if late[1] else math.nan
+
+
+def projection_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]
+                     ) -> dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]:
+    """How often the projection moved an action in training, per cell whose envs project.
+
+    The share of training steps the projection moved, over the whole run and over its
+    last 20% of frames: the mean and 95% CI over the agents whose curves log it
+    (:func:`_projected_shares`).
+    """
+    per_cell: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
+    for run, doc in agents:
+        curve = Path(study.results_dir) / doc["curve"] if doc.get("curve") else None
+        shares = (_projected_shares(curve, run.config.total_frames)
+                  if curve is not None and curve.exists() else None)
+        if shares is not None:
+            per_cell.setdefault((run.cell.game, run.cell.constraint, run.cell.method),
+                                []).append(shares)
+    return {key: (mean_ci(w for w, _ in got), mean_ci(late for _, late in got))
+            for key, got in per_cell.items()}
+
+
+def _projection_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> list[str]:
+    """The section on how often the projection moved an action in training (Box actions)."""
+    table = projection_table(study, agents)
+    if not table:
+        return []
+    done: dict[tuple[str, str, str], int] = {}
+    for run, _ in agents:
+        key = (run.cell.game, run.cell.constraint, run.cell.method)
+        done[key] = done.get(key, 0) + 1
+    lines = ["The projection in training", "^^^^^^^^^^^^^^^^^^^^^^^^^^", "",
+             "Where a run's env projects each action onto the allowed cells, the share of "
+             "training steps whose sampled action it moved (the ``projected`` column of the "
+             "learning curve, each log interval weighted by its frames): over the whole run "
+             f"and over its last {END_OF_TRAINING_SHARE:.0%} of frames. Means over the agents "
+             "whose curves log it ± 95% half-widths.", "",
+             ".. list-table::", "   :header-rows: 1", "",
+             "   * - game", "     - constraint", "     - method", "     - agents",
+             "     - steps moved (whole run)",
+             f"     - steps moved (last {END_OF_TRAINING_SHARE:.0%})"]
+    for cell in study.cells():
+        key = (cell.game, cell.constraint, cell.method)
+        got = table.get(key)
+        if not got:
+            continue
+        lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
+                  f"     - {cell.method}", f"     - {got[0].n} of {done[key]}",
+                  f"     - {format_mean(got[0], 4)}", f"     - {format_mean(got[1], 4)}"]
+    return [*lines, ""]
 
 
 # --------------------------------------------------------------------------- report
@@ -391,6 +464,7 @@ def render_report(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
     lines += _claim_lines(claims, len(study.train_seeds))
     lines += _cell_lines(study, rows, agents_per_cell)
     lines += _end_of_training_lines(study, agents, end_of_training)
+    lines += _projection_lines(study, agents)
     lines += _figure_lines(study, figures, curves)
     return "\n".join(lines).rstrip() + "\n"
 

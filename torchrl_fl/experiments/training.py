@@ -17,7 +17,8 @@ end. The DQN learner (:mod:`~torchrl_fl.experiments.dqn`), the PPO learner
 (atomic, every ``checkpoint_every_frames`` and at the end); ``final.pt``;
 ``metrics.csv`` (one row per ``log_every_frames``: frames, fps, raw episode
 reward, episode length, violations per episode of each constraint, loss,
-Q-value, epsilon, ...); ``logs/`` (the TorchRL logger's files, appended to on
+Q-value, epsilon, and for a run whose env projects Box actions the share of steps
+whose action the projection moved); ``logs/`` (the TorchRL logger's files, appended to on
 resume). A checkpoint (``checkpoint.pt``) holds ``format``, ``config`` (its flat dict),
 ``frames``, ``updates``, ``model`` (the greedy actor's state dict), ``learner``
 (the learner's own state), ``rng`` and ``potential`` (a learned potential's
@@ -647,6 +648,12 @@ def make_logger(config: TrainConfig, run_dir: Path):
     return CSVLogger(exp_name="logs", log_dir=str(run_dir))
 
 
+#: Where a projecting env (``make_env(project=True)``, an
+#: :class:`~torchrl_fl.ActionProjection` with its default keys) flags the steps whose
+#: action it moved: the ``projected`` column of ``metrics.csv`` is their share of the window.
+PROJECTED_KEY = ("next", "constraints", "projected")
+
+
 class Metrics:
     """Sums over one logging window, written as a row of ``metrics.csv`` and to the logger."""
 
@@ -655,7 +662,7 @@ class Metrics:
         self.names = constraint_names
         self.columns = ["frames", "updates", "time_s", "fps", "episodes", "episode_reward",
                         "episode_length", *[f"violations/{n}" for n in constraint_names],
-                        "loss", "q_value", "epsilon"]
+                        "loss", "q_value", "epsilon", "projected"]
         self._truncate(frames)
         self.last_reward = math.nan
         self.last_violations = math.nan
@@ -679,11 +686,14 @@ class Metrics:
         self.episodes, self.reward, self.length = 0, 0.0, 0.0
         self.violations = [0.0] * len(self.names)
         self.q_sum, self.q_count = 0.0, 0
+        self.moved, self.steps = 0, 0
 
     def add_batch(self, data: TensorDictBase, count_keys: list) -> None:
-        """Add a collected batch: Q-values if any, and the episodes that ended in it.
+        """Add a collected batch: Q-values, projected steps and ended episodes.
 
-        ``data`` has any batch shape (``[envs, steps]`` from the collector): only
+        Q-values if the batch has them, the steps whose action the env's projection
+        moved if it projects (:data:`PROJECTED_KEY`), and the episodes that ended in
+        it. ``data`` has any batch shape (``[envs, steps]`` from the collector): only
         the entries read are flattened, never the whole batch.
         """
         done = data.get(("next", "done")).reshape(-1)
@@ -691,6 +701,10 @@ class Metrics:
         if q is not None:
             self.q_sum += float(q.sum())
             self.q_count += q.numel()
+        moved = data.get(PROJECTED_KEY, None)
+        if moved is not None:
+            self.moved += int(moved.sum())
+            self.steps += moved.numel()
         if not bool(done.any()):
             return
         nxt = data.get("next")
@@ -713,6 +727,7 @@ class Metrics:
         row["loss"] = loss
         row["q_value"] = self.q_sum / self.q_count if self.q_count else math.nan
         row["epsilon"] = eps
+        row["projected"] = self.moved / self.steps if self.steps else math.nan
         if n:
             self.last_reward = row["episode_reward"]
             self.last_violations = sum(self.violations) / n
