@@ -57,8 +57,6 @@ BAD = [
       '"actions"']),
     (cartpole(actions=["l", "r", "x"], constraints=["lr=.* l r"]),
      ["games['CartPole-v1'].actions", "names 3 actions", "has 2"]),
-    (cartpole(actions=["l", "l"], constraints=["ll=.* l l"]),
-     ["games['CartPole-v1'].actions", "'l' twice", "distinct"]),
     (cartpole(actions="l,r", constraints=["lr=.* l r"]),
      ["games['CartPole-v1'].actions", "'l,r'", "list of action names"]),
     (cartpole(actions=["l", "a b"], constraints=["lr=.* l"]),
@@ -164,6 +162,29 @@ def test_a_study_of_named_actions_with_a_meanings_env_checks_the_count(tmp_path)
     with pytest.raises(StudyError, match=r"Unknown symbol 'l'.*'stay', 'west', 'east'"):
         Study.from_dict(study_dict(tmp_path, games={"MinAtar/Breakout-v1": {
             "actions": ["stay", "west", "east"], "constraints": ["lr=.* l r"]}}))
+
+
+def test_actions_that_share_a_name_are_one_symbol_as_on_the_command_line(tmp_path):
+    """Acrobot's torques -1, 0, +1 as push, rest, push: the constraint counts pushes."""
+    from torchrl_fl.experiments.envs import make_constraints
+
+    study = Study.from_dict(study_dict(tmp_path, games={"Acrobot-v1": {
+        "actions": ["push", "rest", "push"], "constraints": ["p3=.* push push push"]}}))
+    run = study.runs()[0]
+    assert run.config.actions == ("push", "rest", "push")
+    (constraint,) = make_constraints(run.config.game, run.config.constraints, penalty=0.0,
+                                     reset="partial", actions=run.config.actions)
+    ids = constraint.alphabet.symbol_ids.tolist()
+    assert ids[0] == ids[2] != ids[1]
+    # each direction of push counts: two pushes of either sign, then a third of either, violates
+    dfa, symbol = constraint.dfa, constraint.alphabet.symbol_of
+    for actions in ((0, 2, 0), (2, 2, 2), (0, 0, 2)):
+        state = dfa.start
+        for action in actions[:2]:
+            state = dfa.step(state, symbol(action))
+            assert state not in dfa.accepting
+        assert dfa.step(state, symbol(actions[2])) in dfa.accepting
+        assert dfa.step(state, symbol(1)) not in dfa.accepting  # a rest breaks the run
 
 
 def test_dry_run_lists_the_runs_by_constraint_name(tmp_path, capsys):

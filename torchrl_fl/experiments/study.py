@@ -497,10 +497,7 @@ def _game_entry(key: str, value: Any, bad: _BadKey) -> tuple[Any, tuple[str, ...
         names = parse_actions(list(given))
     except ConfigError as error:
         raise bad(f"{key}.actions", str(error)) from None
-    repeated = sorted({n for n in names if names.count(n) > 1})
-    if repeated:
-        raise bad(f"{key}.actions", f"{list(names)!r} names the action {repeated[0]!r} twice; "
-                                    "expected one distinct name per action.")
+    # Actions may share a name, as with --actions: the constraint then reads them as one symbol.
     return value["constraints"], names
 
 
