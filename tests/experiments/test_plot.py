@@ -57,6 +57,15 @@ def test_one_errorbar_per_row_and_one_circle_per_enforcer_row():
     assert legend == [*methods, "circled: with enforcer"]
 
 
+
+def test_a_box_games_circles_are_named_for_the_projection():
+    rows = aggregate(records("HalfCheetah-v5", ("c",), ("baseline", "masked"),
+                             enforcer_for={"baseline", "masked"}))
+    (ax,) = make_figure(rows).axes
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend[-1] == "circled: with projection"
+
+
 def test_one_panel_per_game_and_constraint():
     rows = aggregate(
         records("A", ("c1", "c2"), ("baseline",), enforcer_for={"baseline"})

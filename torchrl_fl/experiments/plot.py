@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 from torchrl_fl.automata.drawing import draw_dfa
 from torchrl_fl.errors import TorchrlFLError
 from torchrl_fl.experiments.files import atomic_write_bytes
+from torchrl_fl.experiments.game_ids import is_box_game
 from torchrl_fl.experiments.methods import REGISTRY
 from torchrl_fl.experiments.results import Results, ResultsError, SummaryRow, read_results
 
@@ -119,9 +120,10 @@ def _draw_panel(ax: Any, game: str, name: str, rows: Sequence[SummaryRow],
                                          markerfacecolor=face, linestyle="none",
                                          label=label))
     if any(row.enforcer for row in rows if row.game == game and name in row.constraints):
-        handles["circled: with enforcer"] = Line2D(
-            [], [], marker="o", markersize=12, markerfacecolor="none",
-            markeredgecolor="black", linestyle="none", label="circled: with enforcer")
+        # a Box game's enforcement is the projection (ActionProjection), not the enforcer
+        label = f"circled: with {'projection' if is_box_game(game) else 'enforcer'}"
+        handles[label] = Line2D([], [], marker="o", markersize=12, markerfacecolor="none",
+                                markeredgecolor="black", linestyle="none", label=label)
     ax.legend(handles=list(handles.values()), fontsize="small")
     ax.set_title(f"{game}: {name}")
     ax.set_xlabel("reward per episode (raw)")
