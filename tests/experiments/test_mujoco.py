@@ -375,3 +375,28 @@ def test_the_mujoco_study_is_the_ppo_mujoco_preset_at_1m_frames():
         expected = PRESETS["ppo-mujoco"].get(name, preset.value(name))
         assert value == expected, name
     assert preset.total_frames == study.overrides["total_frames"] == 1_000_000  # ... at 1M frames
+
+
+def test_a_tiny_mujoco_sweep_reports_how_often_the_projection_moved_actions(tmp_path):
+    from torchrl_fl.experiments.study import Study
+    from torchrl_fl.experiments.sweep import run_sweep
+
+    study = Study.from_dict({
+        "name": "tiny-mujoco", "preset": "ppo-mujoco", "games": {GAME: [DITHERING]},
+        "methods": ["baseline", "masked"], "train_seeds": [0], "test_seeds": [0],
+        "episodes": 1, "max_steps": 50, "claims": [], "overrides": dict(PPO_SMALL),
+        "runs_dir": str(tmp_path / "runs"), "results_dir": str(tmp_path / "results"),
+        "docs_dir": str(tmp_path)})
+    summary = run_sweep(study, jobs=1)
+    assert summary.failed == [] and len(summary.finished) == 2
+    masked = next(r for r in study.runs() if r.cell.method == "masked")
+    (row,) = _rows(masked.run_dir)
+    moved = float(row["projected"])
+    assert 0 < moved < 0.5  # the untrained policy's dithering actions were moved
+    report = (tmp_path / "results" / "report.rst").read_text()
+    section = report[report.index("The projection in training"):]
+    # the masked cell's row (one agent of one: its only interval is the whole run and its end)
+    # and no row for the baseline, whose env does not project
+    assert f"     - masked\n     - 1 of 1\n     - {moved:.4f} (n=1)\n     - {moved:.4f} (n=1)" \
+        in section
+    assert "- baseline" not in section.split(".. figure::")[0]

@@ -26,7 +26,7 @@ import csv
 import math
 import os
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -150,20 +150,32 @@ def _end_of_training_means(curve: Path, constraint: str,
             math.fsum(float(r["episode_reward"]) for r in rows) / len(rows))
 
 
-def end_of_training_table(study: Study,
-                          agents: Sequence[tuple[Run, dict[str, Any]]]) -> EndOfTrainingTable:
-    """Per cell, the end-of-training means of each agent's curve, with a 95% CI over seeds."""
+def _per_cell_means(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]],
+                    read: Callable[[Path, Run], tuple[float, float] | None],
+                    ) -> dict[tuple[str, str, str], tuple[MeanCI, MeanCI]]:
+    """Per cell, two means read from each agent's curve, each with a 95% CI over seeds.
+
+    ``read`` gives an agent's pair from its curve, or ``None`` to leave the agent out.
+    """
     per_cell: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
     for run, doc in agents:
         curve = Path(study.results_dir) / doc["curve"] if doc.get("curve") else None
-        if curve is None or not curve.exists():
-            continue
-        means = _end_of_training_means(curve, run.cell.constraint, run.config.total_frames)
-        if not math.isnan(means[0]):
+        got = read(curve, run) if curve is not None and curve.exists() else None
+        if got is not None:
             key = (run.cell.game, run.cell.constraint, run.cell.method)
-            per_cell.setdefault(key, []).append(means)
-    return {key: (mean_ci(v for v, _ in got), mean_ci(r for _, r in got))
+            per_cell.setdefault(key, []).append(got)
+    return {key: (mean_ci(a for a, _ in got), mean_ci(b for _, b in got))
             for key, got in per_cell.items()}
+
+
+def end_of_training_table(study: Study,
+                          agents: Sequence[tuple[Run, dict[str, Any]]]) -> EndOfTrainingTable:
+    """Per cell, the end-of-training means of each agent's curve, with a 95% CI over seeds."""
+    def read(curve: Path, run: Run) -> tuple[float, float] | None:
+        means = _end_of_training_means(curve, run.cell.constraint, run.config.total_frames)
+        return None if math.isnan(means[0]) else means
+
+    return _per_cell_means(study, agents, read)
 
 
 def _projected_shares(curve: Path, total_frames: int) -> tuple[float, float] | None:
@@ -196,16 +208,8 @@ def projection_table(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]
     last 20% of frames: the mean and 95% CI over the agents whose curves log it
     (:func:`_projected_shares`).
     """
-    per_cell: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
-    for run, doc in agents:
-        curve = Path(study.results_dir) / doc["curve"] if doc.get("curve") else None
-        shares = (_projected_shares(curve, run.config.total_frames)
-                  if curve is not None and curve.exists() else None)
-        if shares is not None:
-            per_cell.setdefault((run.cell.game, run.cell.constraint, run.cell.method),
-                                []).append(shares)
-    return {key: (mean_ci(w for w, _ in got), mean_ci(late for _, late in got))
-            for key, got in per_cell.items()}
+    return _per_cell_means(study, agents,
+                           lambda curve, run: _projected_shares(curve, run.config.total_frames))
 
 
 def _projection_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]) -> list[str]:
@@ -223,18 +227,27 @@ def _projection_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]
              "learning curve, each log interval weighted by its frames): over the whole run "
              f"and over its last {END_OF_TRAINING_SHARE:.0%} of frames. Means over the agents "
              "whose curves log it ± 95% half-widths.", "",
-             ".. list-table::", "   :header-rows: 1", "",
+             ""]
+    columns = ("steps moved (whole run)", f"steps moved (last {END_OF_TRAINING_SHARE:.0%})")
+    return lines + _per_cell_table(study, table, columns, (4, 4),
+                                   lambda key, n: f"{n} of {done[key]}")
+
+
+def _per_cell_table(study: Study, table: Mapping[tuple[str, str, str], tuple[MeanCI, MeanCI]],
+                    columns: tuple[str, str], digits: tuple[int, int],
+                    agents: Callable[[tuple[str, str, str], int], str] = lambda _, n: str(n),
+                    ) -> list[str]:
+    """A list-table of each cell in ``table``: its agents and two means (``columns``)."""
+    lines = [".. list-table::", "   :header-rows: 1", "",
              "   * - game", "     - constraint", "     - method", "     - agents",
-             "     - steps moved (whole run)",
-             f"     - steps moved (last {END_OF_TRAINING_SHARE:.0%})"]
+             *(f"     - {c}" for c in columns)]
     for cell in study.cells():
         key = (cell.game, cell.constraint, cell.method)
         got = table.get(key)
-        if not got:
-            continue
-        lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
-                  f"     - {cell.method}", f"     - {got[0].n} of {done[key]}",
-                  f"     - {format_mean(got[0], 4)}", f"     - {format_mean(got[1], 4)}"]
+        if got:
+            lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
+                      f"     - {cell.method}", f"     - {agents(key, got[0].n)}",
+                      *(f"     - {format_mean(m, d)}" for m, d in zip(got, digits, strict=True))]
     return [*lines, ""]
 
 
@@ -299,18 +312,9 @@ def _end_of_training_lines(study: Study, agents: Sequence[tuple[Run, dict[str, A
              f"frames {random_actions}, and an agent that has learned the constraint avoids "
              "completing a violation after one. Means over training seeds ± 95% half-widths of "
              "each run's mean over those log intervals (the shaped methods' training reward "
-             "includes no penalty: it is the raw game reward).", "",
-             ".. list-table::", "   :header-rows: 1", "",
-             "   * - game", "     - constraint", "     - method", "     - agents",
-             "     - violations per training episode", "     - training reward"]
-    for cell in study.cells():
-        got = end_of_training.get((cell.game, cell.constraint, cell.method))
-        if not got:
-            continue
-        lines += [f"   * - {short_game(cell.game)}", f"     - {cell.constraint}",
-                  f"     - {cell.method}", f"     - {got[0].n}",
-                  f"     - {format_mean(got[0], 3)}", f"     - {format_mean(got[1])}"]
-    return [*lines, ""]
+             "includes no penalty: it is the raw game reward).", ""]
+    return lines + _per_cell_table(study, end_of_training,
+                                   ("violations per training episode", "training reward"), (3, 2))
 
 
 def _duration(seconds: float) -> str:
