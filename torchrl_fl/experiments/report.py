@@ -226,8 +226,7 @@ def _projection_lines(study: Study, agents: Sequence[tuple[Run, dict[str, Any]]]
              "training steps whose sampled action it moved (the ``projected`` column of the "
              "learning curve, each log interval weighted by its frames): over the whole run "
              f"and over its last {END_OF_TRAINING_SHARE:.0%} of frames. Means over the agents "
-             "whose curves log it ± 95% half-widths.", "",
-             ""]
+             "whose curves log it ± 95% half-widths.", ""]
     columns = ("steps moved (whole run)", f"steps moved (last {END_OF_TRAINING_SHARE:.0%})")
     return lines + _per_cell_table(study, table, columns, (4, 4),
                                    lambda key, n: f"{n} of {done[key]}")
