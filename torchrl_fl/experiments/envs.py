@@ -116,8 +116,12 @@ from torchrl_fl.transforms import (
     make_labeler,
 )
 
-__all__ = ["check_device", "check_game", "check_observation",
+__all__ = ["PROJECTED_KEY", "check_device", "check_game", "check_observation",
            "is_atari", "is_game", "make_constraints", "make_env"]
+
+#: Where the env of ``make_env(project=True)`` (its :class:`~torchrl_fl.ActionProjection`,
+#: default keys) flags, in ``next``, the steps whose Box action it moved.
+PROJECTED_KEY = ("next", "constraints", "projected")
 
 logger = logging.getLogger(__name__)
 

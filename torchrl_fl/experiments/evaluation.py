@@ -53,7 +53,7 @@ from torchrl.modules import EGreedyModule
 from tqdm.auto import tqdm
 
 from torchrl_fl.experiments.config import MAX_SEED, ConfigError, TrainConfig
-from torchrl_fl.experiments.envs import check_device, make_constraints, make_env
+from torchrl_fl.experiments.envs import PROJECTED_KEY, check_device, make_constraints, make_env
 from torchrl_fl.experiments.flags import setting
 from torchrl_fl.experiments.mujoco import is_box_game
 from torchrl_fl.experiments.recipes import load_actor
@@ -66,8 +66,6 @@ __all__ = ["check_protocol", "evaluate_agent", "evaluate_runs", "evaluation_env_
 logger = logging.getLogger(__name__)
 
 _INTERVENTION_KEY = "enforcer_intervention"
-#: Where the projection of Box actions flags that it moved the action (in ``next``).
-_PROJECTED_KEY = ("next", "constraints", "projected")
 
 
 def _load(agent: Any, device: str) -> tuple[Any, TensorDictModuleBase, str]:
@@ -170,7 +168,7 @@ def run_episodes(
                 violations[c.name] += int(flag.any())
             flag = td.get(_INTERVENTION_KEY, None)
             if flag is None:
-                flag = td.get(_PROJECTED_KEY, None)
+                flag = td.get(PROJECTED_KEY, None)
             if flag is not None:
                 interventions += int(flag.any())
             if bool(nxt.get("done").any()):

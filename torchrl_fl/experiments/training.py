@@ -93,6 +93,7 @@ from torchrl_fl.experiments.config import (
     config_differences,
 )
 from torchrl_fl.experiments.envs import (
+    PROJECTED_KEY,
     check_device,
     check_game,
     is_atari,
@@ -648,12 +649,6 @@ def make_logger(config: TrainConfig, run_dir: Path):
     return CSVLogger(exp_name="logs", log_dir=str(run_dir))
 
 
-#: Where a projecting env (``make_env(project=True)``, an
-#: :class:`~torchrl_fl.ActionProjection` with its default keys) flags the steps whose
-#: action it moved: the ``projected`` column of ``metrics.csv`` is their share of the window.
-PROJECTED_KEY = ("next", "constraints", "projected")
-
-
 class Metrics:
     """Sums over one logging window, written as a row of ``metrics.csv`` and to the logger."""
 
@@ -692,9 +687,9 @@ class Metrics:
         """Add a collected batch: Q-values, projected steps and ended episodes.
 
         Q-values if the batch has them, the steps whose action the env's projection
-        moved if it projects (:data:`PROJECTED_KEY`), and the episodes that ended in
-        it. ``data`` has any batch shape (``[envs, steps]`` from the collector): only
-        the entries read are flattened, never the whole batch.
+        moved if it projects (:data:`~torchrl_fl.experiments.envs.PROJECTED_KEY`), and
+        the episodes that ended in it. ``data`` has any batch shape (``[envs, steps]``
+        from the collector): only the entries read are flattened, never the whole batch.
         """
         done = data.get(("next", "done")).reshape(-1)
         q = data.get("chosen_action_value", None)
